@@ -1,0 +1,411 @@
+"""VGG16 U-Net feature networks of Shi & Li (CVPR 2022), in Flax (reference spec §4, §12).
+
+One `UNet` maps an image batch to a feature pyramid; `FeatureExtractor` holds the satellite and the
+ground branch (same architecture, separate weights). At the interface everything is channels-last:
+
+* input  `images (B, H, W, 3)` float32 RGB in [0, 1];
+* output `feats[k] (B, H_l, W_l, C_l)` for the k-th configured level `l`, with
+  stride `s_l = 2 ** (3 - l)` (8/4/2/1 for levels 0/1/2/3) and sizes from floor-mode pooling
+  (`H_0 = H // 8`, `H_1 = H // 4`, `H_2 = H // 2`, `H_3 = H`); each map globally L2-normalised per
+  sample over all `H_l * W_l * C_l` values (eps 1e-12);
+  `confs[k] (B, H_l, W_l, 1)` in (0, 1), computed from the un-normalised features.
+
+Internally the convolutions run in `UNetConfig.layout` ("NHWC" or "NCHW"); the input is transposed
+once and the outputs once. Kernels are always stored HWIO (Flax convention), whatever the layout,
+so parameters are interchangeable between layouts.
+
+Architecture (spec §4; VGG16 `features` indices in brackets, all convs 3x3 / stride 1 / zero pad 1)::
+
+    x2  = conv2(relu(conv0(x)))                       [0, 2]     w0 -> w0      1/1
+    x3  = maxpool(x2)                                                          1/2
+    x7  = conv7(relu(conv5(relu(x3))))                [5, 7]     w1 -> w1      1/2
+    x8  = maxpool(x7)                                                          1/4
+    x14 = conv14(relu(conv12(relu(conv10(relu(x8))))))[10,12,14] w2 x3        1/4
+    x15 = maxpool(x14)            (reference)  |  maxpool(relu(x14))  (default) 1/8  level 0
+    x18 = dec1(concat[up(x15), x8])     dec = relu, conv, relu, conv (no bias)  1/4  level 1
+    x21 = dec2(concat[up(x18), x3])                                            1/2  level 2
+    x24 = dec3(concat[up(x21), x2])     only built when level 3 is configured  1/1  level 3
+
+with `(w0, w1, w2) = encoder_widths` (64, 128, 256 for VGG16). `up` is nearest-neighbour resizing
+to the skip's size with PyTorch's index rule (`i // 2` for an exact x2, `floor(i * in / out)`
+otherwise, which matters for odd sizes). Only the blocks and confidence heads that the configured
+levels need are created and run (the reference computes dec3 / conf3 and discards them).
+
+Variants (`UNetConfig.variant`); each difference of "default" from "reference":
+
+1. Level-0 features: "reference" max-pools the *pre-activation* conv14 output (spec §14.6);
+   "default" applies the ReLU first, as VGG16's own block output (what ImageNet weights expect).
+2. Confidence: "reference" is `sigmoid(-sigmoid(conv(relu(x))))`, confined to (0.269, 0.5)
+   (spec §14.5); "default" is `sigmoid(conv(relu(x)))`, the full (0, 1) range.
+3. Input: "reference" feeds [0, 1] RGB straight into ImageNet-initialised VGG (spec §14.6);
+   "default" normalises with the ImageNet mean (0.485, 0.456, 0.406) and std (0.229, 0.224, 0.225).
+
+Everything else (weights layout, decoder, normalisation) is identical, so reference weights load
+into either variant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+Variant = Literal["reference", "default"]
+Layout = Literal["NHWC", "NCHW"]
+
+#: ImageNet RGB statistics used by torchvision's VGG16 (for the "default" variant's input).
+IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
+IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
+
+#: VGG16 encoder conv names (torchvision `features` indices) per block.
+ENCODER_CONVS = (("conv0", "conv2"), ("conv5", "conv7"), ("conv10", "conv12", "conv14"))
+
+_VARIANTS = ("reference", "default")
+_LAYOUTS = ("NHWC", "NCHW")
+_PRECISIONS = {"default": lax.Precision.DEFAULT, "high": lax.Precision.HIGH,
+               "highest": lax.Precision.HIGHEST}
+_NORM_EPS = 1e-12
+
+
+@dataclasses.dataclass(frozen=True)
+class UNetConfig:
+    """Static configuration of one U-Net branch (hashable: usable as a jit static argument).
+
+    Attributes:
+      variant: "reference" (the authors' numerics) or "default" (the three fixes in the module
+        docstring).
+      encoder_widths: output channels of the three VGG blocks (conv0/2, conv5/7, conv10/12/14);
+        level 0 has `encoder_widths[2]` channels.
+      decoder_widths: (mid, out) channels of dec1, dec2, dec3; level l >= 1 has
+        `decoder_widths[l - 1][1]` channels.
+      levels: the feature levels to return, strictly increasing, from {0, 1, 2, 3}
+        (0 = coarsest, stride 8).
+      layout: the layout the convolutions run in ("NHWC" or "NCHW"); the interface is NHWC.
+      precision: lax precision of the convolutions ("default", "high", "highest"); matters on
+        GPUs (TF32), not on CPUs.
+    """
+
+    variant: Variant = "default"
+    encoder_widths: tuple[int, int, int] = (64, 128, 256)
+    decoder_widths: tuple[tuple[int, int], tuple[int, int], tuple[int, int]] = (
+        (128, 128),
+        (64, 64),
+        (32, 16),
+    )
+    levels: tuple[int, ...] = (0, 1, 2)
+    layout: Layout = "NHWC"
+    precision: str = "default"
+
+    def __post_init__(self):
+        if self.variant not in _VARIANTS:
+            raise ValueError(f"UNetConfig.variant must be one of {_VARIANTS}, got {self.variant!r}")
+        if self.layout not in _LAYOUTS:
+            raise ValueError(f"UNetConfig.layout must be one of {_LAYOUTS}, got {self.layout!r}")
+        if self.precision not in _PRECISIONS:
+            raise ValueError(
+                f"UNetConfig.precision must be one of {tuple(_PRECISIONS)}, got {self.precision!r}"
+            )
+        levels = tuple(self.levels)
+        if (
+            not levels
+            or any(not isinstance(lv, int) or lv not in (0, 1, 2, 3) for lv in levels)
+            or list(levels) != sorted(set(levels))
+        ):
+            raise ValueError(
+                f"UNetConfig.levels must be strictly increasing values from (0, 1, 2, 3), got {levels!r}"
+            )
+        enc = tuple(self.encoder_widths)
+        dec = tuple(tuple(d) for d in self.decoder_widths)
+        if len(enc) != 3 or any(int(w) < 1 for w in enc):
+            raise ValueError(f"UNetConfig.encoder_widths must be 3 positive ints, got {enc!r}")
+        if len(dec) != 3 or any(len(d) != 2 or min(d) < 1 for d in dec):
+            raise ValueError(
+                f"UNetConfig.decoder_widths must be 3 (mid, out) pairs of positive ints, got {dec!r}"
+            )
+        # Normalise to tuples so that equal configs hash equally.
+        object.__setattr__(self, "levels", levels)
+        object.__setattr__(self, "encoder_widths", enc)
+        object.__setattr__(self, "decoder_widths", dec)
+
+    # Presets -------------------------------------------------------------------------------
+    @classmethod
+    def reference(cls, **overrides) -> UNetConfig:
+        """The authors' VGGUnet numerics: VGG16 widths, levels 0/1/2, reference quirks."""
+        return cls(variant="reference", **overrides)
+
+    @classmethod
+    def default(cls, **overrides) -> UNetConfig:
+        """VGG16 widths, levels 0/1/2, with the fixes of the module docstring."""
+        return cls(variant="default", **overrides)
+
+    @classmethod
+    def compact(cls, divisor: int = 8, **overrides) -> UNetConfig:
+        """The same structure with every width divided by `divisor` (CPU training, demos, tests).
+
+        `divisor=8` gives encoder widths 8/16/32 and level channels 32/16/8 (level 3: 2);
+        about 64x fewer FLOPs than VGG16.
+        """
+        if not isinstance(divisor, int) or divisor < 1 or 64 % divisor:
+            raise ValueError(f"compact divisor must be a positive divisor of 64, got {divisor!r}")
+        base = cls()
+        enc = tuple(w // divisor for w in base.encoder_widths)
+        dec = tuple((max(m // divisor, 1), max(o // divisor, 1)) for m, o in base.decoder_widths)
+        return cls(encoder_widths=enc, decoder_widths=dec, **overrides)
+
+    # Derived -------------------------------------------------------------------------------
+    @property
+    def max_level(self) -> int:
+        return self.levels[-1]
+
+    def level_channels(self, level: int) -> int:
+        """Channels of the feature map at `level`."""
+        return self.encoder_widths[2] if level == 0 else self.decoder_widths[level - 1][1]
+
+    @staticmethod
+    def level_stride(level: int) -> int:
+        """Stride (input pixels per feature pixel) of `level`: 8, 4, 2, 1."""
+        return 2 ** (3 - level)
+
+    @staticmethod
+    def level_hw(level: int, image_hw: tuple[int, int]) -> tuple[int, int]:
+        """Feature-map size at `level` for an input of `image_hw` (floor-mode pooling)."""
+        h, w = image_hw
+        for _ in range(3 - level):
+            h, w = h // 2, w // 2
+        return h, w
+
+
+class FeaturePyramid(NamedTuple):
+    """Per-level outputs of one branch, ordered as `UNetConfig.levels`, channels-last.
+
+    feats[k]: (B, H_l, W_l, C_l) float32, unit global L2 norm per sample.
+    confs[k]: (B, H_l, W_l, 1) float32 in (0, 1).
+    """
+
+    feats: tuple[jax.Array, ...]
+    confs: tuple[jax.Array, ...]
+
+
+# Layout-aware primitives -------------------------------------------------------------------
+
+
+def _channel_axis(layout: str) -> int:
+    return 3 if layout == "NHWC" else 1
+
+
+def _spatial_axes(layout: str) -> tuple[int, int]:
+    return (1, 2) if layout == "NHWC" else (2, 3)
+
+
+def max_pool_2x2(x: jax.Array, layout: str) -> jax.Array:
+    """2x2 / stride-2 max-pool, floor mode (odd trailing rows/columns dropped), as torch."""
+    window = (1, 2, 2, 1) if layout == "NHWC" else (1, 1, 2, 2)
+    return lax.reduce_window(x, -jnp.inf, lax.max, window, window, "VALID")
+
+
+def nearest_indices(in_size: int, out_size: int) -> np.ndarray:
+    """Source indices of PyTorch's `interpolate(mode="nearest")` along one axis (int32).
+
+    Identity for equal sizes, `i >> 1` for an exact x2, otherwise
+    `min(floor(i * float32(in / out)), in - 1)` computed in float32 as torch's CPU kernel does.
+    """
+    if in_size < 1 or out_size < 1:
+        raise ValueError(f"nearest_indices needs positive sizes, got in={in_size}, out={out_size}")
+    i = np.arange(out_size)
+    if out_size == in_size:
+        return i.astype(np.int32)
+    if out_size == 2 * in_size:
+        return (i >> 1).astype(np.int32)
+    scale = np.float32(in_size) / np.float32(out_size)
+    idx = np.floor(i.astype(np.float32) * scale).astype(np.int64)
+    return np.minimum(idx, in_size - 1).astype(np.int32)
+
+
+def resize_nearest(x: jax.Array, out_hw: tuple[int, int], layout: str) -> jax.Array:
+    """Nearest-neighbour resize of the spatial axes to `out_hw` with torch's index rule."""
+    for axis, out_size in zip(_spatial_axes(layout), out_hw, strict=True):
+        in_size = x.shape[axis]
+        if out_size == in_size:
+            continue
+        if out_size == 2 * in_size:
+            x = jnp.repeat(x, 2, axis=axis)
+        else:
+            x = jnp.take(x, jnp.asarray(nearest_indices(in_size, out_size)), axis=axis)
+    return x
+
+
+def global_l2_normalize(x: jax.Array) -> jax.Array:
+    """Divide each sample by its L2 norm over all non-batch axes: `x / max(||x||, 1e-12)`."""
+    norm = jnp.sqrt(jnp.sum(jnp.square(x), axis=tuple(range(1, x.ndim)), keepdims=True))
+    return x / jnp.maximum(norm, _NORM_EPS)
+
+
+class Conv3x3(nn.Module):
+    """3x3 / stride 1 / zero-pad 1 cross-correlation; kernel stored HWIO, any activation layout."""
+
+    features: int
+    use_bias: bool
+    layout: str = "NHWC"
+    precision: str = "default"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        in_ch = x.shape[_channel_axis(self.layout)]
+        kernel = self.param(
+            "kernel",
+            nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal"),
+            (3, 3, in_ch, self.features),
+            jnp.float32,
+        )
+        y = lax.conv_general_dilated(
+            x,
+            kernel.astype(x.dtype),
+            window_strides=(1, 1),
+            padding=((1, 1), (1, 1)),
+            dimension_numbers=(self.layout, "HWIO", self.layout),
+            precision=_PRECISIONS[self.precision],
+        )
+        if self.use_bias:
+            bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+            shape = (1, 1, 1, -1) if self.layout == "NHWC" else (1, -1, 1, 1)
+            y = y + bias.reshape(shape).astype(y.dtype)
+        return y
+
+
+class UNet(nn.Module):
+    """One VGG16 U-Net branch (module docstring; reference spec §4).
+
+    Parameter names follow the reference state_dict: `conv0` ... `conv14` (kernel + bias),
+    `conv_dec{1,2,3}_{1,3}` (kernel), `conf{0..3}` (kernel).
+    """
+
+    config: UNetConfig
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> FeaturePyramid:
+        """images: (B, H, W, 3) float32 RGB in [0, 1], NHWC. Returns a `FeaturePyramid`."""
+        cfg = self.config
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"UNet expects images of shape (B, H, W, 3), got {images.shape}")
+        if min(images.shape[1:3]) < 8:
+            raise ValueError(f"UNet needs H, W >= 8 (three 2x2 pools), got {images.shape[1:3]}")
+        layout, cax = cfg.layout, _channel_axis(cfg.layout)
+        conv = lambda name, ch, bias: Conv3x3(  # noqa: E731
+            ch, bias, layout=layout, precision=cfg.precision, name=name
+        )
+
+        x = images.astype(jnp.float32)
+        if cfg.variant == "default":
+            x = (x - jnp.asarray(IMAGENET_MEAN_RGB)) / jnp.asarray(IMAGENET_STD_RGB)
+        if layout == "NCHW":
+            x = jnp.transpose(x, (0, 3, 1, 2))
+        relu = nn.relu
+        w0, w1, w2 = cfg.encoder_widths
+
+        x2 = conv("conv2", w0, True)(relu(conv("conv0", w0, True)(x)))
+        x3 = max_pool_2x2(x2, layout)
+        x7 = conv("conv7", w1, True)(relu(conv("conv5", w1, True)(relu(x3))))
+        x8 = max_pool_2x2(x7, layout)
+        x14 = conv("conv10", w2, True)(relu(x8))
+        x14 = conv("conv14", w2, True)(relu(conv("conv12", w2, True)(relu(x14))))
+        x15 = max_pool_2x2(relu(x14) if cfg.variant == "default" else x14, layout)
+
+        by_level = {0: x15}
+        skips = {1: x8, 2: x3, 3: x2}
+        x = x15
+        for level in range(1, cfg.max_level + 1):
+            mid, out = cfg.decoder_widths[level - 1]
+            skip = skips[level]
+            up = resize_nearest(x, tuple(skip.shape[a] for a in _spatial_axes(layout)), layout)
+            x = jnp.concatenate([up, skip], axis=cax)
+            x = conv(f"conv_dec{level}_1", mid, False)(relu(x))
+            x = conv(f"conv_dec{level}_3", out, False)(relu(x))
+            by_level[level] = x
+
+        feats, confs = [], []
+        for level in cfg.levels:
+            f = by_level[level]
+            logit = conv(f"conf{level}", 1, False)(relu(f))
+            if cfg.variant == "reference":
+                c = jax.nn.sigmoid(-jax.nn.sigmoid(logit))
+            else:
+                c = jax.nn.sigmoid(logit)
+            f = global_l2_normalize(f)
+            if layout == "NCHW":
+                f = jnp.transpose(f, (0, 2, 3, 1))
+                c = jnp.transpose(c, (0, 2, 3, 1))
+            feats.append(f)
+            confs.append(c)
+        return FeaturePyramid(tuple(feats), tuple(confs))
+
+
+class FeatureExtractor(nn.Module):
+    """The satellite and ground U-Nets: same `UNetConfig`, separate weights.
+
+    Parameters live under `sat_net` and `grd_net` (the reference's `SatFeatureNet` and
+    `GrdFeatureNet`). Call as a whole, or one branch via `method=FeatureExtractor.sat` /
+    `method=FeatureExtractor.grd`.
+    """
+
+    config: UNetConfig
+
+    def setup(self):
+        self.sat_net = UNet(self.config)
+        self.grd_net = UNet(self.config)
+
+    def __call__(
+        self, sat_images: jax.Array, grd_images: jax.Array
+    ) -> tuple[FeaturePyramid, FeaturePyramid]:
+        """sat_images (B, A, A, 3), grd_images (B, H, W, 3), RGB in [0, 1] -> (sat, grd) pyramids."""
+        return self.sat_net(sat_images), self.grd_net(grd_images)
+
+    def sat(self, sat_images: jax.Array) -> FeaturePyramid:
+        return self.sat_net(sat_images)
+
+    def grd(self, grd_images: jax.Array) -> FeaturePyramid:
+        return self.grd_net(grd_images)
+
+
+def init_feature_extractor(
+    config: UNetConfig, rng: jax.Array, sat_hw: tuple[int, int] = (64, 64),
+    grd_hw: tuple[int, int] = (32, 128),
+) -> dict:
+    """Random variables `{"params": ...}` of a `FeatureExtractor` (shapes do not depend on image size)."""
+    model = FeatureExtractor(config)
+    sat = jnp.zeros((1, *sat_hw, 3), jnp.float32)
+    grd = jnp.zeros((1, *grd_hw, 3), jnp.float32)
+    return jax.jit(model.init)(rng, sat, grd)
+
+
+def count_conv_flops(config: UNetConfig, image_hw: tuple[int, int]) -> int:
+    """FLOPs (2 per multiply-add) of all convolutions of one branch for one image of `image_hw`.
+
+    Counts what `UNet` runs for `config` (encoder, the decoder blocks up to the largest configured
+    level, one confidence head per configured level); bias adds, ReLUs, pooling and the
+    normalisation are not counted (< 1 % of the total).
+    """
+    h, w = image_hw
+    w0, w1, w2 = config.encoder_widths
+    hw = [h * w]  # pixels at full, 1/2, 1/4, 1/8 resolution
+    for _ in range(3):
+        h, w = h // 2, w // 2
+        hw.append(h * w)
+    macs = 9 * (hw[0] * (3 * w0 + w0 * w0) + hw[1] * (w0 * w1 + w1 * w1)
+                + hw[2] * (w1 * w2 + 2 * w2 * w2))
+    in_ch = {0: w2}
+    skip_ch = {1: w1, 2: w0, 3: w0}
+    res = {0: hw[3], 1: hw[2], 2: hw[1], 3: hw[0]}
+    prev = w2
+    for level in range(1, config.max_level + 1):
+        mid, out = config.decoder_widths[level - 1]
+        macs += 9 * res[level] * ((prev + skip_ch[level]) * mid + mid * out)
+        in_ch[level] = out
+        prev = out
+    for level in config.levels:
+        macs += 9 * res[level] * in_ch[level]
+    return 2 * macs
