@@ -240,7 +240,7 @@ def test_writers_roundtrip_and_are_atomic(tmp_path, monkeypatch):
 
     cpath = tmp_path / "results.csv"
     M.write_results_csv(cpath, sums)
-    rows = list(csv.DictReader(cpath.open()))
+    rows = list(csv.DictReader(cpath.read_text().splitlines()))
     assert [r["split"] for r in rows] == ["Test1", "Test2"]
     assert (
         float(rows[0]["longitudinal_within_5m_pct"]) == sums["Test1"]["longitudinal_within_5m_pct"]
@@ -251,7 +251,7 @@ def test_writers_roundtrip_and_are_atomic(tmp_path, monkeypatch):
     e = M.per_sample_errors(pred, gt)
     spath = tmp_path / "per_sample.csv"
     M.write_per_sample_csv(spath, e, pred, gt, names=["a.png", "b.png", "c.png"])
-    rows = list(csv.DictReader(spath.open()))
+    rows = list(csv.DictReader(spath.read_text().splitlines()))
     assert [r["name"] for r in rows] == ["a.png", "b.png", "c.png"]
     assert float(rows[2]["lateral_m"]) == e["lateral_m"][2]
     assert float(rows[0]["pred_sv_norm"]) == 0.2
