@@ -1,0 +1,31 @@
+"""hiacc-jax: highly accurate cross-view vehicle localization (Shi & Li, CVPR 2022) in JAX.
+
+The public names are imported lazily, so ``hiacc_jax.data`` (numpy-only readers) can be used in
+data-loading processes without importing JAX.
+"""
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "LMConfig": "hiacc_jax.config",
+    "LMResult": "hiacc_jax.lm",
+    "describe_status": "hiacc_jax.lm",
+    "optimize_pose": "hiacc_jax.lm",
+    "optimize_pose_batched": "hiacc_jax.lm",
+    "project_sat_to_grd": "hiacc_jax.projection",
+    "project_grd_to_sat": "hiacc_jax.projection",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'hiacc_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)

@@ -1,0 +1,440 @@
+"""Differentiable coarse-to-fine Levenberg-Marquardt pose optimizer (paper §3.2; spec §7-§8).
+
+For one sample the optimizer minimises, at each feature level ``l``,
+
+    e(ξ) = F̃_s2g(ξ) − F̃_g,      F_s2g(ξ)[p] = F_sat(uv_l(p; ξ))           (paper Eqs. 4-6)
+
+over the normalised pose ``ξ = (ŝu, ŝv, θ̂)`` with damped Gauss-Newton steps
+
+    ξ ← ξ − (H + D)⁻¹ g,   H = Jᵀ W J,  g = Jᵀ W e,  J = ∂F̃_s2g/∂ξ                   (Eq. 7)
+
+(the paper prints ``+``; with ``e = F_s2g − F_g`` the minus is the correct sign, spec §13.2).
+``D = λI`` (fixed or trainable λ) or ``λ·diag(H)`` (Marquardt). Features are re-normalised over the
+used rows (the bottom half of the ground view by default) and the Jacobian treats the
+normalisers as constants, as the reference does (spec §7.1-2).
+
+The schedule is a fixed number of steps under ``lax.scan`` (reverse-mode differentiation cannot
+pass a ``while_loop``): gradients of every iterate reach the features through all steps.
+
+Degenerate systems never raise and never produce NaN: a step with no ground pixel inside the map,
+a singular or non-finite system leaves the pose unchanged and sets a bit in ``status``.
+
+Everything here is for one sample; :func:`optimize_pose_batched` is its ``vmap``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hiacc_jax import constants, geometry, warp
+from hiacc_jax.config import LMConfig
+
+# Status bits (OR-ed over steps in LMResult.status).
+STATUS_OK = 0
+STATUS_NO_VALID_PIXELS = 1  #: no used ground pixel projected inside the satellite map at a step
+STATUS_DEGENERATE = 2  #: the damped system was singular; the step was skipped
+STATUS_NONFINITE = 4  #: features or the system contained NaN/inf; the step was skipped
+STATUS_RESET = 8  #: a shift left ±reset_bound and was reset
+STATUS_INVALID_INIT = 16  #: the initial pose was not finite; the prior (0) was used instead
+STATUS_LEFT_MAP = 32  #: the final camera position lies outside the satellite map
+
+STATUS_NAMES = {
+    STATUS_NO_VALID_PIXELS: "no_valid_pixels",
+    STATUS_DEGENERATE: "degenerate",
+    STATUS_NONFINITE: "nonfinite",
+    STATUS_RESET: "reset",
+    STATUS_INVALID_INIT: "invalid_init",
+    STATUS_LEFT_MAP: "left_map",
+}
+
+
+def describe_status(status: int) -> list[str]:
+    """Names of the bits set in a status value."""
+    return [name for bit, name in STATUS_NAMES.items() if int(status) & bit]
+
+
+class LevelInputs(NamedTuple):
+    """What one LM step at one feature level needs (one sample)."""
+
+    sat_feat: jax.Array  # (A, A, C) satellite features, channels last
+    grd_feat: jax.Array  # (Hc, W, C) ground features of the used rows, horizon-masked
+    grd_weight: jax.Array  # (Hc, W) per-pixel residual weight (1 or the ground confidence)
+    xyz_cam: jax.Array  # (Hc, W, 3) ground-plane points of the used rows, camera frame (m)
+    below_horizon: jax.Array  # (Hc, W) float mask
+    meters_per_pixel: jax.Array  # () α of the satellite map
+    origin_px: float  # map pixel of the prior position
+
+
+class StepInfo(NamedTuple):
+    """Diagnostics of one LM step (one sample)."""
+
+    cost: jax.Array  # () Σ w‖e‖² at the step's input pose
+    hessian: jax.Array  # (3, 3) undamped Gauss-Newton Hessian JᵀWJ
+    gradient: jax.Array  # (3,) JᵀWe
+    delta: jax.Array  # (3,) the applied update (after the safety checks)
+    n_valid: jax.Array  # () int32: used pixels that projected inside the map
+    status: jax.Array  # () int32 bits
+
+
+class LMResult(NamedTuple):
+    """Output of :func:`optimize_pose` (one sample; a leading batch axis after vmap)."""
+
+    pose: jax.Array  # (3,) final normalised pose (ŝu, ŝv, θ̂)
+    poses: jax.Array  # (S, 3) pose after every step
+    cost: jax.Array  # (S,)
+    hessian: jax.Array  # (S, 3, 3)
+    gradient: jax.Array  # (S, 3)
+    delta: jax.Array  # (S, 3)
+    n_valid: jax.Array  # (S,)
+    step_status: jax.Array  # (S,) int32
+    status: jax.Array  # () int32, OR over steps plus the final checks
+
+
+# ----------------------------------------------------------------------------------------------
+# One step
+
+
+def _uv_fn(pose_norm, xyz_cam, mpp, origin_px, cfg: LMConfig):
+    pose_m = geometry.denormalize_pose(
+        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
+    )
+    return geometry.sat_uv_from_ground_points(xyz_cam, pose_m, mpp, origin_px, cfg.camera_height_m)
+
+
+def _safe_norm(x, floor=1e-6):
+    sq = jnp.sum(x * x)
+    # sqrt has an infinite derivative at 0: guard it so an all-zero map gives a zero gradient.
+    safe = jnp.where(sq > 0, sq, 1.0)
+    return jnp.maximum(jnp.where(sq > 0, jnp.sqrt(safe), 0.0), floor)
+
+
+def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
+    """Gauss-Newton normal equations at ``pose_norm`` for one level.
+
+    Returns ``(H (3,3), g (3,), cost (), n_valid ())`` with the residual and Jacobian of the module
+    docstring.
+    """
+    P = inp.xyz_cam.shape[0] * inp.xyz_cam.shape[1]
+    C = inp.sat_feat.shape[-1]
+    xyz = inp.xyz_cam.reshape(P, 3)
+    m = inp.below_horizon.reshape(P)
+    w = inp.grd_weight.reshape(P)
+    uv_of = lambda xi: _uv_fn(xi, xyz, inp.meters_per_pixel, inp.origin_px, cfg)  # noqa: E731
+    uv = uv_of(pose_norm)
+
+    f_grd = inp.grd_feat.reshape(P, C)
+    n_g = _safe_norm(f_grd) if cfg.renormalize else 1.0
+
+    if cfg.jacobian == "fused":
+        val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
+        val, dfu, dfv = val * m[:, None], dfu * m[:, None], dfv * m[:, None]
+        n_s = _safe_norm(val) if cfg.renormalize else 1.0
+        e = val / n_s - f_grd / n_g
+        duv = jax.jacfwd(uv_of)(pose_norm)  # (P, 2, 3)
+        ju, jv = duv[:, 0, :], duv[:, 1, :]
+        inv2 = 1.0 / (n_s * n_s)
+        a = jnp.sum(dfu * dfu, axis=-1) * inv2 * w
+        b = jnp.sum(dfu * dfv, axis=-1) * inv2 * w
+        c = jnp.sum(dfv * dfv, axis=-1) * inv2 * w
+        gu = jnp.sum(dfu * e, axis=-1) / n_s * w
+        gv = jnp.sum(dfv * e, axis=-1) / n_s * w
+        H = (
+            jnp.einsum("p,pi,pj->ij", a, ju, ju)
+            + jnp.einsum("p,pi,pj->ij", b, ju, jv)
+            + jnp.einsum("p,pi,pj->ij", b, jv, ju)
+            + jnp.einsum("p,pi,pj->ij", c, jv, jv)
+        )
+        g = ju.T @ gu + jv.T @ gv
+    else:
+
+        def projected(xi):
+            values, _ = warp.bilinear_sample(inp.sat_feat, uv_of(xi), cfg.border)
+            return values * m[:, None]
+
+        val = projected(pose_norm)
+        _, inside = warp.bilinear_sample(inp.sat_feat, uv, cfg.border)
+        n_s = _safe_norm(val) if cfg.renormalize else 1.0
+        e = val / n_s - f_grd / n_g
+        J = jax.jacfwd(projected)(pose_norm) / n_s  # (P, C, 3)
+        Jw = J * w[:, None, None]
+        H = jnp.einsum("pci,pcj->ij", Jw, J)
+        g = jnp.einsum("pci,pc->i", Jw, e)
+
+    cost = jnp.sum(w[:, None] * e * e)
+    n_valid = jnp.sum((inside & (m > 0)).astype(jnp.int32))
+    return H, g, cost, n_valid
+
+
+def _damped(H, cfg: LMConfig, damping_param):
+    if cfg.damping == "fixed":
+        return H + cfg.damping_value * jnp.eye(3, dtype=H.dtype)
+    if cfg.damping == "trainable":
+        lam = 10.0 ** (-6.0 + 11.0 * jax.nn.sigmoid(damping_param))
+        return H + jnp.diag(lam.astype(H.dtype))
+    return H + cfg.damping_value * jnp.diag(jnp.diag(H))
+
+
+def lm_step(pose_norm, inp: LevelInputs, cfg: LMConfig, damping_param, reset_draw, prior_pose):
+    """One damped Gauss-Newton step at one level (spec §7). Returns ``(new_pose, StepInfo)``.
+
+    Args:
+      pose_norm: (3,) current normalised pose.
+      inp: the level's inputs.
+      damping_param: (3,) trainable damping logits (used when ``cfg.damping == "trainable"``).
+      reset_draw: (2,) replacement values for (ŝu, ŝv) under ``cfg.reset == "reference"``.
+      prior_pose: (3,) the schedule's initial pose (for ``cfg.reset == "prior"``).
+    """
+    H, g, cost, n_valid = normal_equations(pose_norm, inp, cfg)
+    Hd = _damped(H, cfg, damping_param)
+
+    active = np.asarray(cfg.active_dofs)
+    act = jnp.asarray(active, H.dtype)
+    # Fixed degrees of freedom: identity rows/columns and zero gradient -> zero update.
+    Hd = Hd * act[:, None] * act[None, :] + jnp.diag(1.0 - act)
+    g_act = g * act
+
+    finite = jnp.all(jnp.isfinite(Hd)) & jnp.all(jnp.isfinite(g_act))
+    det = jnp.linalg.det(jnp.where(finite, Hd, jnp.eye(3, dtype=H.dtype)))
+    scale = jnp.prod(jnp.maximum(jnp.abs(jnp.diag(Hd)), 1e-30))
+    solvable = finite & (jnp.abs(det) > 1e-12 * scale) & (n_valid > 0)
+    H_safe = jnp.where(solvable, Hd, jnp.eye(3, dtype=H.dtype))
+    g_safe = jnp.where(solvable, g_act, 0.0)
+    delta = -jnp.linalg.solve(H_safe, g_safe)
+    new_pose = pose_norm + delta
+
+    status = jnp.where(n_valid == 0, STATUS_NO_VALID_PIXELS, 0)
+    status |= jnp.where(~finite, STATUS_NONFINITE, 0)
+    status |= jnp.where(finite & (n_valid > 0) & ~solvable, STATUS_DEGENERATE, 0)
+
+    if cfg.reset != "none" and active[0] and active[1]:
+        shifts = new_pose[:2]
+        out = ~((shifts > -cfg.reset_bound) & (shifts < cfg.reset_bound))
+        if cfg.reset == "reference":
+            if not active[2]:
+                out = jnp.zeros_like(out)  # the reference resets only in its 3-DoF branch
+            replacement = reset_draw.astype(shifts.dtype)
+        elif cfg.reset == "prior":
+            replacement = prior_pose[:2]
+        else:  # clip
+            replacement = jnp.clip(shifts, -cfg.reset_bound, cfg.reset_bound)
+        shifts = jnp.where(out, replacement, shifts)
+        new_pose = jnp.concatenate([shifts, new_pose[2:]])
+        status |= jnp.where(jnp.any(out), STATUS_RESET, 0)
+
+    info = StepInfo(cost, H, g, new_pose - pose_norm, n_valid, status.astype(jnp.int32))
+    return new_pose, info
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-level inputs
+
+
+def level_intrinsics(K_image, grd_image_hw, feat_hw, cfg: LMConfig):
+    """Intrinsics of a ground feature map (spec §5; the default keeps cell centres, §14.2)."""
+    if cfg.intrinsics == "reference":
+        K_image = geometry.scale_intrinsics(
+            jnp.asarray(constants.REFERENCE_K_256x1024, jnp.float32),
+            constants.GRD_IMAGE_HW,
+            grd_image_hw,
+            cell_centers=False,
+        )
+    return geometry.scale_intrinsics(K_image, grd_image_hw, feat_hw, cfg.cell_center_intrinsics)
+
+
+def first_used_row(H: int, cfg: LMConfig) -> int:
+    return int(H * cfg.residual_row_start)
+
+
+def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: LMConfig,
+                  grd_conf=None) -> LevelInputs:
+    """Ground-plane points, masks, row crop and satellite scale of one level (one sample)."""
+    A = sat_feat.shape[0]
+    if sat_feat.shape[1] != A:
+        raise ValueError(f"satellite feature maps must be square, got {sat_feat.shape}")
+    H, W = grd_feat.shape[0], grd_feat.shape[1]
+    K_l = level_intrinsics(K_image, grd_image_hw, (H, W), cfg)
+    xyz, below = geometry.ground_plane_points(K_l, (H, W), cfg.camera_height_m)
+    below = below.astype(grd_feat.dtype)
+    r0 = first_used_row(H, cfg)
+    f_g = (grd_feat * below[..., None])[r0:]
+    if cfg.use_confidence:
+        if grd_conf is None:
+            raise ValueError("LMConfig.use_confidence=True needs ground confidences")
+        weight = (grd_conf[..., 0] * below)[r0:]
+    else:
+        weight = jnp.ones((H - r0, W), grd_feat.dtype)
+    return LevelInputs(
+        sat_feat=sat_feat,
+        grd_feat=f_g,
+        grd_weight=weight,
+        xyz_cam=xyz[r0:],
+        below_horizon=below[r0:],
+        meters_per_pixel=jnp.asarray(sat_extent_m, jnp.float32) / A,
+        origin_px=geometry.satellite_origin_px(A, cfg.satellite_origin),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Schedule
+
+
+def optimize_pose(
+    sat_feats: Sequence[jax.Array],
+    grd_feats: Sequence[jax.Array],
+    K_image: jax.Array,
+    *,
+    grd_image_hw: tuple[int, int],
+    cfg: LMConfig,
+    sat_extent_m=constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX,
+    init_pose=None,
+    grd_confs: Sequence[jax.Array] | None = None,
+    damping_param=None,
+    reset_draws=None,
+) -> LMResult:
+    """Coarse-to-fine LM for one sample (spec §8).
+
+    Args:
+      sat_feats: per level (indexed by ``cfg.levels``) satellite features (A_l, A_l, C_l),
+        channels last, the map rotated so the prior heading points along +u.
+      grd_feats: per level ground features (H_l, W_l, C_l).
+      K_image: (3, 3) intrinsics of the ground image of size ``grd_image_hw`` (ignored by the
+        ``reference`` intrinsics).
+      grd_image_hw: static (H, W) of the ground image that ``K_image`` describes.
+      cfg: static :class:`LMConfig`.
+      sat_extent_m: side of the satellite map in metres (α_l = extent / A_l); 100.26 m for KITTI.
+      init_pose: (3,) initial normalised pose (default 0, the prior). A non-finite pose is
+        replaced by 0 and flagged ``STATUS_INVALID_INIT``.
+      grd_confs: per level ground confidences (H_l, W_l, 1), for ``cfg.use_confidence``.
+      damping_param: (3,) logits of the trainable damping (default 0 -> λ = 0.316).
+      reset_draws: (S, 2) replacement shifts for ``cfg.reset == "reference"`` (S = cfg.n_steps);
+        default zeros. Pass the reference's recorded draws to replay its trajectory.
+    Returns:
+      :class:`LMResult`.
+    """
+    n_levels_in = len(sat_feats)
+    if len(grd_feats) != n_levels_in:
+        raise ValueError(f"{n_levels_in} satellite but {len(grd_feats)} ground feature levels")
+    if max(cfg.levels) >= n_levels_in:
+        raise ValueError(f"cfg.levels={cfg.levels} but only {n_levels_in} feature levels were given")
+    dtype = jnp.float32
+    if init_pose is None:
+        init_pose = jnp.zeros(3, dtype)
+    init_pose = jnp.asarray(init_pose, dtype)
+    bad_init = ~jnp.all(jnp.isfinite(init_pose))
+    init_pose = jnp.where(bad_init, 0.0, init_pose)
+    if damping_param is None:
+        damping_param = jnp.zeros(3, dtype)
+    damping_param = jnp.asarray(damping_param, dtype).reshape(3)
+    S = cfg.n_steps
+    if reset_draws is None:
+        reset_draws = jnp.zeros((S, 2), dtype)
+    reset_draws = jnp.asarray(reset_draws, dtype)
+    if reset_draws.shape != (S, 2):
+        raise ValueError(f"reset_draws must have shape ({S}, 2), got {reset_draws.shape}")
+
+    inputs = {
+        level: prepare_level(
+            sat_feats[level],
+            grd_feats[level],
+            K_image,
+            grd_image_hw,
+            sat_extent_m,
+            cfg,
+            None if grd_confs is None else grd_confs[level],
+        )
+        for level in cfg.levels
+    }
+
+    def step(pose, level, draw):
+        return lm_step(pose, inputs[level], cfg, damping_param, draw, init_pose)
+
+    L = len(cfg.levels)
+    if cfg.schedule == "iteration_first":
+        draws = reset_draws.reshape(cfg.n_iters, L, 2)
+
+        def body(pose, draws_round):
+            infos, poses = [], []
+            for i, level in enumerate(cfg.levels):
+                pose, info = step(pose, level, draws_round[i])
+                infos.append(info)
+                poses.append(pose)
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
+            return pose, (jnp.stack(poses), stacked)
+
+        final, (poses, infos) = jax.lax.scan(body, init_pose, draws)
+        flat = lambda x: x.reshape(S, *x.shape[2:])  # noqa: E731
+        poses, infos = flat(poses), jax.tree.map(flat, infos)
+    else:
+        draws = reset_draws.reshape(L, cfg.n_iters, 2)
+        pose = init_pose
+        all_poses, all_infos = [], []
+        for i, level in enumerate(cfg.levels):
+
+            def body(p, d, level=level):
+                p, info = step(p, level, d)
+                return p, (p, info)
+
+            pose, (poses_l, infos_l) = jax.lax.scan(body, pose, draws[i])
+            all_poses.append(poses_l)
+            all_infos.append(infos_l)
+        final = pose
+        poses = jnp.concatenate(all_poses)
+        infos = jax.tree.map(lambda *xs: jnp.concatenate(xs), *all_infos)
+
+    status = jax.lax.reduce(infos.status, np.int32(0), jax.lax.bitwise_or, (0,))
+    status |= jnp.where(bad_init, STATUS_INVALID_INIT, 0).astype(jnp.int32)
+    status |= jnp.where(_outside_map(final, sat_extent_m, cfg), STATUS_LEFT_MAP, 0).astype(jnp.int32)
+    return LMResult(
+        pose=final,
+        poses=poses,
+        cost=infos.cost,
+        hessian=infos.hessian,
+        gradient=infos.gradient,
+        delta=infos.delta,
+        n_valid=infos.n_valid,
+        step_status=infos.status,
+        status=status,
+    )
+
+
+def _outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
+    pose_m = geometry.denormalize_pose(
+        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
+    )
+    # Camera offset from the centre in metres, map axes.
+    offset = geometry.camera_position_px(pose_m, 1.0, 0.0)
+    half = jnp.asarray(sat_extent_m, jnp.float32) / 2
+    return jnp.any(jnp.abs(offset) > half) | ~jnp.all(jnp.isfinite(pose_norm))
+
+
+def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, sat_extent_m=None,
+                          init_pose=None, grd_confs=None, damping_param=None, reset_draws=None):
+    """:func:`optimize_pose` ``vmap``-ped over a leading batch axis of every array argument.
+
+    ``damping_param`` (3,) is shared across the batch; ``sat_extent_m`` may be a scalar or (B,).
+    """
+    B = sat_feats[0].shape[0]
+    if sat_extent_m is None:
+        sat_extent_m = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
+    sat_extent_m = jnp.broadcast_to(jnp.asarray(sat_extent_m, jnp.float32), (B,))
+    if init_pose is None:
+        init_pose = jnp.zeros((B, 3), jnp.float32)
+    if reset_draws is None:
+        reset_draws = jnp.zeros((B, cfg.n_steps, 2), jnp.float32)
+    if damping_param is None:
+        damping_param = jnp.zeros(3, jnp.float32)
+
+    def one(sf, gf, K, ext, init, gc, draws):
+        return optimize_pose(
+            sf, gf, K, grd_image_hw=grd_image_hw, cfg=cfg, sat_extent_m=ext, init_pose=init,
+            grd_confs=gc, damping_param=damping_param, reset_draws=draws,
+        )
+
+    return jax.vmap(one)(
+        tuple(sat_feats), tuple(grd_feats), K_image, sat_extent_m, init_pose,
+        None if grd_confs is None else tuple(grd_confs), reset_draws,
+    )
