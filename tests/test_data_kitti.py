@@ -1,4 +1,4 @@
-"""KITTI cross-view reader: layout, labels, intrinsics, alignment geometry, reference parity, errors.
+"""KITTI cross-view reader: layout, labels, intrinsics, alignment geometry, parity, errors.
 
 Trees are written by the tests in the real layout with the real calibration file and real
 split-list lines (copied into tests/data/kitti/). Parity uses a ≤ 1.5 MB subset of the reference
@@ -29,31 +29,49 @@ TEST_LINES = (DATA / "test1_files_head.txt").read_text().splitlines()
 MPP = 0.195828508653  # spec §1
 C = 255.5  # geometric centre of a 512 tile (pixel-centre coordinates)
 GRD_HW = (64, 256)
-PARITY_DIR = Path(os.environ.get("HIACC_PARITY_DIR",
-                                 Path(__file__).resolve().parents[1].parent / "shared" / "parity"))
+PARITY_DIR = Path(
+    os.environ.get(
+        "HIACC_PARITY_DIR", Path(__file__).resolve().parents[1].parent / "shared" / "parity"
+    )
+)
 
 
 def smooth_image(h: int, w: int, seed: int) -> np.ndarray:
     """(h, w, 3) uint8 with low-frequency structure (cheap to encode, not symmetric)."""
     rng = np.random.default_rng(seed)
     v, u = np.mgrid[0:h, 0:w] / max(h, w)
-    chans = [127 + 100 * np.sin(2 * np.pi * (rng.uniform(1, 3) * u + rng.uniform(1, 3) * v)
-                                + rng.uniform(0, 6)) for _ in range(3)]
+    chans = [
+        127
+        + 100
+        * np.sin(2 * np.pi * (rng.uniform(1, 3) * u + rng.uniform(1, 3) * v) + rng.uniform(0, 6))
+        for _ in range(3)
+    ]
     return np.clip(np.stack(chans, -1), 0, 255).astype(np.uint8)
 
 
-def write_tree(root: Path, rel_paths, *, grd_hw=(370, 1224), yaw_of=lambda n: 0.3 * n - 1.0,
-               calib_text=CALIB_TEXT, grd=None, sat=None) -> Path:
+def write_tree(
+    root: Path,
+    rel_paths,
+    *,
+    grd_hw=(370, 1224),
+    yaw_of=lambda n: 0.3 * n - 1.0,
+    calib_text=CALIB_TEXT,
+    grd=None,
+    sat=None,
+) -> Path:
     """Write frames for `rel_paths` under root (real calibration copied to every day)."""
     for n, rel in enumerate(rel_paths):
         day = rel.split("/")[0]
         layout.write_frame(
-            root, rel,
+            root,
+            rel,
             smooth_image(*grd_hw, seed=n) if grd is None else grd,
             smooth_image(512, 512, seed=100 + n) if sat is None else sat,
-            layout.make_oxts_values(lat=49.0 + n * 1e-4, lon=8.4, alt=110.0, yaw=yaw_of(n),
-                                    navstat=4, numsats=10),
-            calib_text=calib_text if not (root / "raw_data" / day / "calib_cam_to_cam.txt").exists()
+            layout.make_oxts_values(
+                lat=49.0 + n * 1e-4, lon=8.4, alt=110.0, yaw=yaw_of(n), navstat=4, numsats=10
+            ),
+            calib_text=calib_text
+            if not (root / "raw_data" / day / "calib_cam_to_cam.txt").exists()
             else None,
         )
     return root
@@ -116,8 +134,14 @@ def test_layout_writer_round_trips(tmp_path):
     grd, sat = smooth_image(370, 1224, 1), smooth_image(512, 512, 2)
     oxts = layout.make_oxts_values(lat=49.01, lon=8.43, yaw=-2.6087069803847, vf=7.5)
     paths = layout.write_frame(tmp_path, rel, grd, sat, oxts, CALIB_TEXT)
-    assert paths.grd_png == tmp_path / "raw_data/2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000048.png"
-    assert paths.oxts_txt == tmp_path / "raw_data/2011_09_26/2011_09_26_drive_0002_sync/oxts/data/0000000048.txt"
+    assert (
+        paths.grd_png
+        == tmp_path / "raw_data/2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000048.png"
+    )
+    assert (
+        paths.oxts_txt
+        == tmp_path / "raw_data/2011_09_26/2011_09_26_drive_0002_sync/oxts/data/0000000048.txt"
+    )
     assert paths.calib_txt == tmp_path / "raw_data/2011_09_26/calib_cam_to_cam.txt"
     assert paths.sat_png == tmp_path / "satmap/2011_09_26/2011_09_26_drive_0002_sync/0000000048.png"
     np.testing.assert_array_equal(layout.read_png_rgb(paths.grd_png), grd)
@@ -126,7 +150,9 @@ def test_layout_writer_round_trips(tmp_path):
     assert len(paths.oxts_txt.read_text().split()) == 30
     calib = layout.read_calib(paths.calib_txt)
     assert layout.calib_s_rect_02(calib, "x") == (370, 1224)
-    np.testing.assert_array_equal(layout.calib_p_rect_02(calib, "x")[0], [707.0493, 0, 604.0814, 45.75831])
+    np.testing.assert_array_equal(
+        layout.calib_p_rect_02(calib, "x")[0], [707.0493, 0, 604.0814, 45.75831]
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -153,7 +179,11 @@ def test_reader_shapes_dtypes_and_intrinsics(tree, preset):
     h, w = GRD_HW
     if preset == "default":  # actual size 1224x370, pixel-centre consistent
         sx, sy = w / 1224, h / 370
-        expected = [[fx * sx, 0, (cx + 0.5) * sx - 0.5], [0, fy * sy, (cy + 0.5) * sy - 0.5], [0, 0, 1]]
+        expected = [
+            [fx * sx, 0, (cx + 0.5) * sx - 0.5],
+            [0, fy * sy, (cy + 0.5) * sy - 0.5],
+            [0, 0, 1],
+        ]
     else:  # the reference's constant 1242x375
         sx, sy = w / 1242, h / 375
         expected = [[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1]]
@@ -163,8 +193,9 @@ def test_reader_shapes_dtypes_and_intrinsics(tree, preset):
     # the ground image is the written one, resized: a block mean is preserved, orientation kept
     raw = layout.read_png_rgb(ds.paths(1).grd_png).astype(np.float64) / 255
     np.testing.assert_allclose(item["grd"].mean((0, 1)), raw.mean((0, 1)), atol=2e-3)
-    np.testing.assert_allclose(item["grd"][: h // 2, : w // 2].mean((0, 1)),
-                               raw[:185, :612].mean((0, 1)), atol=5e-3)
+    np.testing.assert_allclose(
+        item["grd"][: h // 2, : w // 2].mean((0, 1)), raw[:185, :612].mean((0, 1)), atol=5e-3
+    )
 
 
 def test_test_labels_equal_file_offsets(tree):
@@ -226,15 +257,24 @@ def camera_raw_position(yaw):
 def expected_camera_uv(pose, rot_range=10.0, shift=20.0):
     """Spec §2.4: Δu = (su cos h − sv sin h)/α, Δv = −(sv cos h + su sin h)/α."""
     su, sv, h = pose[0] * shift, pose[1] * shift, math.radians(pose[2] * rot_range)
-    return np.array([C + (su * math.cos(h) - sv * math.sin(h)) / MPP,
-                     C - (sv * math.cos(h) + su * math.sin(h)) / MPP])
+    return np.array(
+        [
+            C + (su * math.cos(h) - sv * math.sin(h)) / MPP,
+            C - (sv * math.cos(h) + su * math.sin(h)) / MPP,
+        ]
+    )
 
 
 @pytest.mark.parametrize("preset", ["default", "reference"])
 @pytest.mark.parametrize(
     "yaw,pose",
-    [(0.7, (-0.3455326, -0.9653194, -0.0077375486)), (-2.6, (0.37390798, 0.36219868, -0.75242347)),
-     (3.0, (0.933891, 0.42439047, 0.95673674)), (1.2, (0.0, 0.0, 0.0)), (-0.4, (-0.8, 0.6, 1.0))],
+    [
+        (0.7, (-0.3455326, -0.9653194, -0.0077375486)),
+        (-2.6, (0.37390798, 0.36219868, -0.75242347)),
+        (3.0, (0.933891, 0.42439047, 0.95673674)),
+        (1.2, (0.0, 0.0, 0.0)),
+        (-0.4, (-0.8, 0.6, 1.0)),
+    ],
 )
 def test_dot_lands_where_the_reference_geometry_puts_it(preset, yaw, pose):
     # a dot at the camera position lands at the labelled camera pixel (§2.4)
@@ -243,11 +283,19 @@ def test_dot_lands_where_the_reference_geometry_puts_it(preset, yaw, pose):
     # a dot elsewhere: vehicle-frame offset (fwd, right) from the camera, then shift, then rotate
     # the map about the centre by θ̂·10° counter-clockwise as displayed (§3.4 steps 3–5)
     fwd, right = 9.0, -14.0  # metres
-    p = camera_raw_position(yaw) + (fwd * np.array([math.cos(yaw), -math.sin(yaw)])
-                                    + right * np.array([math.sin(yaw), math.cos(yaw)])) / MPP
+    p = (
+        camera_raw_position(yaw)
+        + (
+            fwd * np.array([math.cos(yaw), -math.sin(yaw)])
+            + right * np.array([math.sin(yaw), math.cos(yaw)])
+        )
+        / MPP
+    )
     d = np.array([fwd / MPP + pose[0] * 20 / MPP, right / MPP - pose[1] * 20 / MPP])
     h = math.radians(pose[2] * 10)
-    q = C + np.array([d[0] * math.cos(h) + d[1] * math.sin(h), -d[0] * math.sin(h) + d[1] * math.cos(h)])
+    q = C + np.array(
+        [d[0] * math.cos(h) + d[1] * math.sin(h), -d[0] * math.sin(h) + d[1] * math.cos(h)]
+    )
     out = align_satellite(dot_image(p), yaw, pose, preset=preset)
     assert np.linalg.norm(centroid(out) - q) < 0.25
 
@@ -262,8 +310,9 @@ def test_dot_ahead_of_the_vehicle_ends_up_at_plus_u(preset):
 
 def test_dot_through_the_reader(tmp_path):
     yaw, pose = 2.2, (0.2, -0.5, 0.6)
-    root, split = single_frame_tree(tmp_path, yaw_of=lambda n: yaw,
-                                    sat=dot_image(camera_raw_position(yaw)))
+    root, split = single_frame_tree(
+        tmp_path, yaw_of=lambda n: yaw, sat=dot_image(camera_raw_position(yaw))
+    )
     split.write_text(f"{TEST_LINES[0].split()[0]} {pose[0]} {pose[1]} {pose[2]}\n")
     for preset in ("default", "reference"):
         item = KittiCrossView(root, split, split="test", grd_hw=GRD_HW, preset=preset)[0]
@@ -301,16 +350,25 @@ def test_parity_with_reference_subset(tmp_path):
     c0, c1 = s["raw_grd_cols"]
     raw_grd = np.zeros((*s["raw_grd_hw"], 3), np.uint8)
     raw_grd[:, c0:c1] = s["raw_grd_band_hwc"]
-    root, split = parity_tree(tmp_path, s["raw_sat_hwc"], raw_grd, float(s["yaw_rad"]), s["P_rect_02"])
+    root, split = parity_tree(
+        tmp_path, s["raw_sat_hwc"], raw_grd, float(s["yaw_rad"]), s["P_rect_02"]
+    )
     ds = KittiCrossView(root, split, split="test", preset="reference")
     np.testing.assert_array_equal(
         np.array([[float(x) for x in ln.split()[1:]] for ln in TEST_LINES[:3]], np.float32),
-        s["list_offsets"])
+        s["list_offsets"],
+    )
     stride = int(s["sat_stride"])
     o0, o1 = s["grd_cols"]
-    check_parity(ds, s["labels"], s["K"], s["sat_u8_chw_strided"].transpose(0, 2, 3, 1),
-                 s["grd_u8_chw_cols"].transpose(1, 2, 0),
-                 (slice(None, None, stride), slice(None, None, stride)), slice(o0, o1))
+    check_parity(
+        ds,
+        s["labels"],
+        s["K"],
+        s["sat_u8_chw_strided"].transpose(0, 2, 3, 1),
+        s["grd_u8_chw_cols"].transpose(1, 2, 0),
+        (slice(None, None, stride), slice(None, None, stride)),
+        slice(o0, o1),
+    )
 
 
 def test_parity_with_full_reference_dump(tmp_path):
@@ -318,11 +376,23 @@ def test_parity_with_full_reference_dump(tmp_path):
     if not dump_path.exists():
         pytest.skip(f"reference dump {dump_path} not present (set HIACC_PARITY_DIR)")
     d = np.load(dump_path)
-    root, split = parity_tree(tmp_path, d["data/raw_sat_hwc"], d["data/raw_grd_hwc"],
-                              float(d["data/yaw_rad"]), d["data/P_rect_02"])
+    root, split = parity_tree(
+        tmp_path,
+        d["data/raw_sat_hwc"],
+        d["data/raw_grd_hwc"],
+        float(d["data/yaw_rad"]),
+        d["data/P_rect_02"],
+    )
     ds = KittiCrossView(root, split, split="test", preset="reference")
-    check_parity(ds, d["data/labels"], d["data/K"], d["data/sat_u8_chw"].transpose(0, 2, 3, 1),
-                 d["data/grd_u8_chw"].transpose(1, 2, 0), (slice(None), slice(None)), slice(None))
+    check_parity(
+        ds,
+        d["data/labels"],
+        d["data/K"],
+        d["data/sat_u8_chw"].transpose(0, 2, 3, 1),
+        d["data/grd_u8_chw"].transpose(1, 2, 0),
+        (slice(None), slice(None)),
+        slice(None),
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -347,18 +417,29 @@ def _break(paths: layout.FramePaths, what: str) -> Path:
     if what == "sat_size":
         layout.write_png_rgb(paths.sat_png, smooth_image(256, 512, 0))
         return paths.sat_png
-    target = {"grd": paths.grd_png, "oxts": paths.oxts_txt, "calib": paths.calib_txt,
-              "sat": paths.sat_png}[what]
+    target = {
+        "grd": paths.grd_png,
+        "oxts": paths.oxts_txt,
+        "calib": paths.calib_txt,
+        "sat": paths.sat_png,
+    }[what]
     target.unlink()
     return target
 
 
 @pytest.mark.parametrize(
     "what,error",
-    [("grd", MissingFileError), ("oxts", MissingFileError), ("calib", MissingFileError),
-     ("sat", MissingFileError), ("truncated_grd", CorruptFileError),
-     ("truncated_sat", CorruptFileError), ("oxts_fields", CorruptFileError),
-     ("no_p_rect", CorruptFileError), ("sat_size", CorruptFileError)],
+    [
+        ("grd", MissingFileError),
+        ("oxts", MissingFileError),
+        ("calib", MissingFileError),
+        ("sat", MissingFileError),
+        ("truncated_grd", CorruptFileError),
+        ("truncated_sat", CorruptFileError),
+        ("oxts_fields", CorruptFileError),
+        ("no_p_rect", CorruptFileError),
+        ("sat_size", CorruptFileError),
+    ],
 )
 def test_bad_files_raise_errors_naming_file_and_line(tmp_path, what, error):
     root, split = single_frame_tree(tmp_path)
@@ -391,3 +472,17 @@ def test_split_file_and_index_errors(tmp_path, tree):
     with pytest.raises(IndexError):
         KittiCrossView(tree, tree / "train.txt")[len(TRAIN_LINES)]
     assert constants.KITTI_SAT_METERS_PER_PIXEL == pytest.approx(MPP, rel=1e-12)
+
+
+def test_loader_batches_reader_items(tree):
+    ds = KittiCrossView(tree, tree / "train.txt", split="train", grd_hw=GRD_HW, seed=1)
+    loader = BatchLoader(ds, batch_size=3, shuffle=True, seed=2, num_workers=2)
+    batches = list(loader.epoch(4))
+    assert [len(b["path"]) for b in batches] == [3, 1]
+    first = batches[0]
+    assert first["sat"].shape == (3, 512, 512, 3) and first["grd"].shape == (3, *GRD_HW, 3)
+    assert first["K"].shape == (3, 3, 3) and first["pose"].shape == (3, 3)
+    order = loader.order(4)
+    assert first["path"] == [TRAIN_LINES[i] for i in order[:3]]
+    for j, i in enumerate(order[:3]):  # the batch holds exactly the epoch-4 items
+        np.testing.assert_array_equal(first["pose"][j], ds.pose_labels(int(i), epoch=4))

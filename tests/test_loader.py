@@ -83,7 +83,10 @@ def test_drop_last():
     assert len(keep) == 3 and len(drop) == 2
     assert [len(b) for b in indices(keep.epoch(0))] == [4, 4, 2]
     assert [len(b) for b in indices(drop.epoch(0))] == [4, 4]
-    assert len(list(BatchLoader(ToyDataset(8, sleep_s=0.0), batch_size=4, drop_last=True).epoch(0))) == 2
+    assert (
+        len(list(BatchLoader(ToyDataset(8, sleep_s=0.0), batch_size=4, drop_last=True).epoch(0)))
+        == 2
+    )
 
 
 def test_batch_stacking():
@@ -116,8 +119,12 @@ def test_progress_bar_and_argument_checks(capsys):
     loader = BatchLoader(ToyDataset(6, sleep_s=0.0), batch_size=2, progress=True, desc="toy")
     assert len(list(loader.epoch(0))) == 3
     assert "toy" in capsys.readouterr().err
-    for kwargs in ({"batch_size": 0}, {"batch_size": 2, "num_workers": -1},
-                   {"batch_size": 2, "seed": -1}, {"batch_size": 2, "prefetch_batches": 0}):
+    for kwargs in (
+        {"batch_size": 0},
+        {"batch_size": 2, "num_workers": -1},
+        {"batch_size": 2, "seed": -1},
+        {"batch_size": 2, "prefetch_batches": 0},
+    ):
         with pytest.raises(ValueError):
             BatchLoader(ToyDataset(2), **kwargs)
 

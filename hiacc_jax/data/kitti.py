@@ -102,9 +102,10 @@ def satellite_alignment_steps(
     def translation(d_uv: np.ndarray) -> np.ndarray:
         return np.hstack([np.eye(2), np.asarray(d_uv, np.float64)[:, None]])
 
-    camera_offset_px = np.array(
-        [constants.CAMERA_GPS_SHIFT_FORWARD_M, constants.CAMERA_GPS_SHIFT_RIGHT_M]
-    ) / meters_per_pixel
+    camera_offset_px = (
+        np.array([constants.CAMERA_GPS_SHIFT_FORWARD_M, constants.CAMERA_GPS_SHIFT_RIGHT_M])
+        / meters_per_pixel
+    )
     noise_px = np.array(
         [s_u * shift_range_lon_m / meters_per_pixel, -s_v * shift_range_lat_m / meters_per_pixel]
     )
@@ -124,7 +125,9 @@ def compose_affines(steps: Sequence[np.ndarray]) -> np.ndarray:
     return total[:2]
 
 
-def _warp(image: np.ndarray, forward: np.ndarray, interpolation: int, pil_border: bool) -> np.ndarray:
+def _warp(
+    image: np.ndarray, forward: np.ndarray, interpolation: int, pil_border: bool
+) -> np.ndarray:
     """Warp `image` (H, W, C) by the forward affine `forward` (2, 3), output the same size.
 
     Outside the image the output is 0. With `pil_border` (bilinear only) samples whose source lies
@@ -134,10 +137,17 @@ def _warp(image: np.ndarray, forward: np.ndarray, interpolation: int, pil_border
     inverse = cv2.invertAffineTransform(forward)
     flags = interpolation | cv2.WARP_INVERSE_MAP
     if not pil_border:
-        return cv2.warpAffine(image, inverse, (width, height), flags=flags,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    out = cv2.warpAffine(image, inverse, (width, height), flags=flags,
-                         borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpAffine(
+            image,
+            inverse,
+            (width, height),
+            flags=flags,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+    out = cv2.warpAffine(
+        image, inverse, (width, height), flags=flags, borderMode=cv2.BORDER_REPLICATE
+    )
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     src_u = inverse[0, 0] * u + inverse[0, 1] * v + inverse[0, 2]
     src_v = inverse[1, 0] * u + inverse[1, 1] * v + inverse[1, 2]
@@ -171,12 +181,17 @@ def align_satellite(
     sat_rgb_u8 = np.asarray(sat_rgb_u8)
     side = sat_rgb_u8.shape[0]
     if sat_rgb_u8.dtype != np.uint8 or sat_rgb_u8.shape != (side, side, 3):
-        raise ValueError(f"need a square (A, A, 3) uint8 tile, got {sat_rgb_u8.dtype} "
-                         f"{sat_rgb_u8.shape}")
+        raise ValueError(
+            f"need a square (A, A, 3) uint8 tile, got {sat_rgb_u8.dtype} {sat_rgb_u8.shape}"
+        )
     steps = satellite_alignment_steps(
-        yaw_rad, pose, shift_range_lon_m=shift_range_lon_m, shift_range_lat_m=shift_range_lat_m,
+        yaw_rad,
+        pose,
+        shift_range_lon_m=shift_range_lon_m,
+        shift_range_lat_m=shift_range_lat_m,
         rotation_range_deg=rotation_range_deg,
-        meters_per_pixel=constants.meters_per_pixel(side), sat_side_px=side,
+        meters_per_pixel=constants.meters_per_pixel(side),
+        sat_side_px=side,
     )
     if preset == "default":
         image = sat_rgb_u8.astype(np.float32) / np.float32(255.0)
@@ -203,16 +218,17 @@ def resize_ground(image: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     if (in_h, in_w) == (out_h, out_w):
         return image.copy()
     shrink = out_h <= in_h and out_w <= in_w
-    return cv2.resize(image, (out_w, out_h),
-                      interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return cv2.resize(
+        image, (out_w, out_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    )
 
 
 def intrinsics_from_p_rect(p_rect: np.ndarray) -> np.ndarray:
     """(3, 3) K from a (3, 4) rectified projection matrix (fx, fy, cx, cy; zero skew)."""
     p_rect = np.asarray(p_rect, np.float64).reshape(3, 4)
-    return np.array([[p_rect[0, 0], 0.0, p_rect[0, 2]],
-                     [0.0, p_rect[1, 1], p_rect[1, 2]],
-                     [0.0, 0.0, 1.0]])
+    return np.array(
+        [[p_rect[0, 0], 0.0, p_rect[0, 2]], [0.0, p_rect[1, 1], p_rect[1, 2]], [0.0, 0.0, 1.0]]
+    )
 
 
 def scale_intrinsics(
@@ -369,8 +385,9 @@ class KittiCrossView:
         grd_hw0 = grd_u8.shape[:2]
         k_original = intrinsics_from_p_rect(p_rect)
         if self.preset == "reference":
-            k = scale_intrinsics(k_original, constants.GRD_ORIGINAL_HW_REFERENCE, self.grd_hw,
-                                 pixel_centre=False)
+            k = scale_intrinsics(
+                k_original, constants.GRD_ORIGINAL_HW_REFERENCE, self.grd_hw, pixel_centre=False
+            )
             grd = resize_ground(grd_u8, self.grd_hw).astype(np.float32) / np.float32(255.0)
         else:
             if s_rect_hw != grd_hw0:
@@ -382,8 +399,12 @@ class KittiCrossView:
             k = scale_intrinsics(k_original, grd_hw0, self.grd_hw, pixel_centre=True)
             grd = resize_ground(grd_u8.astype(np.float32) / np.float32(255.0), self.grd_hw)
         sat = align_satellite(
-            sat_u8, yaw_rad, pose, preset=self.preset,
-            shift_range_lon_m=self.shift_range_lon_m, shift_range_lat_m=self.shift_range_lat_m,
+            sat_u8,
+            yaw_rad,
+            pose,
+            preset=self.preset,
+            shift_range_lon_m=self.shift_range_lon_m,
+            shift_range_lat_m=self.shift_range_lat_m,
             rotation_range_deg=self.rotation_range_deg,
         )
         return {

@@ -44,7 +44,7 @@ CALIB_FILE_NAME = "calib_cam_to_cam.txt"
 
 @dataclass(frozen=True)
 class FramePaths:
-    """Where the files of one frame live. `rel_path` is the split-list path `<day>/<drive>/<f>.png`."""
+    """Where the files of one frame live; `rel_path` is the list path `<day>/<drive>/<f>.png`."""
 
     rel_path: str
     day: str
@@ -124,7 +124,8 @@ def read_split_file(path: str | os.PathLike, *, with_offsets: bool) -> list[Spli
         where = f"{path}:{line_no}"
         if len(fields) != n_fields:
             raise SplitFileError(
-                f"{where}: a {kind} list line needs {n_fields} field(s), got {len(fields)}: {line!r}"
+                f"{where}: a {kind} list line needs {n_fields} field(s), "
+                f"got {len(fields)}: {line!r}"
             )
         try:
             split_rel_path(fields[0])
@@ -194,7 +195,9 @@ def parse_oxts_text(text: str, source: str | os.PathLike) -> np.ndarray:
     """Parse an oxts file's text into (30,) float64; `source` names the file in errors."""
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if len(lines) != 1:
-        raise CorruptFileError(f"oxts file {source}: expected one line of numbers, got {len(lines)}")
+        raise CorruptFileError(
+            f"oxts file {source}: expected one line of numbers, got {len(lines)}"
+        )
     fields = lines[0].split()
     if len(fields) != len(OXTS_FIELDS):
         raise CorruptFileError(
@@ -296,8 +299,9 @@ def write_png_rgb(path: str | os.PathLike, rgb_u8: np.ndarray) -> Path:
     """Write an (H, W, 3) uint8 RGB array as a PNG (directories created)."""
     rgb_u8 = np.asarray(rgb_u8)
     if rgb_u8.dtype != np.uint8 or rgb_u8.ndim != 3 or rgb_u8.shape[2] != 3:
-        raise ValueError(f"{path}: need an (H, W, 3) uint8 RGB array, got {rgb_u8.dtype} "
-                         f"{rgb_u8.shape}")
+        raise ValueError(
+            f"{path}: need an (H, W, 3) uint8 RGB array, got {rgb_u8.dtype} {rgb_u8.shape}"
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR))

@@ -31,8 +31,9 @@ def stack_items(items: Sequence[dict]) -> dict:
     batch = {}
     for n, item in enumerate(items):
         if list(item) != keys:
-            raise LoaderError(f"item {n} of the batch has keys {sorted(item)}, the first has "
-                              f"{sorted(keys)}")
+            raise LoaderError(
+                f"item {n} of the batch has keys {sorted(item)}, the first has {sorted(keys)}"
+            )
     for key in keys:
         values = [item[key] for item in items]
         if all(isinstance(v, str) for v in values):
@@ -41,8 +42,9 @@ def stack_items(items: Sequence[dict]) -> dict:
         arrays = [np.asarray(v) for v in values]
         shapes = {(a.shape, a.dtype.str) for a in arrays}
         if len(shapes) != 1:
-            raise LoaderError(f"key {key!r}: items of the batch differ in shape/dtype: "
-                              f"{sorted(shapes)}")
+            raise LoaderError(
+                f"key {key!r}: items of the batch differ in shape/dtype: {sorted(shapes)}"
+            )
         batch[key] = np.stack(arrays)
     return batch
 
@@ -174,8 +176,9 @@ class BatchLoader:
             return
         flat = [int(i) for indices in batches for i in indices]
         lookahead = self.prefetch_batches * self.batch_size
-        pool = concurrent.futures.ThreadPoolExecutor(self.num_workers,
-                                                     thread_name_prefix="hiacc-loader")
+        pool = concurrent.futures.ThreadPoolExecutor(
+            self.num_workers, thread_name_prefix="hiacc-loader"
+        )
         pending: collections.deque = collections.deque()
         try:
             next_submit = 0

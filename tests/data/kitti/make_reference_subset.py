@@ -51,5 +51,7 @@ def main(dump_path: str, out_path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else
-         "tests/data/kitti/reference_data_subset.npz")
+    main(
+        sys.argv[1],
+        sys.argv[2] if len(sys.argv) > 2 else "tests/data/kitti/reference_data_subset.npz",
+    )
