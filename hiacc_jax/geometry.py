@@ -33,6 +33,12 @@ from hiacc_jax.constants import CAMERA_HEIGHT_M
 RAY_Y_EPS = 1e-7
 
 
+def _as_float(x):
+    """As an array of at least float32 precision (float64 stays float64 when x64 is enabled)."""
+    x = jnp.asarray(x)
+    return x.astype(jnp.promote_types(x.dtype, jnp.float32))
+
+
 # ----------------------------------------------------------------------------------------------
 # Pose parametrisation
 
@@ -146,7 +152,7 @@ def ground_plane_points(K, grd_hw, camera_height_m: float = CAMERA_HEIGHT_M):
       ``below_horizon`` (H, W) bool: ``z > 0``.
     """
     H, W = grd_hw
-    K = jnp.asarray(K, jnp.float32)
+    K = _as_float(K)
     v, u = jnp.meshgrid(jnp.arange(H, dtype=K.dtype), jnp.arange(W, dtype=K.dtype), indexing="ij")
     pix = jnp.stack([u, v, jnp.ones_like(u)], axis=-1)
     ray = pix @ jnp.linalg.inv(K).T
@@ -221,7 +227,7 @@ def ground_uv_from_sat_grid(
       sampler's business).
     """
     Ah, Aw = sat_hw
-    K = jnp.asarray(K, jnp.float32)
+    K = _as_float(K)
     v, u = jnp.meshgrid(jnp.arange(Ah, dtype=K.dtype), jnp.arange(Aw, dtype=K.dtype), indexing="ij")
     X = (v - origin_px) * meters_per_pixel
     Z = (u - origin_px) * meters_per_pixel

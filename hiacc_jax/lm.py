@@ -61,7 +61,8 @@ class LevelInputs(NamedTuple):
     """What one LM step at one feature level needs (one sample)."""
 
     sat_feat: jax.Array  # (A, A, C) satellite features, channels last
-    grd_feat: jax.Array  # (Hc, W, C) ground features of the used rows, horizon-masked
+    grd_feat: jax.Array  # (Hc, W, C) ground features of the used rows, horizon-masked, re-normalised
+    grd_sq: jax.Array  # (Hc, W) Σ_c grd_feat²
     grd_weight: jax.Array  # (Hc, W) per-pixel residual weight (1 or the ground confidence)
     xyz_cam: jax.Array  # (Hc, W, 3) ground-plane points of the used rows, camera frame (m)
     below_horizon: jax.Array  # (Hc, W) float mask
@@ -106,7 +107,10 @@ def _uv_fn(pose_norm, xyz_cam, mpp, origin_px, cfg: LMConfig):
 
 
 def _safe_norm(x, floor=1e-6):
-    sq = jnp.sum(x * x)
+    return _safe_norm_from_sq(jnp.sum(x * x), floor)
+
+
+def _safe_norm_from_sq(sq, floor=1e-6):
     # sqrt has an infinite derivative at 0: guard it so an all-zero map gives a zero gradient.
     safe = jnp.where(sq > 0, sq, 1.0)
     return jnp.maximum(jnp.where(sq > 0, jnp.sqrt(safe), 0.0), floor)
@@ -126,22 +130,30 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
     uv_of = lambda xi: _uv_fn(xi, xyz, inp.meters_per_pixel, inp.origin_px, cfg)  # noqa: E731
     uv = uv_of(pose_norm)
 
-    f_grd = inp.grd_feat.reshape(P, C)
-    n_g = _safe_norm(f_grd) if cfg.renormalize else 1.0
+    g_n = inp.grd_feat.reshape(P, C)  # ground features, already re-normalised
 
     if cfg.jacobian == "fused":
+        # Per-pixel channel sums, one pass over the gathered corners; the (P, C) Jacobian is never
+        # formed: J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 5 sums per pixel.
         val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
-        val, dfu, dfv = val * m[:, None], dfu * m[:, None], dfv * m[:, None]
-        n_s = _safe_norm(val) if cfg.renormalize else 1.0
-        e = val / n_s - f_grd / n_g
+        s_uu = jnp.sum(dfu * dfu, axis=-1) * m
+        s_uv = jnp.sum(dfu * dfv, axis=-1) * m
+        s_vv = jnp.sum(dfv * dfv, axis=-1) * m
+        s_u_val = jnp.sum(dfu * val, axis=-1) * m
+        s_v_val = jnp.sum(dfv * val, axis=-1) * m
+        s_u_g = jnp.sum(dfu * g_n, axis=-1) * m
+        s_v_g = jnp.sum(dfv * g_n, axis=-1) * m
+        s_val_val = jnp.sum(val * val, axis=-1) * m
+        s_val_g = jnp.sum(val * g_n, axis=-1) * m
+        n_s = _safe_norm_from_sq(jnp.sum(s_val_val)) if cfg.renormalize else 1.0
+        inv = 1.0 / n_s
         duv = jax.jacfwd(uv_of)(pose_norm)  # (P, 2, 3)
         ju, jv = duv[:, 0, :], duv[:, 1, :]
-        inv2 = 1.0 / (n_s * n_s)
-        a = jnp.sum(dfu * dfu, axis=-1) * inv2 * w
-        b = jnp.sum(dfu * dfv, axis=-1) * inv2 * w
-        c = jnp.sum(dfv * dfv, axis=-1) * inv2 * w
-        gu = jnp.sum(dfu * e, axis=-1) / n_s * w
-        gv = jnp.sum(dfv * e, axis=-1) / n_s * w
+        a = s_uu * (inv * inv) * w
+        b = s_uv * (inv * inv) * w
+        c = s_vv * (inv * inv) * w
+        gu = (s_u_val * inv - s_u_g) * inv * w
+        gv = (s_v_val * inv - s_v_g) * inv * w
         H = (
             jnp.einsum("p,pi,pj->ij", a, ju, ju)
             + jnp.einsum("p,pi,pj->ij", b, ju, jv)
@@ -149,6 +161,7 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
             + jnp.einsum("p,pi,pj->ij", c, jv, jv)
         )
         g = ju.T @ gu + jv.T @ gv
+        cost = jnp.sum(w * (s_val_val * (inv * inv) - 2.0 * s_val_g * inv + inp.grd_sq.reshape(P)))
     else:
 
         def projected(xi):
@@ -158,13 +171,13 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
         val = projected(pose_norm)
         _, inside = warp.bilinear_sample(inp.sat_feat, uv, cfg.border)
         n_s = _safe_norm(val) if cfg.renormalize else 1.0
-        e = val / n_s - f_grd / n_g
+        e = val / n_s - g_n
         J = jax.jacfwd(projected)(pose_norm) / n_s  # (P, C, 3)
         Jw = J * w[:, None, None]
         H = jnp.einsum("pci,pcj->ij", Jw, J)
         g = jnp.einsum("pci,pc->i", Jw, e)
+        cost = jnp.sum(w[:, None] * e * e)
 
-    cost = jnp.sum(w[:, None] * e * e)
     n_valid = jnp.sum((inside & (m > 0)).astype(jnp.int32))
     return H, g, cost, n_valid
 
@@ -261,6 +274,8 @@ def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: 
     below = below.astype(grd_feat.dtype)
     r0 = first_used_row(H, cfg)
     f_g = (grd_feat * below[..., None])[r0:]
+    if cfg.renormalize:
+        f_g = f_g / _safe_norm(f_g)
     if cfg.use_confidence:
         if grd_conf is None:
             raise ValueError("LMConfig.use_confidence=True needs ground confidences")
@@ -270,10 +285,11 @@ def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: 
     return LevelInputs(
         sat_feat=sat_feat,
         grd_feat=f_g,
+        grd_sq=jnp.sum(f_g * f_g, axis=-1),
         grd_weight=weight,
         xyz_cam=xyz[r0:],
         below_horizon=below[r0:],
-        meters_per_pixel=jnp.asarray(sat_extent_m, jnp.float32) / A,
+        meters_per_pixel=jnp.asarray(sat_extent_m, sat_feat.dtype) / A,
         origin_px=geometry.satellite_origin_px(A, cfg.satellite_origin),
     )
 
@@ -320,7 +336,7 @@ def optimize_pose(
         raise ValueError(f"{n_levels_in} satellite but {len(grd_feats)} ground feature levels")
     if max(cfg.levels) >= n_levels_in:
         raise ValueError(f"cfg.levels={cfg.levels} but only {n_levels_in} feature levels were given")
-    dtype = jnp.float32
+    dtype = jnp.promote_types(jnp.result_type(sat_feats[0]), jnp.float32)
     if init_pose is None:
         init_pose = jnp.zeros(3, dtype)
     init_pose = jnp.asarray(init_pose, dtype)
@@ -407,7 +423,7 @@ def _outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
     )
     # Camera offset from the centre in metres, map axes.
     offset = geometry.camera_position_px(pose_m, 1.0, 0.0)
-    half = jnp.asarray(sat_extent_m, jnp.float32) / 2
+    half = jnp.asarray(sat_extent_m, pose_norm.dtype) / 2
     return jnp.any(jnp.abs(offset) > half) | ~jnp.all(jnp.isfinite(pose_norm))
 
 

@@ -112,8 +112,15 @@ def bilinear_sample_with_gradient(feat, uv, border: str = "clean"):
     C = feat.shape[-1]
     c = _corners(feat, uv.reshape(-1, 2), border)
     b = c.inside.astype(feat.dtype)[:, None]
-    dfu = c.wy1[:, None] * (c.f10 - c.f00) + c.wy0[:, None] * (c.f11 - c.f01)
-    dfv = c.wx1[:, None] * (c.f01 - c.f00) + c.wx0[:, None] * (c.f11 - c.f10)
+    if border == "reference":
+        # Σ_corners (∂w/∂u)·f in the reference's order, for bit-identical derivatives.
+        wy1, wy0 = c.wy1[:, None], c.wy0[:, None]
+        wx1, wx0 = c.wx1[:, None], c.wx0[:, None]
+        dfu = -wy1 * c.f00 + wy1 * c.f10 - wy0 * c.f01 + wy0 * c.f11
+        dfv = -wx1 * c.f00 - wx0 * c.f10 + wx1 * c.f01 + wx0 * c.f11
+    else:
+        dfu = c.wy1[:, None] * (c.f10 - c.f00) + c.wy0[:, None] * (c.f11 - c.f01)
+        dfv = c.wx1[:, None] * (c.f01 - c.f00) + c.wx0[:, None] * (c.f11 - c.f10)
     return (
         _value(c).reshape(*lead, C),
         (dfu * b).reshape(*lead, C),

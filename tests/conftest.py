@@ -1,0 +1,49 @@
+"""Shared fixtures: the reference parity dumps.
+
+The full dump is read from ``$HIACC_PARITY_DIR`` (default ``<repo>/../shared/parity``); a small
+subset kept in ``tests/data/parity/core_subset.npz`` lets geometry and LM parity run on a fresh
+clone. Parity tests derive every size and constant from the dump itself.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SUBSET_PATH = REPO_ROOT / "tests" / "data" / "parity" / "core_subset.npz"
+
+
+def parity_dir() -> Path:
+    return Path(os.environ.get("HIACC_PARITY_DIR", REPO_ROOT / ".." / "shared" / "parity")).resolve()
+
+
+def load_full_dump():
+    path = parity_dir() / "peer_dump.npz"
+    if not path.is_file():
+        pytest.skip(
+            f"reference parity dump not found at {path} "
+            "(set HIACC_PARITY_DIR to the folder holding peer_dump.npz)"
+        )
+    return dict(np.load(path))
+
+
+@pytest.fixture(scope="session")
+def full_dump():
+    return load_full_dump()
+
+
+@pytest.fixture(scope="session")
+def subset_dump():
+    return dict(np.load(SUBSET_PATH))
+
+
+@pytest.fixture(scope="session", params=["subset", "full"])
+def core_dump(request):
+    """Either dump; tests using it must only read keys both contain (or check for them)."""
+    if request.param == "subset":
+        return dict(np.load(SUBSET_PATH))
+    return load_full_dump()
