@@ -265,21 +265,29 @@ def expected_camera_uv(pose, rot_range=10.0, shift=20.0):
     )
 
 
+# Where a dot may land relative to the exact geometry. "default" is one bilinear warp (measured
+# ≤ 0.02 px). "reference" reproduces the authors' two nearest-neighbour rotations, whose rounding
+# moves a whole dot by up to ~0.5 px (locally a constant sub-pixel translation, so a wider dot does
+# not average it out); PIL's own pipeline shows the same 0.5 px (measured max 0.49–0.51 px over 40
+# random poses). test_reference_preset_matches_pil_staged_pipeline checks it against PIL at 0.25 px.
+DOT_TOLERANCE_PX = {"default": 0.25, "reference": 0.75}
+_rng = np.random.default_rng(2024)
+DOT_CASES = [
+    (0.7, (-0.3455326, -0.9653194, -0.0077375486)),
+    (-2.6, (0.37390798, 0.36219868, -0.75242347)),
+    (3.0, (0.933891, 0.42439047, 0.95673674)),
+    (1.2, (0.0, 0.0, 0.0)),
+    (-0.4, (-0.8, 0.6, 1.0)),
+] + [(float(_rng.uniform(-np.pi, np.pi)), tuple(_rng.uniform(-1, 1, 3))) for _ in range(6)]
+
+
 @pytest.mark.parametrize("preset", ["default", "reference"])
-@pytest.mark.parametrize(
-    "yaw,pose",
-    [
-        (0.7, (-0.3455326, -0.9653194, -0.0077375486)),
-        (-2.6, (0.37390798, 0.36219868, -0.75242347)),
-        (3.0, (0.933891, 0.42439047, 0.95673674)),
-        (1.2, (0.0, 0.0, 0.0)),
-        (-0.4, (-0.8, 0.6, 1.0)),
-    ],
-)
+@pytest.mark.parametrize("yaw,pose", DOT_CASES)
 def test_dot_lands_where_the_reference_geometry_puts_it(preset, yaw, pose):
+    tol = DOT_TOLERANCE_PX[preset]
     # a dot at the camera position lands at the labelled camera pixel (§2.4)
     out = align_satellite(dot_image(camera_raw_position(yaw)), yaw, pose, preset=preset)
-    assert np.linalg.norm(centroid(out) - expected_camera_uv(pose)) < 0.25
+    assert np.linalg.norm(centroid(out) - expected_camera_uv(pose)) < tol
     # a dot elsewhere: vehicle-frame offset (fwd, right) from the camera, then shift, then rotate
     # the map about the centre by θ̂·10° counter-clockwise as displayed (§3.4 steps 3–5)
     fwd, right = 9.0, -14.0  # metres
@@ -297,7 +305,30 @@ def test_dot_lands_where_the_reference_geometry_puts_it(preset, yaw, pose):
         [d[0] * math.cos(h) + d[1] * math.sin(h), -d[0] * math.sin(h) + d[1] * math.cos(h)]
     )
     out = align_satellite(dot_image(p), yaw, pose, preset=preset)
-    assert np.linalg.norm(centroid(out) - q) < 0.25
+    assert np.linalg.norm(centroid(out) - q) < tol
+
+
+def pil_staged_alignment(sat_u8, yaw, pose):
+    """Spec §3.4 steps 2–5 run with PIL (the reference's library), as an oracle."""
+    image = pytest.importorskip("PIL.Image")
+    s = 20 / MPP
+    im = image.fromarray(sat_u8).rotate(-math.degrees(yaw))  # nearest, about the centre
+    im = im.transform(im.size, image.AFFINE, (1, 0, 1.08 / MPP, 0, 1, 0.26 / MPP), image.BILINEAR)
+    gx, gy = -pose[0], -pose[1]
+    im = im.transform(im.size, image.AFFINE, (1, 0, gx * s, 0, 1, -gy * s), image.BILINEAR)
+    return np.asarray(im.rotate(pose[2] * 10)).astype(np.float32) / 255
+
+
+def test_reference_preset_matches_pil_staged_pipeline():
+    raw = np.load(DATA / "reference_data_subset.npz")["raw_sat_hwc"]
+    for yaw, pose in DOT_CASES[::2]:
+        ours = align_satellite(raw, yaw, pose, preset="reference")
+        mad = np.abs(ours - pil_staged_alignment(raw, yaw, pose)).mean()
+        assert mad < 2 / 255, (yaw, pose, mad * 255)  # measured 0.62–0.82 / 255
+        dot = dot_image(camera_raw_position(yaw))
+        ours = centroid(align_satellite(dot, yaw, pose, preset="reference"))
+        theirs = centroid(pil_staged_alignment(dot, yaw, pose))
+        assert np.linalg.norm(ours - theirs) < 0.25, (yaw, pose)  # measured ≤ 0.08 px
 
 
 @pytest.mark.parametrize("preset", ["default", "reference"])
@@ -316,7 +347,8 @@ def test_dot_through_the_reader(tmp_path):
     split.write_text(f"{TEST_LINES[0].split()[0]} {pose[0]} {pose[1]} {pose[2]}\n")
     for preset in ("default", "reference"):
         item = KittiCrossView(root, split, split="test", grd_hw=GRD_HW, preset=preset)[0]
-        assert np.linalg.norm(centroid(item["sat"]) - expected_camera_uv(pose)) < 0.25
+        error_px = np.linalg.norm(centroid(item["sat"]) - expected_camera_uv(pose))
+        assert error_px < DOT_TOLERANCE_PX[preset], (preset, error_px)
 
 
 # ------------------------------------------------------------------------------------------------
