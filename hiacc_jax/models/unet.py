@@ -47,6 +47,7 @@ into either variant.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal, NamedTuple
 
 import flax.linen as nn
@@ -371,41 +372,77 @@ class FeatureExtractor(nn.Module):
         return self.grd_net(grd_images)
 
 
-def init_feature_extractor(
-    config: UNetConfig, rng: jax.Array, sat_hw: tuple[int, int] = (64, 64),
-    grd_hw: tuple[int, int] = (32, 128),
-) -> dict:
-    """Random variables `{"params": ...}` of a `FeatureExtractor` (shapes do not depend on image size)."""
-    model = FeatureExtractor(config)
-    sat = jnp.zeros((1, *sat_hw, 3), jnp.float32)
-    grd = jnp.zeros((1, *grd_hw, 3), jnp.float32)
-    return jax.jit(model.init)(rng, sat, grd)
+def init_feature_extractor(config: UNetConfig, rng: jax.Array) -> dict:
+    """Random variables `{"params": ...}` of a `FeatureExtractor(config)`.
+
+    Same distributions as the modules' own initialisers (kernels: truncated-normal He / fan-in
+    scaling, biases: zeros), but drawn with one RNG call for the whole tree: XLA:CPU compiles
+    every distinct RNG call separately (~0.5 s each here), which made `model.init` take ~17 s.
+    Values differ from `FeatureExtractor(config).init(rng, ...)` for the same key.
+    """
+    dummy = jax.ShapeDtypeStruct((1, 16, 16, 3), jnp.float32)
+    shapes = jax.eval_shape(FeatureExtractor(config).init, jax.random.key(0), dummy, dummy)
+    leaves, treedef = jax.tree.flatten_with_path(shapes)
+    kernel_sizes = [int(np.prod(s.shape)) for path, s in leaves if _leaf_name(path) == "kernel"]
+    flat = np.asarray(_truncated_normal_flat(rng, sum(kernel_sizes)))
+    values, offset = [], 0
+    for path, s in leaves:
+        if _leaf_name(path) == "kernel":
+            n = int(np.prod(s.shape))
+            fan_in = int(np.prod(s.shape[:-1]))
+            # variance_scaling(2, fan_in, truncated_normal): std of N(0,1) cut at +-2 is 0.8796.
+            std = np.sqrt(2.0 / fan_in) / 0.87962566103423978
+            values.append(jnp.asarray((flat[offset:offset + n] * std).reshape(s.shape)))
+            offset += n
+        else:
+            values.append(jnp.zeros(s.shape, s.dtype))
+    return jax.tree.unflatten(treedef, values)
 
 
-def count_conv_flops(config: UNetConfig, image_hw: tuple[int, int]) -> int:
+def _leaf_name(path) -> str:
+    return getattr(path[-1], "key", str(path[-1]))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _truncated_normal_flat(rng: jax.Array, n: int) -> jax.Array:
+    return jax.random.truncated_normal(rng, -2.0, 2.0, (n,), jnp.float32)
+
+
+def conv_shapes(config: UNetConfig, image_hw: tuple[int, int]) -> list[tuple[str, int, int, int, int]]:
+    """`(name, H, W, C_in, C_out)` of every 3x3 convolution `UNet(config)` runs on `image_hw`."""
+    w0, w1, w2 = config.encoder_widths
+    hw = [tuple(image_hw)]  # full, 1/2, 1/4, 1/8 resolution (floor-mode pools)
+    for _ in range(3):
+        hw.append((hw[-1][0] // 2, hw[-1][1] // 2))
+    convs = [("conv0", *hw[0], 3, w0), ("conv2", *hw[0], w0, w0),
+             ("conv5", *hw[1], w0, w1), ("conv7", *hw[1], w1, w1),
+             ("conv10", *hw[2], w1, w2), ("conv12", *hw[2], w2, w2), ("conv14", *hw[2], w2, w2)]
+    level_hw = {0: hw[3], 1: hw[2], 2: hw[1], 3: hw[0]}
+    skip_ch = {1: w1, 2: w0, 3: w0}
+    ch = {0: w2}
+    for level in range(1, config.max_level + 1):
+        mid, out = config.decoder_widths[level - 1]
+        convs.append((f"conv_dec{level}_1", *level_hw[level], ch[level - 1] + skip_ch[level], mid))
+        convs.append((f"conv_dec{level}_3", *level_hw[level], mid, out))
+        ch[level] = out
+    for level in config.levels:
+        convs.append((f"conf{level}", *level_hw[level], ch[level], 1))
+    return convs
+
+
+def count_conv_flops(
+    config: UNetConfig, image_hw: tuple[int, int], count_padding: bool = True
+) -> int:
     """FLOPs (2 per multiply-add) of all convolutions of one branch for one image of `image_hw`.
 
     Counts what `UNet` runs for `config` (encoder, the decoder blocks up to the largest configured
-    level, one confidence head per configured level); bias adds, ReLUs, pooling and the
+    level, one confidence head per configured level). `count_padding=True` counts all 9 taps per
+    output (the usual dense count); False counts only taps inside the image, `(3H-2)(3W-2)` per
+    channel pair, which is what XLA's cost analysis reports. Bias adds, ReLUs, pooling and the
     normalisation are not counted (< 1 % of the total).
     """
-    h, w = image_hw
-    w0, w1, w2 = config.encoder_widths
-    hw = [h * w]  # pixels at full, 1/2, 1/4, 1/8 resolution
-    for _ in range(3):
-        h, w = h // 2, w // 2
-        hw.append(h * w)
-    macs = 9 * (hw[0] * (3 * w0 + w0 * w0) + hw[1] * (w0 * w1 + w1 * w1)
-                + hw[2] * (w1 * w2 + 2 * w2 * w2))
-    in_ch = {0: w2}
-    skip_ch = {1: w1, 2: w0, 3: w0}
-    res = {0: hw[3], 1: hw[2], 2: hw[1], 3: hw[0]}
-    prev = w2
-    for level in range(1, config.max_level + 1):
-        mid, out = config.decoder_widths[level - 1]
-        macs += 9 * res[level] * ((prev + skip_ch[level]) * mid + mid * out)
-        in_ch[level] = out
-        prev = out
-    for level in config.levels:
-        macs += 9 * res[level] * in_ch[level]
+    macs = 0
+    for _, h, w, cin, cout in conv_shapes(config, image_hw):
+        taps = 9 * h * w if count_padding else (3 * h - 2) * (3 * w - 2)
+        macs += taps * cin * cout
     return 2 * macs
