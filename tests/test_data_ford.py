@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hiacc_jax.data import ford as F
+from hiacc_jax.data.errors import CorruptFileError, MissingFileError, SplitFileError
 
 S_LAT, S_LON = "42.294244", "-83.223321"  # tile-centre tokens, used verbatim in the file name
 S_LAT2, S_LON2 = "42.294744", "-83.223321"
@@ -237,13 +238,26 @@ def test_calibration_intrinsics_and_extrinsics(tree):
     # camera z (optical axis) is the body's forward axis, camera y (down) is body z (down)
     np.testing.assert_allclose(ds.calib.R_body_cam @ [0, 0, 1], [1, 0, 0], atol=1e-15)
     item = ds[0]
-    # K for the returned 16 x 64 image: rows scaled by 64/166 and 16/86 (the image on disk is
-    # half the calibration size; K follows the calibration size, not the file's)
+    # K for the returned 16 x 64 image from the calibration size 166 x 86 (the file on disk is
+    # half that size; K follows the calibration): pixel-centre consistent by default ...
+    sx, sy = 64 / 166, 16 / 86
     np.testing.assert_allclose(
         item["K"],
-        [[94.5 * 64 / 166, 0, 82.75 * 64 / 166], [0, 94.25 * 16 / 86, 43.5 * 16 / 86], [0, 0, 1]],
+        [
+            [94.5 * sx, 0, (82.75 + 0.5) * sx - 0.5],
+            [0, 94.25 * sy, (43.5 + 0.5) * sy - 0.5],
+            [0, 0, 1],
+        ],
         rtol=1e-6,
     )
+    np.testing.assert_array_equal(item["K_original"], ds.calib.K.astype(np.float32))
+    np.testing.assert_array_equal(item["grd_original_hw"], [43, 83])
+    # ... and as the reference (cx * sx) in the reference preset
+    ref = F.FordMultiAV(tree, "2017-08-04/V2/Log1", "test", preset="reference", **SMALL)
+    np.testing.assert_allclose(
+        ref.K, [[94.5 * sx, 0, 82.75 * sx], [0, 94.25 * sy, 43.5 * sy], [0, 0, 1]], rtol=1e-6
+    )
+    assert ref.pose_origin == "body" and ref.tile_meters_per_pixel == 0.22
     assert item["grd"].shape == (16, 64, 3) and item["grd"].dtype == np.float32
     assert item["sat"].shape == (128, 128, 3) and item["sat"].dtype == np.float32
     assert 0.0 <= item["sat"].min() and item["sat"].max() <= 1.0
@@ -303,7 +317,7 @@ def test_sign_dot_ahead_lands_at_plus_u(tree, split):
     if split == "test":
         ahead = _centroid(sat[..., 0]) - c
         assert ahead[0] == pytest.approx(L_AHEAD / mpp, abs=0.25) and abs(ahead[1]) < 0.25
-        assert item["heading_deg"] == pytest.approx(30.0)
+        assert item["heading_ned_deg"] == pytest.approx(30.0)
 
     # centred on the body instead (the reference's Ford choice)
     dsb = F.FordMultiAV(
@@ -355,7 +369,7 @@ def test_fixed_test_offsets_are_converted_from_the_ford_convention(tree):
     np.testing.assert_allclose(it["pose"], [fv, fu, ft], rtol=1e-7)  # (ŝu, ŝv, θ̂) = (fv, fu, fθ)
     np.testing.assert_allclose(it["pose_ford"], [fu, fv, ft], rtol=1e-7)
     assert ds[1]["pose"].tolist() == it["pose"].tolist()  # fixed, not drawn
-    assert it["heading_deg"] == pytest.approx(-100.0)
+    assert it["heading_ned_deg"] == pytest.approx(-100.0)
 
 
 def test_tile_lookup_uses_the_line_tokens(tree):
@@ -372,15 +386,16 @@ def test_training_offsets_are_seeded_per_seed_epoch_index(tree):
     kw = dict(frame_indices="all", **SMALL)
     a = F.FordMultiAV(tree, "2017-08-04/V2/Log1", "train", seed=3, **kw)
     b = F.FordMultiAV(tree, "2017-08-04/V2/Log1", "train", seed=3, **kw)
-    p0 = [a.pose_normalised(i) for i in range(3)]
-    np.testing.assert_array_equal(p0[1], b.pose_normalised(1))
+    p0 = [a.pose_labels(i) for i in range(3)]
+    np.testing.assert_array_equal(p0[1], b.pose_labels(1))
     np.testing.assert_array_equal(p0[1], np.random.default_rng((3, 0, 1)).uniform(-1, 1, 3))
     assert not np.allclose(p0[0], p0[1])
-    a.set_epoch(1)
-    assert not np.allclose(a.pose_normalised(1), p0[1])
+    p1 = a.pose_labels(1, epoch=1)
+    assert not np.allclose(p1, p0[1])
+    np.testing.assert_allclose(a.item(1, epoch=1)["pose"], p1, rtol=1e-6)
     c = F.FordMultiAV(tree, "2017-08-04/V2/Log1", "train", seed=4, **kw)
-    assert not np.allclose(c.pose_normalised(1), p0[1])
-    np.testing.assert_allclose(a[1]["pose"], a.pose_normalised(1), rtol=1e-6)
+    assert not np.allclose(c.pose_labels(1), p0[1])
+    np.testing.assert_allclose(a[1]["pose"], a.pose_labels(1), rtol=1e-6)
 
 
 def test_paper_split_frame_ranges(tmp_path, tree):
@@ -421,57 +436,75 @@ def test_errors_name_the_bad_file(tmp_path):
     ok = F.FordMultiAV(root, log, "test", **SMALL)
 
     with pytest.raises(
-        ValueError, match="out of range: .*grd_sat_quaternion_latlon.txt has 3 lines"
+        SplitFileError, match="out of range: .*grd_sat_quaternion_latlon.txt has 3 lines"
     ):
         F.FordMultiAV(root, log, "train", frame_indices=[0, 5], **SMALL)
-    with pytest.raises(FileNotFoundError, match="Log7"):
+    with pytest.raises(MissingFileError, match="Log7"):
         F.FordMultiAV(root, "2017-08-04/V2/Log7", "train", frame_indices="all")
 
     img = ok.ground_path(1)
     data = Path(img).read_bytes()
     with open(img, "wb") as f:
         f.write(data[: len(data) // 2])
-    with pytest.raises(ValueError, match=r"corrupt.*1501000000000001\.png"):
+    with pytest.raises(CorruptFileError, match=r"1501000000000001\.png cannot be decoded"):
         ok[1]
     os.remove(img)
-    with pytest.raises(FileNotFoundError, match=r"ground image.*line 2.*1501000000000001\.png"):
+    with pytest.raises(
+        MissingFileError, match=r"latlon_test\.txt:2 .*ground image.*01\.png does not"
+    ):
         ok[1]
-    with pytest.raises(FileNotFoundError, match=r"ground image.*1501000000000001\.png"):
+    with pytest.raises(MissingFileError, match=r"ground image.*1501000000000001\.png"):
         ok.check_files()
     _write_png(img, np.zeros((40, 40, 3), np.uint8))  # wrong aspect for the calibration
-    with pytest.raises(ValueError, match=r"1501000000000001\.png is 40x40"):
+    with pytest.raises(CorruptFileError, match=r"1501000000000001\.png is 40x40"):
         ok[1]
 
     os.remove(os.path.join(logdir, "SatelliteMaps_18", f"{S_LAT2}_{S_LON2}.png"))
-    with pytest.raises(FileNotFoundError, match=rf"satellite tile.*{S_LAT2}_{S_LON2}\.png"):
+    with pytest.raises(MissingFileError, match=rf":3 .*satellite tile.*{S_LAT2}_{S_LON2}\.png"):
         ok[2]
 
     lines = Path(pose_file).read_text().splitlines()
     with open(pose_file, "w") as f:
         f.write("\n".join([lines[0], lines[1], lines[2] + " 0.5"]) + "\n")
     with pytest.raises(
-        ValueError, match=r"grd_sat_quaternion_latlon\.txt:3: expected 9 fields, got 10"
+        SplitFileError, match=r"grd_sat_quaternion_latlon\.txt:3: expected 9 fields, got 10"
     ):
         F.FordMultiAV(root, log, "train", frame_indices="all")
     far = lines[0].split()
     far[5] = repr(float(far[5]) + 0.01)  # ~1.1 km north of the tile
     with open(pose_file, "w") as f:
         f.write(" ".join(far) + "\n")
-    with pytest.raises(ValueError, match=r"line 1: the vehicle .* outside its satellite tile"):
+    with pytest.raises(
+        CorruptFileError, match=r"latlon\.txt:1 .*the vehicle .* outside its satellite tile"
+    ):
         F.FordMultiAV(root, log, "train", frame_indices="all", **SMALL)[0]
 
     intr = os.path.join(cal, "cameraFrontLeftIntrinsics.yaml")
     with open(intr, "w") as f:
         f.write(INTRINSICS_ROS.replace("K: [", "Kx: ["))
-    with pytest.raises(ValueError, match=r"cameraFrontLeftIntrinsics\.yaml: no camera matrix"):
+    with pytest.raises(
+        CorruptFileError, match=r"cameraFrontLeftIntrinsics\.yaml: no camera matrix"
+    ):
         F.FordMultiAV(root, log, "test")
     os.remove(intr)
-    with pytest.raises(FileNotFoundError, match=r"cameraFrontLeftIntrinsics\.yaml"):
+    with pytest.raises(MissingFileError, match=r"cameraFrontLeftIntrinsics\.yaml does not exist"):
         F.FordMultiAV(root, log, "test")
     ext = os.path.join(cal, "cameraFrontLeft_body.yaml")
     with open(ext, "w") as f:
         f.write(EXTRINSICS_ROS.format(tx=1, ty=0, tz=0).replace("w: 0.5", "w: 0.9"))
-    with pytest.raises(ValueError, match=r"cameraFrontLeft_body\.yaml.*not a unit quaternion"):
+    with pytest.raises(
+        CorruptFileError, match=r"cameraFrontLeft_body\.yaml.*not a unit quaternion"
+    ):
         F.read_extrinsics_yaml(ext)
     with pytest.raises(ValueError, match="split"):
         F.FordMultiAV(root, log, "val")
+
+
+def test_batched_loader_stacks_ford_items(tree):
+    from hiacc_jax.data.loader import BatchLoader
+
+    ds = F.FordMultiAV(tree, "2017-08-04/V2/Log1", "train", frame_indices="all", seed=1, **SMALL)
+    batches = list(BatchLoader(ds, 2, shuffle=False, num_workers=0).epoch(3))
+    assert [b["sat"].shape for b in batches] == [(2, 128, 128, 3), (1, 128, 128, 3)]
+    assert batches[0]["K"].shape == (2, 3, 3) and batches[0]["path"][1].endswith("0001.png")
+    np.testing.assert_allclose(batches[0]["pose"][1], ds.pose_labels(1, epoch=3), rtol=1e-6)

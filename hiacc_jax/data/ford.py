@@ -31,8 +31,8 @@ Conventions
 * Satellite output: ``sat_side_px``² at ``meters_per_pixel`` (default 512 px at 0.22 m/px, the
   reference's Ford values: 112.6 m). The tile's own resolution is computed from Web Mercator at the
   tile latitude (zoom 18, scale 2: ≈0.2209 m/px at 42.3°N); the reference assumes 0.22 m/px for the
-  tile too, which ``tile_meters_per_pixel=0.22`` reproduces (a 0.4 % scale error in placing the
-  vehicle inside a tile).
+  tile too (``preset="reference"`` or ``tile_meters_per_pixel=0.22``: a 0.4 % scale error in
+  placing the vehicle inside its tile).
 
 Labels
 ------
@@ -50,12 +50,16 @@ true position at ``(−fu, −fv)·S`` before the rotation, i.e. ``fu`` = offset
 ``fv`` = offset forward (longitudinal). Hence ``ŝu = fv, ŝv = fu, θ̂ = fθ``; the fixed test
 offsets of the test file are converted so, and ``pose_ford`` gives ``(fu, fv, fθ)``.
 
-The tile is centred on the camera (``pose_origin="camera"``, like KITTI's left camera) by default;
-the reference centres Ford tiles on the body (GPS/IMU) point: ``pose_origin="body"``.
+The tile is centred on the camera (``pose_origin="camera"``, like KITTI's left camera) in the
+default preset; the reference centres Ford tiles on the body (GPS/IMU) point (``"body"``, the
+reference preset). The default preset scales K pixel-centre consistently, the reference one as
+the reference does (``cx·sx``); both scale from the calibration's image size.
 
 Unlike the reference (PIL: a bilinear shift, a nearest-neighbour rotation, another bilinear shift, a
-nearest rotation and a crop), the satellite crop is one composed affine warp (bilinear), and the
-ground image is resized with ``cv2.INTER_AREA`` instead of PIL's antialiased bilinear filter.
+nearest rotation and a crop), both presets warp the satellite tile with one composed bilinear
+affine map, and resize the ground image with OpenCV ``INTER_AREA`` (as the KITTI reader) instead of
+PIL's antialiased bilinear filter: the reference preset reproduces the reference's geometry and
+labels (turned by 90° to heading +u), not its pixels.
 """
 
 from __future__ import annotations
@@ -76,6 +80,9 @@ from hiacc_jax.constants import (
     SHIFT_RANGE_LAT_M,
     SHIFT_RANGE_LON_M,
 )
+from hiacc_jax.data.errors import CorruptFileError, DataError, MissingFileError, SplitFileError
+from hiacc_jax.data.kitti import resize_ground, scale_intrinsics
+from hiacc_jax.data.kitti_layout import read_png_rgb
 
 SATMAP_DIR = "SatelliteMaps_18"
 DATA_FILE = "grd_sat_quaternion_latlon.txt"
@@ -257,13 +264,13 @@ def parse_simple_yaml(text: str, source: str = "<string>"):
 
 def read_yaml_file(path: str):
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"calibration file not found: {path}")
+        raise MissingFileError(f"calibration file {path} does not exist")
     with open(path, encoding="utf-8", errors="strict") as f:
         text = f.read()
     try:
         return parse_simple_yaml(text, source=path)
     except YamlError as e:
-        raise ValueError(f"cannot parse calibration yaml {path}: {e}") from e
+        raise CorruptFileError(f"cannot parse calibration yaml {path}: {e}") from e
 
 
 # ----------------------------------------------------------------------------------------------
@@ -286,7 +293,9 @@ def _unit_quat(q: Sequence[float], what: str) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     n = float(np.linalg.norm(q))
     if not np.all(np.isfinite(q)) or abs(n - 1.0) > 1e-2:
-        raise ValueError(f"{what}: quaternion {q.tolist()} is not a unit quaternion (norm {n:.6g})")
+        raise CorruptFileError(
+            f"{what}: quaternion {q.tolist()} is not a unit quaternion (norm {n:.6g})"
+        )
     return q / n
 
 
@@ -308,7 +317,7 @@ def _get(d, keys: Sequence[str], path: str):
     cur = d
     for k in keys:
         if not isinstance(cur, dict) or k not in cur:
-            raise ValueError(f"{path}: missing key '{'.'.join(keys)}'")
+            raise CorruptFileError(f"{path}: missing key '{'.'.join(keys)}'")
         cur = cur[k]
     return cur
 
@@ -317,29 +326,29 @@ def read_intrinsics_yaml(path: str) -> tuple[np.ndarray, tuple[int, int]]:
     """(K (3, 3) float64, (height, width)) from a ROS CameraInfo / camera_calibration yaml."""
     d = read_yaml_file(path)
     if not isinstance(d, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
+        raise CorruptFileError(f"{path}: expected a mapping at the top level")
     k = None
     for key in ("K", "k", "camera_matrix"):
         if key in d:
             k = d[key]
             break
     if k is None:
-        raise ValueError(f"{path}: no camera matrix (key 'K', 'k' or 'camera_matrix')")
+        raise CorruptFileError(f"{path}: no camera matrix (key 'K', 'k' or 'camera_matrix')")
     if isinstance(k, dict):
         k = _get(k, ["data"], path)
     try:
         K = np.asarray(k, dtype=np.float64).reshape(3, 3)
     except (ValueError, TypeError) as e:
-        raise ValueError(f"{path}: camera matrix must have 9 numbers, got {k!r}") from e
+        raise CorruptFileError(f"{path}: camera matrix must have 9 numbers, got {k!r}") from e
     hw = None
     for hk, wk in (("height", "width"), ("image_height", "image_width")):
         if hk in d and wk in d:
             hw = (d[hk], d[wk])
             break
     if hw is None or not all(isinstance(v, int) and v > 0 for v in hw):
-        raise ValueError(f"{path}: needs positive integer 'height' and 'width', got {hw!r}")
+        raise CorruptFileError(f"{path}: needs positive integer 'height' and 'width', got {hw!r}")
     if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
-        raise ValueError(f"{path}: not a pinhole camera matrix: {K.tolist()}")
+        raise CorruptFileError(f"{path}: not a pinhole camera matrix: {K.tolist()}")
     return K, (int(hw[0]), int(hw[1]))
 
 
@@ -352,7 +361,7 @@ def read_extrinsics_yaml(path: str) -> tuple[np.ndarray, np.ndarray]:
         t = np.array([float(_get(tr, [a], path)) for a in "xyz"])
         q = [float(_get(rot, [a], path)) for a in "wxyz"]
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: translation/rotation must be numbers: {e}") from e
+        raise CorruptFileError(f"{path}: translation/rotation must be numbers: {e}") from e
     return quat_wxyz_to_rotmat(_unit_quat(q, path)), t
 
 
@@ -398,16 +407,6 @@ def yaw_from_body_quat(q_wxyz: Sequence[float]) -> float:
 # Images
 
 
-def _read_rgb(path: str, what: str) -> np.ndarray:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{what} not found: {path}")
-    buf = np.fromfile(path, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if img is None:
-        raise ValueError(f"{what} is corrupt or not an image: {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 @dataclass(frozen=True)
 class FordFrame:
     """One line of a Ford pose file."""
@@ -425,24 +424,24 @@ class FordFrame:
 def read_pose_file(path: str, with_offsets: bool) -> list[FordFrame]:
     """Parse a ``grd_sat_quaternion_latlon[_test].txt`` file (9 or 12 fields a line)."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"Ford pose file not found: {path}")
+        raise MissingFileError(f"Ford pose file {path} does not exist")
     want = 12 if with_offsets else 9
     frames = []
     with open(path, encoding="utf-8") as f:
         for i, line in enumerate(f):
             fields = line.split()
             if not fields:
-                raise ValueError(f"{path}:{i + 1}: empty line")
+                raise SplitFileError(f"{path}:{i + 1}: empty line")
             if len(fields) != want:
-                raise ValueError(
+                raise SplitFileError(
                     f"{path}:{i + 1}: expected {want} fields, got {len(fields)}: {line.strip()!r}"
                 )
             try:
                 nums = [float(v) for v in fields[1:]]
             except ValueError as e:
-                raise ValueError(f"{path}:{i + 1}: non-numeric field ({e})") from e
+                raise SplitFileError(f"{path}:{i + 1}: non-numeric field ({e})") from e
             if not all(math.isfinite(v) for v in nums):
-                raise ValueError(f"{path}:{i + 1}: non-finite field")
+                raise SplitFileError(f"{path}:{i + 1}: non-finite field")
             frames.append(
                 FordFrame(
                     line_index=i,
@@ -456,12 +455,15 @@ def read_pose_file(path: str, with_offsets: bool) -> list[FordFrame]:
                 )
             )
     if not frames:
-        raise ValueError(f"Ford pose file is empty: {path}")
+        raise SplitFileError(f"Ford pose file {path} lists no frames")
     return frames
 
 
 # ----------------------------------------------------------------------------------------------
 # The dataset
+
+
+PRESETS = ("default", "reference")
 
 
 class FordMultiAV:
@@ -478,22 +480,33 @@ class FordMultiAV:
       camera: "FL" (paper) or another key of ``FORD_CAMERAS``.
       grd_hw: (H, W) of the returned ground image; ``K`` is scaled to it.
       sat_side_px, meters_per_pixel: returned satellite side (px) and resolution (m/px).
-      tile_meters_per_pixel: None = Web Mercator at the tile's latitude; 0.22 = the reference.
       shift_range_lat_m, shift_range_lon_m, rotation_range_deg: label units (spec §2.4).
-      seed, epoch: training offsets are ``default_rng((seed, epoch, index)).uniform(-1, 1, 3)``.
-      pose_origin: "camera" (tile centred on the camera, KITTI-like) or "body" (the reference).
+      preset: "default" or "reference"; sets the defaults of the next three arguments.
+      pose_origin: tile centred on the "camera" (default preset, KITTI-like) or on the "body"
+        (GPS/IMU point; reference preset).
+      tile_meters_per_pixel: tile resolution used to place the vehicle in its tile; None = Web
+        Mercator at the tile's latitude (default preset), the reference preset uses 0.22.
+      pixel_centre_K: K scaled pixel-centre consistently, ``cx' = (cx + 0.5)·sx − 0.5`` (default
+        preset) or as the reference, ``cx' = cx·sx``; always from the calibration's image size.
+      seed: training offsets are ``default_rng([seed, epoch, index]).uniform(-1, 1, 3)``.
       camera_height_m: reported in each item (the reference's assumption for Ford: 1.65 m).
 
-    Items: ``sat`` (S, S, 3) float32 in [0, 1]; ``grd`` (H, W, 3) float32 in [0, 1]; ``K`` (3, 3)
-    float32 for (H, W); ``pose`` (3,) float32 (ŝu, ŝv, θ̂); ``pose_ford`` (3,) float32 (fu, fv, fθ);
-    ``R_body_cam`` (3, 3), ``t_body_cam_m`` (3,) float32; ``meters_per_pixel``, ``camera_height_m``,
-    ``heading_deg`` (body ψ, clockwise from north) float32 scalars; ``frame_index`` int64 scalar;
-    ``path`` (ground image, relative to root) and ``sat_path`` strings.
+    Items (:meth:`item`; ``ds[i]`` = ``ds.item(i, epoch=0)``): ``sat`` (S, S, 3) float32 in [0, 1];
+    ``grd`` (H, W, 3) float32 in [0, 1]; ``K`` (3, 3) float32 for (H, W); ``K_original`` (3, 3)
+    float32 at the calibration size; ``grd_original_hw`` (2,) int32 (the file's size); ``pose``
+    (3,) float32 (ŝu, ŝv, θ̂); ``pose_ford`` (3,) float32 (fu, fv, fθ); ``R_body_cam`` (3, 3),
+    ``t_body_cam_m`` (3,) float32; ``meters_per_pixel``, ``camera_height_m`` () float32;
+    ``yaw_rad`` () float32, the body heading in KITTI's convention (0 = east, counter-clockwise);
+    ``heading_ned_deg`` () float32, the same as Ford's ψ (0 = north, clockwise); ``index``,
+    ``frame_index`` () int64; ``path`` (ground image, relative to root) and ``sat_path`` strings.
+
+    Errors: missing or corrupt calibration, pose file, image or tile raise a
+    :class:`~hiacc_jax.data.errors.DataError` subclass naming the file (and the pose-file line).
     """
 
     def __init__(
         self,
-        root: str,
+        root: str | os.PathLike,
         log_id: str | int,
         split: str = "train",
         *,
@@ -502,60 +515,74 @@ class FordMultiAV:
         grd_hw: tuple[int, int] = GRD_IMAGE_HW,
         sat_side_px: int = FORD_SAT_SIDE_PX,
         meters_per_pixel: float = FORD_SAT_METERS_PER_PIXEL,
-        tile_meters_per_pixel: float | None = None,
         shift_range_lat_m: float = SHIFT_RANGE_LAT_M,
         shift_range_lon_m: float = SHIFT_RANGE_LON_M,
         rotation_range_deg: float = ROTATION_RANGE_DEG,
+        preset: str = "default",
+        pose_origin: str | None = None,
+        tile_meters_per_pixel: float | None = None,
+        pixel_centre_K: bool | None = None,
         seed: int = 0,
-        epoch: int = 0,
-        pose_origin: str = "camera",
         camera_height_m: float = CAMERA_HEIGHT_M,
     ):
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+        reference = preset == "reference"
+        pose_origin = pose_origin or ("body" if reference else "camera")
         if pose_origin not in ("camera", "body"):
             raise ValueError(f"pose_origin must be 'camera' or 'body', got {pose_origin!r}")
+        if tile_meters_per_pixel is None and reference:
+            tile_meters_per_pixel = FORD_SAT_METERS_PER_PIXEL
+        if pixel_centre_K is None:
+            pixel_centre_K = not reference
+        if not (isinstance(seed, int | np.integer) and seed >= 0):
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        grd_hw = tuple(int(x) for x in grd_hw)
+        if len(grd_hw) != 2 or min(grd_hw) < 1 or sat_side_px < 1 or not meters_per_pixel > 0:
+            raise ValueError(
+                f"bad sizes: grd_hw={grd_hw}, sat_side_px={sat_side_px}, "
+                f"meters_per_pixel={meters_per_pixel}"
+            )
+        root = os.fspath(root)
         if not os.path.isdir(root):
-            raise FileNotFoundError(f"Ford root not found: {root}")
+            raise DataError(f"Ford dataset root {root} is not a directory")
         table = FORD_TRAIN_LOGS if split == "train" else FORD_TEST_LOGS
         if isinstance(log_id, int | np.integer) and not isinstance(log_id, bool):
             if not 0 <= int(log_id) < len(table):
                 raise ValueError(f"log index {log_id} out of range 0..{len(table) - 1} for {split}")
             log = table[int(log_id)][0]
         elif isinstance(log_id, str):
-            log = log_id.strip("/").replace("\\", "/")
+            log = log_id.replace("\\", "/").strip("/")
         else:
             raise TypeError(f"log_id must be a log path or an int, got {log_id!r}")
         log_dir = os.path.join(root, log)
         if not os.path.isdir(log_dir):
-            raise FileNotFoundError(f"Ford log folder not found: {log_dir}")
-        if len(grd_hw) != 2 or min(grd_hw) <= 0 or sat_side_px <= 0 or meters_per_pixel <= 0:
-            raise ValueError(
-                f"bad sizes: grd_hw={grd_hw}, sat_side_px={sat_side_px}, "
-                f"meters_per_pixel={meters_per_pixel}"
-            )
+            raise MissingFileError(f"Ford log folder {log_dir} does not exist")
 
         self.root, self.log, self.split, self.camera = root, log, split, camera
-        self.grd_hw = (int(grd_hw[0]), int(grd_hw[1]))
+        self.grd_hw = grd_hw
         self.sat_side_px = int(sat_side_px)
         self.meters_per_pixel = float(meters_per_pixel)
-        self.tile_meters_per_pixel = tile_meters_per_pixel
         self.shift_range_lat_m = float(shift_range_lat_m)
         self.shift_range_lon_m = float(shift_range_lon_m)
         self.rotation_range_deg = float(rotation_range_deg)
-        self.seed, self.epoch = int(seed), int(epoch)
+        self.preset = preset
         self.pose_origin = pose_origin
+        self.tile_meters_per_pixel = tile_meters_per_pixel
+        self.pixel_centre_K = bool(pixel_centre_K)
+        self.seed = int(seed)
         self.camera_height_m = float(camera_height_m)
 
         self.calib = read_camera_calib(root, camera)
         self.pose_file = os.path.join(log_dir, DATA_FILE if split == "train" else DATA_FILE_TEST)
         all_frames = read_pose_file(self.pose_file, with_offsets=(split == "test"))
         if frame_indices is None:
-            idx = (
-                paper_frame_indices(log, "train")
-                if split == "train"
-                else np.arange(len(all_frames))
-            )
+            if split == "train":
+                idx = paper_frame_indices(log, "train")
+            else:
+                idx = np.arange(len(all_frames))
         elif isinstance(frame_indices, str):
             if frame_indices != "all":
                 raise ValueError(
@@ -566,78 +593,84 @@ class FordMultiAV:
             idx = np.asarray(frame_indices, dtype=np.int64).reshape(-1)
         if idx.size == 0:
             raise ValueError(f"no frames selected from {self.pose_file}")
-        if idx.min() < 0 or idx.max() >= len(all_frames):
-            raise ValueError(
-                f"frame index {int(idx.max()) if idx.max() >= len(all_frames) else int(idx.min())} "
-                f"out of range: {self.pose_file} has {len(all_frames)} lines"
+        bad = idx[(idx < 0) | (idx >= len(all_frames))]
+        if bad.size:
+            raise SplitFileError(
+                f"frame index {int(bad[0])} out of range: {self.pose_file} has "
+                f"{len(all_frames)} lines"
             )
         self.frame_indices = idx
         self.frames = [all_frames[i] for i in idx]
         self.image_dir = os.path.join(log_dir, log.replace("/", "-") + "-" + camera)
-
-        h, w = self.grd_hw
-        K = self.calib.K.copy()
-        K[0] *= w / self.calib.image_hw[1]
-        K[1] *= h / self.calib.image_hw[0]
-        self.K = K.astype(np.float32)
+        self.K = scale_intrinsics(
+            self.calib.K, self.calib.image_hw, self.grd_hw, pixel_centre=self.pixel_centre_K
+        ).astype(np.float32)
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def set_epoch(self, epoch: int) -> None:
-        """Select the training offsets of ``epoch`` (no effect on the test split)."""
-        self.epoch = int(epoch)
+    def __getitem__(self, index: int) -> dict:
+        return self.item(index, epoch=0)
+
+    def _check_index(self, index: int) -> int:
+        if not isinstance(index, int | np.integer) or not 0 <= index < len(self.frames):
+            raise IndexError(f"index {index!r} out of range for {len(self.frames)} items")
+        return int(index)
+
+    def describe(self, index: int) -> str:
+        """``<pose_file>:<line> (<frame name>)`` of item ``index`` (used in error messages)."""
+        fr = self.frames[self._check_index(index)]
+        return f"{self.pose_file}:{fr.line_index + 1} ({fr.name})"
 
     # -- paths -----------------------------------------------------------------------------
-    def ground_path(self, i: int) -> str:
-        name = self.frames[i].name
+    def ground_path(self, index: int) -> str:
+        name = self.frames[self._check_index(index)].name
         stem = name[:-4] if name.endswith(".txt") else os.path.splitext(name)[0]
         return os.path.join(self.image_dir, stem + ".png")
 
-    def sat_path(self, i: int) -> str:
-        fr = self.frames[i]
-        return os.path.join(
-            self.root, self.log, SATMAP_DIR, f"{fr.sat_lat_token}_{fr.sat_lon_token}.png"
-        )
+    def sat_path(self, index: int) -> str:
+        fr = self.frames[self._check_index(index)]
+        tile = f"{fr.sat_lat_token}_{fr.sat_lon_token}.png"
+        return os.path.join(self.root, self.log, SATMAP_DIR, tile)
 
     def check_files(self) -> None:
-        """Raise FileNotFoundError naming the first missing ground image or satellite tile."""
+        """Raise MissingFileError naming the first missing ground image or satellite tile."""
         for i in range(len(self)):
-            for p, what in (
-                (self.ground_path(i), "ground image"),
-                (self.sat_path(i), "satellite tile"),
-            ):
+            for p, what in ((self.ground_path(i), "ground image"), (self.sat_path(i), "tile")):
                 if not os.path.isfile(p):
-                    raise FileNotFoundError(
-                        f"{what} of {self.pose_file} line "
-                        f"{self.frames[i].line_index + 1} not found: {p}"
-                    )
+                    raise MissingFileError(f"{self.describe(i)}: {what} {p} does not exist")
 
     # -- labels ----------------------------------------------------------------------------
-    def pose_normalised(self, i: int) -> np.ndarray:
-        """(ŝu, ŝv, θ̂) of item i, float64: seeded draw (train) or the file's offsets (test)."""
-        fr = self.frames[i]
+    def pose_labels(self, index: int, *, epoch: int = 0) -> np.ndarray:
+        """(3,) float64 (ŝu, ŝv, θ̂): the test file's offsets converted from the Ford convention
+        (ŝu = fv, ŝv = fu, θ̂ = fθ), or draws from ``default_rng([seed, epoch, index])`` (train)."""
+        fr = self.frames[self._check_index(index)]
         if fr.ford_offsets is not None:
             fu, fv, ft = fr.ford_offsets
             return np.array([fv, fu, ft])
-        rng = np.random.default_rng((self.seed, self.epoch, int(i)))
+        if not (isinstance(epoch, int | np.integer) and epoch >= 0):
+            raise ValueError(f"epoch must be a non-negative int, got {epoch!r}")
+        rng = np.random.default_rng([self.seed, int(epoch), int(index)])
         return rng.uniform(-1.0, 1.0, size=3)
 
     # -- geometry --------------------------------------------------------------------------
-    def sat_affine(self, i: int, tile_hw: tuple[int, int], pose: np.ndarray) -> np.ndarray:
-        """(2, 3) map from output satellite pixel (x, y, 1) to tile pixel (x, y) for item i."""
-        fr = self.frames[i]
+    def sat_affine(self, index: int, tile_hw: tuple[int, int], pose: np.ndarray) -> np.ndarray:
+        """(2, 3) map from an output satellite pixel (x, y, 1) to a tile pixel (x, y).
+
+        Output pixel -> metres about the centre (``meters_per_pixel``) -> undo the CCW heading
+        noise -> undo the offset (aligned frame: forward, right) -> east/north via the heading ψ
+        -> tile pixels (y south) about the reference point (camera or body) in the tile.
+        """
+        fr = self.frames[self._check_index(index)]
         sat_lat = float(fr.sat_lat_token)
         sat_lon = float(fr.sat_lon_token)
         merc_mpp = web_mercator_meters_per_pixel(sat_lat)
-        tile_mpp = (
-            merc_mpp if self.tile_meters_per_pixel is None else float(self.tile_meters_per_pixel)
-        )
+        tile_mpp = merc_mpp if self.tile_meters_per_pixel is None else self.tile_meters_per_pixel
         gx, gy = latlon_to_world_pixel(fr.gps_lat_deg, fr.gps_lon_deg)
         sx, sy = latlon_to_world_pixel(sat_lat, sat_lon)
-        # body offset in metres east/north of the tile centre, then in tile pixels
+        # body offset in metres east/north of the tile centre
         east_m, north_m = (gx - sx) * merc_mpp, -(gy - sy) * merc_mpp
-        q = _unit_quat(fr.q_body_world_wxyz, f"{self.pose_file} line {fr.line_index + 1}")
+        q = _unit_quat(fr.q_body_world_wxyz, self.describe(index))
         psi = yaw_from_body_quat(q)
         if self.pose_origin == "camera":
             cam_ned = quat_wxyz_to_rotmat(q) @ self.calib.t_body_cam_m
@@ -646,9 +679,9 @@ class FordMultiAV:
         th, tw = tile_hw
         ref = np.array([(tw - 1) / 2.0 + east_m / tile_mpp, (th - 1) / 2.0 - north_m / tile_mpp])
         if not (0.0 <= ref[0] <= tw - 1 and 0.0 <= ref[1] <= th - 1):
-            raise ValueError(
-                f"{self.pose_file} line {fr.line_index + 1}: the vehicle ({fr.gps_lat_deg}, "
-                f"{fr.gps_lon_deg}) lies outside its satellite tile {self.sat_path(i)} "
+            raise CorruptFileError(
+                f"{self.describe(index)}: the vehicle ({fr.gps_lat_deg}, {fr.gps_lon_deg}) lies "
+                f"outside its satellite tile {self.sat_path(index)} "
                 f"(pixel {ref.round(1).tolist()} of {tw}x{th})"
             )
         su = pose[0] * self.shift_range_lon_m
@@ -656,39 +689,43 @@ class FordMultiAV:
         phi = math.radians(pose[2] * self.rotation_range_deg)
         c_out = (self.sat_side_px - 1) / 2.0
         m = self.meters_per_pixel
-        # output px -> metres about the centre -> undo the CCW noise rotation -> undo the shift
-        # (aligned frame: a_u forward, a_v right) -> east/north -> tile pixels (y south)
-        L_rot = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
-        L_en = np.array([[math.sin(psi), math.cos(psi)], [math.cos(psi), -math.sin(psi)]])
+        cp, sp, cs, ss = math.cos(phi), math.sin(phi), math.cos(psi), math.sin(psi)
+        L_rot = np.array([[cp, -sp], [sp, cp]])  # inverse of the CCW-as-displayed rotation
+        L_en = np.array([[ss, cs], [cs, -ss]])  # (forward, right) -> (east, north)
         L_px = np.array([[1.0 / tile_mpp, 0.0], [0.0, -1.0 / tile_mpp]])
         A = L_px @ L_en @ L_rot * m
         b = L_px @ L_en @ (L_rot @ np.array([-m * c_out, -m * c_out]) + np.array([-su, sv])) + ref
         return np.concatenate([A, b[:, None]], axis=1)
 
     # -- items -----------------------------------------------------------------------------
-    def __getitem__(self, i: int) -> dict:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"index {i} out of range for {len(self)} frames")
-        i = int(i) % len(self)
-        fr = self.frames[i]
-        gpath = self.ground_path(i)
-        grd = _read_rgb(gpath, f"ground image ({self.pose_file} line {fr.line_index + 1})")
+    def item(self, index: int, *, epoch: int = 0) -> dict:
+        """Load item ``index``; ``epoch`` selects the training offsets (ignored for test)."""
+        index = self._check_index(index)
+        pose = self.pose_labels(index, epoch=epoch)
+        try:
+            return self._load(index, pose)
+        except DataError as exc:
+            msg = str(exc)
+            if not msg.startswith(self.describe(index)):
+                msg = f"{self.describe(index)}: {msg}"
+            raise type(exc)(msg) from exc
+
+    def _load(self, index: int, pose: np.ndarray) -> dict:
+        fr = self.frames[index]
+        gpath = self.ground_path(index)
+        grd_u8 = read_png_rgb(gpath, "ground image")
         ch, cw = self.calib.image_hw
-        gh, gw = grd.shape[:2]
+        gh, gw = grd_u8.shape[:2]
         if abs(gw / gh - cw / ch) > 0.01 * cw / ch:
-            raise ValueError(
-                f"ground image {gpath} is {gw}x{gh}, not the {cw}x{ch} aspect of the "
+            raise CorruptFileError(
+                f"ground image {gpath} is {gw}x{gh}, not of the {cw}x{ch} aspect of the "
                 f"{self.camera} calibration"
             )
-        h, w = self.grd_hw
-        interp = cv2.INTER_AREA if (h < gh or w < gw) else cv2.INTER_LINEAR
-        grd = cv2.resize(grd, (w, h), interpolation=interp).astype(np.float32) / 255.0
+        grd = resize_ground(grd_u8.astype(np.float32) / np.float32(255.0), self.grd_hw)
 
-        spath = self.sat_path(i)
-        tile = _read_rgb(spath, f"satellite tile ({self.pose_file} line {fr.line_index + 1})")
-        pose = self.pose_normalised(i)
-        M = self.sat_affine(i, tile.shape[:2], pose)
-        tile = tile.astype(np.float32) / 255.0
+        spath = self.sat_path(index)
+        tile = read_png_rgb(spath, "satellite tile").astype(np.float32) / np.float32(255.0)
+        M = self.sat_affine(index, tile.shape[:2], pose)
         sat = cv2.warpAffine(
             tile,
             M,
@@ -697,19 +734,24 @@ class FordMultiAV:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=(0.0, 0.0, 0.0),
         )
-        psi_deg = math.degrees(yaw_from_body_quat(_unit_quat(fr.q_body_world_wxyz, self.pose_file)))
+        psi = yaw_from_body_quat(_unit_quat(fr.q_body_world_wxyz, self.describe(index)))
+        yaw_kitti = math.atan2(math.cos(psi), math.sin(psi))  # pi/2 - psi, wrapped
         return {
             "sat": np.clip(sat, 0.0, 1.0),
-            "grd": grd,
+            "grd": np.clip(grd, 0.0, 1.0),
             "K": self.K.copy(),
+            "K_original": self.calib.K.astype(np.float32),
+            "grd_original_hw": np.array([gh, gw], np.int32),
             "pose": pose.astype(np.float32),
             "pose_ford": np.array([pose[1], pose[0], pose[2]], dtype=np.float32),
             "R_body_cam": self.calib.R_body_cam.astype(np.float32),
             "t_body_cam_m": self.calib.t_body_cam_m.astype(np.float32),
-            "meters_per_pixel": np.float32(self.meters_per_pixel),
-            "camera_height_m": np.float32(self.camera_height_m),
-            "heading_deg": np.float32(psi_deg),
-            "frame_index": np.int64(fr.line_index),
+            "meters_per_pixel": np.array(self.meters_per_pixel, np.float32),
+            "camera_height_m": np.array(self.camera_height_m, np.float32),
+            "yaw_rad": np.array(yaw_kitti, np.float32),
+            "heading_ned_deg": np.array(math.degrees(psi), np.float32),
+            "index": np.array(index, np.int64),
+            "frame_index": np.array(fr.line_index, np.int64),
             "path": os.path.relpath(gpath, self.root),
             "sat_path": os.path.relpath(spath, self.root),
         }
