@@ -269,3 +269,26 @@ def test_writers_roundtrip_and_are_atomic(tmp_path, monkeypatch):
         M.write_results_json(jpath, {"other": 1})
     assert jpath.read_text() == before
     assert sorted(p.name for p in jpath.parent.iterdir()) == ["results.json"]
+
+
+def test_error_table_keeps_camera_errors_apart():
+    gt = np.array([[1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    pred = np.array([[1.0, 0.0, 0.5], [0.0, 0.5, 0.0]])  # sample 0: heading error only (5 deg)
+    s = M.summarize(M.per_sample_errors(pred, gt))
+    md = M.format_error_table({"Ford Log1": s}, style="markdown", decimals=3).splitlines()
+    head = [c.strip() for c in md[0].strip("|").split("|")]
+    row = dict(zip(head, [c.strip() for c in md[3].strip("|").split("|")], strict=True))
+    assert row["split"] == "Ford Log1" and row["rows"] == "pred"
+    assert row["mean lat"] == "0.000" and row["mean lon"] == "0.000"  # parameters: no error
+    assert row["mean az°"] == "2.500" and row["median az°"] == "2.500"
+    assert row["mean cam dist"] == f"{40 * math.sin(math.radians(2.5)) / 2:.3f}"
+    assert row["mean cam lat"] == f"{20 * math.sin(math.radians(5)) / 2:.3f}"
+
+
+def test_pose_from_reference_order():
+    out = np.array([[0.1, 0.2, 0.3], [-0.4, 0.5, -0.6]])  # (ŝv, ŝu, θ̂) as the reference returns
+    np.testing.assert_array_equal(
+        M.pose_from_reference_order(out), [[0.2, 0.1, 0.3], [0.5, -0.4, -0.6]]
+    )
+    with pytest.raises(ValueError, match="ŝv, ŝu"):
+        M.pose_from_reference_order(np.zeros((2, 2)))

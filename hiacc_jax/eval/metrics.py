@@ -77,6 +77,14 @@ def angle_error_deg(pred_deg: np.ndarray, gt_deg: np.ndarray) -> np.ndarray:
     return np.where(diff > 180.0, 360.0 - diff, diff)
 
 
+def pose_from_reference_order(out: np.ndarray) -> np.ndarray:
+    """Reorder the reference network's test output ``(ŝv, ŝu, θ̂)`` (spec §8) to ``(ŝu, ŝv, θ̂)``."""
+    arr = np.asarray(out)
+    if arr.ndim < 1 or arr.shape[-1] != 3:
+        raise ValueError(f"expected (..., 3) = (ŝv, ŝu, θ̂), got shape {arr.shape}")
+    return arr[..., [1, 0, 2]]
+
+
 def pose_to_metric(pose: np.ndarray, ranges: PoseRanges = PoseRanges()) -> np.ndarray:
     """Normalised poses (N, 3) → (N, 3) = (su m, sv m, heading deg), float64."""
     p = _as_poses("pose", pose)
@@ -253,11 +261,47 @@ def format_paper_table(
                     f"summary {name!r} lacks {e.args[0]!r}; was it made by summarize()?"
                 ) from e
             rows.append([str(name), label] + [f"{v:.{decimals}f}" for v in vals])
+    return _render(header, rows, style)
+
+
+def format_error_table(
+    summaries: Mapping[str, Mapping[str, float]], style: str = "text", decimals: int = 2
+) -> str:
+    """Means and medians per split: the parameter errors (spec §11) and, separately labelled,
+    the camera-position errors in the fixed frame (``cam``); metres and degrees."""
+    if style not in ("text", "markdown"):
+        raise ValueError(f"style must be 'text' or 'markdown', got {style!r}")
+    if not summaries:
+        raise ValueError("no summaries to tabulate")
+    cols = [
+        ("lat", "lateral_m"),
+        ("lon", "longitudinal_m"),
+        ("dist", "distance_m"),
+        ("az°", "angle_deg"),
+        ("cam lat", "camera_lateral_m"),
+        ("cam lon", "camera_longitudinal_m"),
+        ("cam dist", "camera_distance_m"),
+    ]
+    header = ["split", "rows"] + [f"{stat} {c}" for c, _ in cols for stat in ("mean", "median")]
+    rows = []
+    for name, s in summaries.items():
+        for x, label in (("init_", "init"), ("", "pred")):
+            vals = []
+            for _, key in cols:
+                cam = key.startswith("camera_")
+                for stat in ("mean", "median"):
+                    k = f"{x}camera_{stat}_{key[7:]}" if cam else f"{x}{stat}_{key}"
+                    if k not in s:
+                        raise KeyError(f"summary {name!r} lacks {k!r}; was it made by summarize()?")
+                    vals.append(f"{s[k]:.{decimals}f}")
+            rows.append([str(name), label] + vals)
+    return _render(header, rows, style)
+
+
+def _render(header: list[str], rows: list[list[str]], style: str) -> str:
     if style == "markdown":
-        lines = [
-            "| " + " | ".join(header) + " |",
-            "|" + "|".join(["---"] * 2 + ["---:"] * (len(header) - 2)) + "|",
-        ]
+        sep = "|" + "|".join(["---"] * 2 + ["---:"] * (len(header) - 2)) + "|"
+        lines = ["| " + " | ".join(header) + " |", sep]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         return "\n".join(lines) + "\n"
     widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
