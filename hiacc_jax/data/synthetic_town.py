@@ -107,7 +107,7 @@ def fbm(shape, rng: np.random.Generator, scales_px, weights) -> np.ndarray:
 def hash_noise(i, j, seed: int) -> np.ndarray:
     """Deterministic uniform [0, 1) values for integer lattice points (i, j) (int64 arrays)."""
     x = (np.asarray(i, np.int64) * np.int64(73856093)) ^ (np.asarray(j, np.int64) * np.int64(19349663))
-    x = (x ^ np.int64(seed * 83492791 + 12345)).astype(np.uint64)
+    x = (x ^ np.int64((int(seed) * 83492791 + 12345) % (1 << 62))).astype(np.uint64)
     x ^= x >> np.uint64(33)
     x *= np.uint64(0xFF51AFD7ED558CCD)
     x ^= x >> np.uint64(33)

@@ -1,0 +1,313 @@
+"""Tests of the synthetic world: layout, determinism, geometry of both renderers, drives."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL as MPP
+from hiacc_jax.data import synthetic as syn
+from hiacc_jax.data.synthetic_calib import KITTI_CALIB_CAM_TO_CAM_TXT
+from hiacc_jax.data.synthetic_render import CANOPY, GROUND, OBJECT, SKY, render_ground_view
+from hiacc_jax.data.synthetic_town import OBJ_BUILDING, OBJ_NONE, Town, TownConfig
+
+DATA = Path(__file__).parent / "data" / "synthetic"
+TINY = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
+CLI_ARGS = ["--frames", "8", "--seed", "11", "--frames-per-drive", "3", "--town-side", "80",
+            "--ground-scale", "0.25", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "kitti"
+    assert syn.main([str(out), *CLI_ARGS]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def world():
+    return syn.SyntheticWorld(4, syn.SMALL_TOWN)
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None, path
+    return img[..., ::-1]
+
+
+# ----------------------------------------------------------------------------------------------
+# calibration and layout
+
+
+def test_embedded_calibration_is_the_real_file():
+    assert KITTI_CALIB_CAM_TO_CAM_TXT == (DATA / "calib_cam_to_cam.txt").read_text()
+    K, hw = syn.kitti_camera()
+    assert hw == (370, 1224)  # S_rect_02
+    np.testing.assert_allclose(K, [[707.0493, 0, 604.0814], [0, 707.0493, 180.5066], [0, 0, 1]])
+    K4, hw4 = syn.kitti_camera(0.25)
+    assert hw4 == (92, 306)
+    np.testing.assert_allclose(K4[0], K[0] * 306 / 1224)
+    np.testing.assert_allclose(K4[1], K[1] * 92 / 370)
+
+
+def test_layout_is_kitti(dataset):
+    root = dataset
+    lists = {s: (root / f"{s}_files.txt").read_text().splitlines() for s in ("train", "test1", "test2")}
+    assert [len(v) for v in lists.values()] == [6, 1, 1]
+    paths = {}
+    for split, lines in lists.items():
+        for line in lines:
+            fields = line.split(" ")
+            assert len(fields) == (1 if split == "train" else 4), line
+            if split != "train":
+                offs = np.array([float(t) for t in fields[1:]])
+                assert np.all(np.abs(offs) <= 1.0)
+            rel = fields[0]
+            assert len(rel) == 38 + 14 and rel[10] == "/" and rel[37] == "/", rel  # reader slicing
+            paths[rel] = split
+    assert len(paths) == 8  # no frame in two lists
+    days = {split: {p[:10] for p, s in paths.items() if s == split} for split in lists}
+    assert days["train"] == days["test1"] == {syn.DAY_SAME_AREA}
+    assert days["test2"] == {syn.DAY_CROSS_AREA}
+    train_drives = {p[:38] for p, s in paths.items() if s == "train"}
+    assert not train_drives & {p[:38] for p, s in paths.items() if s != "train"}
+    for rel in paths:
+        day, drive, name = rel[:10], rel[:38], rel[38:]
+        calib = root / "raw_data" / day / "calib_cam_to_cam.txt"
+        assert calib.read_text() == KITTI_CALIB_CAM_TO_CAM_TXT
+        grd = _read_rgb(root / "raw_data" / drive / "image_02" / "data" / name)
+        assert grd.shape == (92, 306, 3)
+        sat = _read_rgb(root / "satmap" / drive / name)
+        assert sat.shape == (512, 512, 3)
+        oxts = (root / "raw_data" / drive / "oxts" / "data" / name.replace(".png", ".txt")).read_text()
+        fields = oxts.split()
+        assert len(fields) == 30 and oxts.endswith("\n") and "\n" not in oxts[:-1]
+        vals = [float(t) for t in fields]
+        assert abs(vals[0] - 49.015) < 0.01 and -math.pi <= vals[5] <= math.pi
+    for drive in {p[:38] for p in paths}:
+        stamps = (root / "raw_data" / drive / "oxts" / "timestamps.txt").read_text().splitlines()
+        frames = sorted(p.name for p in (root / "raw_data" / drive / "oxts" / "data").iterdir())
+        assert frames == [f"{i:010d}.txt" for i in range(len(frames))] and len(stamps) == len(frames)
+    meta = json.loads((root / "synthetic_world.json").read_text())
+    towns = meta["towns"]
+    assert towns[syn.DAY_SAME_AREA]["seed"] != towns[syn.DAY_CROSS_AREA]["seed"]
+
+
+def test_deterministic_by_seed(dataset, tmp_path):
+    again = tmp_path / "again"
+    assert syn.main([str(again), *CLI_ARGS]) == 0
+    files = sorted(p.relative_to(dataset) for p in dataset.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for rel in files:
+        if rel.name == "synthetic_world.json":
+            a, b = (json.loads((r / rel).read_text()) for r in (dataset, again))
+            a.pop("seconds"), b.pop("seconds")
+            assert a == b
+        else:
+            assert (dataset / rel).read_bytes() == (again / rel).read_bytes(), rel
+
+
+def test_seeds_give_different_towns():
+    a, a2, b = (syn.SyntheticWorld(s, TINY) for s in (1, 1, 2))
+    for key in ("obj_height", "top_albedo", "ground_albedo"):
+        np.testing.assert_array_equal(a.town.layers[key], a2.town.layers[key])
+    assert np.mean(a.town.layers["obj_height"] != b.town.layers["obj_height"]) > 0.1
+    assert np.abs(a.town.layers["top_albedo"] - b.town.layers["top_albedo"]).mean() > 0.03
+    assert a.origin_latlon != b.origin_latlon
+
+
+def test_test2_town_differs_from_train_town(dataset):
+    meta = json.loads((dataset / "synthetic_world.json").read_text())["towns"]
+    same = syn.SyntheticWorld(meta[syn.DAY_SAME_AREA]["seed"], TownConfig(side_m=80.0))
+    cross = syn.SyntheticWorld(meta[syn.DAY_CROSS_AREA]["seed"], TownConfig(side_m=80.0))
+    # the written tiles are the two towns' renders at the oxts positions
+    for split, w in (("train", same), ("test2", cross)):
+        rel = (dataset / f"{split}_files.txt").read_text().split()[0]
+        fields = (dataset / "raw_data" / rel[:38] / "oxts" / "data" / rel[38:].replace(".png", ".txt")).read_text().split()
+        e, n = w.latlon_to_en(float(fields[0]), float(fields[1]))
+        tile = w.render_satellite((float(e), float(n)))
+        np.testing.assert_array_equal(tile, _read_rgb(dataset / "satmap" / rel))
+    assert same.town.angle_rad != cross.town.angle_rad
+
+
+# ----------------------------------------------------------------------------------------------
+# geometry
+
+
+def _homography_warp(tile, K, hw, yaw, swap=False):
+    """Independent warp of a north-up tile centred on the GPS fix into the ground view.
+
+    Ground plane y = 1.65 m in the camera frame; camera 1.08 m forward and 0.26 m right of the fix.
+    `swap` exchanges the longitudinal and lateral axes (a deliberately wrong convention)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    f, r = np.array([c, s]), np.array([s, -c])
+    fwd, right = 1.08, 0.26
+    if swap:
+        f, r, fwd, right = r, f, right, fwd
+    d = fwd * f + right * r
+    h, c0 = 1.65, (tile.shape[0] - 1) / 2
+    # [col, row, 1] ~ M [x/z, y/z, 1] for a camera-frame ground point (x, h, z)
+    M = np.array([[r[0] / MPP, (c0 + d[0] / MPP) / h, f[0] / MPP],
+                  [-r[1] / MPP, (c0 - d[1] / MPP) / h, -f[1] / MPP],
+                  [0.0, 1.0 / h, 0.0]])
+    Hm = M @ np.linalg.inv(K)
+    vv, uu = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float64)
+    p = np.einsum("ij,jhw->ihw", Hm, np.stack([uu, vv, np.ones_like(uu)]))
+    col, row = p[0] / p[2], p[1] / p[2]
+    side = tile.shape[0]
+    inside = (vv > K[1, 2] + 1) & (col >= 0) & (col <= side - 1) & (row >= 0) & (row <= side - 1)
+    r0 = np.clip(np.floor(row), 0, side - 2).astype(int)
+    q0 = np.clip(np.floor(col), 0, side - 2).astype(int)
+    fr, fc = (row - r0)[..., None], (col - q0)[..., None]
+    t = tile.astype(np.float64)
+    out = (t[r0, q0] * (1 - fc) + t[r0, q0 + 1] * fc) * (1 - fr) + (t[r0 + 1, q0] * (1 - fc) + t[r0 + 1, q0 + 1] * fc) * fr
+    return out, inside
+
+
+def test_flat_world_ground_view_is_the_satellite_homography(world):
+    K, hw = syn.kitti_camera()
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        drv = world.sample_drive(rng, 1)
+        gps, yaw = drv.gps_en_m[0], float(drv.yaw_rad[0])
+        grd = world.render_ground(syn.camera_pose_from_gps(gps, yaw), K, hw, objects=False, photometric=False)
+        tile = world.render_satellite(gps, objects=False, photometric=False)
+        errs = {}
+        for name, (y, swap) in {"right": (yaw, False), "swap": (yaw, True), "flip": (-yaw, False)}.items():
+            warped, inside = _homography_warp(tile, K, hw, y, swap)
+            assert inside.sum() > 0.4 * inside.size
+            errs[name] = np.abs(warped - grd)[inside].mean()
+        assert errs["right"] < 6.0, errs
+        assert errs["swap"] > 3 * errs["right"] and errs["flip"] > 3 * errs["right"], errs
+
+
+def test_objects_break_the_flat_ground(world):
+    K, hw = syn.kitti_camera(0.5)
+    rng = np.random.default_rng(5)
+    drv = world.sample_drive(rng, 1)
+    pose = syn.camera_pose_from_gps(drv.gps_en_m[0], float(drv.yaw_rad[0]))
+    flat = render_ground_view(world.town, pose.position_en_m, pose.heading_rad, 1.65, K, hw, objects=False)
+    full = render_ground_view(world.town, pose.position_en_m, pose.heading_rad, 1.65, K, hw, objects=True)
+    assert not np.any(flat["kind"] == OBJECT)
+    assert np.mean(full["kind"] == OBJECT) > 0.02
+    below = np.arange(hw[0])[:, None] > K[1, 2] + 1
+    occluded = below & (full["kind"] != GROUND)
+    assert np.all(full["depth"][occluded] <= flat["depth"][occluded] + 1e-3)
+    sat_flat = world.render_satellite(drv.gps_en_m[0], objects=False, photometric=False)
+    sat_full = world.render_satellite(drv.gps_en_m[0], objects=True, photometric=False)
+    assert np.abs(sat_flat.astype(int) - sat_full).mean() > 3
+
+
+def _box_town(mpp=0.1, side_m=60.0):
+    n = int(side_m / mpp)
+    half = (n - 1) / 2 * mpp
+    z = np.zeros((n, n), np.float32)
+    layers = dict(
+        ground_albedo=np.full((n, n, 3), 0.3, np.float32),
+        top_albedo=np.full((n, n, 3), 0.3, np.float32),
+        obj_height=z.copy(),
+        obj_type=np.zeros((n, n), np.uint8),
+        obj_color=np.full((n, n, 3), 0.8, np.float32),
+        canopy_top=z.copy(),
+        canopy_bottom=z.copy(),
+    )
+    t = Town(config=TownConfig(), angle_rad=0.0, e0=-half, n0=half, mpp=mpp, roads=[], size_px=n, layers=layers)
+    return t
+
+
+def test_ray_marcher_golden_box_and_canopy():
+    """Camera at the origin looking north; a 5 m box from N = 10 m and a canopy band at N = 20 m."""
+    t = _box_town()
+    L = t.layers
+
+    def region(e0, e1, n0, n1):
+        r0, c0 = t.en_to_rc(e0, n1)
+        r1, c1 = t.en_to_rc(e1, n0)
+        return slice(int(round(r0)), int(round(r1)) + 1), slice(int(round(c0)), int(round(c1)) + 1)
+
+    box = region(-6.0, -2.0, 10.0, 14.0)  # left of the axis
+    L["obj_height"][box] = 5.0
+    L["obj_type"][box] = OBJ_BUILDING
+    can = region(2.0, 6.0, 20.0, 24.0)  # right of the axis: canopy 3..6 m, no trunk
+    L["canopy_top"][can] = 6.0
+    L["canopy_bottom"][can] = 3.0
+    K = np.array([[100.0, 0, 100.0], [0, 100.0, 60.0], [0, 0, 1]])
+    v = render_ground_view(t, (0.0, 0.0), math.pi / 2, 1.65, K, (120, 200), objects=True)
+    # box column: u where x/z = -4/10.. -> column 100 - 40 = 60 sees the box's front face at z = 10
+    col = 100 + int(round(100 * -4.0 / 10.0))
+    top_row = 60 + 100 * (1.65 - 5.0) / 10.0  # 26.5
+    bot_row = 60 + 100 * 1.65 / 10.0  # 76.5
+    rows = np.arange(120)
+    face = (rows > top_row + 1) & (rows < bot_row - 1)
+    assert np.all(v["kind"][face, col] == OBJECT)
+    np.testing.assert_allclose(v["depth"][face, col], 10.0, atol=0.15)  # 1 % steps + cells
+    assert np.all(v["kind"][rows < top_row - 1, col] == SKY)
+    assert np.all(v["kind"][rows > bot_row + 1, col] == GROUND)
+    # canopy column: u = 100 + 100*4/20 = 120; band rows 60 + 100*(1.65-6)/20 .. 60 + 100*(1.65-3)/20
+    col = 120
+    c_top, c_bot = 60 + 100 * (1.65 - 6.0) / 20.0, 60 + 100 * (1.65 - 3.0) / 20.0  # 38.25, 53.25
+    band = (rows > c_top + 1) & (rows < c_bot - 1)
+    assert np.all(v["kind"][band, col] == CANOPY)
+    np.testing.assert_allclose(v["depth"][band, col], 20.0, atol=0.3)
+    # under the canopy the far ground is visible: rows between the band and the horizon are sky
+    assert np.all(v["kind"][(rows > c_bot + 1) & (rows < 60), col] == SKY)
+    assert np.all(v["kind"][rows > 61, col] == GROUND)
+    # with objects off the same view is bare ground and sky
+    flat = render_ground_view(t, (0.0, 0.0), math.pi / 2, 1.65, K, (120, 200), objects=False)
+    assert set(np.unique(flat["kind"])) == {SKY, GROUND}
+
+
+def test_satellite_tile_centre_and_north_up(world):
+    t = world.town
+    i, j = 400, 500
+    e, n = t.e0 + j * t.mpp, t.n0 - i * t.mpp
+    tile = world.render_satellite((e, n), side_px=5, mpp=t.mpp, objects=True, photometric=False)
+    expect = np.clip(np.rint(world.satellite_raster(True, False)[i - 2 : i + 3, j - 2 : j + 3] * 255), 0, 255)
+    np.testing.assert_array_equal(tile, expect)  # centre at (side-1)/2, rows south, cols east
+    with pytest.raises(ValueError, match="leaves the town raster"):
+        world.render_satellite((1e4, 0.0))
+
+
+def test_drives_follow_roads_with_consistent_oxts(world):
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        d = world.sample_drive(rng, 12)
+        r, c = world.town.en_to_rc(d.gps_en_m[:, 0], d.gps_en_m[:, 1])
+        types = world.town.layers["obj_type"][np.rint(r).astype(int), np.rint(c).astype(int)]
+        assert np.all(types == OBJ_NONE)  # on the carriageway, not on kerbs/buildings
+        step = np.diff(d.gps_en_m, axis=0)
+        heading = np.arctan2(step[:, 1], step[:, 0])
+        dyaw = np.angle(np.exp(1j * (heading - d.yaw_rad[:-1])))
+        assert np.all(np.abs(dyaw) < 0.1)  # yaw: 0 = east, CCW, along the motion
+        np.testing.assert_allclose(np.linalg.norm(step, axis=1) / syn.FRAME_DT_S, d.speed_mps[:-1], rtol=0.1)
+        assert np.all((d.speed_mps > 1.5) & (d.speed_mps < 15))
+    lat, lon = world.en_to_latlon(12.5, -30.0)
+    e, n = world.latlon_to_en(lat, lon)
+    assert abs(e - 12.5) < 1e-6 and abs(n + 30.0) < 1e-6
+
+
+def test_oxts_line_fields():
+    line = syn.oxts_line(49.0, 8.4, 0.5, 10.0, 0.1, 0.2, 1.0)
+    v = [float(t) for t in line.split()]
+    assert len(v) == 30
+    assert v[5] == 0.5 and v[8] == 10.0 and v[9] == 0.0 and v[22] == 0.1
+    assert math.isclose(v[6], 10 * math.sin(0.5)) and math.isclose(v[7], 10 * math.cos(0.5))
+
+
+def test_camera_pose_offset():
+    p = syn.camera_pose_from_gps((0.0, 0.0), 0.0)  # heading east: right is south
+    np.testing.assert_allclose(p.position_en_m, (1.08, -0.26))
+    p = syn.camera_pose_from_gps((0.0, 0.0), math.pi / 2)  # heading north: right is east
+    np.testing.assert_allclose(p.position_en_m, (0.26, 1.08), atol=1e-12)
+
+
+def test_bad_input_errors():
+    with pytest.raises(ValueError, match="margin_m"):
+        syn.SyntheticWorld(0, TownConfig(side_m=80.0, margin_m=20.0))
+    with pytest.raises(ValueError, match="frames=2"):
+        syn.write_dataset("/nonexistent-never-written", frames=2)
