@@ -479,6 +479,17 @@ def test_errors_name_the_bad_file(tmp_path):
     ):
         F.FordMultiAV(root, log, "train", frame_indices="all", **SMALL)[0]
 
+    test_file = os.path.join(logdir, "grd_sat_quaternion_latlon_test.txt")
+    tl = Path(test_file).read_text().splitlines()
+    Path(test_file).write_text("\n".join(tl) + "\n\n\n")  # trailing blank lines are harmless
+    assert len(F.FordMultiAV(root, log, "test")) == 3
+    Path(test_file).write_text("\n".join([tl[0], "", tl[1]]) + "\n")
+    with pytest.raises(SplitFileError, match=r"latlon_test\.txt:2: empty line"):
+        F.FordMultiAV(root, log, "test")
+    Path(test_file).write_text(tl[0].rsplit(" ", 1)[0] + " 1.5\n")
+    with pytest.raises(SplitFileError, match=r"latlon_test\.txt:1: offsets must be in \[-1, 1\]"):
+        F.FordMultiAV(root, log, "test")
+
     intr = os.path.join(cal, "cameraFrontLeftIntrinsics.yaml")
     with open(intr, "w") as f:
         f.write(INTRINSICS_ROS.replace("K: [", "Kx: ["))

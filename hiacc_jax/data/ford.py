@@ -428,32 +428,37 @@ def read_pose_file(path: str, with_offsets: bool) -> list[FordFrame]:
     want = 12 if with_offsets else 9
     frames = []
     with open(path, encoding="utf-8") as f:
-        for i, line in enumerate(f):
-            fields = line.split()
-            if not fields:
-                raise SplitFileError(f"{path}:{i + 1}: empty line")
-            if len(fields) != want:
-                raise SplitFileError(
-                    f"{path}:{i + 1}: expected {want} fields, got {len(fields)}: {line.strip()!r}"
-                )
-            try:
-                nums = [float(v) for v in fields[1:]]
-            except ValueError as e:
-                raise SplitFileError(f"{path}:{i + 1}: non-numeric field ({e})") from e
-            if not all(math.isfinite(v) for v in nums):
-                raise SplitFileError(f"{path}:{i + 1}: non-finite field")
-            frames.append(
-                FordFrame(
-                    line_index=i,
-                    name=fields[0],
-                    q_body_world_wxyz=tuple(nums[0:4]),
-                    gps_lat_deg=nums[4],
-                    gps_lon_deg=nums[5],
-                    sat_lat_token=fields[7],
-                    sat_lon_token=fields[8],
-                    ford_offsets=tuple(nums[8:11]) if with_offsets else None,
-                )
+        lines = f.read().splitlines()
+    while lines and not lines[-1].strip():  # trailing blank lines shift no frame index
+        lines.pop()
+    for i, line in enumerate(lines):
+        fields = line.split()
+        if not fields:
+            raise SplitFileError(f"{path}:{i + 1}: empty line")
+        if len(fields) != want:
+            raise SplitFileError(
+                f"{path}:{i + 1}: expected {want} fields, got {len(fields)}: {line.strip()!r}"
             )
+        try:
+            nums = [float(v) for v in fields[1:]]
+        except ValueError as e:
+            raise SplitFileError(f"{path}:{i + 1}: non-numeric field ({e})") from e
+        if not all(math.isfinite(v) for v in nums):
+            raise SplitFileError(f"{path}:{i + 1}: non-finite field")
+        if with_offsets and not all(-1.0 <= v <= 1.0 for v in nums[8:11]):
+            raise SplitFileError(f"{path}:{i + 1}: offsets must be in [-1, 1]: {nums[8:11]}")
+        frames.append(
+            FordFrame(
+                line_index=i,
+                name=fields[0],
+                q_body_world_wxyz=tuple(nums[0:4]),
+                gps_lat_deg=nums[4],
+                gps_lon_deg=nums[5],
+                sat_lat_token=fields[7],
+                sat_lon_token=fields[8],
+                ford_offsets=tuple(nums[8:11]) if with_offsets else None,
+            )
+        )
     if not frames:
         raise SplitFileError(f"Ford pose file {path} lists no frames")
     return frames
