@@ -62,7 +62,9 @@ def test_mercator_round_trip_and_tile_pixel():
 
 def test_bilinear_sample():
     img = np.arange(12, dtype=np.float32).reshape(3, 4)
-    v, ok = st.bilinear_sample(img, np.array([0.0, 1.5, 2.0, -0.1]), np.array([0.0, 2.25, 3.0, 0.0]))
+    v, ok = st.bilinear_sample(
+        img, np.array([0.0, 1.5, 2.0, -0.1]), np.array([0.0, 2.25, 3.0, 0.0])
+    )
     np.testing.assert_allclose(v[:3], [0.0, 1.5 * 4 + 2.25, 11.0])
     assert ok.tolist() == [True, True, True, False] and v[3] == 0
 
@@ -94,7 +96,11 @@ def test_geotiff_tiles_equal_direct_render(world, frames, tmp_path):
     tif = tmp_path / "town.tif"
     st.write_geotiff(tif, img, g)
     g2 = st.read_geotiff_georef(tif)
-    for a, b in zip((g.x0_m, g.y0_m, g.pixel_x_m, g.pixel_y_m), (g2.x0_m, g2.y0_m, g2.pixel_x_m, g2.pixel_y_m), strict=True):
+    for a, b in zip(
+        (g.x0_m, g.y0_m, g.pixel_x_m, g.pixel_y_m),
+        (g2.x0_m, g2.y0_m, g2.pixel_x_m, g2.pixel_y_m),
+        strict=True,
+    ):
         assert math.isclose(a, b, rel_tol=0, abs_tol=1e-6)
     root = tmp_path / "kitti"
     rels = _kitti_tree(root, world, frames)
@@ -113,7 +119,9 @@ def test_other_resolution_is_resampled(world, frames, tmp_path, factor):
     k = st.MERCATOR_TO_GROUND_AT_BENCHMARK
     x0, y0 = world._origin_merc
     half = (side - 1) / 2 * ortho_mpp
-    g = st.Georef(x0_m=x0 - half / k, y0_m=y0 + half / k, pixel_x_m=ortho_mpp / k, pixel_y_m=ortho_mpp / k)
+    g = st.Georef(
+        x0_m=x0 - half / k, y0_m=y0 + half / k, pixel_x_m=ortho_mpp / k, pixel_y_m=ortho_mpp / k
+    )
     cv2.imwrite(str(tmp_path / "o.jpg"), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
     st.write_world_file(tmp_path / "o.jgw", g)
     root = tmp_path / "kitti"
@@ -136,7 +144,9 @@ def test_frame_outside_orthophoto_is_named(world, frames, tmp_path):
     root = tmp_path / "kitti"
     far = np.array([frames[0], frames[0] + np.array([0.0, 500.0])])
     _kitti_tree(root, world, far, names=["0000000000", "0000000007"])
-    with pytest.raises(ValueError, match=f"frame {DAY}/{DRIVE}/0000000007.png.*outside the orthophoto"):
+    with pytest.raises(
+        ValueError, match=f"frame {DAY}/{DRIVE}/0000000007.png.*outside the orthophoto"
+    ):
         st.prepare_tiles(tmp_path / "t.png", root)
     assert st.main([str(tmp_path / "t.png"), "--kitti-root", str(root)]) == 1
 

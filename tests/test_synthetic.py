@@ -12,14 +12,25 @@ import pytest
 
 from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL as MPP
 from hiacc_jax.data import synthetic as syn
-from hiacc_jax.data.synthetic_calib import KITTI_CALIB_CAM_TO_CAM_TXT
+from hiacc_jax.data.synthetic_calib import KITTI_CALIB_CAM_TO_CAM_TXT, left_color_camera
 from hiacc_jax.data.synthetic_render import CANOPY, GROUND, OBJECT, SKY, render_ground_view
 from hiacc_jax.data.synthetic_town import OBJ_BUILDING, OBJ_NONE, Town, TownConfig
 
 DATA = Path(__file__).parent / "data" / "synthetic"
 TINY = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
-CLI_ARGS = ["--frames", "8", "--seed", "11", "--frames-per-drive", "3", "--town-side", "80",
-            "--ground-scale", "0.25", "--quiet"]
+CLI_ARGS = [
+    "--frames",
+    "8",
+    "--seed",
+    "11",
+    "--frames-per-drive",
+    "3",
+    "--town-side",
+    "80",
+    "--ground-scale",
+    "0.25",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -51,13 +62,31 @@ def test_embedded_calibration_is_the_real_file():
     np.testing.assert_allclose(K, [[707.0493, 0, 604.0814], [0, 707.0493, 180.5066], [0, 0, 1]])
     K4, hw4 = syn.kitti_camera(0.25)
     assert hw4 == (92, 306)
-    np.testing.assert_allclose(K4[0], K[0] * 306 / 1224)
-    np.testing.assert_allclose(K4[1], K[1] * 92 / 370)
+    sx, sy = 306 / 1224, 92 / 370
+    np.testing.assert_allclose(
+        K4,
+        [
+            [K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5],
+            [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5],
+            [0, 0, 1],
+        ],
+    )
+    # a resized set's calibration: P_rect_02 / S_rect_02 rewritten, every other line real
+    assert syn.calibration_text(1.0) == KITTI_CALIB_CAM_TO_CAM_TXT
+    text = syn.calibration_text(0.25)
+    real = KITTI_CALIB_CAM_TO_CAM_TXT.splitlines()
+    changed = [a.split(":")[0] for a, b in zip(real, text.splitlines(), strict=True) if a != b]
+    assert changed == ["S_rect_02", "P_rect_02"]
+    K_back, hw_back = left_color_camera(text)
+    np.testing.assert_allclose(K_back, K4, rtol=1e-6)
+    assert hw_back == hw4
 
 
 def test_layout_is_kitti(dataset):
     root = dataset
-    lists = {s: (root / f"{s}_files.txt").read_text().splitlines() for s in ("train", "test1", "test2")}
+    lists = {
+        s: (root / f"{s}_files.txt").read_text().splitlines() for s in ("train", "test1", "test2")
+    }
     assert [len(v) for v in lists.values()] == [6, 1, 1]
     paths = {}
     for split, lines in lists.items():
@@ -79,12 +108,14 @@ def test_layout_is_kitti(dataset):
     for rel in paths:
         day, drive, name = rel[:10], rel[:38], rel[38:]
         calib = root / "raw_data" / day / "calib_cam_to_cam.txt"
-        assert calib.read_text() == KITTI_CALIB_CAM_TO_CAM_TXT
+        assert calib.read_text() == syn.calibration_text(0.25)
         grd = _read_rgb(root / "raw_data" / drive / "image_02" / "data" / name)
         assert grd.shape == (92, 306, 3)
         sat = _read_rgb(root / "satmap" / drive / name)
         assert sat.shape == (512, 512, 3)
-        oxts = (root / "raw_data" / drive / "oxts" / "data" / name.replace(".png", ".txt")).read_text()
+        oxts = (
+            root / "raw_data" / drive / "oxts" / "data" / name.replace(".png", ".txt")
+        ).read_text()
         fields = oxts.split()
         assert len(fields) == 30 and oxts.endswith("\n") and "\n" not in oxts[:-1]
         vals = [float(t) for t in fields]
@@ -92,7 +123,9 @@ def test_layout_is_kitti(dataset):
     for drive in {p[:38] for p in paths}:
         stamps = (root / "raw_data" / drive / "oxts" / "timestamps.txt").read_text().splitlines()
         frames = sorted(p.name for p in (root / "raw_data" / drive / "oxts" / "data").iterdir())
-        assert frames == [f"{i:010d}.txt" for i in range(len(frames))] and len(stamps) == len(frames)
+        assert frames == [f"{i:010d}.txt" for i in range(len(frames))] and len(stamps) == len(
+            frames
+        )
     meta = json.loads((root / "synthetic_world.json").read_text())
     towns = meta["towns"]
     assert towns[syn.DAY_SAME_AREA]["seed"] != towns[syn.DAY_CROSS_AREA]["seed"]
@@ -128,7 +161,11 @@ def test_test2_town_differs_from_train_town(dataset):
     # the written tiles are the two towns' renders at the oxts positions
     for split, w in (("train", same), ("test2", cross)):
         rel = (dataset / f"{split}_files.txt").read_text().split()[0]
-        fields = (dataset / "raw_data" / rel[:38] / "oxts" / "data" / rel[38:].replace(".png", ".txt")).read_text().split()
+        fields = (
+            (dataset / "raw_data" / rel[:38] / "oxts" / "data" / rel[38:].replace(".png", ".txt"))
+            .read_text()
+            .split()
+        )
         e, n = w.latlon_to_en(float(fields[0]), float(fields[1]))
         tile = w.render_satellite((float(e), float(n)))
         np.testing.assert_array_equal(tile, _read_rgb(dataset / "satmap" / rel))
@@ -152,9 +189,13 @@ def _homography_warp(tile, K, hw, yaw, swap=False):
     d = fwd * f + right * r
     h, c0 = 1.65, (tile.shape[0] - 1) / 2
     # [col, row, 1] ~ M [x/z, y/z, 1] for a camera-frame ground point (x, h, z)
-    M = np.array([[r[0] / MPP, (c0 + d[0] / MPP) / h, f[0] / MPP],
-                  [-r[1] / MPP, (c0 - d[1] / MPP) / h, -f[1] / MPP],
-                  [0.0, 1.0 / h, 0.0]])
+    M = np.array(
+        [
+            [r[0] / MPP, (c0 + d[0] / MPP) / h, f[0] / MPP],
+            [-r[1] / MPP, (c0 - d[1] / MPP) / h, -f[1] / MPP],
+            [0.0, 1.0 / h, 0.0],
+        ]
+    )
     Hm = M @ np.linalg.inv(K)
     vv, uu = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float64)
     p = np.einsum("ij,jhw->ihw", Hm, np.stack([uu, vv, np.ones_like(uu)]))
@@ -165,7 +206,9 @@ def _homography_warp(tile, K, hw, yaw, swap=False):
     q0 = np.clip(np.floor(col), 0, side - 2).astype(int)
     fr, fc = (row - r0)[..., None], (col - q0)[..., None]
     t = tile.astype(np.float64)
-    out = (t[r0, q0] * (1 - fc) + t[r0, q0 + 1] * fc) * (1 - fr) + (t[r0 + 1, q0] * (1 - fc) + t[r0 + 1, q0 + 1] * fc) * fr
+    out = (t[r0, q0] * (1 - fc) + t[r0, q0 + 1] * fc) * (1 - fr) + (
+        t[r0 + 1, q0] * (1 - fc) + t[r0 + 1, q0 + 1] * fc
+    ) * fr
     return out, inside
 
 
@@ -175,10 +218,16 @@ def test_flat_world_ground_view_is_the_satellite_homography(world):
     for _ in range(2):
         drv = world.sample_drive(rng, 1)
         gps, yaw = drv.gps_en_m[0], float(drv.yaw_rad[0])
-        grd = world.render_ground(syn.camera_pose_from_gps(gps, yaw), K, hw, objects=False, photometric=False)
+        grd = world.render_ground(
+            syn.camera_pose_from_gps(gps, yaw), K, hw, objects=False, photometric=False
+        )
         tile = world.render_satellite(gps, objects=False, photometric=False)
         errs = {}
-        for name, (y, swap) in {"right": (yaw, False), "swap": (yaw, True), "flip": (-yaw, False)}.items():
+        for name, (y, swap) in {
+            "right": (yaw, False),
+            "swap": (yaw, True),
+            "flip": (-yaw, False),
+        }.items():
             warped, inside = _homography_warp(tile, K, hw, y, swap)
             assert inside.sum() > 0.4 * inside.size
             errs[name] = np.abs(warped - grd)[inside].mean()
@@ -191,8 +240,12 @@ def test_objects_break_the_flat_ground(world):
     rng = np.random.default_rng(5)
     drv = world.sample_drive(rng, 1)
     pose = syn.camera_pose_from_gps(drv.gps_en_m[0], float(drv.yaw_rad[0]))
-    flat = render_ground_view(world.town, pose.position_en_m, pose.heading_rad, 1.65, K, hw, objects=False)
-    full = render_ground_view(world.town, pose.position_en_m, pose.heading_rad, 1.65, K, hw, objects=True)
+    flat = render_ground_view(
+        world.town, pose.position_en_m, pose.heading_rad, 1.65, K, hw, objects=False
+    )
+    full = render_ground_view(
+        world.town, pose.position_en_m, pose.heading_rad, 1.65, K, hw, objects=True
+    )
     assert not np.any(flat["kind"] == OBJECT)
     assert np.mean(full["kind"] == OBJECT) > 0.02
     below = np.arange(hw[0])[:, None] > K[1, 2] + 1
@@ -216,7 +269,16 @@ def _box_town(mpp=0.1, side_m=60.0):
         canopy_top=z.copy(),
         canopy_bottom=z.copy(),
     )
-    t = Town(config=TownConfig(), angle_rad=0.0, e0=-half, n0=half, mpp=mpp, roads=[], size_px=n, layers=layers)
+    t = Town(
+        config=TownConfig(),
+        angle_rad=0.0,
+        e0=-half,
+        n0=half,
+        mpp=mpp,
+        roads=[],
+        size_px=n,
+        layers=layers,
+    )
     return t
 
 
@@ -248,7 +310,7 @@ def test_ray_marcher_golden_box_and_canopy():
     np.testing.assert_allclose(v["depth"][face, col], 10.0, atol=0.15)  # 1 % steps + cells
     assert np.all(v["kind"][rows < top_row - 1, col] == SKY)
     assert np.all(v["kind"][rows > bot_row + 1, col] == GROUND)
-    # canopy column: u = 100 + 100*4/20 = 120; band rows 60 + 100*(1.65-6)/20 .. 60 + 100*(1.65-3)/20
+    # canopy column: u = 100 + 100*4/20 = 120; band rows 60 + 100 (1.65 - 6 .. 3) / 20
     col = 120
     c_top, c_bot = 60 + 100 * (1.65 - 6.0) / 20.0, 60 + 100 * (1.65 - 3.0) / 20.0  # 38.25, 53.25
     band = (rows > c_top + 1) & (rows < c_bot - 1)
@@ -267,7 +329,9 @@ def test_satellite_tile_centre_and_north_up(world):
     i, j = 400, 500
     e, n = t.e0 + j * t.mpp, t.n0 - i * t.mpp
     tile = world.render_satellite((e, n), side_px=5, mpp=t.mpp, objects=True, photometric=False)
-    expect = np.clip(np.rint(world.satellite_raster(True, False)[i - 2 : i + 3, j - 2 : j + 3] * 255), 0, 255)
+    expect = np.clip(
+        np.rint(world.satellite_raster(True, False)[i - 2 : i + 3, j - 2 : j + 3] * 255), 0, 255
+    )
     np.testing.assert_array_equal(tile, expect)  # centre at (side-1)/2, rows south, cols east
     with pytest.raises(ValueError, match="leaves the town raster"):
         world.render_satellite((1e4, 0.0))
@@ -284,7 +348,9 @@ def test_drives_follow_roads_with_consistent_oxts(world):
         heading = np.arctan2(step[:, 1], step[:, 0])
         dyaw = np.angle(np.exp(1j * (heading - d.yaw_rad[:-1])))
         assert np.all(np.abs(dyaw) < 0.1)  # yaw: 0 = east, CCW, along the motion
-        np.testing.assert_allclose(np.linalg.norm(step, axis=1) / syn.FRAME_DT_S, d.speed_mps[:-1], rtol=0.1)
+        np.testing.assert_allclose(
+            np.linalg.norm(step, axis=1) / syn.FRAME_DT_S, d.speed_mps[:-1], rtol=0.1
+        )
         assert np.all((d.speed_mps > 1.5) & (d.speed_mps < 15))
     lat, lon = world.en_to_latlon(12.5, -30.0)
     e, n = world.latlon_to_en(lat, lon)
@@ -311,3 +377,65 @@ def test_bad_input_errors():
         syn.SyntheticWorld(0, TownConfig(side_m=80.0, margin_m=20.0))
     with pytest.raises(ValueError, match="frames=2"):
         syn.write_dataset("/nonexistent-never-written", frames=2)
+
+
+def _warp_aligned(sat, K, hw, pose, swap=False, lat_sign=1.0):
+    """Warp a reader-aligned tile (heading +u, prior camera at 255.5) into the ground view at the
+    labelled pose (spec §2.4: camera at c + (su cos h - sv sin h, -(sv cos h + su sin h)) / mpp,
+    forward (cos h, -sin h)); independent of the reader's and the world's code."""
+    su, sv, th = pose[0] * 20.0, lat_sign * pose[1] * 20.0, pose[2] * 10.0 * math.pi / 180
+    c = (sat.shape[0] - 1) / 2
+    cam = np.array(
+        [
+            c + (su * math.cos(th) - sv * math.sin(th)) / MPP,
+            c - (sv * math.cos(th) + su * math.sin(th)) / MPP,
+        ]
+    )
+    f, r = np.array([math.cos(th), -math.sin(th)]), np.array([math.sin(th), math.cos(th)])
+    if swap:
+        f, r = r, f
+    vv, uu = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float64)
+    ray = np.einsum("ij,jhw->ihw", np.linalg.inv(K), np.stack([uu, vv, np.ones_like(uu)]))
+    z = 1.65 / np.where(ray[1] > 1e-9, ray[1], np.nan)
+    x = z * ray[0]
+    col = cam[0] + (z * f[0] + x * r[0]) / MPP
+    row = cam[1] + (z * f[1] + x * r[1]) / MPP
+    side = sat.shape[0]
+    ok = (vv > K[1, 2] + 1) & (col >= 0) & (col <= side - 1) & (row >= 0) & (row <= side - 1)
+    col, row = np.where(ok, col, 0), np.where(ok, row, 0)
+    r0 = np.clip(np.floor(row), 0, side - 2).astype(int)
+    q0 = np.clip(np.floor(col), 0, side - 2).astype(int)
+    fr, fc = (row - r0)[..., None], (col - q0)[..., None]
+    out = (sat[r0, q0] * (1 - fc) + sat[r0, q0 + 1] * fc) * (1 - fr) + (
+        sat[r0 + 1, q0] * (1 - fc) + sat[r0 + 1, q0 + 1] * fc
+    ) * fr
+    return out, ok
+
+
+def test_kitti_reader_reads_flat_world_consistently(tmp_path):
+    """End to end with the project's KITTI reader: its aligned tile, warped at the file's labels,
+    reproduces the flat-world ground view; swapped axes or a flipped lateral sign do not."""
+    from hiacc_jax.data.kitti import KittiCrossView
+
+    out = tmp_path / "flat"
+    syn.write_dataset(
+        out, frames=10, seed=2, frames_per_drive=2, town=TINY, objects=False, photometric=False
+    )
+    errs = {"right": [], "swap": [], "lat_flip": []}
+    for name in ("test1_files.txt", "test2_files.txt"):
+        ds = KittiCrossView(out, out / name, split="test")
+        for i in range(len(ds)):
+            it = ds[i]
+            sat, grd = it["sat"].astype(np.float64), it["grd"].astype(np.float64)
+            K, hw = it["K"].astype(np.float64), grd.shape[:2]
+            for key, kw in (
+                ("right", {}),
+                ("swap", {"swap": True}),
+                ("lat_flip", {"lat_sign": -1.0}),
+            ):
+                warped, ok = _warp_aligned(sat, K, hw, it["pose"].astype(np.float64), **kw)
+                assert ok.mean() > 0.3
+                errs[key].append(255 * np.abs(warped - grd)[ok].mean())
+    right = np.mean(errs["right"])
+    assert right < 12.0, errs
+    assert np.mean(errs["swap"]) > 3 * right and np.mean(errs["lat_flip"]) > 1.5 * right, errs

@@ -8,8 +8,8 @@ Georeferencing (decided here, used by the synthetic world too):
 
 * The orthophoto's coordinates are **Web Mercator (EPSG:3857) metres**: ``x = R·lon``,
   ``y = R·ln(tan(pi/4 + lat/2))``, ``R = 6378137 m``, lon/lat in radians. This is the CRS of web-map
-  imagery (the authors' tiles are Google zoom-18 tiles) and the one GIS tools export GeoTIFFs of such
-  imagery in. Other CRSs (UTM, lat/lon degrees) are refused with an error: reproject first
+  imagery (the authors' tiles are Google zoom-18 tiles) and the one GIS tools export GeoTIFFs of
+  such imagery in. Other CRSs (UTM, lat/lon degrees) are refused with an error: reproject first
   (e.g. ``gdalwarp -t_srs EPSG:3857``).
 * A benchmark tile pixel is a zoom-18, scale-2 web-map pixel: ``156543.03392 / 2**19`` Mercator
   metres (0.29858 Mercator m/px), which is ``KITTI_SAT_METERS_PER_PIXEL`` = 0.195828508653 ground
@@ -228,12 +228,16 @@ def read_geotiff_georef(path: str | os.PathLike) -> Georef:
         i, j, _k, x, y, _z = (float(v) for v in tags[_TAG_TIEPOINT][:6])
         if sx <= 0 or sy <= 0:
             raise ValueError(f"GeoTIFF {path}: non-positive ModelPixelScale ({sx}, {sy})")
-        return Georef(x0_m=x + (half - i) * sx, y0_m=y - (half - j) * sy, pixel_x_m=sx, pixel_y_m=sy)
+        return Georef(
+            x0_m=x + (half - i) * sx, y0_m=y - (half - j) * sy, pixel_x_m=sx, pixel_y_m=sy
+        )
     if _TAG_TRANSFORMATION in tags:
         m = [float(v) for v in tags[_TAG_TRANSFORMATION]]
         if len(m) != 16 or abs(m[1]) > 1e-12 or abs(m[4]) > 1e-12 or m[0] <= 0 or m[5] >= 0:
             raise ValueError(f"GeoTIFF {path}: ModelTransformation is not north-up: {m}")
-        return Georef(x0_m=m[3] + half * m[0], y0_m=m[7] + half * m[5], pixel_x_m=m[0], pixel_y_m=-m[5])
+        return Georef(
+            x0_m=m[3] + half * m[0], y0_m=m[7] + half * m[5], pixel_x_m=m[0], pixel_y_m=-m[5]
+        )
     raise ValueError(
         f"{path}: no georeference: neither a world file (.pgw/.jgw/.tfw/.wld) beside it nor "
         "GeoTIFF ModelPixelScale+ModelTiepoint / ModelTransformation tags"
@@ -248,7 +252,14 @@ def write_geotiff(path: str | os.PathLike, image: np.ndarray, georef: Georef) ->
     g = georef
     ifd[_TAG_PIXEL_SCALE] = (float(g.pixel_x_m), float(g.pixel_y_m), 0.0)
     ifd.tagtype[_TAG_PIXEL_SCALE] = 12
-    ifd[_TAG_TIEPOINT] = (0.0, 0.0, 0.0, g.x0_m - 0.5 * g.pixel_x_m, g.y0_m + 0.5 * g.pixel_y_m, 0.0)
+    ifd[_TAG_TIEPOINT] = (
+        0.0,
+        0.0,
+        0.0,
+        g.x0_m - 0.5 * g.pixel_x_m,
+        g.y0_m + 0.5 * g.pixel_y_m,
+        0.0,
+    )
     ifd.tagtype[_TAG_TIEPOINT] = 12
     # GTModelType=projected(1), GTRasterType=PixelIsArea(1), ProjectedCSType=3857.
     ifd[_TAG_GEOKEYS] = (1, 1, 0, 3, 1024, 0, 1, 1, 1025, 0, 1, 1, 3072, 0, 1, 3857)
@@ -365,7 +376,9 @@ def _frames_from_tree(kitti_root: Path) -> list[str]:
         drive_dir = oxts.parents[2]
         frames.append(f"{drive_dir.parent.name}/{drive_dir.name}/{oxts.stem}.png")
     if not frames:
-        raise FileNotFoundError(f"no oxts files under {kitti_root}/raw_data/<day>/<drive>/oxts/data/")
+        raise FileNotFoundError(
+            f"no oxts files under {kitti_root}/raw_data/<day>/<drive>/oxts/data/"
+        )
     return frames
 
 

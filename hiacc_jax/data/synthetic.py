@@ -27,9 +27,10 @@ metres scaled by ``k = cos(49.015 deg)`` (the benchmark latitude), about the tow
 coordinates. So a benchmark tile pixel (0.195828508653 m) is exactly one zoom-18 scale-2 web-map
 pixel, and an orthophoto of the town georeferenced in EPSG:3857 cuts into the same tiles.
 
-Dataset layout (`write_dataset`, CLI ``python -m hiacc_jax.data.synthetic OUT --frames N --seed S``):
-``raw_data/<day>/calib_cam_to_cam.txt`` (the real file), ``raw_data/<day>/<day>_drive_NNNN_sync/
-{image_02,oxts}/data/NNNNNNNNNN.{png,txt}`` (+ ``timestamps.txt``), ``satmap/<day>/<drive>/
+Dataset layout (`write_dataset`; CLI ``python -m hiacc_jax.data.synthetic OUT --frames N
+--seed S``): ``raw_data/<day>/calib_cam_to_cam.txt`` (the real file; `calibration_text` for
+resized sets), ``raw_data/<day>/<day>_drive_NNNN_sync/{image_02,oxts}/data/NNNNNNNNNN.{png,txt}``
+(+ ``timestamps.txt``), ``satmap/<day>/<drive>/
 NNNNNNNNNN.png``, ``train_files.txt`` (a path a line), ``test1_files.txt`` (same town, other drives)
 and ``test2_files.txt`` (another town, generated from another seed), the test lines with three
 fixed offsets U(-1, 1) (lon, lat, theta), seeded; test2's first offsets repeat test1's, as in KITTI.
@@ -77,6 +78,13 @@ from hiacc_jax.data.synthetic_town import TownConfig, generate_town
 DAY_SAME_AREA = "2000_01_01"
 DAY_CROSS_AREA = "2000_01_02"
 FRAME_DT_S = 0.1  # 10 Hz, as KITTI
+#: The documented lat/lon <-> local metres mapping (also written to synthetic_world.json).
+LATLON_MAPPING = (
+    "E = k (X(lon) - X(lon0)), N = k (Y(lat) - Y(lat0)), X/Y = EPSG:3857 metres, "
+    "k = cos(49.015 deg)"
+)
+#: The default town.
+DEFAULT_TOWN = TownConfig()
 #: A small town for tests and quick looks (tile half-side 50.1 m < margin).
 SMALL_TOWN = TownConfig(side_m=120.0, margin_m=52.0, road_spacing_m=(45.0, 70.0))
 
@@ -96,23 +104,53 @@ def camera_pose_from_gps(gps_en_m, yaw_rad: float, height_m: float = CAMERA_HEIG
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     f = np.array([c, s])
     r = np.array([s, -c])
-    p = np.asarray(gps_en_m, np.float64) + CAMERA_GPS_SHIFT_FORWARD_M * f + CAMERA_GPS_SHIFT_RIGHT_M * r
+    p = (
+        np.asarray(gps_en_m, np.float64)
+        + CAMERA_GPS_SHIFT_FORWARD_M * f
+        + CAMERA_GPS_SHIFT_RIGHT_M * r
+    )
     return CameraPose((float(p[0]), float(p[1])), float(yaw_rad), float(height_m))
 
 
 def kitti_camera(scale: float = 1.0) -> tuple[np.ndarray, tuple[int, int]]:
     """K (3, 3) and (H, W) of the real calibration's left colour camera, optionally resized.
 
-    K rows 0/1 are scaled by W'/W and H'/H, as a reader scales P_rect_02 by the actual image size
-    over S_rect_02."""
+    For scale != 1 the image is (round(H·scale), round(W·scale)) and K is rescaled pixel-centre
+    consistently: ``f' = f·s``, ``c' = (c + 0.5)·s - 0.5`` per axis, with s = W'/W (resp. H'/H)."""
     K, (h, w) = left_color_camera()
     if scale == 1.0:
         return K, (h, w)
+    if not 0 < scale <= 4:
+        raise ValueError(f"ground scale {scale} must be in (0, 4]")
     h2, w2 = max(int(round(h * scale)), 8), max(int(round(w * scale)), 8)
     K = K.copy()
-    K[0] *= w2 / w
-    K[1] *= h2 / h
+    for axis, s in ((0, w2 / w), (1, h2 / h)):
+        K[axis, axis] *= s
+        K[axis, 2] = (K[axis, 2] + 0.5) * s - 0.5
     return K, (h2, w2)
+
+
+def calibration_text(scale: float = 1.0) -> str:
+    """The ``calib_cam_to_cam.txt`` written per day: the real file for scale 1; otherwise the real
+    file with P_rect_02 and S_rect_02 rewritten for the resized ground image (`kitti_camera`)."""
+    if scale == 1.0:
+        return KITTI_CALIB_CAM_TO_CAM_TXT
+    K, (h, w) = kitti_camera(scale)
+    lines = []
+    for line in KITTI_CALIB_CAM_TO_CAM_TXT.splitlines():
+        key = line.split(":")[0]
+        if key == "S_rect_02":
+            line = f"S_rect_02: {float(w):e} {float(h):e}"
+        elif key == "P_rect_02":
+            p = np.array([float(t) for t in line.split(":")[1].split()]).reshape(3, 4)
+            t = p[:, 3].copy()
+            for axis, s in ((0, K[0, 0] / p[0, 0]), (1, K[1, 1] / p[1, 1])):
+                t[axis] = t[axis] * s + (K[axis, 2] - p[axis, 2] * s) * t[2]
+            p[:, :3] = K
+            p[:, 3] = t
+            line = "P_rect_02: " + " ".join(f"{v:e}" for v in p.ravel())
+        lines.append(line)
+    return "\n".join(lines) + "\n"
 
 
 @dataclass(frozen=True)
@@ -138,9 +176,11 @@ class SyntheticWorld:
         longitude near 8.4), so different towns sit at different places.
     """
 
-    def __init__(self, seed: int, config: TownConfig = TownConfig(), origin_latlon=None):
+    def __init__(self, seed: int, config: TownConfig = DEFAULT_TOWN, origin_latlon=None):
         if config.margin_m < KITTI_SAT_SIDE_PX / 2 * KITTI_SAT_METERS_PER_PIXEL + 1.0:
-            raise ValueError(f"TownConfig.margin_m={config.margin_m} must exceed half a tile (~50.2 m)")
+            raise ValueError(
+                f"TownConfig.margin_m={config.margin_m} must exceed half a tile (~50.2 m)"
+            )
         self.seed = int(seed)
         self.config = config
         self.town = generate_town(self.seed, config)
@@ -155,7 +195,9 @@ class SyntheticWorld:
     def en_to_latlon(self, e_m, n_m):
         """Local E/N metres -> (lat_deg, lon_deg) (see the module docstring)."""
         k = MERCATOR_TO_GROUND_AT_BENCHMARK
-        return mercator_m_to_latlon(self._origin_merc[0] + np.asarray(e_m) / k, self._origin_merc[1] + np.asarray(n_m) / k)
+        return mercator_m_to_latlon(
+            self._origin_merc[0] + np.asarray(e_m) / k, self._origin_merc[1] + np.asarray(n_m) / k
+        )
 
     def latlon_to_en(self, lat_deg, lon_deg):
         """(lat_deg, lon_deg) -> local (E, N) metres."""
@@ -166,7 +208,8 @@ class SyntheticWorld:
     # ---- satellite
     def satellite_raster(self, objects: bool = True, photometric: bool = True) -> np.ndarray:
         """The whole town seen from above on the town's raster: uint8 (n, n, 3) if photometric,
-        else float32 linear albedo. objects=False: bare ground (no roofs, cars, canopies, shadows)."""
+        else float32 linear albedo. objects=False: bare ground (no roofs, cars, canopies,
+        shadows)."""
         key = (bool(objects), bool(photometric))
         if key not in self._sat_cache:
             L = self.town.layers
@@ -179,7 +222,9 @@ class SyntheticWorld:
                 self._sat_cache[key] = top
         return self._sat_cache[key]
 
-    def orthophoto(self, objects: bool = True, photometric: bool = True) -> tuple[np.ndarray, Georef]:
+    def orthophoto(
+        self, objects: bool = True, photometric: bool = True
+    ) -> tuple[np.ndarray, Georef]:
         """The town's raster as an orthophoto: (uint8 (n, n, 3) RGB, EPSG:3857 `Georef`)."""
         img = self.satellite_raster(objects, photometric)
         if img.dtype != np.uint8:
@@ -210,7 +255,9 @@ class SyntheticWorld:
         off = (np.arange(side_px, dtype=np.float64) - half) * mpp
         e = float(center_en_m[0]) + off[None, :]
         n = float(center_en_m[1]) - off[:, None]
-        r, c = self.town.en_to_rc(np.broadcast_to(e, (side_px, side_px)), np.broadcast_to(n, (side_px, side_px)))
+        r, c = self.town.en_to_rc(
+            np.broadcast_to(e, (side_px, side_px)), np.broadcast_to(n, (side_px, side_px))
+        )
         src = self.satellite_raster(objects, photometric)
         vals, ok = bilinear_sample(src, r, c)
         if not ok.all():
@@ -238,14 +285,18 @@ class SyntheticWorld:
             K0, hw0 = kitti_camera()
             K = K0 if K is None else K
             hw = hw0 if hw is None else hw
-        view = render_ground_view(self.town, pose.position_en_m, pose.heading_rad, pose.height_m, K, hw, objects)
+        view = render_ground_view(
+            self.town, pose.position_en_m, pose.heading_rad, pose.height_m, K, hw, objects
+        )
         if not photometric:
             return np.clip(np.rint(view["rgb"] * 255), 0, 255).astype(np.uint8)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 7003, int(seed)]))
         return ground_photometric(view, rng, detail_seed=self.seed * 31 + 17)
 
     # ---- vehicles
-    def sample_drive(self, rng: np.random.Generator, n_frames: int, dt_s: float = FRAME_DT_S) -> Drive:
+    def sample_drive(
+        self, rng: np.random.Generator, n_frames: int, dt_s: float = FRAME_DT_S
+    ) -> Drive:
         """A vehicle driving in a right-hand lane of a random road for `n_frames` frames."""
         t = self.town
         lim = self.config.side_m / 2
@@ -254,7 +305,12 @@ class SyntheticWorld:
             rd = t.roads[int(rng.choice(len(t.roads), p=weights / weights.sum()))]
             c = rd.centre_en if rng.random() < 0.5 else rd.centre_en[::-1]
             a, b = t.street_coords(c[:, 0], c[:, 1])
-            inside = (np.abs(a) < lim - 3) & (np.abs(b) < lim - 3) & (np.abs(c[:, 0]) < lim - 1) & (np.abs(c[:, 1]) < lim - 1)
+            inside = (
+                (np.abs(a) < lim - 3)
+                & (np.abs(b) < lim - 3)
+                & (np.abs(c[:, 0]) < lim - 1)
+                & (np.abs(c[:, 1]) < lim - 1)
+            )
             idx = np.flatnonzero(inside)
             if idx.size < 2:
                 continue
@@ -275,16 +331,7 @@ class SyntheticWorld:
             lane = int(rng.integers(rd.lanes_per_dir))
             off = (lane + 0.5) * 3.25 + rng.uniform(-0.3, 0.3)
 
-            def at(q):
-                p = np.stack([np.interp(q, s, seg[:, 0]), np.interp(q, s, seg[:, 1])], 1)
-                pa = np.stack([np.interp(q + 0.5, s, seg[:, 0]), np.interp(q + 0.5, s, seg[:, 1])], 1)
-                pb = np.stack([np.interp(q - 0.5, s, seg[:, 0]), np.interp(q - 0.5, s, seg[:, 1])], 1)
-                d = pa - pb
-                d /= np.linalg.norm(d, axis=1, keepdims=True)
-                right = np.stack([d[:, 1], -d[:, 0]], 1)
-                return p + off * right, np.arctan2(d[:, 1], d[:, 0])
-
-            pos, yaw = at(s0 + dist)
+            pos, yaw = _along_polyline(seg, s, s0 + dist, off)
             if n_frames > 1:
                 vel = np.gradient(pos, dt_s, axis=0)
                 speed = np.linalg.norm(vel, axis=1)
@@ -293,20 +340,69 @@ class SyntheticWorld:
             else:
                 speed, yaw_rate, a_f = v.copy(), np.zeros(1), np.zeros(1)
             return Drive(pos, yaw, speed, yaw_rate, a_f, speed * yaw_rate)
-        raise RuntimeError(f"could not place a {n_frames}-frame drive in the town (seed {self.seed})")
+        raise RuntimeError(
+            f"could not place a {n_frames}-frame drive in the town (seed {self.seed})"
+        )
+
+
+def _along_polyline(pts: np.ndarray, s: np.ndarray, q: np.ndarray, right_offset_m: float):
+    """Points at arc lengths `q` of polyline `pts` (arc lengths `s`), moved `right_offset_m` to the
+    right of the direction of travel; returns ((F, 2) E/N metres, (F,) heading rad)."""
+
+    def interp(x):
+        return np.stack([np.interp(x, s, pts[:, 0]), np.interp(x, s, pts[:, 1])], 1)
+
+    d = interp(q + 0.5) - interp(q - 0.5)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    right = np.stack([d[:, 1], -d[:, 0]], 1)
+    return interp(q) + right_offset_m * right, np.arctan2(d[:, 1], d[:, 0])
 
 
 # ----------------------------------------------------------------------------------------------
 # Dataset writer
 
 
-def oxts_line(lat: float, lon: float, yaw: float, speed: float, yaw_rate: float, a_f: float, a_l: float, alt: float = 115.0) -> str:
+def oxts_line(
+    lat: float,
+    lon: float,
+    yaw: float,
+    speed: float,
+    yaw_rate: float,
+    a_f: float,
+    a_l: float,
+    alt: float = 115.0,
+) -> str:
     """One KITTI oxts line (30 fields): lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au
     wx wy wz wf wl wu pos_accuracy vel_accuracy navstat numsats posmode velmode orimode."""
     g = 9.81
     vn, ve = speed * math.sin(yaw), speed * math.cos(yaw)
-    vals = [lat, lon, alt, 0.0, 0.0, yaw, vn, ve, speed, 0.0, 0.0, a_f, a_l, g, a_f, a_l, g,
-            0.0, 0.0, yaw_rate, 0.0, 0.0, yaw_rate, 0.05, 0.02]
+    vals = [
+        lat,
+        lon,
+        alt,
+        0.0,
+        0.0,
+        yaw,
+        vn,
+        ve,
+        speed,
+        0.0,
+        0.0,
+        a_f,
+        a_l,
+        g,
+        a_f,
+        a_l,
+        g,
+        0.0,
+        0.0,
+        yaw_rate,
+        0.0,
+        0.0,
+        yaw_rate,
+        0.05,
+        0.02,
+    ]
     return " ".join(repr(float(v)) for v in vals) + " 4 10 4 4 0\n"
 
 
@@ -322,11 +418,11 @@ _WORKER_WORLDS: dict[str, SyntheticWorld] = {}
 
 
 def _render_frame(job):
-    day, seed, gps, yaw, K, hw, sat_side = job
+    day, seed, gps, yaw, K, hw, sat_side, objects, photometric = job
     w = _WORKER_WORLDS[day]
     pose = camera_pose_from_gps(gps, yaw)
-    grd = w.render_ground(pose, K, hw, objects=True, photometric=True, seed=seed)
-    sat = w.render_satellite(gps, sat_side)
+    grd = w.render_ground(pose, K, hw, objects=objects, photometric=photometric, seed=seed)
+    sat = w.render_satellite(gps, sat_side, objects=objects, photometric=photometric)
     return grd, sat
 
 
@@ -341,17 +437,21 @@ def write_dataset(
     frames: int = 300,
     seed: int = 0,
     frames_per_drive: int = 20,
-    town: TownConfig = TownConfig(),
+    town: TownConfig = DEFAULT_TOWN,
     ground_scale: float = 1.0,
     split_fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
     workers: int = 1,
     orthophotos: bool = False,
     progress: bool = False,
+    objects: bool = True,
+    photometric: bool = True,
 ) -> dict:
     """Write a KITTI-layout synthetic dataset (see the module docstring). Returns a summary dict.
 
     Town A (seed-derived) holds train and test1 (disjoint drives), town B (another seed) test2.
-    ground_scale < 1 renders smaller ground images (K scaled; the calibration file stays real).
+    ground_scale != 1 renders resized ground images; the calibration written then has P_rect_02 and
+    S_rect_02 rewritten to match (`calibration_text`), every other line real.
+    objects=False / photometric=False write the flat world / no domain gap (for geometry checks).
     """
     if frames < 3:
         raise ValueError(f"frames={frames}: need at least 3 (train, test1, test2)")
@@ -366,7 +466,10 @@ def write_dataset(
         raise ValueError(f"frames={frames} leaves no training frame")
     seq = np.random.SeedSequence([int(seed), 1])
     town_seeds = [int(s) for s in seq.generate_state(2)]
-    worlds = {DAY_SAME_AREA: SyntheticWorld(town_seeds[0], town), DAY_CROSS_AREA: SyntheticWorld(town_seeds[1], town)}
+    worlds = {
+        DAY_SAME_AREA: SyntheticWorld(town_seeds[0], town),
+        DAY_CROSS_AREA: SyntheticWorld(town_seeds[1], town),
+    }
     K, hw = kitti_camera(ground_scale)
     drive_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
 
@@ -386,9 +489,9 @@ def write_dataset(
     for day, w in worlds.items():
         d = out / "raw_data" / day
         d.mkdir(parents=True, exist_ok=True)
-        (d / "calib_cam_to_cam.txt").write_text(KITTI_CALIB_CAM_TO_CAM_TXT)
+        (d / "calib_cam_to_cam.txt").write_text(calibration_text(ground_scale))
         if orthophotos:
-            img, g = w.orthophoto()
+            img, g = w.orthophoto(objects, photometric)
             od = out / "orthophoto"
             _imwrite(od / f"{day}.png", img)
             write_world_file(od / f"{day}.pgw", g)
@@ -406,17 +509,36 @@ def write_dataset(
         for i in range(len(drv.yaw_rad)):
             fname = f"{i:010d}"
             (ddir / "oxts" / "data" / f"{fname}.txt").write_text(
-                oxts_line(lat[i], lon[i], drv.yaw_rad[i], drv.speed_mps[i], drv.yaw_rate_radps[i],
-                          drv.accel_fwd_mps2[i], drv.accel_left_mps2[i])
+                oxts_line(
+                    lat[i],
+                    lon[i],
+                    drv.yaw_rad[i],
+                    drv.speed_mps[i],
+                    drv.yaw_rate_radps[i],
+                    drv.accel_fwd_mps2[i],
+                    drv.accel_left_mps2[i],
+                )
             )
-            jobs.append((day, frame_seed, drv.gps_en_m[i], float(drv.yaw_rad[i]), K, hw, KITTI_SAT_SIDE_PX))
+            jobs.append(
+                (
+                    day,
+                    frame_seed,
+                    drv.gps_en_m[i],
+                    float(drv.yaw_rad[i]),
+                    K,
+                    hw,
+                    KITTI_SAT_SIDE_PX,
+                    objects,
+                    photometric,
+                )
+            )
             meta.append((split, f"{day}/{name}/{fname}.png"))
             frame_seed += 1
 
     _WORKER_WORLDS.clear()
     _WORKER_WORLDS.update(worlds)
     for w in worlds.values():  # build the cached rasters before forking
-        w.satellite_raster()
+        w.satellite_raster(objects, photometric)
     if workers > 1:
         import multiprocessing as mp
 
@@ -433,13 +555,18 @@ def write_dataset(
     (out / "train_files.txt").write_text("".join(p + "\n" for p in lists["train"]))
     for s in ("test1", "test2"):
         (out / f"{s}_files.txt").write_text(
-            "".join(f"{p} {o[0]:.8f} {o[1]:.8f} {o[2]:.8f}\n" for p, o in zip(lists[s], offsets, strict=False))
+            "".join(
+                f"{p} {o[0]:.8f} {o[1]:.8f} {o[2]:.8f}\n"
+                for p, o in zip(lists[s], offsets, strict=False)
+            )
         )
     summary = {
         "generator": "hiacc_jax.data.synthetic",
         "seed": int(seed),
         "frames": {s: len(v) for s, v in lists.items()},
         "frames_per_drive": frames_per_drive,
+        "objects": bool(objects),
+        "photometric": bool(photometric),
         "ground_hw": list(hw),
         "K": np.asarray(K).tolist(),
         "towns": {
@@ -447,7 +574,7 @@ def write_dataset(
                 "seed": w.seed,
                 "origin_latlon_deg": w.origin_latlon,
                 "config": asdict(w.config),
-                "latlon_mapping": "E = k (X(lon) - X(lon0)), N = k (Y(lat) - Y(lat0)), X/Y EPSG:3857, k = cos(49.015 deg)",
+                "latlon_mapping": LATLON_MAPPING,
             }
             for day, w in worlds.items()
         },
@@ -470,15 +597,27 @@ def _write_frames(out: Path, results, meta, progress: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hiacc_jax.data.synthetic", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m hiacc_jax.data.synthetic", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("out", help="output root (KITTI layout is written under it)")
     ap.add_argument("--frames", type=int, default=300, help="total frames over train/test1/test2")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames-per-drive", type=int, default=20)
-    ap.add_argument("--town-side", type=float, default=TownConfig.side_m, help="built square side (m)")
-    ap.add_argument("--ground-scale", type=float, default=1.0, help="ground image scale vs 1224x370")
+    ap.add_argument(
+        "--town-side", type=float, default=TownConfig.side_m, help="built square side (m)"
+    )
+    ap.add_argument(
+        "--ground-scale", type=float, default=1.0, help="ground image scale vs 1224x370"
+    )
     ap.add_argument("--workers", type=int, default=1, help="rendering processes")
-    ap.add_argument("--orthophotos", action="store_true", help="also write orthophoto/<day>.png + .pgw")
+    ap.add_argument(
+        "--orthophotos", action="store_true", help="also write orthophoto/<day>.png + .pgw"
+    )
+    ap.add_argument(
+        "--no-objects", action="store_true", help="flat world: nothing above the ground"
+    )
+    ap.add_argument("--no-photometric", action="store_true", help="no domain gap (raw albedo)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     summary = write_dataset(
@@ -491,6 +630,8 @@ def main(argv: list[str] | None = None) -> int:
         workers=args.workers,
         orthophotos=args.orthophotos,
         progress=not args.quiet,
+        objects=not args.no_objects,
+        photometric=not args.no_photometric,
     )
     print(json.dumps({k: summary[k] for k in ("frames", "ground_hw", "seconds")}))
     return 0

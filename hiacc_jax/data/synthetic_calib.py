@@ -1,3 +1,4 @@
+# ruff: noqa: E501  (a verbatim calibration file)
 """The real KITTI raw-data camera calibration the synthetic world's ground camera uses.
 
 A verbatim copy of a KITTI ``calib_cam_to_cam.txt`` (a 1224x370 rectified day; source:

@@ -81,7 +81,8 @@ def render_ground_view(
       image of hw = (H, W) pixels. objects: False renders the bare ground plane (flat world).
     Returns: dict with ``rgb`` (H, W, 3) float32 linear albedo in [0, 1], ``depth`` (H, W) float32
       metres along the optical axis (inf for sky), ``kind`` (H, W) uint8 (SKY/GROUND/OBJECT/CANOPY),
-      ``ground_en`` (H, W, 2) float64 E/N of each pixel's ground-plane point (nan above the horizon).
+      ``ground_en`` (H, W, 2) float64 E/N of each pixel's ground-plane point (nan above the
+      horizon).
     """
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3) or abs(K[0, 1]) > 1e-9 or np.any(K[2] != (0, 0, 1)):
@@ -106,7 +107,9 @@ def render_ground_view(
     ge = ce + zg * fwd[0] + xg * right[0]
     gn = cn + zg * fwd[1] + xg * right[1]
     r, c = town.en_to_rc(ge, gn)
-    vals, ok = bilinear_sample(L["ground_albedo"], np.nan_to_num(r, nan=-1), np.nan_to_num(c, nan=-1))
+    vals, ok = bilinear_sample(
+        L["ground_albedo"], np.nan_to_num(r, nan=-1), np.nan_to_num(c, nan=-1)
+    )
     far_col = L["ground_albedo"][::16, ::16].reshape(-1, 3).mean(0)
     vals[below & ~ok] = far_col
     rgb[below] = vals[below]
@@ -149,9 +152,13 @@ def render_ground_view(
     B = np.where(okc, L["canopy_bottom"][ri, ci], 0.0)
     has = T > 0
     if np.any(has):
-        ct = np.where(has, np.clip(np.ceil(cy + fy * (hc - T) / z[:, None]), 0, H), 0).astype(np.int64)
+        ct = np.where(has, np.clip(np.ceil(cy + fy * (hc - T) / z[:, None]), 0, H), 0).astype(
+            np.int64
+        )
         cb_real = cy + fy * (hc - B) / z[:, None]
-        cb = np.where(has, np.ceil(np.minimum(np.minimum(cb_real, ymin_prev), H)), 0).astype(np.int64)
+        cb = np.where(has, np.ceil(np.minimum(np.minimum(cb_real, ymin_prev), H)), 0).astype(
+            np.int64
+        )
         seg, rows = _expand_segments(ct, cb, W)
         if seg.size:
             s_i, u_i = np.divmod(seg, W)
@@ -187,9 +194,13 @@ def _object_colors(town, L, rr, cc, pe, pn, h, o_here, on_top):
         win = (hf > 0.9) & (hf < 2.2) & (np.mod(s[bld], 3.2) > 0.7) & (np.mod(s[bld], 3.2) < 2.3)
         win &= h[bld] > 0.4
         cornice = hf < 0.18
-        f = side[bld] * (0.9 + 0.2 * value_noise(s[bld], h[bld], 1.3, 5)[:, None]).astype(np.float32)
+        f = side[bld] * (0.9 + 0.2 * value_noise(s[bld], h[bld], 1.3, 5)[:, None]).astype(
+            np.float32
+        )
         f[cornice] *= 0.8
-        f[win] = np.array([0.13, 0.16, 0.2], np.float32) * (0.8 + 0.4 * value_noise(s[bld], h[bld], 4, 9)[win, None])
+        f[win] = np.array([0.13, 0.16, 0.2], np.float32) * (
+            0.8 + 0.4 * value_noise(s[bld], h[bld], 4, 9)[win, None]
+        )
         parapet = h[bld] > o_here[bld] - 0.4
         f[parapet] *= 0.7
         col[bld] = f
@@ -202,7 +213,9 @@ def _object_colors(town, L, rr, cc, pe, pn, h, o_here, on_top):
         col[car] = c
     tr = otype == OBJ_TRUNK
     if np.any(tr):
-        col[tr] = side[tr] * (0.7 + 0.5 * value_noise(s[tr] * 4, h[tr] * 0.5, 0.3, 3))[:, None].astype(np.float32)
+        col[tr] = side[tr] * (0.7 + 0.5 * value_noise(s[tr] * 4, h[tr] * 0.5, 0.3, 3))[
+            :, None
+        ].astype(np.float32)
     kerb = otype == OBJ_KERB
     if np.any(kerb):
         col[kerb] = side[kerb]
@@ -215,13 +228,17 @@ def _object_colors(town, L, rr, cc, pe, pn, h, o_here, on_top):
 
 
 def _jpeg_roundtrip(rgb_u8: np.ndarray, quality: int) -> np.ndarray:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
-def satellite_photometric(top: np.ndarray, sat_height: np.ndarray, mpp: float, rng: np.random.Generator) -> np.ndarray:
+def satellite_photometric(
+    top: np.ndarray, sat_height: np.ndarray, mpp: float, rng: np.random.Generator
+) -> np.ndarray:
     """The orthophoto's look: sun shadows, another day's colour balance, haze, blur, JPEG.
 
     Args: top (n, n, 3) float32 top albedo; sat_height (n, n) metres of what casts shadows;
@@ -260,7 +277,9 @@ def ground_photometric(view: dict, rng: np.random.Generator, detail_seed: int) -
     g = kind == 1
     if np.any(g):
         en = view["ground_en"][g]
-        d = value_noise(en[:, 0], en[:, 1], 0.06, detail_seed) + 0.6 * value_noise(en[:, 0], en[:, 1], 0.4, detail_seed + 1)
+        d = value_noise(en[:, 0], en[:, 1], 0.06, detail_seed) + 0.6 * value_noise(
+            en[:, 0], en[:, 1], 0.4, detail_seed + 1
+        )
         rgb[g] *= (0.82 + 0.22 * d)[:, None].astype(np.float32)
     sky_top = np.array([0.35, 0.5, 0.8], np.float32) * rng.uniform(0.85, 1.15, 3).astype(np.float32)
     sky_hor = np.array([0.8, 0.85, 0.9], np.float32)

@@ -106,7 +106,9 @@ def fbm(shape, rng: np.random.Generator, scales_px, weights) -> np.ndarray:
 
 def hash_noise(i, j, seed: int) -> np.ndarray:
     """Deterministic uniform [0, 1) values for integer lattice points (i, j) (int64 arrays)."""
-    x = (np.asarray(i, np.int64) * np.int64(73856093)) ^ (np.asarray(j, np.int64) * np.int64(19349663))
+    x = (np.asarray(i, np.int64) * np.int64(73856093)) ^ (
+        np.asarray(j, np.int64) * np.int64(19349663)
+    )
     x = (x ^ np.int64((int(seed) * 83492791 + 12345) % (1 << 62))).astype(np.uint64)
     x ^= x >> np.uint64(33)
     x *= np.uint64(0xFF51AFD7ED558CCD)
@@ -224,17 +226,29 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     a_roads = _positions(lo, hi, cfg.road_spacing_m, rng)  # roads at constant a (along b)
     b_roads = _positions(lo, hi, cfg.road_spacing_m, rng)  # roads at constant b (along a)
     if not a_roads or not b_roads:
-        raise ValueError(f"town side {cfg.side_m} m too small for road spacing {cfg.road_spacing_m}")
+        raise ValueError(
+            f"town side {cfg.side_m} m too small for road spacing {cfg.road_spacing_m}"
+        )
     s = np.arange(-far, far + 1e-9, 2.0)
     for a in a_roads:
         lanes = int(rng.choice([1, 1, 2]))
         town.roads.append(
-            Road(ab_to_en(np.stack([np.full_like(s, a), s], 1)), lanes, bool(rng.random() < 0.7), True)
+            Road(
+                ab_to_en(np.stack([np.full_like(s, a), s], 1)),
+                lanes,
+                bool(rng.random() < 0.7),
+                True,
+            )
         )
     for b in b_roads:
         lanes = int(rng.choice([1, 1, 2]))
         town.roads.append(
-            Road(ab_to_en(np.stack([s, np.full_like(s, b)], 1)), lanes, bool(rng.random() < 0.7), True)
+            Road(
+                ab_to_en(np.stack([s, np.full_like(s, b)], 1)),
+                lanes,
+                bool(rng.random() < 0.7),
+                True,
+            )
         )
     curve_b = None
     if cfg.curved_road and len(b_roads) >= 2:
@@ -310,9 +324,23 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
                 stall_w = 2.6
                 for row_b in np.arange(b0 + 3.0, b1 - 2.5, 12.0):
                     for a in np.arange(a0 + 1.5, a1 - 1.5, stall_w):
-                        lots.append(("stall", ab_to_en(_rect_ab(a - 0.06, a + 0.06, row_b - 2.5, row_b + 2.5))))
+                        lots.append(
+                            (
+                                "stall",
+                                ab_to_en(_rect_ab(a - 0.06, a + 0.06, row_b - 2.5, row_b + 2.5)),
+                            )
+                        )
                         if rng.random() < 0.55 * cfg.car_density and a + stall_w < a1 - 1.5:
-                            cars.append(_car(rng, a + stall_w / 2, row_b, False, ab_to_en, rng.random() < 0.75))
+                            cars.append(
+                                _car(
+                                    rng,
+                                    a + stall_w / 2,
+                                    row_b,
+                                    False,
+                                    ab_to_en,
+                                    rng.random() < 0.75,
+                                )
+                            )
 
     # ---- paint lots, parks' paths, fields
     for item in lots:
@@ -338,7 +366,9 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
                 rr, cc = np.nonzero(m)
                 rr = (rr + rs.start) * mpp
                 cc = (cc + cs.start) * mpp
-                fur = 0.5 + 0.5 * np.sin(2 * math.pi * (cc * math.cos(item[2]) + rr * math.sin(item[2])) / 1.6)
+                fur = 0.5 + 0.5 * np.sin(
+                    2 * math.pi * (cc * math.cos(item[2]) + rr * math.sin(item[2])) / 1.6
+                )
                 col = np.array([0.45, 0.37, 0.26], np.float32) * (0.8 + 0.3 * fur[:, None])
                 ground[rs, cs][m] = col.astype(np.float32)
 
@@ -354,7 +384,9 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     for rd in town.roads:
         hw = rd.half_width_m
         road_mask |= canvas.mask([_strip(rd.centre_en, hw, -hw)])
-    asphalt = (0.27 + 0.025 * meso + 0.015 * micro)[..., None] * np.array([1.0, 1.0, 1.04], np.float32)
+    asphalt = (0.27 + 0.025 * meso + 0.015 * micro)[..., None] * np.array(
+        [1.0, 1.0, 1.04], np.float32
+    )
     ground[road_mask] = asphalt[road_mask]
     marks = []
     for rd in town.roads:
@@ -375,7 +407,9 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     mark_mask &= ~inter_mask
     mark_mask |= canvas.mask(zebras)
     mark_mask &= road_mask
-    ground[mark_mask] = np.array([0.86, 0.86, 0.84], np.float32) * (1 + 0.03 * micro[mark_mask][:, None])
+    ground[mark_mask] = np.array([0.86, 0.86, 0.84], np.float32) * (
+        1 + 0.03 * micro[mark_mask][:, None]
+    )
     # raised sidewalks (kerb objects)
     kerb = walk & ~road_mask
     obj_h[kerb] = SIDEWALK_HEIGHT_M
@@ -472,7 +506,9 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
         m = d <= 1.0 - 0.12 * rng.random(d.shape).astype(np.float32) * (d > 0.7)
         can_t[rs, cs][m] = np.maximum(can_t[rs, cs][m], t_top - 1.0 * d[m] ** 2)
         can_b[rs, cs][m] = t_bot
-        green = np.array([0.16, 0.3, 0.1], np.float32) * rng.uniform(0.75, 1.3, 3).astype(np.float32)
+        green = np.array([0.16, 0.3, 0.1], np.float32) * rng.uniform(0.75, 1.3, 3).astype(
+            np.float32
+        )
         shade = (1.15 - 0.45 * d[m] + 0.12 * micro[rs, cs][m])[:, None]
         top[rs, cs][m] = green * shade
         sl = canvas.disk(e, nn, 0.28)
@@ -522,8 +558,15 @@ def _car(rng, a, b, along_a: bool, ab_to_en, in_sat: bool = True):
         body = _rect_ab(a - half_w, a + half_w, b - half_l, b + half_l)
         cab = _rect_ab(a - half_w + 0.1, a + half_w - 0.1, b + cab_l0, b + cab_l1)
     palette = np.array(
-        [[0.8, 0.8, 0.8], [0.1, 0.1, 0.12], [0.55, 0.05, 0.05], [0.15, 0.2, 0.45], [0.5, 0.5, 0.52],
-         [0.85, 0.85, 0.9], [0.3, 0.35, 0.3]],
+        [
+            [0.8, 0.8, 0.8],
+            [0.1, 0.1, 0.12],
+            [0.55, 0.05, 0.05],
+            [0.15, 0.2, 0.45],
+            [0.5, 0.5, 0.52],
+            [0.85, 0.85, 0.9],
+            [0.3, 0.35, 0.3],
+        ],
         np.float32,
     )
     col = palette[rng.integers(len(palette))] * rng.uniform(0.9, 1.1)
@@ -532,20 +575,38 @@ def _car(rng, a, b, along_a: bool, ab_to_en, in_sat: bool = True):
 
 def _block_buildings(rng, a0, a1, b0, b1, buildings, trees, cfg):
     roofs = np.array(
-        [[0.55, 0.25, 0.18], [0.42, 0.42, 0.44], [0.22, 0.22, 0.25], [0.6, 0.58, 0.55], [0.35, 0.2, 0.15]],
+        [
+            [0.55, 0.25, 0.18],
+            [0.42, 0.42, 0.44],
+            [0.22, 0.22, 0.25],
+            [0.6, 0.58, 0.55],
+            [0.35, 0.2, 0.15],
+        ],
         np.float32,
     )
     facades = np.array(
-        [[0.8, 0.75, 0.62], [0.9, 0.9, 0.88], [0.6, 0.6, 0.62], [0.62, 0.33, 0.25], [0.75, 0.68, 0.5]],
+        [
+            [0.8, 0.75, 0.62],
+            [0.9, 0.9, 0.88],
+            [0.6, 0.6, 0.62],
+            [0.62, 0.33, 0.25],
+            [0.75, 0.68, 0.5],
+        ],
         np.float32,
     )
     max_depth = max(min(15.0, (b1 - b0) / 2 - 1, (a1 - a0) / 2 - 1), 5.0)
 
     def add(rect):
-        h = float(rng.choice([rng.uniform(5, 10), rng.uniform(9, 18), rng.uniform(16, 26)], p=[0.5, 0.38, 0.12]))
+        h = float(
+            rng.choice(
+                [rng.uniform(5, 10), rng.uniform(9, 18), rng.uniform(16, 26)], p=[0.5, 0.38, 0.12]
+            )
+        )
         roof = roofs[rng.integers(len(roofs))] * rng.uniform(0.9, 1.1)
         fac = facades[rng.integers(len(facades))] * rng.uniform(0.9, 1.1)
-        buildings.append((rect, h, roof.astype(np.float32), fac.astype(np.float32), bool(rng.random() < 0.6)))
+        buildings.append(
+            (rect, h, roof.astype(np.float32), fac.astype(np.float32), bool(rng.random() < 0.6))
+        )
 
     for side in range(4):
         along = (a0, a1) if side < 2 else (b0, b1)
@@ -565,7 +626,12 @@ def _block_buildings(rng, a0, a1, b0, b1, buildings, trees, cfg):
                     add(_rect_ab(a1 - sb - d, a1 - sb, t, t + w))
             t += w + rng.choice([0.0, rng.uniform(2, 8)], p=[0.5, 0.5])
     # courtyard trees
-    ia0, ia1, ib0, ib1 = a0 + max_depth + 2, a1 - max_depth - 2, b0 + max_depth + 2, b1 - max_depth - 2
+    ia0, ia1, ib0, ib1 = (
+        a0 + max_depth + 2,
+        a1 - max_depth - 2,
+        b0 + max_depth + 2,
+        b1 - max_depth - 2,
+    )
     if ia1 > ia0 and ib1 > ib0:
         for _ in range(int((ia1 - ia0) * (ib1 - ib0) / 150 * cfg.tree_density)):
             trees.append((rng.uniform(ia0, ia1), rng.uniform(ib0, ib1), *_tree_dims(rng)))
