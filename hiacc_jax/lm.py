@@ -24,7 +24,8 @@ Everything here is for one sample; :func:`optimize_pose_batched` is its ``vmap``
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -314,7 +315,8 @@ def optimize_pose(
     """Coarse-to-fine LM for one sample (spec §8).
 
     Args:
-      sat_feats: per level (indexed by ``cfg.levels``) satellite features (A_l, A_l, C_l),
+      sat_feats: per level satellite features (A_l, A_l, C_l), a sequence indexed by level or a
+        ``{level: array}`` mapping (only ``cfg.levels`` are read),
         channels last, the map rotated so the prior heading points along +u.
       grd_feats: per level ground features (H_l, W_l, C_l).
       K_image: (3, 3) intrinsics of the ground image of size ``grd_image_hw`` (ignored by the
@@ -331,12 +333,15 @@ def optimize_pose(
     Returns:
       :class:`LMResult`.
     """
-    n_levels_in = len(sat_feats)
-    if len(grd_feats) != n_levels_in:
-        raise ValueError(f"{n_levels_in} satellite but {len(grd_feats)} ground feature levels")
-    if max(cfg.levels) >= n_levels_in:
-        raise ValueError(f"cfg.levels={cfg.levels} but only {n_levels_in} feature levels were given")
-    dtype = jnp.promote_types(jnp.result_type(sat_feats[0]), jnp.float32)
+    sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
+    grd_confs = None if grd_confs is None else _by_level(grd_confs)
+    for level in cfg.levels:
+        if level not in sat_feats or level not in grd_feats:
+            raise ValueError(
+                f"cfg.levels={cfg.levels} needs level {level}; got satellite levels "
+                f"{sorted(sat_feats)} and ground levels {sorted(grd_feats)}"
+            )
+    dtype = jnp.promote_types(jnp.result_type(sat_feats[cfg.levels[0]]), jnp.float32)
     if init_pose is None:
         init_pose = jnp.zeros(3, dtype)
     init_pose = jnp.asarray(init_pose, dtype)
@@ -417,6 +422,13 @@ def optimize_pose(
     )
 
 
+def _by_level(feats):
+    """Per-level arrays as ``{level: array}`` from a mapping or a sequence indexed by level."""
+    if isinstance(feats, Mapping):
+        return dict(feats)
+    return dict(enumerate(feats))
+
+
 def _outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
     pose_m = geometry.denormalize_pose(
         pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
@@ -433,7 +445,9 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
 
     ``damping_param`` (3,) is shared across the batch; ``sat_extent_m`` may be a scalar or (B,).
     """
-    B = sat_feats[0].shape[0]
+    sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
+    grd_confs = None if grd_confs is None else _by_level(grd_confs)
+    B = sat_feats[cfg.levels[0]].shape[0]
     if sat_extent_m is None:
         sat_extent_m = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
     sat_extent_m = jnp.broadcast_to(jnp.asarray(sat_extent_m, jnp.float32), (B,))
@@ -450,7 +464,4 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
             grd_confs=gc, damping_param=damping_param, reset_draws=draws,
         )
 
-    return jax.vmap(one)(
-        tuple(sat_feats), tuple(grd_feats), K_image, sat_extent_m, init_pose,
-        None if grd_confs is None else tuple(grd_confs), reset_draws,
-    )
+    return jax.vmap(one)(sat_feats, grd_feats, K_image, sat_extent_m, init_pose, grd_confs, reset_draws)

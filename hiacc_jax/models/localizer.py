@@ -1,0 +1,191 @@
+"""The end-to-end model: images -> feature pyramids -> coarse-to-fine LM -> pose (paper §3).
+
+Flax holds the two U-Nets (and the optional trainable damping); the pose optimizer is the pure
+:mod:`hiacc_jax.lm`. The forward returns the whole :class:`~hiacc_jax.lm.LMResult`, so training
+uses the pose after every step (the loss of spec §10) and inference the last one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from hiacc_jax import constants
+from hiacc_jax.config import LMConfig
+from hiacc_jax.lm import LMResult, optimize_pose_batched
+from hiacc_jax.models.unet import FeatureExtractor, UNetConfig, init_feature_extractor
+
+#: Side of a KITTI satellite tile in metres (512 px at 0.1958 m/px).
+KITTI_SAT_EXTENT_M = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The networks and the optimizer (hashable: a jit static argument).
+
+    Attributes:
+      unet: both branches' :class:`UNetConfig` (same architecture, separate weights).
+      lm: the pose optimizer; its levels must be among ``unet.levels``.
+      sat_extent_m: default side of the satellite map in metres (per call overridable).
+    """
+
+    unet: UNetConfig = UNetConfig.default()
+    lm: LMConfig = LMConfig()
+    sat_extent_m: float = KITTI_SAT_EXTENT_M
+
+    def __post_init__(self):
+        missing = [level for level in self.lm.levels if level not in self.unet.levels]
+        if missing:
+            raise ValueError(
+                f"LMConfig.levels {self.lm.levels} uses levels {missing} that UNetConfig.levels "
+                f"{self.unet.levels} does not compute"
+            )
+
+    @classmethod
+    def reference(cls, **overrides) -> ModelConfig:
+        """The authors' model and optimizer exactly (VGG16 U-Nets with their quirks, spec §4, §7)."""
+        return cls(unet=UNetConfig.reference(), lm=LMConfig.reference(), **overrides)
+
+    @classmethod
+    def compact(cls, divisor: int = 8, **overrides) -> ModelConfig:
+        """The default model with every network width divided by ``divisor`` (CPU scale)."""
+        return cls(unet=UNetConfig.compact(divisor), **overrides)
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+
+class CrossViewLocalizer(nn.Module):
+    """Satellite + ground U-Nets and the LM pose optimizer.
+
+    Parameters: ``features/{sat_net,grd_net}`` (the U-Nets) and, with ``lm.damping ==
+    "trainable"``, ``damping`` (3,) logits (the reference's ``damping`` tensor, init 0).
+    """
+
+    config: ModelConfig
+
+    def setup(self):
+        self.features = FeatureExtractor(self.config.unet)
+        if self.config.lm.damping == "trainable":
+            self.damping = self.param("damping", nn.initializers.zeros, (3,), jnp.float32)
+
+    def extract(self, sat, grd):
+        """Feature pyramids as ``({level: (B, A_l, A_l, C_l)}, {level: ...}, {level: conf})``."""
+        sat_pyr, grd_pyr = self.features(sat, grd)
+        levels = self.config.unet.levels
+        sat_feats = dict(zip(levels, sat_pyr.feats))
+        grd_feats = dict(zip(levels, grd_pyr.feats))
+        grd_confs = dict(zip(levels, grd_pyr.confs))
+        return sat_feats, grd_feats, grd_confs
+
+    def __call__(self, sat, grd, K, *, init_pose=None, reset_draws=None, sat_extent_m=None) -> LMResult:
+        """Localize a batch.
+
+        Args:
+          sat: (B, A, A, 3) aligned satellite tiles, RGB in [0, 1] (prior heading along +u).
+          grd: (B, H, W, 3) ground images, RGB in [0, 1].
+          K: (B, 3, 3) intrinsics of the ground images at (H, W).
+          init_pose: (B, 3) initial normalised pose (default zeros: the prior).
+          reset_draws: (B, S, 2) replacement shifts for the reference reset rule.
+          sat_extent_m: () or (B,) satellite map side in metres (default ``config.sat_extent_m``).
+        Returns:
+          :class:`LMResult` with a leading batch axis; ``pose`` (B, 3) normalised (ŝu, ŝv, θ̂).
+        """
+        if sat.ndim != 4 or grd.ndim != 4 or sat.shape[-1] != 3 or grd.shape[-1] != 3:
+            raise ValueError(f"expected sat (B, A, A, 3) and grd (B, H, W, 3), got {sat.shape}, {grd.shape}")
+        if K.shape != (grd.shape[0], 3, 3):
+            raise ValueError(f"K must be (B, 3, 3) = ({grd.shape[0]}, 3, 3), got {K.shape}")
+        sat_feats, grd_feats, grd_confs = self.extract(sat, grd)
+        cfg = self.config.lm
+        return optimize_pose_batched(
+            sat_feats,
+            grd_feats,
+            K,
+            grd_image_hw=tuple(grd.shape[1:3]),
+            cfg=cfg,
+            sat_extent_m=self.config.sat_extent_m if sat_extent_m is None else sat_extent_m,
+            init_pose=init_pose,
+            grd_confs=grd_confs if cfg.use_confidence else None,
+            damping_param=self.damping if cfg.damping == "trainable" else None,
+            reset_draws=reset_draws,
+        )
+
+
+def init_model(config: ModelConfig, rng, sat_hw=(512, 512), grd_hw=constants.GRD_IMAGE_HW) -> dict:
+    """Random variables ``{"params": ...}`` of ``CrossViewLocalizer(config)``.
+
+    The U-Net weights come from :func:`init_feature_extractor` (one RNG draw for the whole tree:
+    fast to compile on a CPU); the sizes only matter for shape checking.
+    """
+    del sat_hw, grd_hw  # parameters do not depend on the image sizes
+    params = {"features": init_feature_extractor(config.unet, rng)["params"]}
+    if config.lm.damping == "trainable":
+        params["damping"] = jnp.zeros((3,), jnp.float32)
+    return {"params": params}
+
+
+def params_from_reference_checkpoint(source, config: ModelConfig) -> dict:
+    """Model variables from the authors' ``state_dict`` (``.pth`` or ``.npz``, spec §4 keys)."""
+    from hiacc_jax.models.weights import import_reference_weights
+
+    imported = import_reference_weights(source, config.unet)
+    params = {"features": imported.params}
+    if config.lm.damping == "trainable":
+        if imported.damping is None:
+            raise ValueError(f"{source}: the checkpoint has no 'damping' tensor, but lm.damping='trainable'")
+        params["damping"] = jnp.asarray(imported.damping, jnp.float32).reshape(3)
+    return {"params": params}
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss (spec §10)
+
+LOSS_FORMS = ("reference", "sum")
+
+
+def pose_loss(poses, gt_pose, lm_cfg: LMConfig, *, form: str = "reference",
+              weights=(100.0, 100.0, 100.0)):
+    """Training loss over every iterate of the LM.
+
+    ``form="reference"`` (the authors' code, spec §10): for every step ``k``
+    ``L_k = w_lat·mean_B|ŝv_k − ŝv*| + w_lon·mean_B|ŝu_k − ŝu*| + w_θ·mean_B|θ̂_k − θ̂*|``, and the
+    loss is the mean of ``L_k`` over the steps (normalised units; ``w_θ = 0`` when the heading is
+    not estimated). ``form="sum"`` (the paper's Eq. 8): ``Σ_k mean_B (‖R̂_k − R*‖₁ + ‖t̂_k − t*‖₁)``
+    with ``R`` the 3×3 rotation (spec §2.4) and ``t = (sv, 0, −su)`` in metres; ``weights`` is not
+    used there.
+
+    Args:
+      poses: (B, S, 3) normalised pose after each step; gt_pose: (B, 3).
+      weights: (w_lat, w_lon, w_θ); ``w_lon = 0`` is the paper's "without longitudinal" ablation.
+    """
+    if form not in LOSS_FORMS:
+        raise ValueError(f"unknown loss form {form!r}; use one of {LOSS_FORMS}")
+    err = poses - gt_pose[:, None, :]
+    if form == "reference":
+        w_lat, w_lon, w_rot = weights
+        if not lm_cfg.active_dofs[2]:
+            w_rot = 0.0
+        per_step = (
+            w_lat * jnp.mean(jnp.abs(err[..., 1]), axis=0)
+            + w_lon * jnp.mean(jnp.abs(err[..., 0]), axis=0)
+            + w_rot * jnp.mean(jnp.abs(err[..., 2]), axis=0)
+        )
+        return jnp.mean(per_step)
+    scale = jnp.asarray(
+        [lm_cfg.shift_range_lon_m, lm_cfg.shift_range_lat_m, math.radians(lm_cfg.rotation_range_deg)],
+        poses.dtype,
+    )
+    p, g = poses * scale, gt_pose[:, None, :] * scale
+    t_err = jnp.abs(p[..., 1] - g[..., 1]) + jnp.abs(p[..., 0] - g[..., 0])  # (sv, −su) components
+
+    def rot(h):
+        c, s = jnp.cos(h), jnp.sin(h)
+        return jnp.stack([c, -s, s, c, jnp.ones_like(c)], axis=-1)  # the non-constant entries
+
+    r_err = jnp.sum(jnp.abs(rot(p[..., 2]) - rot(g[..., 2])), axis=-1)
+    return jnp.sum(jnp.mean(t_err + r_err, axis=0))
