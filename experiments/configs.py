@@ -1,0 +1,300 @@
+"""Named experiment configurations for ``python -m experiments.kitti`` and ``key=value`` overrides.
+
+``paper``      The paper's recipe (Adam 1e-4, batch 3, 2 epochs, full resolution: satellite 512²,
+               ground 256×1024, VGG16 U-Nets, 5 rounds × 3 levels of LM) with the default model,
+               i.e. the authors' geometric and network quirks fixed (``ModelConfig()``).
+               Expected: hours per epoch on a GPU; not a CPU job.
+``reference``  The authors' code exactly (``ModelConfig.reference()``, the reference data
+               pipeline, lr ``1e-4·(1 − epoch/100)`` with a fresh Adam every epoch); use it to
+               evaluate their released checkpoints:
+               ``python -m experiments.kitti eval --config reference --weights model.pth
+               --data-root KITTI``.
+``cpu``        CPU scale: compact U-Nets (widths / 8), satellite 256², ground 128×512, 3 LM rounds,
+               batch 4, a time budget of 12 minutes of training on the 2-core machine; with no
+               ``--data-root`` it trains on the synthetic world (300 frames, generated once).
+               Command: ``python -m experiments.kitti`` (the no-argument default).
+
+Overrides are dotted paths into :class:`ExperimentConfig`, values parsed as JSON when they parse
+(``train.epochs=3``, ``model.lm.n_iters=2``, ``data.grd_hw=[64,256]``, ``train.remat=true``) and as
+strings otherwise (``data.preset=reference``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hiacc_jax.config import LMConfig
+from hiacc_jax.models.localizer import ModelConfig
+from hiacc_jax.models.unet import UNetConfig
+from hiacc_jax.train import DataConfig, TrainConfig, config_to_dict
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """The synthetic world generated when no ``--data-root`` is given (cached by these values).
+
+    frames: total over train/test1/test2 (70/15/15 %); frames_per_drive: drive length;
+    seed: world seed; town_side_m: built square side; workers: rendering processes.
+    Ground views are rendered at the real calibration's 1224×370 (the reader checks the image
+    against ``S_rect_02``) and resized by the reader to ``data.grd_hw``.
+    """
+
+    frames: int = 300
+    seed: int = 0
+    frames_per_drive: int = 20
+    town_side_m: float = 400.0
+    town_margin_m: float = 60.0
+    road_spacing_m: tuple[float, float] = (55.0, 110.0)
+    workers: int = 2
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation: splits (``<root>/<split>_files.txt``), batch, figure samples per split,
+    and whether ``train`` also evaluates the untrained model as a baseline."""
+
+    splits: tuple[str, ...] = ("test1", "test2")
+    batch_size: int = 4
+    figure_samples: int = 3
+    untrained_baseline: bool = False
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str
+    model: ModelConfig = ModelConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+    synthetic: SyntheticConfig = SyntheticConfig()
+    description: str = ""
+
+
+def paper() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="paper",
+        model=ModelConfig(),
+        data=DataConfig(sat_side_px=512, grd_hw=(256, 1024), preset="default"),
+        train=TrainConfig(
+            batch_size=3,
+            epochs=2,
+            learning_rate=1e-4,
+            checkpoint_every_steps=1000,
+            eval_batch_size=3,
+        ),
+        eval=EvalConfig(batch_size=3),
+        description="paper recipe, default (fixed) model, full resolution",
+    )
+
+
+def reference() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="reference",
+        model=ModelConfig.reference(),
+        data=DataConfig(sat_side_px=512, grd_hw=(256, 1024), preset="reference"),
+        train=TrainConfig(
+            batch_size=3,
+            epochs=2,
+            learning_rate=1e-4,
+            lr_schedule="reference",
+            reset_optimizer_each_epoch=True,
+            checkpoint_every_steps=1000,
+            eval_batch_size=3,
+        ),
+        eval=EvalConfig(batch_size=3),
+        description="the authors' code exactly (model, data pipeline, lr schedule)",
+    )
+
+
+def cpu() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="cpu",
+        model=ModelConfig(unet=UNetConfig.compact(8), lm=LMConfig(n_iters=3)),
+        data=DataConfig(sat_side_px=256, grd_hw=(128, 512), preset="default", num_workers=2),
+        train=TrainConfig(
+            batch_size=4,
+            epochs=40,
+            learning_rate=1e-3,
+            checkpoint_every_steps=100,
+            max_train_seconds=720.0,
+            eval_batch_size=4,
+            log_every_steps=5,
+            val_fraction=0.1,
+        ),
+        eval=EvalConfig(batch_size=4, untrained_baseline=True),
+        description="CPU scale: compact U-Nets, satellite 256², ground 128x512, 3 LM rounds, "
+        "12 minutes of training",
+    )
+
+
+CONFIGS = {"paper": paper, "reference": reference, "cpu": cpu}
+
+
+def get_config(name: str) -> ExperimentConfig:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown config {name!r}; choose one of {sorted(CONFIGS)}")
+    return CONFIGS[name]()
+
+
+# ----------------------------------------------------------------------------------------------
+# Overrides
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _coerce(current: Any, value: Any, where: str) -> Any:
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if isinstance(current, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if isinstance(current, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if isinstance(current, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+
+        def tup(v):
+            return tuple(tup(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+        return tup(value)
+    if isinstance(current, str):
+        return value if isinstance(value, str) else json.dumps(value)
+    return value
+
+
+def _replace_path(obj: Any, path: list[str], value: Any, full: str) -> Any:
+    if not dataclasses.is_dataclass(obj):
+        raise ValueError(f"override {full!r}: {'.'.join(path)} does not name a config field")
+    names = [f.name for f in dataclasses.fields(obj)]
+    head = path[0]
+    if head not in names:
+        raise ValueError(
+            f"override {full!r}: {type(obj).__name__} has no field {head!r} "
+            f"(fields: {', '.join(names)})"
+        )
+    current = getattr(obj, head)
+    if len(path) == 1:
+        if dataclasses.is_dataclass(current):
+            raise ValueError(f"override {full!r}: {head!r} is a section; set one of its fields")
+        new = _coerce(current, value, full)
+    else:
+        new = _replace_path(current, path[1:], value, full)
+    return dataclasses.replace(obj, **{head: new})
+
+
+def apply_overrides(exp: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:
+    """``exp`` with every ``a.b.c=value`` of ``overrides`` applied (left to right).
+
+    Errors name the bad override: a missing ``=``, an unknown field (listing the valid ones), a
+    value of the wrong type, or a value the config's own validation rejects.
+    """
+    for text in overrides:
+        if "=" not in text:
+            raise ValueError(f"override {text!r} is not key=value")
+        key, raw = text.split("=", 1)
+        path = [p for p in key.strip().split(".") if p]
+        if not path:
+            raise ValueError(f"override {text!r} has an empty key")
+        try:
+            exp = _replace_path(exp, path, _parse_value(raw), text)
+        except (TypeError, ValueError) as e:
+            if str(e).startswith("override"):
+                raise
+            raise ValueError(f"override {text!r}: {e}") from e
+    return exp
+
+
+def describe(exp: ExperimentConfig) -> dict:
+    return config_to_dict(exp)
+
+
+# ----------------------------------------------------------------------------------------------
+# The synthetic world, generated once
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "hiacc_jax" / "synthetic"
+
+
+def synthetic_key(spec: SyntheticConfig) -> str:
+    """Folder name of a synthetic world: the values that change its content (not ``workers``)."""
+    content = {k: v for k, v in dataclasses.asdict(spec).items() if k != "workers"}
+    digest = hashlib.sha1(json.dumps(content, sort_keys=True).encode()).hexdigest()[:10]
+    return f"world-{spec.frames}f-seed{spec.seed}-{digest}"
+
+
+def ensure_synthetic_dataset(
+    spec: SyntheticConfig, cache_dir: str | os.PathLike | None = None, progress: bool = True
+) -> tuple[Path, bool]:
+    """The synthetic world's root for ``spec``, generated once; returns ``(root, generated_now)``.
+
+    Generation writes into a temporary sibling folder and renames it when complete, so an
+    interrupted generation is never mistaken for a finished one.
+    """
+    from hiacc_jax.data.synthetic import write_dataset
+    from hiacc_jax.data.synthetic_town import TownConfig
+
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    root = cache / synthetic_key(spec)
+    if (root / "synthetic_world.json").is_file():
+        return root, False
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=root.name + ".partial-", dir=cache))
+    try:
+        write_dataset(
+            tmp,
+            frames=spec.frames,
+            seed=spec.seed,
+            frames_per_drive=spec.frames_per_drive,
+            town=TownConfig(
+                side_m=spec.town_side_m,
+                margin_m=spec.town_margin_m,
+                road_spacing_m=tuple(spec.road_spacing_m),
+            ),
+            ground_scale=1.0,
+            workers=spec.workers,
+            progress=progress,
+        )
+        try:
+            os.replace(tmp, root)
+        except OSError:
+            if not (root / "synthetic_world.json").is_file():  # not a concurrent twin
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return root, True
+
+
+__all__ = [
+    "CONFIGS",
+    "EvalConfig",
+    "ExperimentConfig",
+    "SyntheticConfig",
+    "apply_overrides",
+    "default_cache_dir",
+    "describe",
+    "ensure_synthetic_dataset",
+    "get_config",
+    "synthetic_key",
+]

@@ -1,0 +1,241 @@
+"""``python -m experiments.kitti [train|eval] [--config paper|reference|cpu] [--data-root R]
+[--weights model.pth] [--run-dir D] [key=value ...]``
+
+* no arguments: generate the synthetic world once (cached), train the ``cpu`` config (about 12
+  minutes on 2 cores), evaluate test1 and test2 (and the untrained model as a baseline), print the
+  paper-style table; it says plainly that it ran on synthetic data.
+* ``train``: train a config (``--resume`` continues ``--run-dir``), then evaluate its best
+  (validation) checkpoint on the test splits.
+* ``eval``: evaluate ``--weights`` (the authors' ``.pth``/``.npz``; use ``--config reference``),
+  a run's best checkpoint (``--run-dir``), or the untrained model (``--untrained``).
+
+Everything is importable: :func:`run` returns the summaries; the logic lives in
+:mod:`hiacc_jax.train`, :mod:`hiacc_jax.evaluate` and :mod:`experiments.configs`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+from experiments import configs
+
+SYNTHETIC_NOTICE = (
+    "NOTE: this ran on the SYNTHETIC world ({root}), not on KITTI; these numbers describe the "
+    "synthetic benchmark only. Pass --data-root for the real data."
+)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.kitti", description=__doc__.split("\n\n")[0].replace("``", "")
+    )
+    ap.add_argument("mode", nargs="?", choices=("train", "eval"), default="train")
+    ap.add_argument(
+        "--config",
+        default=None,
+        choices=sorted(configs.CONFIGS),
+        help="named config (default: cpu; eval of a --run-dir uses the run's own)",
+    )
+    ap.add_argument(
+        "--data-root",
+        default=None,
+        help="KITTI-layout root; default: the synthetic world (generated once)",
+    )
+    ap.add_argument(
+        "--cache-dir",
+        default=None,
+        help=f"where the synthetic world is cached (default {configs.default_cache_dir()})",
+    )
+    ap.add_argument(
+        "--weights", default=None, help="eval: the authors' checkpoint (.pth needs torch, or .npz)"
+    )
+    ap.add_argument(
+        "--vgg16",
+        default=None,
+        help="train: torchvision vgg16-397923af.pth for the encoders' initialisation",
+    )
+    ap.add_argument(
+        "--run-dir", default=None, help="training run directory (default runs/<config>-<time>)"
+    )
+    ap.add_argument("--resume", action="store_true", help="train: continue --run-dir")
+    ap.add_argument("--untrained", action="store_true", help="eval: the randomly initialised model")
+    ap.add_argument("--out", default=None, help="eval: output directory (default <run-dir>/eval)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.epilog = "key=value overrides (anywhere on the line): e.g. train.epochs=3 model.lm.n_iters=2"
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # key=value tokens are overrides wherever they stand (argparse cannot mix an optional
+    # positional with a variable-length one).
+    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
+    rest = [a for a in argv if not ("=" in a and not a.startswith("-"))]
+    args = ap.parse_args(rest)
+    args.overrides = overrides
+    return args
+
+
+def _data_root(exp, args) -> tuple[str, bool]:
+    if args.data_root:
+        root = Path(args.data_root)
+        if not root.is_dir():
+            raise SystemExit(f"--data-root {root} is not a directory")
+        return str(root.absolute()), False
+    root, generated = configs.ensure_synthetic_dataset(
+        exp.synthetic, args.cache_dir, progress=not args.quiet
+    )
+    print(
+        ("generated" if generated else "using cached") + f" synthetic world at {root}", flush=True
+    )
+    return str(root.absolute()), True
+
+
+def _print_tables(title: str, summaries: dict, notice: str | None) -> str:
+    from hiacc_jax.evaluate import format_tables
+
+    text = format_tables(summaries, title)
+    if notice:
+        text += "\n" + notice + "\n"
+    print(text, flush=True)
+    return text
+
+
+def run(argv: list[str] | None = None) -> dict:
+    """The CLI as a function; returns ``{"summaries": {row name: summary}, "run_dir": ...}``."""
+    import jax
+
+    from hiacc_jax import evaluate as ev
+    from hiacc_jax import train as tr
+
+    args = parse_args(argv)
+    t0 = time.perf_counter()
+    name = args.config or "cpu"
+    exp = configs.get_config(name)
+    run_record = None
+    if args.mode == "eval" and args.run_dir and not args.config:
+        run_record = tr.read_run_config(Path(args.run_dir))
+        if run_record is None:
+            raise SystemExit(f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}")
+        exp = dataclasses.replace(
+            exp,
+            model=tr.config_from_dict(tr.ModelConfig, run_record["model"]),
+            data=tr.config_from_dict(tr.DataConfig, run_record["data"]),
+        )
+    exp = configs.apply_overrides(exp, args.overrides)
+    if args.vgg16:
+        exp = dataclasses.replace(
+            exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)
+        )
+    root, synthetic = _data_root(exp, args)
+    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=root))
+    notice = SYNTHETIC_NOTICE.format(root=root) if synthetic else None
+
+    mesh = ev.make_mesh()
+    splits = ev.kitti_test_splits(
+        root,
+        exp.model,
+        sat_side_px=exp.data.sat_side_px,
+        grd_hw=exp.data.grd_hw,
+        preset=exp.data.preset,
+        names=exp.eval.splits,
+    )
+    record = {
+        "experiment": configs.describe(exp),
+        "synthetic": synthetic,
+        "command": [
+            "python",
+            "-m",
+            "experiments.kitti",
+            *(argv if argv is not None else sys.argv[1:]),
+        ],
+    }
+    common = dict(
+        batch_size=exp.eval.batch_size,
+        mesh=mesh,
+        seed=exp.train.seed,
+        num_workers=exp.data.num_workers,
+        progress=not args.quiet,
+        figure_samples=exp.eval.figure_samples,
+        config_record=record,
+    )
+    rows: dict[str, dict] = {}
+
+    def untrained_params():
+        return tr.init_train_state(
+            exp.model, dataclasses.replace(exp.train, vgg16_weights="")
+        ).params
+
+    if args.mode == "train":
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir = Path(args.run_dir or f"runs/{exp.name}-{stamp}")
+        result = tr.train(
+            exp.model,
+            exp.data,
+            exp.train,
+            run_dir,
+            resume=args.resume,
+            mesh=mesh,
+            progress=not args.quiet,
+            extra_record={
+                "eval": configs.describe(exp)["eval"],
+                "synthetic": synthetic,
+                "command": record["command"],
+            },
+        )
+        print(
+            f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
+            f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
+            f"at step {result.best_step}",
+            flush=True,
+        )
+        if exp.eval.untrained_baseline:
+            # The run's starting point (seeded init, plus VGG16 encoders when given).
+            params0 = tr.init_train_state(exp.model, exp.train).params
+            params0 = jax.device_put(params0, ev.replicated(mesh))
+            base = ev.evaluate_splits(
+                params0, exp.model, splits, run_dir / "eval_untrained", title="untrained", **common
+            )
+            rows.update({f"{k} untrained": v for k, v in base.items()})
+        params, _ = tr.load_run_params(run_dir, "best")
+        out_dir = Path(args.out) if args.out else run_dir / "eval"
+        title = f"trained ({exp.name}, step {result.best_step})"
+        record["train_seconds"] = result.train_seconds
+    else:
+        if sum(bool(x) for x in (args.weights, args.run_dir, args.untrained)) != 1:
+            raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
+        if args.weights:
+            from hiacc_jax.models.localizer import params_from_reference_checkpoint
+
+            params = params_from_reference_checkpoint(args.weights, exp.model)["params"]
+            title = f"weights {Path(args.weights).name} ({exp.name})"
+        elif args.run_dir:
+            params, _ = tr.load_run_params(args.run_dir, "best")
+            title = f"run {args.run_dir} (best)"
+        else:
+            params = untrained_params()
+            title = f"untrained ({exp.name})"
+        default_out = (
+            Path(args.run_dir) / "eval"
+            if args.run_dir
+            else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        )
+        out_dir = Path(args.out) if args.out else default_out
+        run_dir = None
+    params = jax.device_put(params, ev.replicated(mesh))
+    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
+    rows.update(
+        {f"{k} {'trained' if args.mode == 'train' else 'model'}": v for k, v in summaries.items()}
+    )
+    _print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
+    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+    return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir, "synthetic": synthetic}
+
+
+def main(argv: list[str] | None = None) -> int:
+    run(argv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
