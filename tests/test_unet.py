@@ -1,4 +1,4 @@
-"""Tests of hiacc_jax.models.unet: parity with the reference dump, shapes, normalisation, variants."""
+"""Tests of hiacc_jax.models.unet: parity with the reference dump, shapes, norms, variants."""
 
 import os
 from pathlib import Path
@@ -21,7 +21,9 @@ from hiacc_jax.models.unet import (
 )
 
 PARITY_DIR = Path(
-    os.environ.get("HIACC_PARITY_DIR", Path(__file__).resolve().parents[1] / ".." / "shared" / "parity")
+    os.environ.get(
+        "HIACC_PARITY_DIR", Path(__file__).resolve().parents[1] / ".." / "shared" / "parity"
+    )
 )
 
 
@@ -123,8 +125,9 @@ def test_batch_independence():
     # Replace samples 0 and 2 by other images: sample 1 must not change.
     changed = apply(params, x.at[0].set(_images(7, (24, 72, 3))).at[2].set(1.0))
     single = apply(params, x[1:2])
-    for a, b, c in zip(jax.tree.leaves(full), jax.tree.leaves(changed), jax.tree.leaves(single),
-                       strict=True):
+    for a, b, c in zip(
+        jax.tree.leaves(full), jax.tree.leaves(changed), jax.tree.leaves(single), strict=True
+    ):
         np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(np.asarray(a[1]), np.asarray(c[0]), rtol=1e-5, atol=1e-7)
     assert not np.allclose(np.asarray(full.feats[0][0]), np.asarray(changed.feats[0][0]))
@@ -135,13 +138,15 @@ def test_layouts_agree():
     variables = init_feature_extractor(base, jax.random.key(8))
     sat, grd = _images(9, (1, 36, 44, 3)), _images(10, (1, 21, 70, 3))
     a = _apply(base, variables, sat, grd)
-    b = _apply(UNetConfig.compact(divisor=4, levels=(0, 1, 2, 3), layout="NCHW"), variables, sat, grd)
+    b = _apply(
+        UNetConfig.compact(divisor=4, levels=(0, 1, 2, 3), layout="NCHW"), variables, sat, grd
+    )
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
 
 
 def test_default_vs_reference_differences():
-    """default(x) = reference((x - mean) / std) except: relu at level 0, single-sigmoid confidence."""
+    """default(x) = reference((x - mean) / std) but relu at level 0 and single-sigmoid confs."""
     ref_cfg = UNetConfig.compact(divisor=4, variant="reference")
     def_cfg = UNetConfig.compact(divisor=4, variant="default")
     variables = init_feature_extractor(ref_cfg, jax.random.key(11))
@@ -158,14 +163,16 @@ def test_default_vs_reference_differences():
     assert np.any(np.asarray(ref.feats[0]) < 0) and np.all(np.asarray(new.feats[0]) >= 0)
     # Levels 1, 2: identical (the decoder starts with a relu).
     for k in (1, 2):
-        np.testing.assert_allclose(np.asarray(new.feats[k]), np.asarray(ref.feats[k]), rtol=1e-4,
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(new.feats[k]), np.asarray(ref.feats[k]), rtol=1e-4, atol=1e-6
+        )
     # Confidence: reference c = sigmoid(-s), default = s, so s = -logit(c).
     for k in range(3):
         c = np.asarray(ref.confs[k], np.float64)
         assert c.min() > 0.2689 and c.max() < 0.5
-        np.testing.assert_allclose(np.asarray(new.confs[k]), -np.log(c / (1 - c)), rtol=1e-4,
-                                   atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(new.confs[k]), -np.log(c / (1 - c)), rtol=1e-4, atol=1e-5
+        )
 
 
 # Primitives -----------------------------------------------------------------------------------
@@ -196,7 +203,9 @@ def test_count_conv_flops_matches_xla():
     cfg = UNetConfig.compact(divisor=4, levels=(0, 1, 2, 3))
     variables = init_feature_extractor(cfg, jax.random.key(0))
     x = jnp.zeros((1, 32, 40, 3))
-    compiled = jax.jit(UNet(cfg).apply).lower({"params": variables["params"]["sat_net"]}, x).compile()
+    compiled = (
+        jax.jit(UNet(cfg).apply).lower({"params": variables["params"]["sat_net"]}, x).compile()
+    )
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     if not cost or "flops" not in cost:
@@ -207,9 +216,14 @@ def test_count_conv_flops_matches_xla():
     assert count_conv_flops(cfg, (32, 40)) > 1.05 * analytic  # padded taps matter at this size
     # VGG16 at 512x512, levels 0..2: the hand count of the benchmark (spec §4 shapes).
     assert count_conv_flops(UNetConfig.default(), (512, 512)) == 2 * 9 * (
-        512**2 * (3 * 64 + 64 * 64) + 256**2 * (64 * 128 + 128 * 128)
-        + 128**2 * (128 * 256 + 2 * 256 * 256) + 128**2 * (384 * 128 + 128 * 128)
-        + 256**2 * (192 * 64 + 64 * 64) + 64**2 * 256 + 128**2 * 128 + 256**2 * 64
+        512**2 * (3 * 64 + 64 * 64)
+        + 256**2 * (64 * 128 + 128 * 128)
+        + 128**2 * (128 * 256 + 2 * 256 * 256)
+        + 128**2 * (384 * 128 + 128 * 128)
+        + 256**2 * (192 * 64 + 64 * 64)
+        + 64**2 * 256
+        + 128**2 * 128
+        + 256**2 * 64
     )
 
 

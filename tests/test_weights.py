@@ -19,12 +19,26 @@ from hiacc_jax.models.weights import (
 )
 
 PARITY_DIR = Path(
-    os.environ.get("HIACC_PARITY_DIR", Path(__file__).resolve().parents[1] / ".." / "shared" / "parity")
+    os.environ.get(
+        "HIACC_PARITY_DIR", Path(__file__).resolve().parents[1] / ".." / "shared" / "parity"
+    )
 )
 # torchvision VGG16 `features` convs: index -> (out, in).
-VGG16_CONVS = {0: (64, 3), 2: (64, 64), 5: (128, 64), 7: (128, 128), 10: (256, 128),
-               12: (256, 256), 14: (256, 256), 17: (512, 256), 19: (512, 512), 21: (512, 512),
-               24: (512, 512), 26: (512, 512), 28: (512, 512)}
+VGG16_CONVS = {
+    0: (64, 3),
+    2: (64, 64),
+    5: (128, 64),
+    7: (128, 128),
+    10: (256, 128),
+    12: (256, 256),
+    14: (256, 256),
+    17: (512, 256),
+    19: (512, 512),
+    21: (512, 512),
+    24: (512, 512),
+    26: (512, 512),
+    28: (512, 512),
+}
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +47,10 @@ def compact_state_dict():
     cfg = UNetConfig.compact(levels=(0, 1, 2, 3))
     params = init_feature_extractor(cfg, jax.random.key(0))["params"]
     rng = np.random.default_rng(0)
-    sd = {k: rng.standard_normal(v.shape).astype(np.float32)
-          for k, v in export_reference_state_dict(params).items()}
+    sd = {
+        k: rng.standard_normal(v.shape).astype(np.float32)
+        for k, v in export_reference_state_dict(params).items()
+    }
     sd["damping"] = np.array([[0.1, 0.2, 0.3]], np.float32)
     return sd
 
@@ -77,9 +93,13 @@ def test_import_peer_weights_npz():
     out = import_reference_weights(path, UNetConfig.reference())
     assert _check_matches(out.params, sd) == 2 * (14 + 4 + 3)
     np.testing.assert_array_equal(out.damping, sd["damping"])
-    assert out.unused_keys == tuple(sorted(
-        f"{b}.{m}" for b in ("GrdFeatureNet", "SatFeatureNet")
-        for m in ("conf3.1.weight", "conv_dec3.1.weight", "conv_dec3.3.weight")))
+    assert out.unused_keys == tuple(
+        sorted(
+            f"{b}.{m}"
+            for b in ("GrdFeatureNet", "SatFeatureNet")
+            for m in ("conf3.1.weight", "conv_dec3.1.weight", "conv_dec3.3.weight")
+        )
+    )
     full = import_reference_weights(path, UNetConfig.default(levels=(0, 1, 2, 3), layout="NCHW"))
     assert full.unused_keys == () and _check_matches(full.params, sd) == 2 * 24
 
@@ -91,7 +111,9 @@ def test_import_npz_mapping_and_export_round_trip(tmp_path, compact_state_dict):
     from_file = import_reference_weights(path, cfg)
     from_map = import_reference_weights(compact_state_dict, cfg)
     assert _check_matches(from_file.params, compact_state_dict) == 2 * 24
-    for a, b in zip(jax.tree.leaves(from_file.params), jax.tree.leaves(from_map.params), strict=True):
+    for a, b in zip(
+        jax.tree.leaves(from_file.params), jax.tree.leaves(from_map.params), strict=True
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     back = export_reference_state_dict(from_file.params, from_file.damping)
     assert back.keys() == compact_state_dict.keys()
@@ -150,18 +172,22 @@ def test_import_torchvision_vgg16_pth(tmp_path):
             if module.startswith("conv") and not module.startswith("conv_dec"):
                 idx = int(module[4:])
                 w = sd[f"features.{idx}.weight"].numpy()
-                np.testing.assert_array_equal(np.asarray(new[branch][module]["kernel"]),
-                                              w.transpose(2, 3, 1, 0))
-                np.testing.assert_array_equal(np.asarray(new[branch][module]["bias"]),
-                                              sd[f"features.{idx}.bias"].numpy())
+                np.testing.assert_array_equal(
+                    np.asarray(new[branch][module]["kernel"]), w.transpose(2, 3, 1, 0)
+                )
+                np.testing.assert_array_equal(
+                    np.asarray(new[branch][module]["bias"]), sd[f"features.{idx}.bias"].numpy()
+                )
             else:  # decoders and confidence heads keep their init
                 for leaf in params[branch][module]:
                     assert new[branch][module][leaf] is params[branch][module][leaf]
-    assert sorted(int(m[4:]) for m in new["sat_net"] if m[:4] == "conv" and m[4:].isdigit()) == list(
-        VGG16_ENCODER_INDICES)
+    assert sorted(
+        int(m[4:]) for m in new["sat_net"] if m[:4] == "conv" and m[4:].isdigit()
+    ) == list(VGG16_ENCODER_INDICES)
     # The input params are not modified.
-    assert not np.array_equal(np.asarray(params["sat_net"]["conv0"]["bias"]),
-                              np.asarray(new["sat_net"]["conv0"]["bias"]))
+    assert not np.array_equal(
+        np.asarray(params["sat_net"]["conv0"]["bias"]), np.asarray(new["sat_net"]["conv0"]["bias"])
+    )
 
 
 # Errors ----------------------------------------------------------------------------------------
@@ -181,8 +207,11 @@ def test_missing_key(compact_state_dict):
 
 
 def test_wrong_shape_names_key_and_both_shapes(compact_state_dict):
-    with pytest.raises(ValueError, match=r"'(Sat|Grd)FeatureNet\.\S+' has shape \(\d+, \d+, 3, 3\), "
-                                         r"but the model \(config\) expects \(\d+, \d+, 3, 3\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"'(Sat|Grd)FeatureNet\.\S+' has shape \(\d+, \d+, 3, 3\), "
+        r"but the model \(config\) expects \(\d+, \d+, 3, 3\)",
+    ):
         import_reference_weights(compact_state_dict, UNetConfig.reference())
     sd = dict(compact_state_dict)
     sd["GrdFeatureNet.conv7.bias"] = np.zeros(5, np.float32)
@@ -192,11 +221,15 @@ def test_wrong_shape_names_key_and_both_shapes(compact_state_dict):
     sd["SatFeatureNet.conf0.1.weight"] = np.zeros((1, 32, 9), np.float32)
     with pytest.raises(ValueError, match=r"'SatFeatureNet.conf0.1.weight' .*4-D"):
         import_reference_weights(sd, UNetConfig.compact())
-    vgg = {f"features.{i}.weight": np.zeros((o, c, 3, 3), np.float32)
-           for i, (o, c) in VGG16_CONVS.items()}
+    vgg = {
+        f"features.{i}.weight": np.zeros((o, c, 3, 3), np.float32)
+        for i, (o, c) in VGG16_CONVS.items()
+    }
     vgg.update({f"features.{i}.bias": np.zeros(o, np.float32) for i, (o, c) in VGG16_CONVS.items()})
     params = init_feature_extractor(UNetConfig.compact(), jax.random.key(0))["params"]
-    with pytest.raises(ValueError, match=r"'features.0.weight' has shape \(64, 3, 3, 3\).*\(8, 3, 3, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"'features.0.weight' has shape \(64, 3, 3, 3\).*\(8, 3, 3, 3\)"
+    ):
         import_torchvision_vgg16(vgg, params)
 
 
@@ -213,9 +246,14 @@ def test_unknown_layouts(compact_state_dict):
     sd = dict(compact_state_dict, **{"SatFeatureNet.extra.weight": np.zeros(3, np.float32)})
     with pytest.raises(ValueError, match="unknown keys.*SatFeatureNet.extra.weight"):
         import_reference_weights(sd, cfg)
-    assert import_reference_weights(sd, cfg, strict=False).unused_keys[-1] == "SatFeatureNet.extra.weight"
+    assert (
+        import_reference_weights(sd, cfg, strict=False).unused_keys[-1]
+        == "SatFeatureNet.extra.weight"
+    )
     # HWIO-stored kernels (already Flax layout) load when declared as such.
-    hwio = {k: (v.transpose(2, 3, 1, 0) if v.ndim == 4 else v) for k, v in compact_state_dict.items()}
+    hwio = {
+        k: (v.transpose(2, 3, 1, 0) if v.ndim == 4 else v) for k, v in compact_state_dict.items()
+    }
     a = import_reference_weights(hwio, cfg, kernel_layout="HWIO")
     b = import_reference_weights(compact_state_dict, cfg)
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):

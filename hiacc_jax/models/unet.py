@@ -14,7 +14,7 @@ Internally the convolutions run in `UNetConfig.layout` ("NHWC" or "NCHW"); the i
 once and the outputs once. Kernels are always stored HWIO (Flax convention), whatever the layout,
 so parameters are interchangeable between layouts.
 
-Architecture (spec §4; VGG16 `features` indices in brackets, all convs 3x3 / stride 1 / zero pad 1)::
+Architecture (spec §4; VGG16 `features` indices in brackets; convs 3x3, stride 1, zero pad 1)::
 
     x2  = conv2(relu(conv0(x)))                       [0, 2]     w0 -> w0      1/1
     x3  = maxpool(x2)                                                          1/2
@@ -68,8 +68,11 @@ ENCODER_CONVS = (("conv0", "conv2"), ("conv5", "conv7"), ("conv10", "conv12", "c
 
 _VARIANTS = ("reference", "default")
 _LAYOUTS = ("NHWC", "NCHW")
-_PRECISIONS = {"default": lax.Precision.DEFAULT, "high": lax.Precision.HIGH,
-               "highest": lax.Precision.HIGHEST}
+_PRECISIONS = {
+    "default": lax.Precision.DEFAULT,
+    "high": lax.Precision.HIGH,
+    "highest": lax.Precision.HIGHEST,
+}
 _NORM_EPS = 1e-12
 
 
@@ -118,7 +121,7 @@ class UNetConfig:
             or list(levels) != sorted(set(levels))
         ):
             raise ValueError(
-                f"UNetConfig.levels must be strictly increasing values from (0, 1, 2, 3), got {levels!r}"
+                f"UNetConfig.levels must increase strictly, values in (0, 1, 2, 3), got {levels!r}"
             )
         enc = tuple(self.encoder_widths)
         dec = tuple(tuple(d) for d in self.decoder_widths)
@@ -126,7 +129,7 @@ class UNetConfig:
             raise ValueError(f"UNetConfig.encoder_widths must be 3 positive ints, got {enc!r}")
         if len(dec) != 3 or any(len(d) != 2 or min(d) < 1 for d in dec):
             raise ValueError(
-                f"UNetConfig.decoder_widths must be 3 (mid, out) pairs of positive ints, got {dec!r}"
+                f"UNetConfig.decoder_widths must be 3 (mid, out) pairs of ints > 0, got {dec!r}"
             )
         # Normalise to tuples so that equal configs hash equally.
         object.__setattr__(self, "levels", levels)
@@ -362,7 +365,7 @@ class FeatureExtractor(nn.Module):
     def __call__(
         self, sat_images: jax.Array, grd_images: jax.Array
     ) -> tuple[FeaturePyramid, FeaturePyramid]:
-        """sat_images (B, A, A, 3), grd_images (B, H, W, 3), RGB in [0, 1] -> (sat, grd) pyramids."""
+        """sat_images (B, A, A, 3), grd_images (B, H, W, 3), RGB in [0, 1] -> (sat, grd)."""
         return self.sat_net(sat_images), self.grd_net(grd_images)
 
     def sat(self, sat_images: jax.Array) -> FeaturePyramid:
@@ -392,7 +395,7 @@ def init_feature_extractor(config: UNetConfig, rng: jax.Array) -> dict:
             fan_in = int(np.prod(s.shape[:-1]))
             # variance_scaling(2, fan_in, truncated_normal): std of N(0,1) cut at +-2 is 0.8796.
             std = np.sqrt(2.0 / fan_in) / 0.87962566103423978
-            values.append(jnp.asarray((flat[offset:offset + n] * std).reshape(s.shape)))
+            values.append(jnp.asarray((flat[offset : offset + n] * std).reshape(s.shape)))
             offset += n
         else:
             values.append(jnp.zeros(s.shape, s.dtype))
@@ -408,15 +411,23 @@ def _truncated_normal_flat(rng: jax.Array, n: int) -> jax.Array:
     return jax.random.truncated_normal(rng, -2.0, 2.0, (n,), jnp.float32)
 
 
-def conv_shapes(config: UNetConfig, image_hw: tuple[int, int]) -> list[tuple[str, int, int, int, int]]:
+def conv_shapes(
+    config: UNetConfig, image_hw: tuple[int, int]
+) -> list[tuple[str, int, int, int, int]]:
     """`(name, H, W, C_in, C_out)` of every 3x3 convolution `UNet(config)` runs on `image_hw`."""
     w0, w1, w2 = config.encoder_widths
     hw = [tuple(image_hw)]  # full, 1/2, 1/4, 1/8 resolution (floor-mode pools)
     for _ in range(3):
         hw.append((hw[-1][0] // 2, hw[-1][1] // 2))
-    convs = [("conv0", *hw[0], 3, w0), ("conv2", *hw[0], w0, w0),
-             ("conv5", *hw[1], w0, w1), ("conv7", *hw[1], w1, w1),
-             ("conv10", *hw[2], w1, w2), ("conv12", *hw[2], w2, w2), ("conv14", *hw[2], w2, w2)]
+    convs = [
+        ("conv0", *hw[0], 3, w0),
+        ("conv2", *hw[0], w0, w0),
+        ("conv5", *hw[1], w0, w1),
+        ("conv7", *hw[1], w1, w1),
+        ("conv10", *hw[2], w1, w2),
+        ("conv12", *hw[2], w2, w2),
+        ("conv14", *hw[2], w2, w2),
+    ]
     level_hw = {0: hw[3], 1: hw[2], 2: hw[1], 3: hw[0]}
     skip_ch = {1: w1, 2: w0, 3: w0}
     ch = {0: w2}

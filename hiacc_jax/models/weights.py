@@ -119,7 +119,7 @@ def _clean_state_dict(raw: Mapping, source: str) -> dict[str, np.ndarray]:
         raise ValueError(f"{source}: the state_dict is empty")
     keys = list(raw)
     if all(k.startswith("module.") for k in keys):
-        raw = {k[len("module."):]: v for k, v in raw.items()}
+        raw = {k[len("module.") :]: v for k, v in raw.items()}
     out = {}
     for k, v in raw.items():
         a = np.asarray(v)
@@ -154,11 +154,19 @@ def detect_checkpoint_layout(state_dict: Mapping[str, object], source: str = "st
 
 def _check_kernel_layout(kernel_layout: str) -> None:
     if kernel_layout not in KERNEL_LAYOUTS:
-        raise ValueError(f"unknown kernel layout {kernel_layout!r}: expected one of {KERNEL_LAYOUTS}")
+        raise ValueError(
+            f"unknown kernel layout {kernel_layout!r}: expected one of {KERNEL_LAYOUTS}"
+        )
 
 
-def _to_flax(array: np.ndarray, key: str, leaf: str, kernel_layout: str,
-             expected_shape: tuple[int, ...], source: str) -> jax.Array:
+def _to_flax(
+    array: np.ndarray,
+    key: str,
+    leaf: str,
+    kernel_layout: str,
+    expected_shape: tuple[int, ...],
+    source: str,
+) -> jax.Array:
     if leaf == "kernel":
         if array.ndim != 4:
             raise ValueError(
@@ -193,7 +201,7 @@ def _flax_to_reference_key(branch: str, module: str, leaf: str) -> str:
 
 
 def expected_param_shapes(config: UNetConfig) -> dict:
-    """Param shapes of `FeatureExtractor(config)` as a nested dict of ShapeDtypeStruct (no FLOPs)."""
+    """Param shapes of `FeatureExtractor(config)`: nested dict of ShapeDtypeStruct (no FLOPs)."""
     model = FeatureExtractor(config)
     sat = jax.ShapeDtypeStruct((1, 16, 16, 3), jnp.float32)
     variables = jax.eval_shape(model.init, jax.random.key(0), sat, sat)
