@@ -131,10 +131,10 @@ def test_other_resolution_is_resampled(world, frames, tmp_path, factor):
         cut = _read_rgb(root / "satmap" / rel).astype(float)
         direct = world.render_satellite(gps).astype(float)
         err = np.abs(cut - direct).mean()
-        assert err < (4.0 if factor < 1 else 9.0), err
+        assert err < (2.5 if factor < 1 else 5.0), err  # measured 0.9-1.3 and 2.8-3.1
         # and clearly better than the same tile 2 m off (the check can fail)
         wrong = np.abs(cut - world.render_satellite(gps + np.array([0.0, 2.0]))).mean()
-        assert wrong > 1.5 * err, (err, wrong)
+        assert wrong > 3 * err, (err, wrong)
 
 
 def test_frame_outside_orthophoto_is_named(world, frames, tmp_path):

@@ -30,10 +30,26 @@ pixel, and an orthophoto of the town georeferenced in EPSG:3857 cuts into the sa
 Dataset layout (`write_dataset`; CLI ``python -m hiacc_jax.data.synthetic OUT --frames N
 --seed S``): ``raw_data/<day>/calib_cam_to_cam.txt`` (the real file; `calibration_text` for
 resized sets), ``raw_data/<day>/<day>_drive_NNNN_sync/{image_02,oxts}/data/NNNNNNNNNN.{png,txt}``
-(+ ``timestamps.txt``), ``satmap/<day>/<drive>/
-NNNNNNNNNN.png``, ``train_files.txt`` (a path a line), ``test1_files.txt`` (same town, other drives)
-and ``test2_files.txt`` (another town, generated from another seed), the test lines with three
-fixed offsets U(-1, 1) (lon, lat, theta), seeded; test2's first offsets repeat test1's, as in KITTI.
+(+ ``timestamps.txt``), ``satmap/<day>/<drive>/NNNNNNNNNN.png``, ``train_files.txt`` (a path a
+line), ``test1_files.txt`` (same town, other drives) and ``test2_files.txt`` (another town,
+generated from another seed), the test lines with three fixed offsets U(-1, 1) (lon, lat, theta),
+seeded; test2's first offsets repeat test1's, as in KITTI. Day ``2000_01_01`` is the train/test1
+town, ``2000_01_02`` the test2 town. Drives are 10 Hz sequences in a right-hand lane; oxts fields:
+lat, lon, alt (115 m), roll = pitch = 0, yaw, vn, ve, vf (speed), vl = vu = 0, ax = af, ay = al
+(centripetal, leftward), az = au = 9.81 (gravity included, as KITTI), wz = wu (yaw rate), other
+rates 0, then accuracies 0.05 / 0.02 and ``4 10 4 4 0``. Optional: ``orthophoto/<day>.png`` + a
+Web-Mercator world file (``--orthophotos``) for `satellite_tiles`; ``--no-objects`` (flat world)
+and ``--no-photometric`` (no domain gap) for geometry checks.
+
+Python API: ``w = SyntheticWorld(seed)``; ``w.render_satellite(center_en_m, side_px, mpp,
+objects=True, photometric=True)``; ``w.render_ground(camera_pose_from_gps(gps_en_m, yaw), K, hw,
+objects=True, photometric=True, seed=frame_seed)``; ``w.sample_drive(rng, n_frames)``;
+``w.orthophoto()``; ``w.en_to_latlon`` / ``w.latlon_to_en``.
+
+Known approximations: object faces are quantised to the marching steps (5 cm to 5 m, then 1 % of
+the depth) and to the raster cells (0.196 m, nearest); facades are textured by height and by the
+street-frame coordinate a + b (buildings are street-aligned); the sky and far field beyond the
+raster are flat colours.
 """
 
 from __future__ import annotations
