@@ -439,3 +439,41 @@ def test_kitti_reader_reads_flat_world_consistently(tmp_path):
     right = np.mean(errs["right"])
     assert right < 12.0, errs
     assert np.mean(errs["swap"]) > 3 * right and np.mean(errs["lat_flip"]) > 1.5 * right, errs
+
+
+def test_domain_gap_is_seeded_and_keeps_structure(world):
+    K, hw = syn.kitti_camera(0.5)
+    drv = world.sample_drive(np.random.default_rng(9), 1)
+    pose = syn.camera_pose_from_gps(drv.gps_en_m[0], float(drv.yaw_rad[0]))
+    raw = world.render_ground(pose, K, hw, photometric=False).astype(float)
+    a = world.render_ground(pose, K, hw, seed=1).astype(float)
+    a2 = world.render_ground(pose, K, hw, seed=1).astype(float)
+    b = world.render_ground(pose, K, hw, seed=2).astype(float)
+    np.testing.assert_array_equal(a, a2)
+    assert np.abs(a - b).mean() > 2 and np.abs(a - raw).mean() > 3
+    corr = np.corrcoef(a.mean(-1).ravel(), raw.mean(-1).ravel())[0, 1]
+    assert corr > 0.6, corr  # same scene, other look
+    sat_raw = world.render_satellite(drv.gps_en_m[0], photometric=False).astype(float)
+    sat = world.render_satellite(drv.gps_en_m[0]).astype(float)
+    assert np.abs(sat - sat_raw).mean() > 3
+    assert np.corrcoef(sat.mean(-1).ravel(), sat_raw.mean(-1).ravel())[0, 1] > 0.6
+
+
+@pytest.mark.slow
+def test_default_town_full_size_frames():
+    """The default town (400 m) at the real image size: objects, canopies, and the flat check."""
+    w = syn.SyntheticWorld(0)
+    K, hw = syn.kitti_camera()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        drv = w.sample_drive(rng, 1)
+        gps, yaw = drv.gps_en_m[0], float(drv.yaw_rad[0])
+        pose = syn.camera_pose_from_gps(gps, yaw)
+        v = render_ground_view(w.town, pose.position_en_m, yaw, 1.65, K, hw, objects=True)
+        assert np.isin(v["kind"], (OBJECT, CANOPY)).mean() > 0.05
+        img = w.render_ground(pose)
+        assert img.shape == (370, 1224, 3) and img.std() > 20
+        flat = w.render_ground(pose, objects=False, photometric=False)
+        tile = w.render_satellite(gps, objects=False, photometric=False)
+        warped, inside = _homography_warp(tile, K, hw, yaw)
+        assert np.abs(warped - flat)[inside].mean() < 6.0
