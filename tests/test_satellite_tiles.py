@@ -194,3 +194,38 @@ def test_pixel_is_point_geotiff(tmp_path):
     Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(tmp_path / "p.tif", tiffinfo=ifd)
     g = st.read_geotiff_georef(tmp_path / "p.tif")
     assert (g.x0_m, g.y0_m, g.pixel_x_m, g.pixel_y_m) == (1000.0, 2000.0, 0.5, 0.25)
+
+
+def test_ground_scale_at_fix(world, frames, tmp_path):
+    """At the benchmark latitude both scale modes agree; far from it they cut other ground."""
+    img, g = world.orthophoto()
+    cv2.imwrite(str(tmp_path / "t.png"), img[..., ::-1])
+    st.write_world_file(tmp_path / "t.pgw", g)
+    root = tmp_path / "kitti"
+    rels = _kitti_tree(root, world, frames[:1])
+    st.prepare_tiles(tmp_path / "t.png", root)
+    a = _read_rgb(root / "satmap" / rels[0]).astype(int)
+    assert (
+        st.main([str(tmp_path / "t.png"), "--kitti-root", str(root), "--ground-scale-at-fix"]) == 0
+    )
+    b = _read_rgb(root / "satmap" / rels[0]).astype(int)
+    # the town sits within metres of 49.015 deg: scales differ by < 1e-6, tiles (nearly) equal
+    assert np.abs(a - b).max() <= 1
+    # a town at 60 deg: the fixed Mercator pixel is 0.1958 * cos(60) / cos(49.015) ground metres
+    far = syn.SyntheticWorld(21, TOWN, origin_latlon=(60.0, 10.0))
+    img, g = far.orthophoto()
+    cv2.imwrite(str(tmp_path / "f.png"), img[..., ::-1])
+    st.write_world_file(tmp_path / "f.pgw", g)
+    root2 = tmp_path / "kitti2"
+    rels = _kitti_tree(root2, far, frames[:1])
+    st.prepare_tiles(tmp_path / "f.png", root2, ground_scale_at_fix=True)
+    c = _read_rgb(root2 / "satmap" / rels[0]).astype(int)
+    # the world's metres are Mercator x cos(49.015): at 60 deg a true 0.1958 m pixel is
+    # 0.1958 * cos(49.015) / cos(60) world metres
+    world_mpp = MPP * math.cos(math.radians(49.015)) / math.cos(math.radians(60.0))
+    direct = far.render_satellite(frames[0], mpp=world_mpp).astype(int)
+    assert np.abs(c - direct).mean() < 3.0
+    assert (
+        np.abs(c - far.render_satellite(frames[0]).astype(int)).mean()
+        > 3 * np.abs(c - direct).mean()
+    )

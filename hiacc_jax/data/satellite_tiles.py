@@ -15,7 +15,8 @@ Georeferencing (decided here, used by the synthetic world too):
   metres (0.29858 Mercator m/px), which is ``KITTI_SAT_METERS_PER_PIXEL`` = 0.195828508653 ground
   m/px at the benchmark latitude 49.015 deg (Mercator metres times ``cos(49.015 deg)``). As in the
   benchmark, the pixel size is fixed in Mercator units, i.e. the ground resolution is exactly the
-  benchmark's at 49.015 deg and follows the Mercator scale elsewhere.
+  benchmark's at 49.015 deg and follows the Mercator scale elsewhere (``--ground-scale-at-fix``
+  instead keeps 0.1958 ground m/px at each fix's own latitude).
 * A tile is centred on the fix at its **geometric centre**: pixel centres are integer (row, col),
   the fix lies at ``((side-1)/2, (side-1)/2)`` = (255.5, 255.5) for 512 px, rows go south.
 * Georeference sources: a world file beside the image (``.pgw/.jgw/.tfw/.wld``, or the generic
@@ -388,6 +389,7 @@ def prepare_tiles(
     split_file: str | os.PathLike | None = None,
     side_px: int = KITTI_SAT_SIDE_PX,
     tile_pixel_m: float = TILE_PIXEL_MERCATOR_M,
+    ground_scale_at_fix: bool = False,
 ) -> list[Path]:
     """Cut `satmap/<day>/<drive>/<frame>.png` for every frame of the split (or every oxts file).
 
@@ -395,6 +397,10 @@ def prepare_tiles(
       ortho: an `Orthophoto` or the path of one.
       kitti_root: the KITTI root holding ``raw_data/``; tiles go to ``<kitti_root>/satmap/``.
       split_file: optional list (1 or 4 fields a line: relative image path first).
+      tile_pixel_m: tile pixel in Mercator metres (default: the benchmark's zoom-18 pixel).
+      ground_scale_at_fix: instead make every tile exactly ``KITTI_SAT_METERS_PER_PIXEL`` ground
+        metres per pixel at its own fix's latitude (Mercator pixel = mpp / cos(lat)); for
+        recordings far from 49.015 deg whose tiles should keep the benchmark's ground resolution.
     Returns: the written tile paths. Raises naming the frame when its tile leaves the orthophoto.
     """
     if not isinstance(ortho, Orthophoto):
@@ -407,7 +413,12 @@ def prepare_tiles(
         oxts = root / "raw_data" / day / drive / "oxts" / "data" / (Path(name).stem + ".txt")
         lat, lon = read_oxts_latlon(oxts)
         x, y = latlon_to_mercator_m(lat, lon)
-        tile = cut_tile(ortho, float(x), float(y), side_px, tile_pixel_m, frame=rel)
+        pix = (
+            KITTI_SAT_METERS_PER_PIXEL / math.cos(math.radians(lat))
+            if ground_scale_at_fix
+            else tile_pixel_m
+        )
+        tile = cut_tile(ortho, float(x), float(y), side_px, pix, frame=rel)
         out = root / "satmap" / day / drive / (Path(name).stem + ".png")
         out.parent.mkdir(parents=True, exist_ok=True)
         if not cv2.imwrite(str(out), cv2.cvtColor(tile, cv2.COLOR_RGB2BGR)):
@@ -425,9 +436,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kitti-root", required=True, help="KITTI root holding raw_data/")
     ap.add_argument("--split", default=None, help="split list; default: every oxts file")
     ap.add_argument("--side", type=int, default=KITTI_SAT_SIDE_PX, help="tile side (px)")
+    ap.add_argument(
+        "--ground-scale-at-fix",
+        action="store_true",
+        help="0.1958 ground m/px at each fix's latitude instead of the fixed zoom-18 pixel",
+    )
     args = ap.parse_args(argv)
     try:
-        written = prepare_tiles(args.ortho, args.kitti_root, args.split, args.side)
+        written = prepare_tiles(
+            args.ortho,
+            args.kitti_root,
+            args.split,
+            args.side,
+            ground_scale_at_fix=args.ground_scale_at_fix,
+        )
     except (ValueError, FileNotFoundError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
