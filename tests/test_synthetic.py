@@ -372,6 +372,18 @@ def test_camera_pose_offset():
     np.testing.assert_allclose(p.position_en_m, (0.26, 1.08), atol=1e-12)
 
 
+def test_existing_dataset_is_not_mixed(dataset, tmp_path):
+    with pytest.raises(FileExistsError, match="already holds a dataset"):
+        syn.main([str(dataset), *CLI_ARGS])
+    out = tmp_path / "d"
+    syn.write_dataset(out, frames=5, seed=1, frames_per_drive=5, town=TINY, ground_scale=0.1)
+    stale = out / "raw_data" / syn.DAY_SAME_AREA / "stale.txt"
+    stale.write_text("x")
+    syn.write_dataset(out, frames=3, seed=1, town=TINY, ground_scale=0.1, overwrite=True)
+    assert not stale.exists()
+    assert len((out / "train_files.txt").read_text().splitlines()) == 1
+
+
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="margin_m"):
         syn.SyntheticWorld(0, TownConfig(side_m=80.0, margin_m=20.0))

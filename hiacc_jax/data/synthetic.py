@@ -58,6 +58,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -431,6 +432,15 @@ def _timestamp(day: str, seconds: float) -> str:
 
 
 _WORKER_WORLDS: dict[str, SyntheticWorld] = {}
+_OUTPUTS = (
+    "raw_data",
+    "satmap",
+    "orthophoto",
+    "train_files.txt",
+    "test1_files.txt",
+    "test2_files.txt",
+    "synthetic_world.json",
+)
 
 
 def _render_frame(job):
@@ -461,6 +471,7 @@ def write_dataset(
     progress: bool = False,
     objects: bool = True,
     photometric: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Write a KITTI-layout synthetic dataset (see the module docstring). Returns a summary dict.
 
@@ -468,12 +479,22 @@ def write_dataset(
     ground_scale != 1 renders resized ground images; the calibration written then has P_rect_02 and
     S_rect_02 rewritten to match (`calibration_text`), every other line real.
     objects=False / photometric=False write the flat world / no domain gap (for geometry checks).
+    An existing dataset in `out_dir` is refused unless overwrite=True, which first deletes the
+    generator's outputs there (raw_data/, satmap/, orthophoto/, the lists, the json).
     """
     if frames < 3:
         raise ValueError(f"frames={frames}: need at least 3 (train, test1, test2)")
     if frames_per_drive < 1:
         raise ValueError(f"frames_per_drive={frames_per_drive} must be >= 1")
     out = Path(out_dir)
+    outputs = [out / n for n in _OUTPUTS]
+    present = [p for p in outputs if p.exists()]
+    if present and not overwrite:
+        raise FileExistsError(
+            f"{out} already holds a dataset ({present[0].name}); pass overwrite=True (--overwrite)"
+        )
+    for p in present:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
     t_start = time.time()
     n2 = max(int(round(frames * split_fractions[2])), 1)
     n1 = max(int(round(frames * split_fractions[1])), 1)
@@ -634,6 +655,7 @@ def main(argv: list[str] | None = None) -> int:
         "--no-objects", action="store_true", help="flat world: nothing above the ground"
     )
     ap.add_argument("--no-photometric", action="store_true", help="no domain gap (raw albedo)")
+    ap.add_argument("--overwrite", action="store_true", help="replace a dataset already in OUT")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     summary = write_dataset(
@@ -648,6 +670,7 @@ def main(argv: list[str] | None = None) -> int:
         progress=not args.quiet,
         objects=not args.no_objects,
         photometric=not args.no_photometric,
+        overwrite=args.overwrite,
     )
     print(json.dumps({k: summary[k] for k in ("frames", "ground_hw", "seconds")}))
     return 0
