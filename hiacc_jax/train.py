@@ -321,7 +321,7 @@ def _build_train_step(model_config: ModelConfig, remat: bool, loss_form: str, tx
         err = jnp.mean(jnp.abs(pose - batch["pose"]), axis=0) * scale
         out = {
             "loss": loss,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
             "lr": state.opt_state.hyperparams["learning_rate"],
             "lon_m": err[0],
             "lat_m": err[1],

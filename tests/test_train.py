@@ -1,0 +1,333 @@
+"""Training: the step (smoke, loss decrease), resume exactness, run directories, validation carve,
+data parallelism (2 CPU devices in a subprocess)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hiacc_jax import evaluate as ev
+from hiacc_jax import train as tr
+from hiacc_jax.config import LMConfig
+from hiacc_jax.data import synthetic as syn
+from hiacc_jax.data.synthetic_town import TownConfig
+from hiacc_jax.models.localizer import ModelConfig
+from hiacc_jax.models.unet import UNetConfig
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_TOWN = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
+#: One tiny model for every test here (one compilation of the step and the forward per process).
+TINY_MODEL = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
+TINY_SAT, TINY_GRD = 64, (32, 128)
+
+
+def tiny_train_config(**kw) -> tr.TrainConfig:
+    base = dict(
+        batch_size=1,
+        epochs=2,
+        learning_rate=1e-3,
+        val_fraction=0.3,
+        eval_batch_size=1,
+        log_every_steps=1,
+        checkpoint_every_steps=2,
+        keep_checkpoints=2,
+    )
+    base.update(kw)
+    return tr.TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("world")
+    # 10 frames: 6 train (2 drives of 3), 2 test1, 2 test2; full-size ground images (the
+    # reader checks them against the calibration) resized by the reader.
+    syn.write_dataset(root, frames=10, seed=5, frames_per_drive=3, town=TINY_TOWN)
+    return root
+
+
+@pytest.fixture(scope="module")
+def data_cfg(world) -> tr.DataConfig:
+    return tr.DataConfig(root=str(world), sat_side_px=TINY_SAT, grd_hw=TINY_GRD, num_workers=0)
+
+
+def _batch(data_cfg, n=1, epoch=0):
+    ds = tr.training_datasets(
+        TINY_MODEL, data_cfg, tiny_train_config(), Path(data_cfg.root) / "_s"
+    )[0]
+    items = [ds.item(i, epoch=epoch) for i in range(n)]
+    return {k: np.stack([it[k] for it in items]) for k in ev.MODEL_KEYS}
+
+
+# ----------------------------------------------------------------------------------------------
+# the step
+
+
+def test_one_step_smoke(data_cfg):
+    """One step of the real configuration shrunk (the default model at compact width, tiny
+    images, one LM round): finite loss, every parameter of both branches moves, step counted."""
+    cfg = tiny_train_config()
+    mesh = ev.make_mesh()
+    state = tr.replicate_state(tr.init_train_state(TINY_MODEL, cfg), mesh)
+    before = jax.tree.map(np.asarray, state.params)
+    step = tr.make_train_step(TINY_MODEL, cfg, mesh=mesh)
+    state, m = step(state, ev.shard_batch(_batch(data_cfg), mesh))
+    m = jax.device_get(m)
+    assert int(state.step) == 1
+    assert np.isfinite(m["loss"]) and m["loss"] > 0 and m["grad_norm"] > 0
+    assert float(m["lr"]) == pytest.approx(1e-3)
+    after = jax.tree.map(np.asarray, state.params)
+    moved = jax.tree.map(lambda a, b: bool(np.any(a != b)), before, after)
+    flat = jax.tree_util.tree_flatten_with_path(moved)[0]
+    # The confidence heads are unused with use_confidence=False (no gradient): all else moves.
+    stuck = [
+        jax.tree_util.keystr(p) for p, v in flat if not v and "conf" not in jax.tree_util.keystr(p)
+    ]
+    assert not stuck, stuck
+    assert {"sat_net", "grd_net"} <= set(state.params["features"])
+
+
+def test_loss_decreases_on_a_fixed_batch(data_cfg):
+    """A few dozen steps on one synthetic batch: the loss of spec §10 must go down (it cannot if
+    the gradient through the unrolled LM has the wrong sign or does not reach the networks)."""
+    cfg = tiny_train_config()
+    mesh = ev.make_mesh()
+    state = tr.replicate_state(tr.init_train_state(TINY_MODEL, cfg), mesh)
+    step = tr.make_train_step(TINY_MODEL, cfg, mesh=mesh)
+    batch = ev.shard_batch(_batch(data_cfg), mesh)
+    losses = []
+    for _ in range(30):
+        state, m = step(state, batch)
+        losses.append(float(m["loss"]))
+    assert np.mean(losses[-5:]) < 0.7 * losses[0], losses
+
+
+def test_learning_rate_schedule_and_reset():
+    ref = tiny_train_config(lr_schedule="reference", learning_rate=1e-4)
+    assert ref.learning_rate_at(0) == pytest.approx(1e-4)
+    assert ref.learning_rate_at(1) == pytest.approx(0.99e-4)
+    assert tiny_train_config().learning_rate_at(7) == pytest.approx(1e-3)
+    tx = tr.make_optimizer(ref)
+    s = tr.with_learning_rate(tx.init({"w": jnp.zeros(2)}), 0.5)
+    assert float(s.hyperparams["learning_rate"]) == 0.5
+    with pytest.raises(ValueError, match="lr_schedule"):
+        tr.TrainConfig(lr_schedule="cosine")
+    with pytest.raises(ValueError, match="loss_form"):
+        tr.TrainConfig(loss_form="l2")
+
+
+# ----------------------------------------------------------------------------------------------
+# resume
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_kill_and_resume_gives_the_same_parameters(data_cfg, tmp_path):
+    """Killed after step 5 (checkpoints every 2 steps, 3 steps per epoch: the resume starts
+    mid-epoch at step 4 and redoes step 5), resumed: bit-identical to an uninterrupted run."""
+    cfg = tiny_train_config()
+    mesh = ev.make_mesh()
+    full = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "full", mesh=mesh, progress=False)
+    assert full.steps_per_epoch == 3 and int(full.state.step) == 6
+
+    def kill(step, _metrics):
+        if step == 5:
+            raise _Killed
+
+    with pytest.raises(_Killed):
+        tr.train(
+            TINY_MODEL, data_cfg, cfg, tmp_path / "cut", mesh=mesh, progress=False, on_step=kill
+        )
+    with pytest.raises(ValueError, match="--resume"):
+        tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "cut", mesh=mesh, progress=False)
+    resumed = tr.train(
+        TINY_MODEL, data_cfg, cfg, tmp_path / "cut", mesh=mesh, progress=False, resume=True
+    )
+    assert int(resumed.state.step) == 6
+    # the resumed process ran steps 5 and 6 only
+    assert [h["step"] for h in resumed.history if "loss" in h] == [5, 6]
+    flat_a = jax.tree_util.tree_leaves(jax.device_get(full.state))
+    flat_b = jax.tree_util.tree_leaves(jax.device_get(resumed.state))
+    for a, b in zip(flat_a, flat_b, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert resumed.best_val_loss == full.best_val_loss and resumed.best_step == full.best_step
+    assert int(json.loads((tmp_path / "cut" / "config.json").read_text())["resumed"]) == 1
+    assert sorted(int(p.name) for p in (tmp_path / "cut" / "checkpoints").iterdir()) == [4, 6]
+    # a resume from the step-4 checkpoint really restored step 4 (not a fresh start)
+    params6, _ = tr.load_run_params(tmp_path / "cut", "latest")
+    fresh = tr.init_train_state(TINY_MODEL, cfg).params
+    assert any(
+        np.any(np.asarray(a) != np.asarray(b))
+        for a, b in zip(jax.tree.leaves(params6), jax.tree.leaves(fresh), strict=True)
+    )
+
+
+def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path):
+    cfg = tiny_train_config(epochs=3)
+    res = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=ev.make_mesh(), progress=False)
+    vals = [(h["step"], h["val"]["loss"]) for h in res.history if "val" in h]
+    assert [s for s, _ in vals] == [3, 6, 9]
+    step, loss = min(vals, key=lambda t: t[1])
+    assert res.best_step == step and res.best_val_loss == pytest.approx(loss)
+    assert [p.name for p in (tmp_path / "r" / "best").iterdir()] == [str(step)]
+    log = [
+        json.loads(line) for line in (tmp_path / "r" / "train_log.jsonl").read_text().splitlines()
+    ]
+    assert [e["step"] for e in log if "loss" in e] == list(range(1, 10))
+
+
+# ----------------------------------------------------------------------------------------------
+# run directory and splits (no JAX compilation)
+
+
+def test_run_dir_config_is_written_and_protected(tmp_path):
+    rec = {"model": {"a": 1}, "data": {"root": "x"}, "train": {"seed": 0, "epochs": 2}}
+    run = tmp_path / "run"
+    assert tr.prepare_run_dir(run, rec, resume=False) is False
+    assert json.loads((run / "config.json").read_text()) == rec
+    with pytest.raises(ValueError, match="--resume"):
+        tr.prepare_run_dir(run, rec, resume=False)
+    other = {**rec, "train": {"seed": 1, "epochs": 2}}
+    with pytest.raises(ValueError, match=r"train\.seed: 0 \(run\) vs 1 \(now\)"):
+        tr.prepare_run_dir(run, other, resume=True)
+    assert json.loads((run / "config.json").read_text()) == rec  # untouched
+    longer = {**rec, "train": {"seed": 0, "epochs": 5}}  # a runtime key may change on resume
+    assert tr.prepare_run_dir(run, longer, resume=True) is True
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "precious.txt").write_text("keep")
+    with pytest.raises(ValueError, match="not empty"):
+        tr.prepare_run_dir(stray, rec, resume=False)
+    assert (stray / "precious.txt").read_text() == "keep"
+
+
+def test_config_round_trip():
+    for cfg in (TINY_MODEL, ModelConfig.reference(), ModelConfig(unet=UNetConfig.compact(4))):
+        again = tr.config_from_dict(ModelConfig, json.loads(json.dumps(tr.config_to_dict(cfg))))
+        assert again == cfg and hash(again) == hash(cfg)
+    with pytest.raises(ValueError, match="unknown config keys"):
+        tr.config_from_dict(tr.TrainConfig, {"batch": 3})
+
+
+def _split_file(tmp_path, drives: int, per: int) -> Path:
+    lines = [
+        f"2011_09_26/2011_09_26_drive_{d:04d}_sync/{i:010d}.png"
+        for d in range(drives)
+        for i in range(per)
+    ]
+    p = tmp_path / "train_files.txt"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_carve_validation_by_drive(tmp_path):
+    src = _split_file(tmp_path, drives=10, per=4)
+    a = tr.carve_validation(src, tmp_path / "a", fraction=0.2, seed=3)
+    b = tr.carve_validation(src, tmp_path / "b", fraction=0.2, seed=3)
+    assert a[0].read_text() == b[0].read_text() and a[1].read_text() == b[1].read_text()
+    train = a[0].read_text().split()
+    val = [line.split() for line in a[1].read_text().splitlines()]
+    assert len(val) == 8 and len(train) == 32  # two whole drives out of ten
+    val_paths = {v[0] for v in val}
+    assert not val_paths & set(train)
+    assert len({p.split("/")[1] for p in val_paths} & {p.split("/")[1] for p in train}) == 0
+    offs = np.array([[float(x) for x in v[1:]] for v in val])
+    assert offs.shape == (8, 3) and np.all(np.abs(offs) <= 1) and np.std(offs) > 0.2
+    c = tr.carve_validation(src, tmp_path / "c", fraction=0.2, seed=4)
+    assert c[1].read_text() != a[1].read_text()
+    with pytest.raises(ValueError, match="at least two drives"):
+        tr.carve_validation(
+            _split_file(tmp_path, drives=1, per=5), tmp_path / "d", fraction=0.2, seed=0
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# data parallel
+
+
+_TWO_DEVICE_SCRIPT = textwrap.dedent(
+    """
+    import jax, numpy as np
+    assert jax.device_count() == 2, jax.devices()
+    from hiacc_jax import evaluate as ev, train as tr
+    from hiacc_jax.config import LMConfig
+    from hiacc_jax.models.localizer import ModelConfig
+    model = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
+    cfg = tr.TrainConfig(batch_size=2, learning_rate=1e-3)
+    rng = np.random.default_rng(0)
+    A, H, W = 64, 32, 128
+    K = np.array([[70.0, 0, 63.5], [0, 70.0, 15.5], [0, 0, 1]], np.float32)
+    batch = {"sat": rng.random((2, A, A, 3), dtype=np.float32),
+             "grd": rng.random((2, H, W, 3), dtype=np.float32),
+             "K": np.stack([K, K]), "pose": rng.uniform(-1, 1, (2, 3)).astype(np.float32)}
+    out = {}
+    for n in (1, 2):
+        mesh = ev.make_mesh(jax.devices()[:n])
+        state = tr.replicate_state(tr.init_train_state(model, cfg), mesh)
+        step = tr.make_train_step(model, cfg, mesh=mesh)
+        sharded = ev.shard_batch(batch, mesh)
+        if n == 2:
+            assert len(sharded["sat"].sharding.device_set) == 2
+        state, m = step(state, sharded)
+        if n == 2:
+            leaf = jax.tree.leaves(state.params)[0]
+            assert leaf.sharding.is_fully_replicated and len(leaf.sharding.device_set) == 2
+        adam = jax.device_get(state.opt_state.inner_state[0])
+        out[n] = (float(m["loss"]), float(m["grad_norm"]),
+                  [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))],
+                  [np.asarray(x) for x in jax.tree.leaves(adam.mu)])
+    (l1, g1, p1, mu1), (l2, g2, p2, mu2) = out[1], out[2]
+    np.testing.assert_allclose(l2, l1, rtol=1e-5)
+    np.testing.assert_allclose(g2, g1, rtol=1e-5)
+    # Adam's first moment after one step is 0.1 * gradient: the gradients agree leaf by leaf
+    worst_g = 0.0
+    worst_p = 0.0
+    for a, b, pa, pb in zip(mu1, mu2, p1, p2):
+        scale = max(float(np.max(np.abs(a))), 1e-12)
+        worst_g = max(worst_g, float(np.max(np.abs(a - b))) / scale)
+        # Adam's first update is lr * g / (|g| + eps): only near-zero gradients may flip it
+        big = np.abs(a) > 1e-3 * scale
+        if big.any():
+            worst_p = max(worst_p, float(np.max(np.abs(pa - pb)[big])))
+    assert worst_g < 1e-4, worst_g
+    assert worst_p < 1e-6, worst_p
+    try:
+        ev.shard_batch({k: v[:1].repeat(3, 0) for k, v in batch.items()}, ev.make_mesh())
+        raise AssertionError("3 samples over 2 devices must be refused")
+    except ValueError as e:
+        assert "divisible" in str(e)
+    print("OK", l1, l2, worst_g, worst_p)
+    """
+)
+
+
+@pytest.mark.slow
+def test_two_device_step_equals_one_device_step():
+    """On 2 forced CPU devices (subprocess): the batch-sharded step with replicated parameters
+    gives the loss, the gradients and the update of the 1-device step on the same global batch."""
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "JAX_PLATFORMS": "cpu",
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", _TWO_DEVICE_SCRIPT],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "OK" in proc.stdout
