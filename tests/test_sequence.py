@@ -1,0 +1,223 @@
+"""Sequence localization: frames and signs against the data pipeline, odometry, the Kalman filter."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hiacc_jax import constants
+from hiacc_jax import sequence as sq
+from hiacc_jax.data.kitti import align_satellite, rotation_ccw_displayed
+from hiacc_jax.data.kitti_layout import OXTS_FIELDS, make_oxts_values
+from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK, mercator_m_to_latlon
+
+MPP = constants.KITTI_SAT_METERS_PER_PIXEL
+C = (constants.KITTI_SAT_SIDE_PX - 1) / 2
+
+
+def _dot_tile(col, row):
+    tile = np.zeros((512, 512, 3), np.uint8)
+    tile[row - 1 : row + 2, col - 1 : col + 2] = 255
+    return tile
+
+
+def _centroid(img):
+    w = img[..., 0].astype(np.float64)
+    v, u = np.mgrid[0 : w.shape[0], 0 : w.shape[1]]
+    return np.array([(w * u).sum() / w.sum(), (w * v).sum() / w.sum()])
+
+
+@pytest.mark.parametrize("yaw, label", [(0.7, (0.3, -0.2, 0.5)), (-2.4, (-0.6, 0.45, -0.8)), (math.pi / 2, (0.0, 0.5, 0.0))])
+def test_tile_frame_matches_the_data_pipeline(yaw, label):
+    """A dot at a known world point, pushed through the reader's satellite alignment, lands where
+    the tile prior of :func:`tile_prior_from_truth` says; the true camera maps back to itself."""
+    col, row = 300, 200  # dot in the north-up tile centred on the GPS fix (world origin)
+    world = np.array([(col - C) * MPP, (C - row) * MPP])
+    aligned = align_satellite(_dot_tile(col, row), yaw, label)
+    q = _centroid(aligned)
+    cam = np.array([*(sq.rot2(yaw) @ np.asarray(sq.CAMERA_FROM_IMU_FL_M)), yaw])
+    lab_m = np.array([label[0] * 20, label[1] * 20, math.radians(label[2] * 10)])
+    prior = sq.tile_prior_from_truth(cam, lab_m)
+    # tile pixel -> world: +u along the prior heading, −v to its left
+    local = np.array([(q[0] - C) * MPP, (C - q[1]) * MPP])
+    np.testing.assert_allclose(prior[:2] + sq.rot2(prior[2]) @ local, world, atol=0.03)
+    # the labels as an estimate give back the true camera
+    est = np.array([lab_m[1], lab_m[0], math.degrees(lab_m[2])])
+    np.testing.assert_allclose(sq.estimate_to_world(prior, est), cam, atol=1e-9)
+    np.testing.assert_allclose(sq.world_to_estimate(prior, cam), est, atol=1e-9)
+
+
+def test_camera_position_px_is_where_the_camera_is_in_the_aligned_tile():
+    """geometry.camera_position_px (used by inference.camera_px) agrees with the reader."""
+    import jax.numpy as jnp
+
+    from hiacc_jax import geometry
+
+    yaw, label = 1.1, (0.4, 0.3, -0.6)
+    cam_local = sq.rot2(yaw) @ np.asarray(sq.CAMERA_FROM_IMU_FL_M)  # camera rel. to the GPS fix
+    col, row = C + cam_local[0] / MPP, C - cam_local[1] / MPP
+    # a dot at the camera: bilinear splat of the sub-pixel position onto a 2x2 block
+    tile = np.zeros((512, 512, 3), np.uint8)
+    c0, r0 = int(math.floor(col)), int(math.floor(row))
+    tile[r0 - 2 : r0 + 4, c0 - 2 : c0 + 4] = 255
+    shift = np.array([c0 + 0.5 - col, r0 + 0.5 - row])  # the block's centre minus the camera
+    q = _centroid(align_satellite(tile, yaw, label))
+    pose_m = jnp.asarray([label[0] * 20, label[1] * 20, math.radians(label[2] * 10)])
+    px = np.asarray(geometry.camera_position_px(pose_m, MPP, C))
+    # the block's centre moves with the tile's rotation (yaw − heading noise)
+    psi_p = yaw - float(pose_m[2])
+    R_disp = rotation_ccw_displayed(-math.degrees(psi_p))
+    np.testing.assert_allclose(q, px + R_disp @ shift, atol=0.05)
+
+
+def test_estimate_to_world_signs():
+    prior = np.array([10.0, 20.0, math.pi / 2])  # heading north
+    # forward 1 m -> north; left 1 m -> west; heading +5 deg -> CCW
+    np.testing.assert_allclose(sq.estimate_to_world(prior, [0, 1, 0]), [10, 21, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(sq.estimate_to_world(prior, [1, 0, 0]), [9, 20, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(sq.estimate_to_world(prior, [0, 0, 5])[2], math.pi / 2 + math.radians(5))
+    # the covariance follows: a pure longitudinal variance becomes a north variance
+    _, R = sq.estimate_to_world(prior, [0, 0, 0], np.diag([0.0, 4.0, 0.0]))
+    np.testing.assert_allclose(R, np.diag([0.0, 4.0, 0.0]), atol=1e-12)
+    # the first-order covariance map equals a finite-difference Jacobian
+    est = np.array([1.5, -3.0, 4.0])
+    cov = np.array([[0.5, 0.1, 0.05], [0.1, 2.0, -0.2], [0.05, -0.2, 1.5]])
+    _, R = sq.estimate_to_world(prior, est, cov)
+    J = np.zeros((3, 3))
+    for i in range(3):
+        d = np.zeros(3)
+        d[i] = 1e-6
+        J[:, i] = (sq.estimate_to_world(prior, est + d) - sq.estimate_to_world(prior, est - d)) / 2e-6
+    np.testing.assert_allclose(R, J @ cov @ J.T, rtol=1e-6, atol=1e-9)
+
+
+def test_prediction_signs():
+    cfg = sq.KalmanConfig()
+    x, _ = sq.predict([0, 0, math.pi / 2], np.eye(3), 0.0, 1.0, 0.0, 1.0, cfg)  # 1 m/s to the left
+    np.testing.assert_allclose(x, [-1, 0, math.pi / 2], atol=1e-12)
+    x, _ = sq.predict([0, 0, 0], np.eye(3), 2.0, 0.0, 0.1, 1.0, cfg)  # forward, turning CCW
+    assert x[2] == pytest.approx(0.1) and x[0] > 0 and x[1] > 0  # drifts to the left (north)
+
+
+def _circle_oxts(n=40, radius=20.0, speed=5.0, dt=0.1, origin=(49.015, 8.4)):
+    """IMU on a CCW circle: oxts records (F, 30) and timestamps."""
+    from hiacc_jax.data.satellite_tiles import latlon_to_mercator_m
+
+    w = speed / radius
+    t = np.arange(n) * dt
+    ang = w * t
+    e, nn = radius * np.sin(ang), radius * (1 - np.cos(ang))
+    x0, y0 = latlon_to_mercator_m(*origin)
+    k = MERCATOR_TO_GROUND_AT_BENCHMARK
+    lat, lon = mercator_m_to_latlon(x0 + e / k, y0 + nn / k)
+    recs = np.stack([
+        make_oxts_values(lat=la, lon=lo, yaw=a, vf=speed, wu=w) for la, lo, a in zip(lat, lon, ang, strict=True)
+    ])
+    return recs, t, np.stack([e, nn], 1)
+
+
+def test_oxts_ground_truth_and_odometry_lever_arm():
+    recs, t, gps_en = _circle_oxts()
+    truth = sq.camera_pose_from_oxts(recs, origin_latlon=None)
+    # local frame about the first fix: the GPS track comes back (metres) ...
+    gps_back = sq.local_en_from_latlon(recs[:, OXTS_FIELDS.index("lat")], recs[:, OXTS_FIELDS.index("lon")])
+    np.testing.assert_allclose(gps_back, gps_en - gps_en[0], atol=1e-6)
+    # ... and the camera is 1.08 m ahead and 0.26 m to the right of it
+    yaw = recs[:, OXTS_FIELDS.index("yaw")]
+    rel = np.einsum("fji,fj->fi", sq.rot2(yaw), truth[:, :2] - gps_back)
+    np.testing.assert_allclose(rel, np.broadcast_to([1.08, -0.26], rel.shape), atol=1e-6)
+    # odometry of the camera point = the camera's finite-difference velocity in its body frame
+    odo = sq.odometry_from_oxts(recs, t)
+    vel = (truth[2:, :2] - truth[:-2, :2]) / (t[2:] - t[:-2])[:, None]
+    body = np.einsum("fji,fj->fi", sq.rot2(yaw[1:-1]), vel)
+    np.testing.assert_allclose(body[:, 0], odo.v_forward_mps[1:-1], atol=2e-3)
+    np.testing.assert_allclose(body[:, 1], odo.v_left_mps[1:-1], atol=2e-3)
+    assert odo.v_left_mps[0] == pytest.approx(1.08 * 0.25)  # the lever arm: nonzero and leftward
+    # dead reckoning with the filter's motion model follows the camera track
+    dr = sq.dead_reckoning(odo, truth[0])
+    np.testing.assert_allclose(dr[:, :2], truth[:, :2], atol=0.02)
+
+
+def test_timestamps_and_errors():
+    t = sq.parse_timestamps(["2011-09-26 13:02:25.964389445", "2011-09-26 13:02:26.074351000", ""], "x")
+    np.testing.assert_allclose(t, [0.0, 0.109961555], atol=1e-6)
+    with pytest.raises(ValueError, match="x:1"):
+        sq.parse_timestamps(["garbage"], "x")
+    with pytest.raises(ValueError, match="increase"):
+        sq.odometry_from_oxts(np.zeros((2, 30)), [0.0, 0.0])
+
+
+def _simulate(seed, n=150, dt=0.1, sig=(0.5, 3.0, 1.0)):
+    """Truth, noisy odometry and per-frame tile-frame estimates with known covariance."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * dt
+    v = 8.0 + 1.5 * np.sin(0.3 * t)
+    w = 0.15 * np.sin(0.5 * t)
+    truth = np.zeros((n, 3))
+    for k in range(1, n):  # exact integration on a fine grid
+        x = truth[k - 1].copy()
+        for j in range(20):
+            tau = t[k - 1] + (j + 0.5) * dt / 20
+            vv, ww = 8.0 + 1.5 * np.sin(0.3 * tau), 0.15 * np.sin(0.5 * tau)
+            x[:2] += vv * np.array([math.cos(x[2]), math.sin(x[2])]) * dt / 20
+            x[2] += ww * dt / 20
+        truth[k] = x
+    cfg = sq.KalmanConfig(sigma_velocity_mps=0.1, sigma_yaw_rate_radps=math.radians(0.5))
+    odo = sq.Odometry(t, v + rng.normal(0, 0.1, n), rng.normal(0, 0.1, n), w + rng.normal(0, math.radians(0.5), n))
+    # random tile priors (the search centres) and estimates = truth + N(0, diag(sig²))
+    prior = truth + np.stack([rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), np.radians(rng.uniform(-8, 8, n))], 1)
+    cov = np.diag(np.square(sig))
+    est = sq.world_to_estimate(prior, truth) + rng.normal(size=(n, 3)) * np.asarray(sig)
+    z, R = sq.estimate_to_world(prior, est, np.broadcast_to(cov, (n, 3, 3)))
+    return truth, odo, z, R, cfg
+
+
+def test_kalman_filter_reduces_error_and_is_consistent():
+    truth, odo, z, R, cfg = _simulate(0)
+    res = sq.run_filter(z, R, odo, z[0], R[0], cfg)
+    burn = 20
+    e_single = np.abs(sq.errors_in_camera_frame(z, truth))[burn:]
+    e_fused = np.abs(sq.errors_in_camera_frame(res.x, truth))[burn:]
+    med_s, med_f = np.median(e_single, 0), np.median(e_fused, 0)
+    # the single-frame medians are the simulated ones (0.674 σ) and fusion beats them clearly
+    np.testing.assert_allclose(med_s, 0.674 * np.array([0.5, 3.0, 1.0]), rtol=0.25)
+    assert med_f[1] < 0.35 * med_s[1], (med_f, med_s)  # longitudinal
+    assert med_f[0] < 0.8 * med_s[0], (med_f, med_s)  # lateral
+    assert med_f[2] < 0.6 * med_s[2], (med_f, med_s)
+    assert res.accepted.mean() > 0.97
+    # the filter's covariance is consistent with its errors (NEES inside the 95 % ellipsoid)
+    err = res.x[burn:] - truth[burn:]
+    err[:, 2] = sq.wrap_angle(err[:, 2])
+    d2 = np.einsum("fi,fi->f", err, np.linalg.solve(res.P[burn:], err[..., None])[..., 0])
+    assert 0.85 <= np.mean(d2 <= 7.815) <= 1.0
+
+
+def test_kalman_gate_rejects_outliers_and_wrong_signs_fail():
+    truth, odo, z, R, cfg = _simulate(1)
+    z_bad = z.copy()
+    z_bad[50:60, :2] += 40.0  # gross failures (a wrong local minimum)
+    res = sq.run_filter(z_bad, R, odo, z[0], R[0], cfg)
+    assert not res.accepted[50:60].any() and res.accepted[60:].mean() > 0.95
+    assert np.median(np.abs(sq.errors_in_camera_frame(res.x, truth))[50:60, :2]) < 1.0
+    # negative check: odometry with the lateral/yaw signs flipped is much worse
+    flipped = sq.Odometry(odo.t_s, odo.v_forward_mps, -odo.v_left_mps, -odo.yaw_rate_radps)
+    ok = sq.run_filter(z, R, odo, z[0], R[0], cfg)
+    bad = sq.run_filter(z, R, flipped, z[0], R[0], cfg)
+    err_ok = np.median(np.abs(sq.errors_in_camera_frame(ok.x, truth))[20:, :2])
+    err_bad = np.median(np.abs(sq.errors_in_camera_frame(bad.x, truth))[20:, :2])
+    assert err_bad > 1.5 * err_ok
+
+
+def test_filter_input_errors():
+    odo = sq.Odometry(np.arange(3.0), np.ones(3), np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError, match="need z"):
+        sq.run_filter(np.zeros((2, 3)), np.zeros((2, 3, 3)), odo, np.zeros(3), np.eye(3))
+    with pytest.raises(ValueError, match="sigma_velocity"):
+        sq.KalmanConfig(sigma_velocity_mps=-1)
+    # a NaN measurement is skipped, not fused
+    z = np.zeros((3, 3))
+    z[1] = np.nan
+    res = sq.run_filter(z, np.broadcast_to(np.eye(3), (3, 3, 3)), odo, np.zeros(3), np.eye(3))
+    assert not res.accepted[1] and np.all(np.isfinite(res.x))
