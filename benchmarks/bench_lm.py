@@ -5,7 +5,7 @@ Satellite features 64²/128²/256² with 256/128/64 channels, ground features 32
 warm-up. The reference (PyTorch, no_grad, 2 threads) takes 1.92 s for this on the 2-core CPU;
 the target is ≤ 0.3 s.
 
-    python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian fused|jacfwd]
+    python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian gram|fused|jacfwd]
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--preset", choices=("default", "reference"), default="default")
-    ap.add_argument("--jacobian", choices=("fused", "jacfwd"), default="fused")
+    ap.add_argument("--jacobian", choices=("gram", "fused", "jacfwd"), default="gram")
     ap.add_argument("--json", help="write the result here")
     args = ap.parse_args(argv)
 

@@ -69,6 +69,7 @@ class LevelInputs(NamedTuple):
     below_horizon: jax.Array  # (Hc, W) float mask
     meters_per_pixel: jax.Array  # () α of the satellite map
     origin_px: float  # map pixel of the prior position
+    sat_cells: warp.CellMap | None = None  # the map's cells, for ``jacobian="gram"``
 
 
 class StepInfo(NamedTuple):
@@ -133,19 +134,36 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
 
     g_n = inp.grd_feat.reshape(P, C)  # ground features, already re-normalised
 
-    if cfg.jacobian == "fused":
-        # Per-pixel channel sums, one pass over the gathered corners; the (P, C) Jacobian is never
-        # formed: J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 5 sums per pixel.
-        val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
-        s_uu = jnp.sum(dfu * dfu, axis=-1) * m
-        s_uv = jnp.sum(dfu * dfv, axis=-1) * m
-        s_vv = jnp.sum(dfv * dfv, axis=-1) * m
-        s_u_val = jnp.sum(dfu * val, axis=-1) * m
-        s_v_val = jnp.sum(dfv * val, axis=-1) * m
-        s_u_g = jnp.sum(dfu * g_n, axis=-1) * m
-        s_v_g = jnp.sum(dfv * g_n, axis=-1) * m
-        s_val_val = jnp.sum(val * val, axis=-1) * m
-        s_val_g = jnp.sum(val * g_n, axis=-1) * m
+    if cfg.jacobian in ("fused", "gram"):
+        # Per-pixel channel sums; the (P, C) Jacobian is never formed:
+        # J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 9 sums per pixel.
+        if cfg.jacobian == "fused":
+            val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
+            sums = (
+                jnp.sum(dfu * dfu, axis=-1), jnp.sum(dfu * dfv, axis=-1), jnp.sum(dfv * dfv, axis=-1),
+                jnp.sum(dfu * val, axis=-1), jnp.sum(dfv * val, axis=-1),
+                jnp.sum(dfu * g_n, axis=-1), jnp.sum(dfv * g_n, axis=-1),
+                jnp.sum(val * val, axis=-1), jnp.sum(val * g_n, axis=-1),
+            )
+        else:
+            # The same sums from the cell map: quadratic forms of the cells' stored inner
+            # products, and one contraction of the gathered cells with the ground features.
+            if inp.sat_cells is None:
+                raise ValueError('jacobian="gram" needs LevelInputs.sat_cells (prepare_level makes it)')
+            sc = warp.sample_cells(inp.sat_cells, inp.sat_feat.shape[:2], uv, cfg.border)
+            inside = sc.inside
+            fg = jnp.einsum("pkc,pc->pk", sc.cells, g_n)  # <basis_k, g> per pixel
+            qf = warp.quadratic_form
+            sums = (
+                qf(sc.gram, sc.q_du, sc.q_du), qf(sc.gram, sc.q_du, sc.q_dv),
+                qf(sc.gram, sc.q_dv, sc.q_dv), qf(sc.gram, sc.q_du, sc.q_value),
+                qf(sc.gram, sc.q_dv, sc.q_value),
+                jnp.sum(sc.q_du * fg, axis=-1), jnp.sum(sc.q_dv * fg, axis=-1),
+                qf(sc.gram, sc.q_value, sc.q_value), jnp.sum(sc.q_value * fg, axis=-1),
+            )
+        s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_g, s_v_g, s_val_val, s_val_g = (
+            x * m for x in sums
+        )
         n_s = _safe_norm_from_sq(jnp.sum(s_val_val)) if cfg.renormalize else 1.0
         inv = 1.0 / n_s
         duv = jax.jacfwd(uv_of)(pose_norm)  # (P, 2, 3)
@@ -292,6 +310,7 @@ def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: 
         below_horizon=below[r0:],
         meters_per_pixel=jnp.asarray(sat_extent_m, sat_feat.dtype) / A,
         origin_px=geometry.satellite_origin_px(A, cfg.satellite_origin),
+        sat_cells=warp.cell_basis(sat_feat) if cfg.jacobian == "gram" else None,
     )
 
 

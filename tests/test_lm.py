@@ -121,14 +121,20 @@ def test_no_nan_gradient_at_the_zero_pose_and_zero_features():
         assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
 
 
-def test_jacfwd_and_fused_jacobians_agree_in_the_default_preset():
+@pytest.mark.parametrize("border", ["clean", "reference"])
+def test_gram_fused_and_jacfwd_jacobians_agree(border):
     rng = np.random.default_rng(5)
     sats, grds = random_features(rng)
     init = jnp.asarray([0.1, 0.05, -0.2])
-    fused = run(sats, grds, LMConfig(n_iters=2), init_pose=init)
-    jf = run(sats, grds, LMConfig(n_iters=2, jacobian="jacfwd"), init_pose=init)
-    np.testing.assert_allclose(np.asarray(fused.poses), np.asarray(jf.poses), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(fused.hessian), np.asarray(jf.hessian), rtol=1e-4, atol=1e-7)
+    base = LMConfig(n_iters=2, border=border)
+    assert base.jacobian == "gram"
+    gram = run(sats, grds, base, init_pose=init)
+    for other in ("fused", "jacfwd"):
+        res = run(sats, grds, base.replace(jacobian=other), init_pose=init)
+        np.testing.assert_allclose(np.asarray(gram.poses), np.asarray(res.poses), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(gram.hessian), np.asarray(res.hessian), rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(gram.gradient), np.asarray(res.gradient), rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(gram.cost), np.asarray(res.cost), rtol=1e-5)
 
 
 def test_schedules_visit_levels_in_order():
