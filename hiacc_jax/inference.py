@@ -2,9 +2,11 @@
 
 ``Localizer`` holds the network parameters and the :class:`~hiacc_jax.models.localizer.ModelConfig`;
 :func:`localize` (or ``Localizer.localize``) validates the inputs in numpy, then runs one jitted
-function (compiled once per shape and static option set): features -> coarse-to-fine LM
-(:mod:`hiacc_jax.lm`) -> pose, covariance and status per sample. Nothing here imports the training
-code (a training run is only read, lazily, by :meth:`Localizer.from_checkpoint`).
+function (compiled once per input shape and structural option set: ``early_stop``, ``starts``,
+``known_heading``; the tolerances and ``covariance_scale`` are traced): features ->
+coarse-to-fine LM (:mod:`hiacc_jax.lm`) -> pose, covariance and status per sample. Nothing here
+imports the training code (a training run is only read, lazily, by
+:meth:`Localizer.from_checkpoint`).
 
 Frames and units (reference spec §2.4). The satellite tile is aligned as the data pipeline does:
 the prior camera position at the tile's centre, the prior heading along ``+u``. The pose is the
@@ -75,7 +77,8 @@ TRACE_COUNT = {"core": 0}
 
 @dataclass(frozen=True)
 class InferenceOptions:
-    """Static inference options (hashable: part of the jit cache key).
+    """Inference options (hashable). ``early_stop``, ``starts`` and ``known_heading`` are part of
+    the jit cache key; the tolerances and ``covariance_scale`` are passed as traced values.
 
     Attributes:
       early_stop: stop the LM once a round's steps are all below the tolerance (``while_loop``).
@@ -97,7 +100,10 @@ class InferenceOptions:
     def __post_init__(self):
         starts = tuple(tuple(float(x) for x in s) for s in self.starts)
         if any(len(s) != 3 for s in starts):
-            raise ValueError(f"InferenceOptions.starts must be (lon m, lat m, heading deg) triples, got {self.starts}")
+            raise ValueError(
+                "InferenceOptions.starts must be (lon m, lat m, heading deg) triples, "
+                f"got {self.starts}"
+            )
         if any(not all(math.isfinite(x) for x in s) for s in starts):
             raise ValueError(f"InferenceOptions.starts must be finite, got {self.starts}")
         if (0.0, 0.0, 0.0) not in starts:
@@ -111,7 +117,9 @@ class InferenceOptions:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"InferenceOptions.{name} must be finite and >= 0, got {v}")
         if not (math.isfinite(self.covariance_scale) and self.covariance_scale > 0):
-            raise ValueError(f"InferenceOptions.covariance_scale must be > 0, got {self.covariance_scale}")
+            raise ValueError(
+                f"InferenceOptions.covariance_scale must be > 0, got {self.covariance_scale}"
+            )
 
     def replace(self, **changes) -> InferenceOptions:
         return dataclasses.replace(self, **changes)
@@ -193,7 +201,9 @@ def rgb_pyramid(images: jax.Array, levels: Sequence[int]) -> dict[int, jax.Array
     for level in levels:
         s = 2 ** (3 - level)
         if H % s or W % s:
-            raise ValueError(f"rgb features: image {H}x{W} is not divisible by the level-{level} stride {s}")
+            raise ValueError(
+                f"rgb features: image {H}x{W} is not divisible by the level-{level} stride {s}"
+            )
         pooled = images.reshape(B, H // s, s, W // s, s, C).mean(axis=(2, 4))
         out[level] = global_l2_normalize(pooled)
     return out
@@ -215,14 +225,16 @@ def _features(params, sat, grd, model_config: ModelConfig, feature_mode: str):
 # The LM with early stopping (one sample, one start)
 
 
-def _step_small(delta_norm, cfg: LMConfig, options: InferenceOptions):
-    """(...) bool: every DoF of a normalised step below the metric tolerance."""
-    scale = jnp.asarray([cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg], delta_norm.dtype)
-    tol = jnp.asarray([options.tolerance_m, options.tolerance_m, options.tolerance_deg], delta_norm.dtype)
-    return jnp.all(jnp.abs(delta_norm) * scale <= tol, axis=-1)
+def _step_small(delta_norm, cfg: LMConfig, tol):
+    """(...) bool: every DoF of a normalised step below the metric tolerance ``tol`` (3,)
+    (lon m, lat m, heading deg; a traced array, so a new tolerance does not recompile)."""
+    scale = jnp.asarray(
+        [cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg], delta_norm.dtype
+    )
+    return jnp.all(jnp.abs(delta_norm) * scale <= tol.astype(delta_norm.dtype), axis=-1)
 
 
-def _lm_early_stop(inputs, init_pose, cfg: LMConfig, options: InferenceOptions, damping_param):
+def _lm_early_stop(inputs, init_pose, cfg: LMConfig, tol, damping_param):
     """The coarse-to-fine schedule of :func:`hiacc_jax.lm.optimize_pose` with an early exit.
 
     ``iteration_first``: rounds (one step per level) until a round's steps are all small or
@@ -253,7 +265,7 @@ def _lm_early_stop(inputs, init_pose, cfg: LMConfig, options: InferenceOptions, 
                 poses = poses.at[k].set(pose)
                 costs = costs.at[k].set(info.cost)
                 status = status | info.status
-                small = small & _step_small(info.delta, cfg, options)
+                small = small & _step_small(info.delta, cfg, tol)
             return r + 1, pose, poses, costs, status, small
 
         state = (jnp.int32(0), init_pose, poses0, costs0, jnp.int32(0), jnp.bool_(False))
@@ -273,7 +285,15 @@ def _lm_early_stop(inputs, init_pose, cfg: LMConfig, options: InferenceOptions, 
                 pose, info = step(pose, level)
                 poses = poses.at[k].set(pose)
                 costs = costs.at[k].set(info.cost)
-                return t + 1, k + 1, pose, poses, costs, status | info.status, _step_small(info.delta, cfg, options)
+                return (
+                    t + 1,
+                    k + 1,
+                    pose,
+                    poses,
+                    costs,
+                    status | info.status,
+                    _step_small(info.delta, cfg, tol),
+                )
 
             state = (jnp.int32(0), k, pose, poses, costs, status, jnp.bool_(False))
             _, k, pose, poses, costs, status, converged = jax.lax.while_loop(cond, body, state)
@@ -282,10 +302,10 @@ def _lm_early_stop(inputs, init_pose, cfg: LMConfig, options: InferenceOptions, 
     return pose, poses, costs, status, n_steps, converged
 
 
-def _fixed_converged(delta, cfg: LMConfig, options: InferenceOptions):
+def _fixed_converged(delta, cfg: LMConfig, tol):
     """Converged flag of a fixed-count run from its (S, 3) steps: the last round all small."""
     last = len(cfg.levels) if cfg.schedule == "iteration_first" else 1
-    return jnp.all(_step_small(delta[-last:], cfg, options))
+    return jnp.all(_step_small(delta[-last:], cfg, tol))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -303,14 +323,41 @@ def _origin_image_px(A: int, stride: int, convention: str) -> float:
     return stride * geometry.satellite_origin_px(A // stride, convention) + (stride - 1) / 2
 
 
-def _core_impl(params, sat, grd, K, init_pose_norm, sat_extent_m, *, model_config: ModelConfig,
-               options: InferenceOptions, feature_mode: str) -> dict:
+def _dynamic_options(options: InferenceOptions) -> np.ndarray:
+    """The options passed as traced values: (tol lon m, tol lat m, tol heading deg, κ)."""
+    return np.asarray(
+        [options.tolerance_m, options.tolerance_m, options.tolerance_deg, options.covariance_scale],
+        np.float32,
+    )
+
+
+def _static_options(options: InferenceOptions) -> InferenceOptions:
+    """The options that shape the computation (the jit cache key): tolerances and κ are traced."""
+    return options.replace(tolerance_m=0.0, tolerance_deg=0.0, covariance_scale=1.0)
+
+
+def _core_impl(
+    params,
+    sat,
+    grd,
+    K,
+    init_pose_norm,
+    sat_extent_m,
+    dyn,
+    *,
+    model_config: ModelConfig,
+    options: InferenceOptions,
+    feature_mode: str,
+) -> dict:
     """Features, LM (every start), best start, covariance. All arrays batched over B.
 
     sat (B, A, A, 3), grd (B, H, W, 3) float32 in [0, 1]; K (B, 3, 3); init_pose_norm (B, 3);
-    sat_extent_m (B,). Returns a dict of arrays (see :class:`LocalizationResult`).
+    sat_extent_m (B,); dyn (4,) :func:`_dynamic_options` (tolerances and κ; ``options``' own
+    values of those are ignored). Returns a dict of arrays (see :class:`LocalizationResult`).
     """
     TRACE_COUNT["core"] += 1
+    dyn = jnp.asarray(dyn, jnp.float32)
+    tol, kappa = dyn[:3], dyn[3]
     cfg = _lm_config(model_config, options)
     sat_feats, grd_feats, grd_confs = _features(params, sat, grd, model_config, feature_mode)
     if not cfg.use_confidence:
@@ -322,7 +369,9 @@ def _core_impl(params, sat, grd, K, init_pose_norm, sat_extent_m, *, model_confi
         [cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg], np.float32
     )
     safe_scale = np.where(scale_norm > 0, scale_norm, 1.0)
-    start_offsets = jnp.asarray(np.asarray(options.starts, np.float32) / safe_scale * (scale_norm > 0))
+    start_offsets = jnp.asarray(
+        np.asarray(options.starts, np.float32) / safe_scale * (scale_norm > 0)
+    )
     active = jnp.asarray(np.asarray(cfg.active_dofs, np.float32))
     k_active = float(np.sum(cfg.active_dofs))
     last_level = cfg.step_levels[-1]
@@ -330,26 +379,43 @@ def _core_impl(params, sat, grd, K, init_pose_norm, sat_extent_m, *, model_confi
 
     def one_start(sf, gf, gc, Kb, ext, inputs, start):
         if options.early_stop:
-            pose, poses, costs, status, n_steps, small = _lm_early_stop(inputs, start, cfg, options, damping)
+            pose, poses, costs, status, n_steps, small = _lm_early_stop(
+                inputs, start, cfg, tol, damping
+            )
             status = status | jnp.where(lm._outside_map(pose, ext, cfg), lm.STATUS_LEFT_MAP, 0)
         else:
-            res = lm.optimize_pose(sf, gf, Kb, grd_image_hw=grd_hw, cfg=cfg, sat_extent_m=ext,
-                                   init_pose=start, grd_confs=gc, damping_param=damping)
+            res = lm.optimize_pose(
+                sf,
+                gf,
+                Kb,
+                grd_image_hw=grd_hw,
+                cfg=cfg,
+                sat_extent_m=ext,
+                init_pose=start,
+                grd_confs=gc,
+                damping_param=damping,
+            )
             pose, poses, costs, status = res.pose, res.poses, res.cost, res.status
-            n_steps, small = jnp.int32(cfg.n_steps), _fixed_converged(res.delta, cfg, options)
+            n_steps, small = jnp.int32(cfg.n_steps), _fixed_converged(res.delta, cfg, tol)
         H, _, cost, n_valid = lm.normal_equations(pose, inputs[last_level], cfg)
         return pose, poses, costs, status.astype(jnp.int32), n_steps, small, H, cost, n_valid
 
     def one_sample(sf, gf, gc, Kb, ext, init):
         inputs = {
-            level: lm.prepare_level(sf[level], gf[level], Kb, grd_hw, ext, cfg,
-                                    None if gc is None else gc[level])
+            level: lm.prepare_level(
+                sf[level], gf[level], Kb, grd_hw, ext, cfg, None if gc is None else gc[level]
+            )
             for level in cfg.levels
         }
         starts = init[None, :] + start_offsets
         out = jax.vmap(lambda s: one_start(sf, gf, gc, Kb, ext, inputs, s))(starts)
         pose, poses, costs, status, n_steps, small, H, cost, n_valid = out
-        bad_bits = lm.STATUS_DEGENERATE | lm.STATUS_NONFINITE | lm.STATUS_NO_VALID_PIXELS | lm.STATUS_LEFT_MAP
+        bad_bits = (
+            lm.STATUS_DEGENERATE
+            | lm.STATUS_NONFINITE
+            | lm.STATUS_NO_VALID_PIXELS
+            | lm.STATUS_LEFT_MAP
+        )
         usable = ((status & bad_bits) == 0) & jnp.isfinite(cost)
         start_costs = jnp.where(usable, cost, jnp.inf)
         best = jnp.where(jnp.any(usable), jnp.argmin(start_costs), 0)
@@ -364,23 +430,38 @@ def _core_impl(params, sat, grd, K, init_pose_norm, sat_extent_m, *, model_confi
         dof = jnp.maximum(n_valid.astype(H.dtype) * n_channels - k_active, 1.0)
         sigma2 = cost / dof
         H_inv = jnp.linalg.inv(jnp.where(pd, H_act, jnp.eye(3, dtype=H.dtype)))
-        cov_norm = options.covariance_scale * sigma2 * H_inv * active[:, None] * active[None, :]
+        cov_norm = kappa * sigma2 * H_inv * active[:, None] * active[None, :]
         # (lon, lat, heading) normalised -> (lat m, lon m, heading deg)
-        J = jnp.asarray(np.array([[0.0, scale_norm[1], 0.0], [scale_norm[0], 0.0, 0.0],
-                                  [0.0, 0.0, scale_norm[2]]], np.float32))
+        J = jnp.asarray(
+            np.array(
+                [[0.0, scale_norm[1], 0.0], [scale_norm[0], 0.0, 0.0], [0.0, 0.0, scale_norm[2]]],
+                np.float32,
+            )
+        )
         cov = J @ cov_norm @ J.T
         cov = jnp.where(pd & (n_valid > 0), 0.5 * (cov + cov.T), jnp.nan)
-        degenerate = ~pd | (n_valid == 0) | (
-            (status & (lm.STATUS_DEGENERATE | lm.STATUS_NONFINITE | lm.STATUS_NO_VALID_PIXELS)) != 0
+        degenerate = (
+            ~pd
+            | (n_valid == 0)
+            | (
+                (status & (lm.STATUS_DEGENERATE | lm.STATUS_NONFINITE | lm.STATUS_NO_VALID_PIXELS))
+                != 0
+            )
         )
-        pose_m = geometry.denormalize_pose(pose, cfg.shift_range_lon_m, cfg.shift_range_lat_m,
-                                           cfg.rotation_range_deg)
+        pose_m = geometry.denormalize_pose(
+            pose, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
+        )
         stride = 2 ** (3 - last_level)
         cam_px = geometry.camera_position_px(
             pose_m, ext / A, _origin_image_px(A, stride, cfg.satellite_origin)
         )
-        to_out = lambda p: jnp.stack([p[..., 1] * scale_norm[1], p[..., 0] * scale_norm[0],  # noqa: E731
-                                      p[..., 2] * scale_norm[2]], axis=-1)
+
+        def to_out(p):  # (lon, lat, θ̂) normalised -> (lat m, lon m, heading deg)
+            return jnp.stack(
+                [p[..., 1] * scale_norm[1], p[..., 0] * scale_norm[0], p[..., 2] * scale_norm[2]],
+                axis=-1,
+            )
+
         return {
             "pose": to_out(pose),
             "poses": to_out(poses),
@@ -471,7 +552,9 @@ def _per_sample(name: str, value, B: int) -> np.ndarray:
     if v.shape != (B,):
         raise ValueError(f"{name} must be a scalar or shape ({B},), got shape {v.shape}")
     if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name}: sample {int(np.argmin(np.isfinite(v)))} is not finite ({v.tolist()})")
+        raise ValueError(
+            f"{name}: sample {int(np.argmin(np.isfinite(v)))} is not finite ({v.tolist()})"
+        )
     return v
 
 
@@ -494,8 +577,17 @@ def _check_prior(prior_lon_m, prior_lat_m, prior_heading_deg, B: int, cfg: LMCon
     return np.stack(out, axis=1).astype(np.float32)
 
 
-def prepare_inputs(config: ModelConfig, sat, grd, K, prior_lon_m=0.0, prior_lat_m=0.0,
-                   prior_heading_deg=0.0, sat_extent_m=None, feature_mode: str = "unet"):
+def prepare_inputs(
+    config: ModelConfig,
+    sat,
+    grd,
+    K,
+    prior_lon_m=0.0,
+    prior_lat_m=0.0,
+    prior_heading_deg=0.0,
+    sat_extent_m=None,
+    feature_mode: str = "unet",
+):
     """Validate and convert the inputs of :func:`localize` (numpy). Returns the core's arrays
     ``(sat, grd, K, init_pose_norm, sat_extent_m)``; raises ValueError naming the bad argument."""
     sat = _check_images("sat", sat, square=True)
@@ -506,17 +598,23 @@ def prepare_inputs(config: ModelConfig, sat, grd, K, prior_lon_m=0.0, prior_lat_
     if feature_mode == "rgb":
         for name, x in (("sat", sat), ("grd", grd)):
             if x.shape[1] % 8 or x.shape[2] % 8:
-                raise ValueError(f"{name}: rgb features need sizes divisible by 8, got {x.shape[1:3]}")
+                raise ValueError(
+                    f"{name}: rgb features need sizes divisible by 8, got {x.shape[1:3]}"
+                )
     K = _check_intrinsics(K, B, grd.shape[1:3])
     init = _check_prior(prior_lon_m, prior_lat_m, prior_heading_deg, B, config.lm)
-    ext = _per_sample("sat_extent_m", config.sat_extent_m if sat_extent_m is None else sat_extent_m, B)
+    ext = _per_sample(
+        "sat_extent_m", config.sat_extent_m if sat_extent_m is None else sat_extent_m, B
+    )
     if np.any(ext <= 0):
         raise ValueError(f"sat_extent_m must be > 0 metres, got {ext.tolist()}")
     return sat, grd, K, init, ext.astype(np.float32)
 
 
 def _to_result(out: Mapping) -> LocalizationResult:
-    return LocalizationResult(**{f.name: np.asarray(out[f.name]) for f in dataclasses.fields(LocalizationResult)})
+    return LocalizationResult(
+        **{f.name: np.asarray(out[f.name]) for f in dataclasses.fields(LocalizationResult)}
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -540,7 +638,9 @@ class Localizer:
 
     def __post_init__(self):
         if self.feature_mode not in FEATURE_MODES:
-            raise ValueError(f"feature_mode must be one of {FEATURE_MODES}, got {self.feature_mode!r}")
+            raise ValueError(
+                f"feature_mode must be one of {FEATURE_MODES}, got {self.feature_mode!r}"
+            )
 
     @classmethod
     def random(cls, config: ModelConfig | None = None, seed: int = 0) -> Localizer:
@@ -556,7 +656,9 @@ class Localizer:
         return cls({}, ModelConfig(unet=unet, lm=lm_config, **model_overrides), "rgb")
 
     @classmethod
-    def from_reference(cls, source: str | os.PathLike, config: ModelConfig | None = None) -> Localizer:
+    def from_reference(
+        cls, source: str | os.PathLike, config: ModelConfig | None = None
+    ) -> Localizer:
         """The authors' checkpoint (``.pth`` / ``.npz`` state_dict); default
         ``ModelConfig.reference()``."""
         from hiacc_jax.models.localizer import params_from_reference_checkpoint
@@ -576,14 +678,39 @@ class Localizer:
         config = train.config_from_dict(ModelConfig, record["model"])
         return cls(params, config)
 
-    def localize(self, sat, grd, K, *, prior_lon_m=0.0, prior_lat_m=0.0, prior_heading_deg=0.0,
-                 sat_extent_m=None, options: InferenceOptions | None = None) -> LocalizationResult:
+    def localize(
+        self,
+        sat,
+        grd,
+        K,
+        *,
+        prior_lon_m=0.0,
+        prior_lat_m=0.0,
+        prior_heading_deg=0.0,
+        sat_extent_m=None,
+        options: InferenceOptions | None = None,
+    ) -> LocalizationResult:
         """See :func:`localize`."""
         options = InferenceOptions() if options is None else options
-        args = prepare_inputs(self.config, sat, grd, K, prior_lon_m, prior_lat_m, prior_heading_deg,
-                              sat_extent_m, self.feature_mode)
-        out = _core(self.params, *args, model_config=self.config, options=options,
-                    feature_mode=self.feature_mode)
+        args = prepare_inputs(
+            self.config,
+            sat,
+            grd,
+            K,
+            prior_lon_m,
+            prior_lat_m,
+            prior_heading_deg,
+            sat_extent_m,
+            self.feature_mode,
+        )
+        out = _core(
+            self.params,
+            *args,
+            _dynamic_options(options),
+            model_config=self.config,
+            options=_static_options(options),
+            feature_mode=self.feature_mode,
+        )
         return _to_result(out)
 
     def export(self, path: str | os.PathLike, **kwargs) -> Path:
@@ -591,9 +718,18 @@ class Localizer:
         return export_localizer(self, path, **kwargs)
 
 
-def localize(localizer: Localizer, sat, grd, K, *, prior_lon_m=0.0, prior_lat_m=0.0,
-             prior_heading_deg=0.0, sat_extent_m=None,
-             options: InferenceOptions | None = None) -> LocalizationResult:
+def localize(
+    localizer: Localizer,
+    sat,
+    grd,
+    K,
+    *,
+    prior_lon_m=0.0,
+    prior_lat_m=0.0,
+    prior_heading_deg=0.0,
+    sat_extent_m=None,
+    options: InferenceOptions | None = None,
+) -> LocalizationResult:
     """Localize a batch of ground images in their satellite tiles.
 
     Args:
@@ -608,13 +744,22 @@ def localize(localizer: Localizer, sat, grd, K, *, prior_lon_m=0.0, prior_lat_m=
       sat_extent_m: scalar or (B,) side of the tiles in metres (default ``config.sat_extent_m``).
       options: :class:`InferenceOptions`.
     Returns:
-      :class:`LocalizationResult`. The jitted core is compiled once per input shape and options.
+      :class:`LocalizationResult`. The jitted core is compiled once per input shape and structural
+      options (``early_stop``, ``starts``, ``known_heading``); new tolerances or
+      ``covariance_scale`` do not recompile.
     Raises:
       ValueError naming the argument for malformed inputs (checked before tracing).
     """
-    return localizer.localize(sat, grd, K, prior_lon_m=prior_lon_m, prior_lat_m=prior_lat_m,
-                              prior_heading_deg=prior_heading_deg, sat_extent_m=sat_extent_m,
-                              options=options)
+    return localizer.localize(
+        sat,
+        grd,
+        K,
+        prior_lon_m=prior_lon_m,
+        prior_lat_m=prior_lat_m,
+        prior_heading_deg=prior_heading_deg,
+        sat_extent_m=sat_extent_m,
+        options=options,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -642,8 +787,10 @@ def calibrate_covariance_scale(errors, covariance, active=(True, True, True)) ->
     ellipsoid: κ = quantile_0.95(d²) / χ²_0.95. Fit it on a validation split."""
     d2 = mahalanobis_sq(errors, covariance, active)
     if not np.all(np.isfinite(d2)) or d2.size < 20:
-        raise ValueError(f"need >= 20 finite Mahalanobis distances to calibrate, got {d2.size} "
-                         f"({int(np.sum(~np.isfinite(d2)))} not finite)")
+        raise ValueError(
+            f"need >= 20 finite Mahalanobis distances to calibrate, got {d2.size} "
+            f"({int(np.sum(~np.isfinite(d2)))} not finite)"
+        )
     return float(np.quantile(d2, 0.95) / CHI2_95[int(np.sum(active))])
 
 
@@ -667,7 +814,9 @@ def _dataclass_from_dict(cls, data: Mapping, source):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"{source}: unknown {cls.__name__} keys {unknown} (written by another version?)")
+        raise ValueError(
+            f"{source}: unknown {cls.__name__} keys {unknown} (written by another version?)"
+        )
     return cls(**{k: _tuplify(v) for k, v in data.items()})
 
 
@@ -678,10 +827,16 @@ def _model_config_from_dict(d: Mapping, source) -> ModelConfig:
     return ModelConfig(unet=unet, lm=lm_cfg, **d)
 
 
-def export_localizer(localizer: Localizer, path: str | os.PathLike, *, sat_side: int,
-                     grd_hw: tuple[int, int], batch_size: int | None = None,
-                     options: InferenceOptions | None = None,
-                     platforms: Sequence[str] | None = None) -> Path:
+def export_localizer(
+    localizer: Localizer,
+    path: str | os.PathLike,
+    *,
+    sat_side: int,
+    grd_hw: tuple[int, int],
+    batch_size: int | None = None,
+    options: InferenceOptions | None = None,
+    platforms: Sequence[str] | None = None,
+) -> Path:
     """Serialise the jitted inference function and the parameters into ``path`` (``.npz``).
 
     The function takes the flattened parameters as arguments (so the artefact is the StableHLO
@@ -697,8 +852,18 @@ def export_localizer(localizer: Localizer, path: str | os.PathLike, *, sat_side:
 
     def fn(flat_params, sat, grd, K, init, ext):
         params = jax.tree.unflatten(treedef, flat_params)
-        return _core_impl(params, sat, grd, K, init, ext, model_config=localizer.config,
-                          options=options, feature_mode=localizer.feature_mode)
+        return _core_impl(
+            params,
+            sat,
+            grd,
+            K,
+            init,
+            ext,
+            _dynamic_options(options),
+            model_config=localizer.config,
+            options=_static_options(options),
+            feature_mode=localizer.feature_mode,
+        )
 
     B = jex.symbolic_shape("b")[0] if batch_size is None else int(batch_size)
     H, W = (int(x) for x in grd_hw)
@@ -729,8 +894,12 @@ def export_localizer(localizer: Localizer, path: str | os.PathLike, *, sat_side:
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"param_{i:05d}": x for i, x in enumerate(leaves)}
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, stablehlo=np.frombuffer(exported.serialize(), np.uint8),
-             meta=np.asarray(json.dumps(meta)), **arrays)
+    np.savez(
+        tmp,
+        stablehlo=np.frombuffer(exported.serialize(), np.uint8),
+        meta=np.asarray(json.dumps(meta)),
+        **arrays,
+    )
     os.replace(tmp, path)
     return path
 
@@ -749,28 +918,54 @@ class ExportedLocalizer:
             with np.load(self.path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
                 blob = bytearray(z["stablehlo"].tobytes())
-                self.params = [np.asarray(z[f"param_{i:05d}"]) for i in range(int(meta["n_params"]))]
+                self.params = [
+                    np.asarray(z[f"param_{i:05d}"]) for i in range(int(meta["n_params"]))
+                ]
         except (KeyError, ValueError, OSError) as exc:
             raise ValueError(f"{self.path} is not an exported localizer: {exc}") from exc
         if meta.get("format") != EXPORT_FORMAT:
-            raise ValueError(f"{self.path}: format {meta.get('format')!r}, expected {EXPORT_FORMAT!r}")
+            raise ValueError(
+                f"{self.path}: format {meta.get('format')!r}, expected {EXPORT_FORMAT!r}"
+            )
         self.meta = meta
         self.config = _model_config_from_dict(meta["model_config"], self.path)
         self.options = _dataclass_from_dict(InferenceOptions, meta["options"], self.path)
         self.feature_mode = meta["feature_mode"]
         self.exported = jex.deserialize(blob)
 
-    def localize(self, sat, grd, K, *, prior_lon_m=0.0, prior_lat_m=0.0, prior_heading_deg=0.0,
-                 sat_extent_m=None) -> LocalizationResult:
-        args = prepare_inputs(self.config, sat, grd, K, prior_lon_m, prior_lat_m, prior_heading_deg,
-                              sat_extent_m, self.feature_mode)
+    def localize(
+        self,
+        sat,
+        grd,
+        K,
+        *,
+        prior_lon_m=0.0,
+        prior_lat_m=0.0,
+        prior_heading_deg=0.0,
+        sat_extent_m=None,
+    ) -> LocalizationResult:
+        args = prepare_inputs(
+            self.config,
+            sat,
+            grd,
+            K,
+            prior_lon_m,
+            prior_lat_m,
+            prior_heading_deg,
+            sat_extent_m,
+            self.feature_mode,
+        )
         sat, grd = args[0], args[1]
         want = (self.meta["sat_side"], tuple(self.meta["grd_hw"]))
         if (sat.shape[1], tuple(grd.shape[1:3])) != want:
-            raise ValueError(f"{self.path} was exported for sat {want[0]}² and grd {want[1]}, got "
-                             f"sat {sat.shape[1:3]} and grd {grd.shape[1:3]}")
+            raise ValueError(
+                f"{self.path} was exported for sat {want[0]}² and grd {want[1]}, got "
+                f"sat {sat.shape[1:3]} and grd {grd.shape[1:3]}"
+            )
         if self.meta["batch_size"] is not None and sat.shape[0] != self.meta["batch_size"]:
-            raise ValueError(f"{self.path} was exported for batch {self.meta['batch_size']}, got {sat.shape[0]}")
+            raise ValueError(
+                f"{self.path} was exported for batch {self.meta['batch_size']}, got {sat.shape[0]}"
+            )
         return _to_result(self.exported.call(self.params, *args))
 
 

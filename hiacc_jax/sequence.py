@@ -45,7 +45,11 @@ CAMERA_FROM_IMU_FL_M = (constants.CAMERA_GPS_SHIFT_FORWARD_M, -constants.CAMERA_
 #: χ² 99.9 % quantile with 3 degrees of freedom (default measurement gate).
 CHI2_3_999 = 16.266236196238129
 
-_I_LAT, _I_LON, _I_YAW = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon"), OXTS_FIELDS.index("yaw")
+_I_LAT, _I_LON, _I_YAW = (
+    OXTS_FIELDS.index("lat"),
+    OXTS_FIELDS.index("lon"),
+    OXTS_FIELDS.index("yaw"),
+)
 _I_VF, _I_VL, _I_WU = OXTS_FIELDS.index("vf"), OXTS_FIELDS.index("vl"), OXTS_FIELDS.index("wu")
 
 
@@ -65,8 +69,9 @@ def wrap_angle(a):
 
 
 def local_en_from_latlon(lat_deg, lon_deg, origin_latlon=None) -> np.ndarray:
-    """(F, 2) E/N metres of lat/lon (F,) about ``origin_latlon`` (default the first fix): Web-Mercator
-    metres scaled by cos(49.015°), the benchmark tiles' metric (see ``data.synthetic``)."""
+    """(F, 2) E/N metres of lat/lon (F,) about ``origin_latlon`` (default the first fix):
+    Web-Mercator metres scaled by cos(49.015°), the benchmark tiles' metric (see
+    ``data.synthetic``)."""
     from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK, latlon_to_mercator_m
 
     lat, lon = np.asarray(lat_deg, np.float64), np.asarray(lon_deg, np.float64)
@@ -95,12 +100,16 @@ class Odometry:
         return len(self.t_s)
 
 
-def odometry_from_oxts(oxts: np.ndarray, t_s, camera_from_imu_fl_m=CAMERA_FROM_IMU_FL_M) -> Odometry:
+def odometry_from_oxts(
+    oxts: np.ndarray, t_s, camera_from_imu_fl_m=CAMERA_FROM_IMU_FL_M
+) -> Odometry:
     """Odometry of the camera point from oxts records (F, 30) and timestamps (F,) seconds."""
     oxts = np.asarray(oxts, np.float64)
     t = np.asarray(t_s, np.float64)
     if oxts.ndim != 2 or oxts.shape[1] != len(OXTS_FIELDS) or t.shape != (oxts.shape[0],):
-        raise ValueError(f"need oxts (F, {len(OXTS_FIELDS)}) and t_s (F,), got {oxts.shape}, {t.shape}")
+        raise ValueError(
+            f"need oxts (F, {len(OXTS_FIELDS)}) and t_s (F,), got {oxts.shape}, {t.shape}"
+        )
     if np.any(np.diff(t) <= 0):
         k = int(np.argmax(np.diff(t) <= 0))
         raise ValueError(f"timestamps must increase: t[{k}]={t[k]} then t[{k + 1}]={t[k + 1]}")
@@ -119,7 +128,8 @@ def camera_pose_from_oxts(oxts: np.ndarray, origin_latlon=None) -> np.ndarray:
 
 
 def parse_timestamps(lines, source) -> np.ndarray:
-    """KITTI ``timestamps.txt`` lines ``YYYY-MM-DD HH:MM:SS.fffffffff`` -> seconds from the first."""
+    """KITTI ``timestamps.txt`` lines ``YYYY-MM-DD HH:MM:SS.fffffffff`` -> seconds from the
+    first."""
     out = []
     for i, line in enumerate(lines):
         line = line.strip()
@@ -152,7 +162,9 @@ def read_drive(root: str | os.PathLike, day: str, drive: str, frames=None):
     frames = sorted(frames, key=int)
     idx = [int(f) for f in frames]
     if not frames or max(idx) >= len(t_all):
-        raise ValueError(f"{stamps}: {len(t_all)} timestamps, frames {frames[:3]}...{frames[-1:]} asked")
+        raise ValueError(
+            f"{stamps}: {len(t_all)} timestamps, frames {frames[:3]}...{frames[-1:]} asked"
+        )
     oxts = np.stack([read_oxts(base / "data" / f"{f}.txt") for f in frames])
     return list(frames), oxts, t_all[idx]
 
@@ -249,7 +261,12 @@ class KalmanConfig:
     gate_chi2: float | None = CHI2_3_999
 
     def __post_init__(self):
-        for name in ("sigma_velocity_mps", "sigma_yaw_rate_radps", "sigma_walk_m", "sigma_walk_rad"):
+        for name in (
+            "sigma_velocity_mps",
+            "sigma_yaw_rate_radps",
+            "sigma_walk_m",
+            "sigma_walk_rad",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"KalmanConfig.{name} must be finite and >= 0, got {v}")
@@ -275,7 +292,9 @@ def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
     G[:2, 1] = np.array([-s, c]) * dt
     G[:2, 2] = dpsi * 0.5 * dt
     G[2, 2] = dt
-    Qu = np.diag([cfg.sigma_velocity_mps**2, cfg.sigma_velocity_mps**2, cfg.sigma_yaw_rate_radps**2])
+    Qu = np.diag(
+        [cfg.sigma_velocity_mps**2, cfg.sigma_velocity_mps**2, cfg.sigma_yaw_rate_radps**2]
+    )
     Qw = np.diag([cfg.sigma_walk_m**2, cfg.sigma_walk_m**2, cfg.sigma_walk_rad**2]) * abs(dt)
     P_new = F @ P @ F.T + G @ Qu @ G.T + Qw
     return x_new, 0.5 * (P_new + P_new.T)
@@ -320,7 +339,9 @@ class FilterResult:
     accepted: np.ndarray
 
 
-def run_filter(z, R, odometry: Odometry, x0, P0, cfg: KalmanConfig = KalmanConfig(), valid=None) -> FilterResult:
+def run_filter(
+    z, R, odometry: Odometry, x0, P0, cfg: KalmanConfig = KalmanConfig(), valid=None
+) -> FilterResult:
     """Filter a drive: for every frame k, predict from k−1 with the odometry, then update with z[k].
 
     Args:
@@ -332,9 +353,17 @@ def run_filter(z, R, odometry: Odometry, x0, P0, cfg: KalmanConfig = KalmanConfi
     z, R = np.asarray(z, np.float64), np.asarray(R, np.float64)
     F_ = len(odometry)
     if z.shape != (F_, 3) or R.shape != (F_, 3, 3):
-        raise ValueError(f"need z ({F_}, 3) and R ({F_}, 3, 3) for {F_} odometry frames, got {z.shape}, {R.shape}")
+        raise ValueError(
+            f"need z ({F_}, 3) and R ({F_}, 3, 3) for {F_} odometry frames, "
+            f"got {z.shape}, {R.shape}"
+        )
     valid = np.ones(F_, bool) if valid is None else np.asarray(valid, bool)
-    xs, Ps, xps, Pps = (np.zeros((F_, 3)), np.zeros((F_, 3, 3)), np.zeros((F_, 3)), np.zeros((F_, 3, 3)))
+    xs, Ps, xps, Pps = (
+        np.zeros((F_, 3)),
+        np.zeros((F_, 3, 3)),
+        np.zeros((F_, 3)),
+        np.zeros((F_, 3, 3)),
+    )
     d2s, acc = np.full(F_, np.nan), np.zeros(F_, bool)
     x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
     o = odometry
@@ -342,11 +371,13 @@ def run_filter(z, R, odometry: Odometry, x0, P0, cfg: KalmanConfig = KalmanConfi
         if k > 0:
             dt = o.t_s[k] - o.t_s[k - 1]
             x, P = predict(
-                x, P,
+                x,
+                P,
                 0.5 * (o.v_forward_mps[k - 1] + o.v_forward_mps[k]),
                 0.5 * (o.v_left_mps[k - 1] + o.v_left_mps[k]),
                 0.5 * (o.yaw_rate_radps[k - 1] + o.yaw_rate_radps[k]),
-                dt, cfg,
+                dt,
+                cfg,
             )
         xps[k], Pps[k] = x, P
         if valid[k]:
@@ -362,8 +393,14 @@ def dead_reckoning(odometry: Odometry, x0) -> np.ndarray:
     o = odometry
     cfg = KalmanConfig()
     for k in range(1, len(o)):
-        x, _ = predict(x, np.eye(3), 0.5 * (o.v_forward_mps[k - 1] + o.v_forward_mps[k]),
-                       0.5 * (o.v_left_mps[k - 1] + o.v_left_mps[k]),
-                       0.5 * (o.yaw_rate_radps[k - 1] + o.yaw_rate_radps[k]), o.t_s[k] - o.t_s[k - 1], cfg)
+        x, _ = predict(
+            x,
+            np.eye(3),
+            0.5 * (o.v_forward_mps[k - 1] + o.v_forward_mps[k]),
+            0.5 * (o.v_left_mps[k - 1] + o.v_left_mps[k]),
+            0.5 * (o.yaw_rate_radps[k - 1] + o.yaw_rate_radps[k]),
+            o.t_s[k] - o.t_s[k - 1],
+            cfg,
+        )
         out.append(x.copy())
     return np.stack(out)

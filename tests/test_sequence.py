@@ -1,4 +1,5 @@
-"""Sequence localization: frames and signs against the data pipeline, odometry, the Kalman filter."""
+"""Sequence localization: frames and signs against the data pipeline, odometry, the Kalman
+filter."""
 
 from __future__ import annotations
 
@@ -29,7 +30,10 @@ def _centroid(img):
     return np.array([(w * u).sum() / w.sum(), (w * v).sum() / w.sum()])
 
 
-@pytest.mark.parametrize("yaw, label", [(0.7, (0.3, -0.2, 0.5)), (-2.4, (-0.6, 0.45, -0.8)), (math.pi / 2, (0.0, 0.5, 0.0))])
+@pytest.mark.parametrize(
+    "yaw, label",
+    [(0.7, (0.3, -0.2, 0.5)), (-2.4, (-0.6, 0.45, -0.8)), (math.pi / 2, (0.0, 0.5, 0.0))],
+)
 def test_tile_frame_matches_the_data_pipeline(yaw, label):
     """A dot at a known world point, pushed through the reader's satellite alignment, lands where
     the tile prior of :func:`tile_prior_from_truth` says; the true camera maps back to itself."""
@@ -75,9 +79,15 @@ def test_camera_position_px_is_where_the_camera_is_in_the_aligned_tile():
 def test_estimate_to_world_signs():
     prior = np.array([10.0, 20.0, math.pi / 2])  # heading north
     # forward 1 m -> north; left 1 m -> west; heading +5 deg -> CCW
-    np.testing.assert_allclose(sq.estimate_to_world(prior, [0, 1, 0]), [10, 21, math.pi / 2], atol=1e-12)
-    np.testing.assert_allclose(sq.estimate_to_world(prior, [1, 0, 0]), [9, 20, math.pi / 2], atol=1e-12)
-    np.testing.assert_allclose(sq.estimate_to_world(prior, [0, 0, 5])[2], math.pi / 2 + math.radians(5))
+    np.testing.assert_allclose(
+        sq.estimate_to_world(prior, [0, 1, 0]), [10, 21, math.pi / 2], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        sq.estimate_to_world(prior, [1, 0, 0]), [9, 20, math.pi / 2], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        sq.estimate_to_world(prior, [0, 0, 5])[2], math.pi / 2 + math.radians(5)
+    )
     # the covariance follows: a pure longitudinal variance becomes a north variance
     _, R = sq.estimate_to_world(prior, [0, 0, 0], np.diag([0.0, 4.0, 0.0]))
     np.testing.assert_allclose(R, np.diag([0.0, 4.0, 0.0]), atol=1e-12)
@@ -89,7 +99,9 @@ def test_estimate_to_world_signs():
     for i in range(3):
         d = np.zeros(3)
         d[i] = 1e-6
-        J[:, i] = (sq.estimate_to_world(prior, est + d) - sq.estimate_to_world(prior, est - d)) / 2e-6
+        J[:, i] = (
+            sq.estimate_to_world(prior, est + d) - sq.estimate_to_world(prior, est - d)
+        ) / 2e-6
     np.testing.assert_allclose(R, J @ cov @ J.T, rtol=1e-6, atol=1e-9)
 
 
@@ -112,9 +124,12 @@ def _circle_oxts(n=40, radius=20.0, speed=5.0, dt=0.1, origin=(49.015, 8.4)):
     x0, y0 = latlon_to_mercator_m(*origin)
     k = MERCATOR_TO_GROUND_AT_BENCHMARK
     lat, lon = mercator_m_to_latlon(x0 + e / k, y0 + nn / k)
-    recs = np.stack([
-        make_oxts_values(lat=la, lon=lo, yaw=a, vf=speed, wu=w) for la, lo, a in zip(lat, lon, ang, strict=True)
-    ])
+    recs = np.stack(
+        [
+            make_oxts_values(lat=la, lon=lo, yaw=a, vf=speed, wu=w)
+            for la, lo, a in zip(lat, lon, ang, strict=True)
+        ]
+    )
     return recs, t, np.stack([e, nn], 1)
 
 
@@ -122,7 +137,9 @@ def test_oxts_ground_truth_and_odometry_lever_arm():
     recs, t, gps_en = _circle_oxts()
     truth = sq.camera_pose_from_oxts(recs, origin_latlon=None)
     # local frame about the first fix: the GPS track comes back (metres) ...
-    gps_back = sq.local_en_from_latlon(recs[:, OXTS_FIELDS.index("lat")], recs[:, OXTS_FIELDS.index("lon")])
+    gps_back = sq.local_en_from_latlon(
+        recs[:, OXTS_FIELDS.index("lat")], recs[:, OXTS_FIELDS.index("lon")]
+    )
     np.testing.assert_allclose(gps_back, gps_en - gps_en[0], atol=1e-6)
     # ... and the camera is 1.08 m ahead and 0.26 m to the right of it
     yaw = recs[:, OXTS_FIELDS.index("yaw")]
@@ -141,7 +158,9 @@ def test_oxts_ground_truth_and_odometry_lever_arm():
 
 
 def test_timestamps_and_errors():
-    t = sq.parse_timestamps(["2011-09-26 13:02:25.964389445", "2011-09-26 13:02:26.074351000", ""], "x")
+    t = sq.parse_timestamps(
+        ["2011-09-26 13:02:25.964389445", "2011-09-26 13:02:26.074351000", ""], "x"
+    )
     np.testing.assert_allclose(t, [0.0, 0.109961555], atol=1e-6)
     with pytest.raises(ValueError, match="x:1"):
         sq.parse_timestamps(["garbage"], "x")
@@ -165,9 +184,13 @@ def _simulate(seed, n=150, dt=0.1, sig=(0.5, 3.0, 1.0)):
             x[2] += ww * dt / 20
         truth[k] = x
     cfg = sq.KalmanConfig(sigma_velocity_mps=0.1, sigma_yaw_rate_radps=math.radians(0.5))
-    odo = sq.Odometry(t, v + rng.normal(0, 0.1, n), rng.normal(0, 0.1, n), w + rng.normal(0, math.radians(0.5), n))
+    odo = sq.Odometry(
+        t, v + rng.normal(0, 0.1, n), rng.normal(0, 0.1, n), w + rng.normal(0, math.radians(0.5), n)
+    )
     # random tile priors (the search centres) and estimates = truth + N(0, diag(sig²))
-    prior = truth + np.stack([rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), np.radians(rng.uniform(-8, 8, n))], 1)
+    prior = truth + np.stack(
+        [rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), np.radians(rng.uniform(-8, 8, n))], 1
+    )
     cov = np.diag(np.square(sig))
     est = sq.world_to_estimate(prior, truth) + rng.normal(size=(n, 3)) * np.asarray(sig)
     z, R = sq.estimate_to_world(prior, est, np.broadcast_to(cov, (n, 3, 3)))
