@@ -41,7 +41,10 @@ Variants (`UNetConfig.variant`); each difference of "default" from "reference":
    "default" normalises with the ImageNet mean (0.485, 0.456, 0.406) and std (0.229, 0.224, 0.225).
 
 Everything else (weights layout, decoder, normalisation) is identical, so reference weights load
-into either variant.
+into either variant; but a network trained as one variant must be run as that variant (the
+published checkpoints: "reference"). The fixes are reasoned (ImageNet VGG16 weights were trained on
+normalised inputs and post-ReLU block outputs; the double sigmoid wastes the head's range), not yet
+shown here to localise better.
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ import numpy as np
 from jax import lax
 
 Variant = Literal["reference", "default"]
-Layout = Literal["NHWC", "NCHW"]
+Layout = Literal["auto", "NHWC", "NCHW"]
 
 #: ImageNet RGB statistics used by torchvision's VGG16 (for the "default" variant's input).
 IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
@@ -67,7 +70,7 @@ IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
 ENCODER_CONVS = (("conv0", "conv2"), ("conv5", "conv7"), ("conv10", "conv12", "conv14"))
 
 _VARIANTS = ("reference", "default")
-_LAYOUTS = ("NHWC", "NCHW")
+_LAYOUTS = ("auto", "NHWC", "NCHW")
 _PRECISIONS = {
     "default": lax.Precision.DEFAULT,
     "high": lax.Precision.HIGH,
@@ -89,7 +92,10 @@ class UNetConfig:
         `decoder_widths[l - 1][1]` channels.
       levels: the feature levels to return, strictly increasing, from {0, 1, 2, 3}
         (0 = coarsest, stride 8).
-      layout: the layout the convolutions run in ("NHWC" or "NCHW"); the interface is NHWC.
+      layout: the layout the convolutions run in ("NHWC" or "NCHW"; the interface is NHWC
+        either way). "auto" (default) picks NCHW on CPUs, where XLA's NHWC convolutions were
+        measured 1.5x slower on the 256x1024 ground image (benchmarks/bench_features.py), and
+        NHWC on GPUs/TPUs; resolved when the network is traced.
       precision: lax precision of the convolutions ("default", "high", "highest"); matters on
         GPUs (TF32), not on CPUs.
     """
@@ -102,7 +108,7 @@ class UNetConfig:
         (32, 16),
     )
     levels: tuple[int, ...] = (0, 1, 2)
-    layout: Layout = "NHWC"
+    layout: Layout = "auto"
     precision: str = "default"
 
     def __post_init__(self):
@@ -196,6 +202,13 @@ class FeaturePyramid(NamedTuple):
 
 
 # Layout-aware primitives -------------------------------------------------------------------
+
+
+def resolve_layout(layout: str) -> str:
+    """The concrete layout of ``UNetConfig.layout`` on the current default backend."""
+    if layout == "auto":
+        return "NCHW" if jax.default_backend() == "cpu" else "NHWC"
+    return layout
 
 
 def _channel_axis(layout: str) -> int:
@@ -298,7 +311,8 @@ class UNet(nn.Module):
             raise ValueError(f"UNet expects images of shape (B, H, W, 3), got {images.shape}")
         if min(images.shape[1:3]) < 8:
             raise ValueError(f"UNet needs H, W >= 8 (three 2x2 pools), got {images.shape[1:3]}")
-        layout, cax = cfg.layout, _channel_axis(cfg.layout)
+        layout = resolve_layout(cfg.layout)
+        cax = _channel_axis(layout)
         conv = lambda name, ch, bias: Conv3x3(  # noqa: E731
             ch, bias, layout=layout, precision=cfg.precision, name=name
         )
