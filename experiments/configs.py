@@ -298,3 +298,13 @@ __all__ = [
     "get_config",
     "synthetic_key",
 ]
+
+
+def _register_ablations() -> None:
+    # The ablation variants (experiments/ablations.py) are named configs too.
+    from experiments.ablations import named_configs
+
+    CONFIGS.update(named_configs())
+
+
+_register_ablations()

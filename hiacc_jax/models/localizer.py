@@ -17,6 +17,11 @@ import jax.numpy as jnp
 
 from hiacc_jax import constants
 from hiacc_jax.config import LMConfig
+from hiacc_jax.ablations.optimizers import (
+    OPTIMIZERS,
+    init_net_params,
+    optimize_pose_first_order_batched,
+)
 from hiacc_jax.lm import LMResult, optimize_pose_batched
 from hiacc_jax.models.unet import FeatureExtractor, UNetConfig, init_feature_extractor
 
@@ -32,13 +37,18 @@ class ModelConfig:
       unet: both branches' :class:`UNetConfig` (same architecture, separate weights).
       lm: the pose optimizer; its levels must be among ``unet.levels``.
       sat_extent_m: default side of the satellite map in metres (per call overridable).
+      optimizer: the pose update inside the coarse-to-fine schedule: ``"lm"`` (the method) or
+        the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.ablations.optimizers`).
     """
 
     unet: UNetConfig = UNetConfig.default()
     lm: LMConfig = LMConfig()
     sat_extent_m: float = KITTI_SAT_EXTENT_M
+    optimizer: str = "lm"
 
     def __post_init__(self):
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"ModelConfig.optimizer={self.optimizer!r} is not one of {OPTIMIZERS}")
         missing = [level for level in self.lm.levels if level not in self.unet.levels]
         if missing:
             raise ValueError(
@@ -64,7 +74,8 @@ class CrossViewLocalizer(nn.Module):
     """Satellite + ground U-Nets and the LM pose optimizer.
 
     Parameters: ``features/{sat_net,grd_net}`` (the U-Nets) and, with ``lm.damping ==
-    "trainable"``, ``damping`` (3,) logits (the reference's ``damping`` tensor, init 0).
+    "trainable"``, ``damping`` (3,) logits (the reference's ``damping`` tensor, init 0); with
+    ``optimizer == "net"``, ``refine/level<l>`` (the learned update of each level).
     """
 
     config: ModelConfig
@@ -73,6 +84,8 @@ class CrossViewLocalizer(nn.Module):
         self.features = FeatureExtractor(self.config.unet)
         if self.config.lm.damping == "trainable":
             self.damping = self.param("damping", nn.initializers.zeros, (3,), jnp.float32)
+        if self.config.optimizer == "net":
+            self.refine = self.param("refine", lambda rng: _init_refiners(self.config, rng))
 
     def extract(self, sat, grd):
         """Feature pyramids as ``({level: (B, A_l, A_l, C_l)}, {level: ...}, {level: conf})``."""
@@ -102,6 +115,20 @@ class CrossViewLocalizer(nn.Module):
             raise ValueError(f"K must be (B, 3, 3) = ({grd.shape[0]}, 3, 3), got {K.shape}")
         sat_feats, grd_feats, grd_confs = self.extract(sat, grd)
         cfg = self.config.lm
+        if self.config.optimizer != "lm":
+            return optimize_pose_first_order_batched(
+                sat_feats,
+                grd_feats,
+                K,
+                grd_image_hw=tuple(grd.shape[1:3]),
+                cfg=cfg,
+                optimizer=self.config.optimizer,
+                sat_extent_m=self.config.sat_extent_m if sat_extent_m is None else sat_extent_m,
+                init_pose=init_pose,
+                net_params=(
+                    _refiners_by_level(self.refine) if self.config.optimizer == "net" else None
+                ),
+            )
         return optimize_pose_batched(
             sat_feats,
             grd_feats,
@@ -116,6 +143,19 @@ class CrossViewLocalizer(nn.Module):
         )
 
 
+def _init_refiners(config: ModelConfig, rng) -> dict:
+    """``{"level<l>": init_net_params(...)}`` for the levels the optimizer uses."""
+    keys = jax.random.split(rng, len(config.lm.levels))
+    return {
+        f"level{level}": init_net_params(key, config.unet.level_channels(level))
+        for level, key in zip(config.lm.levels, keys)
+    }
+
+
+def _refiners_by_level(refine: dict) -> dict:
+    return {int(name[len("level"):]): params for name, params in refine.items()}
+
+
 def init_model(config: ModelConfig, rng, sat_hw=(512, 512), grd_hw=constants.GRD_IMAGE_HW) -> dict:
     """Random variables ``{"params": ...}`` of ``CrossViewLocalizer(config)``.
 
@@ -126,6 +166,8 @@ def init_model(config: ModelConfig, rng, sat_hw=(512, 512), grd_hw=constants.GRD
     params = {"features": init_feature_extractor(config.unet, rng)["params"]}
     if config.lm.damping == "trainable":
         params["damping"] = jnp.zeros((3,), jnp.float32)
+    if config.optimizer == "net":
+        params["refine"] = _init_refiners(config, jax.random.fold_in(rng, 1))
     return {"params": params}
 
 
@@ -145,7 +187,7 @@ def params_from_reference_checkpoint(source, config: ModelConfig) -> dict:
 # ----------------------------------------------------------------------------------------------
 # Loss (spec §10)
 
-LOSS_FORMS = ("reference", "sum")
+LOSS_FORMS = ("reference", "sum", "no_longitudinal")
 
 
 def pose_loss(poses, gt_pose, lm_cfg: LMConfig, *, form: str = "reference",
@@ -157,7 +199,8 @@ def pose_loss(poses, gt_pose, lm_cfg: LMConfig, *, form: str = "reference",
     loss is the mean of ``L_k`` over the steps (normalised units; ``w_θ = 0`` when the heading is
     not estimated). ``form="sum"`` (the paper's Eq. 8): ``Σ_k mean_B (‖R̂_k − R*‖₁ + ‖t̂_k − t*‖₁)``
     with ``R`` the 3×3 rotation (spec §2.4) and ``t = (sv, 0, −su)`` in metres; ``weights`` is not
-    used there.
+    used there. ``form="no_longitudinal"`` is ``"reference"`` with ``w_lon = 0`` (the
+    supplementary's "Ours w/o Long" ablation).
 
     Args:
       poses: (B, S, 3) normalised pose after each step; gt_pose: (B, 3).
@@ -166,8 +209,10 @@ def pose_loss(poses, gt_pose, lm_cfg: LMConfig, *, form: str = "reference",
     if form not in LOSS_FORMS:
         raise ValueError(f"unknown loss form {form!r}; use one of {LOSS_FORMS}")
     err = poses - gt_pose[:, None, :]
-    if form == "reference":
+    if form in ("reference", "no_longitudinal"):
         w_lat, w_lon, w_rot = weights
+        if form == "no_longitudinal":
+            w_lon = 0.0
         if not lm_cfg.active_dofs[2]:
             w_rot = 0.0
         per_step = (

@@ -1,0 +1,241 @@
+"""Named configurations of the paper's ablations, and a runner the notebooks call.
+
+Every variant is the ``cpu`` or the ``paper`` config (:mod:`experiments.configs`) with a few
+``key=value`` overrides, named ``<scale>-<family>-<variant>``, e.g.
+
+    python -m experiments.kitti train --config cpu-schedule-level_first
+    python -m experiments.kitti train --config paper-optimizer-sgd --data-root KITTI
+
+The families (paper table in brackets; the first variant of each is the method itself):
+
+``schedule``     iteration_first (the method) / level_first ("C2F Global", supp. Table "abla")
+``loss``         full / no_longitudinal ("Ours w/o Long": w_lon = 0, supp. Table "abla")
+``orientation``  unknown (±10° heading noise, 3-DoF) / known (no heading noise, 2-DoF; Fig. 5)
+``search``       40m / 20m / 10m (search region side; shift ranges ±20/±10/±5 m, supp. Table
+                 "search_region")
+``optimizer``    lm / sgd / adam / net (Table 4; spec §9, :mod:`hiacc_jax.ablations.optimizers`)
+
+:func:`run_family` trains and evaluates every variant of a family through
+:func:`experiments.kitti.run` (the same code path as the CLI) and returns the table rows; a
+variant whose run directory already holds a finished evaluation of the identical resolved config
+is read back instead of re-run (the method's row is shared by every family).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+#: family -> variant -> overrides on top of the scale's base config.
+FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
+    "schedule": {
+        "iteration_first": (),
+        "level_first": ("model.lm.schedule=level_first",),
+    },
+    "loss": {
+        "full": (),
+        "no_longitudinal": ("train.loss_form=no_longitudinal",),
+    },
+    "orientation": {
+        "unknown": (),
+        "known": ("model.lm.rotation_range_deg=0",),
+    },
+    "search": {
+        "40m": (),
+        "20m": ("model.lm.shift_range_lon_m=10", "model.lm.shift_range_lat_m=10"),
+        "10m": ("model.lm.shift_range_lon_m=5", "model.lm.shift_range_lat_m=5"),
+    },
+    "optimizer": {
+        "lm": (),
+        "sgd": ("model.optimizer=sgd",),
+        "adam": ("model.optimizer=adam",),
+        "net": ("model.optimizer=net",),
+    },
+}
+
+SCALES = ("cpu", "paper")
+BASELINE = {family: next(iter(variants)) for family, variants in FAMILIES.items()}
+
+
+def config_name(scale: str, family: str, variant: str) -> str:
+    return f"{scale}-{family}-{variant}"
+
+
+def _check(scale: str, family: str, variant: str | None = None) -> None:
+    if scale not in SCALES:
+        raise ValueError(f"unknown ablation scale {scale!r}; choose one of {SCALES}")
+    if family not in FAMILIES:
+        raise ValueError(f"unknown ablation family {family!r}; choose one of {sorted(FAMILIES)}")
+    if variant is not None and variant not in FAMILIES[family]:
+        raise ValueError(
+            f"unknown variant {variant!r} of ablation family {family!r}; choose one of "
+            f"{list(FAMILIES[family])}"
+        )
+
+
+def ablation_config(scale: str, family: str, variant: str, overrides=()):
+    """The :class:`~experiments.configs.ExperimentConfig` of one variant (plus ``overrides``)."""
+    import dataclasses
+
+    from experiments import configs
+
+    _check(scale, family, variant)
+    base = configs.get_config(scale)
+    exp = configs.apply_overrides(base, list(FAMILIES[family][variant]))
+    exp = dataclasses.replace(
+        exp,
+        name=config_name(scale, family, variant),
+        description=f"{base.description}; ablation {family}={variant}",
+    )
+    return configs.apply_overrides(exp, list(overrides))
+
+
+def named_configs() -> dict:
+    """``{name: builder}`` of every ablation variant, for :data:`experiments.configs.CONFIGS`."""
+    out = {}
+    for scale in SCALES:
+        for family, variants in FAMILIES.items():
+            for variant in variants:
+                out[config_name(scale, family, variant)] = lambda s=scale, f=family, v=variant: (
+                    ablation_config(s, f, v)
+                )
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Running a family
+
+DONE_FILE = "ablation_result.json"
+
+
+def run_variant(
+    scale: str,
+    family: str,
+    variant: str,
+    out_root: str | Path,
+    *,
+    overrides=(),
+    data_root: str | None = None,
+    cache_dir: str | None = None,
+    reuse: bool = True,
+    train: bool = True,
+) -> dict:
+    """Train and evaluate one variant via :func:`experiments.kitti.run` (``train=False``:
+    evaluate the untrained, seeded initialisation only: a smoke run, not a result).
+
+    The run goes to ``<out_root>/<resolved config name>-<digest of its overrides>``; with
+    ``reuse`` a finished run of the identical resolved config there is read back. The method's
+    own variant of every family resolves to the same config, so it is trained once.
+
+    Returns ``{"name", "family", "variant", "run_dir", "summaries": {"Test1": {...}, ...},
+    "train_seconds", "reused"}``.
+    """
+    import hashlib
+
+    from experiments import configs
+    from experiments import kitti as cli
+
+    exp = ablation_config(scale, family, variant, overrides)
+    # the method's variant is identical in every family: key its run by the resolved config
+    resolved = configs.describe(exp)
+    resolved_key = {k: v for k, v in resolved.items() if k not in ("name", "description")}
+    resolved_key["data_root"] = data_root or ""
+    resolved_key["trained"] = bool(train)
+    digest = hashlib.sha1(json.dumps(resolved_key, sort_keys=True).encode()).hexdigest()[:10]
+    run_dir = Path(out_root) / f"{scale}-{digest}"
+    done = run_dir / DONE_FILE
+    if reuse and done.is_file():
+        record = json.loads(done.read_text())
+        if record.get("config") == resolved_key:
+            record.update(family=family, variant=variant, reused=True)
+            return record
+    name = config_name(scale, family, variant)
+    if train:
+        argv = ["train", "--config", name, "--run-dir", str(run_dir)]
+    else:
+        argv = ["eval", "--config", name, "--untrained", "--out", str(run_dir)]
+    argv += ["--quiet"]
+    if data_root:
+        argv += ["--data-root", str(data_root)]
+    if cache_dir:
+        argv += ["--cache-dir", str(cache_dir)]
+    argv += list(overrides) + ["eval.untrained_baseline=false"]
+    result = cli.run(argv)
+    suffix = " trained" if train else " model"
+    summaries = {
+        key[: -len(suffix)]: value
+        for key, value in result["summaries"].items()
+        if key.endswith(suffix)
+    }
+    if not summaries:
+        raise RuntimeError(
+            f"{name}: experiments.kitti.run returned no rows ({list(result['summaries'])})"
+        )
+    record = {
+        "name": name,
+        "trained": bool(train),
+        "train_seconds": _train_seconds(result),
+        "family": family,
+        "variant": variant,
+        "run_dir": str(run_dir),
+        "summaries": summaries,
+        "command": ["python", "-m", "experiments.kitti", *argv],
+        "config": resolved_key,
+        "synthetic": bool(result["synthetic"]),
+        "reused": False,
+    }
+    done.write_text(json.dumps(record, indent=1, sort_keys=True))
+    return record
+
+
+def _train_seconds(result: dict) -> float:
+    """Training time recorded by :func:`experiments.kitti.run` in ``<out>/results.json``."""
+    path = Path(result["out_dir"]) / "results.json"
+    if result.get("run_dir") is None or not path.is_file():
+        return 0.0
+    return float(json.loads(path.read_text())["config"].get("train_seconds", 0.0))
+
+
+def run_family(
+    family: str,
+    out_root: str | Path,
+    *,
+    scale: str = "cpu",
+    variants=None,
+    overrides=(),
+    data_root: str | None = None,
+    cache_dir: str | None = None,
+    reuse: bool = True,
+    train: bool = True,
+) -> list[dict]:
+    """:func:`run_variant` for every variant of ``family`` (or the given subset), in order."""
+    _check(scale, family)
+    names = list(FAMILIES[family]) if variants is None else list(variants)
+    for v in names:
+        _check(scale, family, v)
+    return [
+        run_variant(
+            scale,
+            family,
+            v,
+            out_root,
+            overrides=overrides,
+            data_root=data_root,
+            cache_dir=cache_dir,
+            reuse=reuse,
+            train=train,
+        )
+        for v in names
+    ]
+
+
+__all__ = [
+    "BASELINE",
+    "FAMILIES",
+    "SCALES",
+    "ablation_config",
+    "config_name",
+    "named_configs",
+    "run_family",
+    "run_variant",
+]

@@ -1,0 +1,172 @@
+"""Tables and plots of an ablation family (what the notebooks show), and the paper's numbers.
+
+A *record* is what :func:`experiments.ablations.run_variant` returns: ``{"variant": ...,
+"summaries": {"Test1": summary, ...}, ...}`` with ``summary`` from
+:func:`hiacc_jax.eval.metrics.evaluate` (percentages ``lateral_within_1m_pct`` ..., means
+``mean_lateral_m`` ...).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+#: (column label, summary key) of the paper's ablation tables, then the mean errors.
+PCT_COLUMNS = (
+    ("lat<1m", "lateral_within_1m_pct"),
+    ("lat<3m", "lateral_within_3m_pct"),
+    ("lat<5m", "lateral_within_5m_pct"),
+    ("lon<1m", "longitudinal_within_1m_pct"),
+    ("lon<3m", "longitudinal_within_3m_pct"),
+    ("lon<5m", "longitudinal_within_5m_pct"),
+    ("az<1°", "angle_within_1deg_pct"),
+    ("az<3°", "angle_within_3deg_pct"),
+    ("az<5°", "angle_within_5deg_pct"),
+)
+MEAN_COLUMNS = (
+    ("mean lat m", "mean_lateral_m"),
+    ("mean lon m", "mean_longitudinal_m"),
+    ("mean az °", "mean_angle_deg"),
+)
+
+_OURS = (35.54, 70.77, 80.36, 5.22, 15.88, 26.13, 19.64, 51.76, 71.72)
+#: The paper's KITTI Test1 percentages (the :data:`PCT_COLUMNS` order) per family and variant:
+#: Table 4 (optimizers), supplementary tables "search_region" and "abla" (C2F Global, w/o Long).
+#: The known-orientation result is only a figure (Fig. 5), so it has no row here.
+PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
+    "optimizer": {
+        "lm": _OURS,
+        "sgd": (16.86, 39.60, 51.15, 4.72, 15.29, 25.39, 10.05, 30.37, 49.80),
+        "adam": (7.13, 21.15, 32.97, 4.96, 15.13, 25.63, 10.36, 30.32, 50.49),
+        "net": (27.14, 58.28, 71.91, 4.53, 15.19, 25.36, 45.56, 93.19, 99.76),
+    },
+    "search": {
+        "40m": _OURS,
+        "20m": (44.66, 73.92, 81.18, 12.06, 35.62, 54.73, 25.31, 57.41, 74.48),
+        "10m": (64.86, 92.23, 96.98, 29.08, 69.49, 88.66, 36.92, 73.95, 86.88),
+    },
+    "schedule": {
+        "iteration_first": _OURS,
+        "level_first": (23.32, 50.60, 61.25, 5.27, 15.88, 26.05, 11.87, 33.66, 54.86),
+    },
+    "loss": {
+        "full": _OURS,
+        "no_longitudinal": (25.63, 56.72, 69.55, 5.99, 16.06, 26.85, 13.84, 39.01, 59.98),
+    },
+}
+
+
+def ablation_rows(records: Sequence[Mapping], split: str = "Test1") -> list[dict]:
+    """One row per record: ``{"variant", <label>: value, ..., "samples"}`` for ``split``."""
+    rows = []
+    for rec in records:
+        if split not in rec["summaries"]:
+            raise KeyError(
+                f"variant {rec['variant']!r} has no split {split!r} (has "
+                f"{sorted(rec['summaries'])})"
+            )
+        s = rec["summaries"][split]
+        row = {"variant": rec["variant"]}
+        for label, key in PCT_COLUMNS + MEAN_COLUMNS:
+            row[label] = float(s[key])
+        row["samples"] = int(s.get("num_samples", s.get("n", 0)) or 0)
+        rows.append(row)
+    return rows
+
+
+def format_rows(rows: Sequence[Mapping], style: str = "markdown", decimals: int = 2) -> str:
+    """Rows of :func:`ablation_rows` (or :func:`paper_rows`) as a markdown or text table."""
+    if style not in ("markdown", "text"):
+        raise ValueError(f"style must be 'markdown' or 'text', got {style!r}")
+    if not rows:
+        raise ValueError("no rows to tabulate")
+    cols = [k for k in rows[0] if k != "samples" or any(r.get("samples") for r in rows)]
+    cells = [
+        [f"{r[c]:.{decimals}f}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        for r in rows
+    ]
+    if style == "markdown":
+        out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        out += ["| " + " | ".join(c) + " |" for c in cells]
+        return "\n".join(out)
+    widths = [max(len(c), *(len(x[i]) for x in cells)) for i, c in enumerate(cols)]
+    out = ["  ".join(c.rjust(w) for c, w in zip(cols, widths, strict=True))]
+    out += ["  ".join(x.rjust(w) for x, w in zip(c, widths, strict=True)) for c in cells]
+    return "\n".join(out)
+
+
+def paper_rows(family: str) -> list[dict]:
+    """The paper's KITTI Test1 rows of ``family`` (empty when the paper gives no table)."""
+    rows = []
+    for variant, vals in PAPER_KITTI_TEST1.get(family, {}).items():
+        row = {"variant": f"paper: {variant}"}
+        row.update({label: float(v) for (label, _), v in zip(PCT_COLUMNS, vals, strict=True)})
+        rows.append(row)
+    return rows
+
+
+def ordering_agreement(family: str, rows: Sequence[Mapping]) -> list[dict]:
+    """Per percentage column: our best variant, the paper's, and whether the pairwise orderings
+    of the variants agree (the fraction of variant pairs ordered alike; ties count half).
+
+    Only variants present in both are compared; a family without paper numbers gives ``[]``.
+    """
+    paper = PAPER_KITTI_TEST1.get(family, {})
+    ours = {r["variant"]: r for r in rows if r["variant"] in paper}
+    names = list(ours)
+    if len(names) < 2:
+        return []
+    out = []
+    for i, (label, _) in enumerate(PCT_COLUMNS):
+        agree, total = 0.0, 0
+        for a in range(len(names)):
+            for b in range(a + 1, len(names)):
+                x = ours[names[a]][label] - ours[names[b]][label]
+                y = paper[names[a]][i] - paper[names[b]][i]
+                total += 1
+                agree += 0.5 if x == 0 or y == 0 else float((x > 0) == (y > 0))
+        out.append(
+            {
+                "column": label,
+                "ours best": max(names, key=lambda n: ours[n][label]),
+                "paper best": max(names, key=lambda n: paper[n][i]),
+                "pairs agreeing": agree / total,
+            }
+        )
+    return out
+
+
+def plot_family(rows: Sequence[Mapping], title: str = "", ax=None):
+    """Grouped bars of the 9 percentage columns per variant; returns the matplotlib figure."""
+    if ax is None:
+        from matplotlib.figure import Figure  # no pyplot: no global state, any backend
+
+        fig = Figure(figsize=(9, 3.2))
+        ax = fig.add_subplot()
+    else:
+        fig = ax.figure
+    labels = [label for label, _ in PCT_COLUMNS]
+    n = len(rows)
+    width = 0.8 / max(n, 1)
+    for k, row in enumerate(rows):
+        xs = [i + (k - (n - 1) / 2) * width for i in range(len(labels))]
+        ax.bar(xs, [row[label] for label in labels], width, label=row["variant"])
+    ax.set_xticks(range(len(labels)), labels)
+    ax.set_ylabel("% of samples")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8, ncol=min(n, 4))
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+__all__ = [
+    "MEAN_COLUMNS",
+    "PAPER_KITTI_TEST1",
+    "PCT_COLUMNS",
+    "ablation_rows",
+    "format_rows",
+    "ordering_agreement",
+    "paper_rows",
+    "plot_family",
+]

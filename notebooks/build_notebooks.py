@@ -1,0 +1,146 @@
+"""Writes the ablation notebooks (one per family): ``python notebooks/build_notebooks.py``.
+
+The notebooks hold no logic: a parameters cell (overridable through the ``HIACC_ABLATION_PARAMS``
+environment variable, a JSON object), one call of :func:`experiments.ablations.run_family`, the
+table, the paper's rows and a plot from :mod:`hiacc_jax.ablations.tables`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nbformat
+from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+HERE = Path(__file__).resolve().parent
+
+#: family -> (title, two sentences on what it tests)
+FAMILIES = {
+    "schedule": (
+        'Coarse-to-fine schedule: iteration-first vs level-first ("C2F Global")',
+        "The method alternates the three feature levels inside every LM round (0,1,2,0,1,2,...); "
+        '"C2F Global" runs all rounds on the coarsest level before moving to the finer ones '
+        '(0,0,0,...,2). The paper (supplementary, Table "abla") finds iteration-first clearly '
+        "better, because it refines around more candidate solutions.",
+    ),
+    "loss": (
+        'Training loss without the longitudinal term ("Ours w/o Long")',
+        "The training loss drops its longitudinal L1 term (weight 0) while keeping the lateral "
+        "and heading terms. The paper finds this hurts lateral and heading accuracy: the "
+        "longitudinal constraint still helps the networks learn discriminative features.",
+    ),
+    "orientation": (
+        "Known orientation (no heading noise, 2-DoF) vs unknown (±10°, 3-DoF)",
+        "With a compass-like heading the optimizer only estimates the two shifts (heading noise "
+        "0 in training and test); otherwise it estimates all three degrees of freedom. The paper "
+        "(Fig. 5) reports consistently better localization when the orientation is known.",
+    ),
+    "search": (
+        "Search region: 40 m, 20 m and 10 m",
+        "The initial position error is drawn uniformly within a square search region of side "
+        "40 m (the paper's setting, ±20 m), 20 m or 10 m, in training and test. The paper "
+        '(supplementary, Table "search_region") finds accuracy rising as the region shrinks.',
+    ),
+    "optimizer": (
+        'Pose optimizer: LM vs SGD, ADAM and a learned update ("Net")',
+        "The Levenberg-Marquardt step is replaced, inside the same coarse-to-fine schedule and "
+        "end-to-end training, by an SGD step, an ADAM step (both lr 0.01 on the feature residual) "
+        "or a small CNN that maps the residual to a pose update (spec §9). The paper (Table 4) "
+        "finds LM best on translation, Net best on heading, SGD and ADAM worst.",
+    ),
+}
+
+PARAMS_CELL = """\
+# Parameters. Override them all at once with the HIACC_ABLATION_PARAMS environment variable
+# (a JSON object), e.g. a GPU and KITTI:
+#   HIACC_ABLATION_PARAMS='{"scale": "paper", "data_root": "/data/KITTI"}'
+import json
+import os
+
+PARAMS = {
+    "scale": "cpu",  # "cpu" (synthetic world, 12 min per variant) or "paper" (full size)
+    "data_root": None,  # KITTI-layout root; None = the synthetic world (generated once)
+    "out_root": "runs/ablations",  # one run directory per resolved config, shared by families
+    "cache_dir": None,  # where the synthetic world is cached (None = ~/.cache/hiacc_jax)
+    "overrides": [],  # key=value overrides applied to every variant
+    "train": True,  # False: evaluate the untrained initialisation only (a smoke run)
+    "split": "Test1",
+    "variants": None,  # None = every variant of the family
+}
+PARAMS.update(json.loads(os.environ.get("HIACC_ABLATION_PARAMS", "{}")))
+PARAMS"""
+
+RUN_CELL = """\
+from experiments.ablations import run_family
+from hiacc_jax.ablations import tables
+
+records = run_family(
+    FAMILY,
+    PARAMS["out_root"],
+    scale=PARAMS["scale"],
+    variants=PARAMS["variants"],
+    overrides=PARAMS["overrides"],
+    data_root=PARAMS["data_root"],
+    cache_dir=PARAMS["cache_dir"],
+    train=PARAMS["train"],
+)
+for r in records:
+    print(r["name"], "->", r["run_dir"], "(reused)" if r["reused"] else "")
+    print("   ", " ".join(r["command"]))"""
+
+TABLE_CELL = """\
+from IPython.display import Markdown, display
+
+rows = tables.ablation_rows(records, PARAMS["split"])
+note = "" if PARAMS["train"] else " (UNTRAINED models: a smoke run, not a result)"
+data = "KITTI" if PARAMS["data_root"] else "the synthetic world"
+display(Markdown(f"**{FAMILY}: {PARAMS['split']}, {data}, scale {PARAMS['scale']}{note}**"))
+display(Markdown(tables.format_rows(rows)))
+print("ABLATION TABLE", FAMILY)
+print(tables.format_rows(rows, style="text"))"""
+
+PAPER_CELL = """\
+paper = tables.paper_rows(FAMILY)
+if paper:
+    display(Markdown("**The paper (KITTI Test1)**"))
+    display(Markdown(tables.format_rows(paper)))
+    display(Markdown(tables.format_rows(tables.ordering_agreement(FAMILY, rows))))
+else:
+    print("the paper reports this ablation only as a figure; no numbers to compare")"""
+
+PLOT_CELL = """\
+fig = tables.plot_family(rows, title=f"{FAMILY} ({PARAMS['split']})")
+fig"""
+
+
+def build(family: str) -> nbformat.NotebookNode:
+    title, text = FAMILIES[family]
+    nb = new_notebook()
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    params = new_code_cell(PARAMS_CELL)
+    params.metadata["tags"] = ["parameters"]
+    nb.cells = [
+        new_markdown_cell(f"# Ablation: {title}\n\n{text}"),
+        params,
+        new_code_cell(f'FAMILY = "{family}"\n%matplotlib inline'),
+        new_code_cell(RUN_CELL),
+        new_code_cell(TABLE_CELL),
+        new_code_cell(PAPER_CELL),
+        new_code_cell(PLOT_CELL),
+    ]
+    return nb
+
+
+def main() -> None:
+    for family in FAMILIES:
+        path = HERE / f"ablation_{family}.ipynb"
+        nbformat.write(build(family), path)
+        print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()

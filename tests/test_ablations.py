@@ -1,0 +1,355 @@
+"""The ablation machinery: SGD / ADAM / Net pose updates (spec §9), the loss without the
+longitudinal term, and the named ablation configs of experiments/ablations.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from lm_scenes import textured_plane_scene
+
+from experiments import ablations, configs
+from experiments import kitti as cli
+from hiacc_jax import lm
+from hiacc_jax.ablations import optimizers as opt
+from hiacc_jax.config import LMConfig
+from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model, pose_loss
+from hiacc_jax.models.unet import UNetConfig
+
+SAT, GRD = 64, (32, 128)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    sats, grds, K, truth = textured_plane_scene(SAT, GRD, (-3.0, 1.5, 2.0), seed=1)
+    # globally L2-normalised maps, like the network's features
+    sats = [s / jnp.linalg.norm(s) for s in sats]
+    grds = [g / jnp.linalg.norm(g) for g in grds]
+    return sats, grds, K, truth
+
+
+def _level_inputs(scene, level, cfg):
+    sats, grds, K, _ = scene
+    plain = cfg.replace(renormalize=False)
+    return lm.prepare_level(sats[level], grds[level], K, GRD, 100.0, plain), plain
+
+
+# ----------------------------------------------------------------------------------------------
+# Update rules
+
+
+def test_sgd_update_is_minus_lr_times_gradient():
+    g = jnp.asarray([1.0, -2.0, 3.0])
+    np.testing.assert_allclose(opt.sgd_update(g), [-0.01, 0.02, -0.03], rtol=1e-6)
+    np.testing.assert_allclose(opt.sgd_update(g, 0.5), [-0.5, 1.0, -1.5], rtol=1e-6)
+
+
+def test_adam_bias_correction_by_hand():
+    fo = opt.FirstOrderConfig()
+    g1 = jnp.asarray([0.2, -3.0, 0.0])
+    zero = jnp.zeros(3)
+    d1, m1, v1 = opt.adam_update(g1, zero, zero, jnp.asarray(0), fo)
+    # step 0: m̂ = g, v̂ = g² -> Δ = −lr·g/(|g| + ε) = −lr·sign(g); a zero gradient moves nothing
+    np.testing.assert_allclose(d1, [-0.01, 0.01, 0.0], atol=1e-7)
+    np.testing.assert_allclose(m1, 0.1 * g1, rtol=1e-6)
+    np.testing.assert_allclose(v1, 0.001 * g1**2, rtol=1e-5)
+    g2 = jnp.asarray([0.4, 1.0, 0.0])
+    d2, m2, v2 = opt.adam_update(g2, m1, v1, jnp.asarray(1), fo)
+    m_hand = 0.9 * 0.1 * np.asarray(g1) + 0.1 * np.asarray(g2)
+    v_hand = 0.999 * 0.001 * np.asarray(g1) ** 2 + 0.001 * np.asarray(g2) ** 2
+    m_hat, v_hat = m_hand / (1 - 0.9**2), v_hand / (1 - 0.999**2)
+    expect = -0.01 * m_hat / (np.sqrt(v_hat) + 1e-8)
+    np.testing.assert_allclose(d2, expect, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(m2, m_hand, rtol=1e-6)
+    # without the bias correction the first step would be −lr·0.1·g/(√0.001·|g|) ≈ −0.0316·sign
+    assert abs(float(d1[1])) < 0.0101
+    # the guarded square root keeps the gradient finite at v = 0
+    grad = jax.grad(lambda g: jnp.sum(opt.adam_update(g, zero, zero, jnp.asarray(0), fo)[0]))(
+        jnp.zeros(3)
+    )
+    assert np.all(np.isfinite(grad))
+
+
+def test_net_shapes_params_and_range():
+    p = opt.init_net_params(jax.random.PRNGKey(0), 5)
+    shapes = {k: v.shape for k, v in p.items()}
+    assert shapes == {
+        "conv_w": (3, 3, 5, 64),
+        "conv_b": (64,),
+        "fc1_w": (64, 16),
+        "fc1_b": (16,),
+        "fc2_w": (16, 3),
+        "fc2_b": (3,),
+    }
+    assert sum(v.size for v in p.values()) == 9 * 5 * 64 + 64 + 64 * 16 + 16 + 16 * 3 + 3
+    bound = 1 / math.sqrt(45)
+    assert float(jnp.max(jnp.abs(p["conv_w"]))) <= bound and float(jnp.std(p["conv_w"])) > bound / 3
+    x = jax.random.normal(jax.random.PRNGKey(1), (6, 10, 5))
+    d = opt.net_update(p, x)
+    assert d.shape == (3,) and bool(jnp.all(jnp.abs(d) < 1))
+    # ReLU input: only the positive part of the residual matters
+    np.testing.assert_allclose(opt.net_update(p, jnp.maximum(x, 0)), d, rtol=1e-6)
+    # a hand forward of the same layers (explicit 3×3 correlation)
+    xp = jnp.pad(jnp.maximum(x, 0), ((1, 1), (1, 1), (0, 0)))
+    conv = sum(
+        jnp.einsum("hwc,co->hwo", xp[i : i + 6, j : j + 10], p["conv_w"][i, j])
+        for i in range(3)
+        for j in range(3)
+    )
+    h = jnp.maximum(jnp.mean(conv + p["conv_b"], (0, 1)), 0)
+    h = jnp.maximum(h @ p["fc1_w"] + p["fc1_b"], 0)
+    np.testing.assert_allclose(d, jnp.tanh(h @ p["fc2_w"] + p["fc2_b"]), rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\(H, W, 5\)"):
+        opt.net_update(p, jnp.zeros((4, 4, 3)))
+
+
+# ----------------------------------------------------------------------------------------------
+# One step on a real projection
+
+
+def test_sgd_step_is_minus_lr_times_cost_gradient(scene):
+    """The SGD step equals −0.01·∇‖F_s2g(ξ) − F_g‖² (finite differences of lm's own cost)."""
+    cfg = LMConfig()
+    inp, plain = _level_inputs(scene, 1, cfg)
+    xi = jnp.asarray([0.05, -0.03, 0.1])
+    carry = opt._Carry(xi, jnp.zeros(3), jnp.zeros(3), jnp.asarray(0))
+    new, info = opt.first_order_step(carry, inp, plain, "sgd", opt.FirstOrderConfig(), None)
+
+    def cost(x):
+        return lm.normal_equations(x, inp, plain)[2]
+
+    eps = 1e-3
+    fd = np.array(
+        [(cost(xi + eps * e) - cost(xi - eps * e)) / (2 * eps) for e in np.eye(3, dtype=np.float32)]
+    )
+    assert np.linalg.norm(fd) > 1e-4  # a real gradient, not zeros
+    np.testing.assert_allclose(np.asarray(new.pose - xi), -0.01 * fd, rtol=0.03, atol=1e-7)
+    np.testing.assert_allclose(info.delta, new.pose - xi, atol=1e-8)
+    # the residual the Net sees is the same one: Σ r² = the LM cost without re-normalisation
+    r = opt.projected_residual(xi, inp, plain)
+    np.testing.assert_allclose(float(jnp.sum(r * r)), float(cost(xi)), rtol=1e-4)
+
+
+def test_first_order_schedules_and_fixed_heading(scene):
+    sats, grds, K, _ = scene
+    for schedule in ("iteration_first", "level_first"):
+        cfg = LMConfig(n_iters=2, schedule=schedule)
+        run = jax.jit(
+            lambda s, g, k, cfg=cfg: opt.optimize_pose_first_order(
+                s, g, k, grd_image_hw=GRD, cfg=cfg, optimizer="adam", sat_extent_m=100.0
+            )
+        )
+        res = run(sats, grds, K)
+        assert res.poses.shape == (6, 3) and res.delta.shape == (6, 3)
+        assert int(res.status) & ~lm.STATUS_LEFT_MAP == 0
+        # step 0 of ADAM is −lr·sign(g) per degree of freedom (bias correction)
+        np.testing.assert_allclose(res.delta[0], -0.01 * np.sign(res.gradient[0]), atol=1e-5)
+        np.testing.assert_allclose(res.poses[-1], res.pose)
+        # the steps visit the levels in the schedule's order: each level has its own pixel count
+        counts = {lv: grds[lv].shape[0] * grds[lv].shape[1] for lv in (0, 1, 2)}
+        for n, lv in zip(np.asarray(res.n_valid), cfg.step_levels, strict=True):
+            assert 0.25 * counts[lv] < n <= counts[lv] // 2 + 1, (schedule, lv, n)
+    known = LMConfig(n_iters=1, rotation_range_deg=0.0)
+    res = jax.jit(
+        lambda s, g, k: opt.optimize_pose_first_order(
+            s, g, k, grd_image_hw=GRD, cfg=known, optimizer="sgd", sat_extent_m=100.0
+        )
+    )(sats, grds, K)
+    assert np.all(np.asarray(res.poses[:, 2]) == 0.0)
+    assert np.all(np.abs(np.asarray(res.poses[-1, :2])) > 0)
+
+
+def test_first_order_rejects_bad_arguments(scene):
+    sats, grds, K, _ = scene
+    with pytest.raises(ValueError, match="unknown optimizer"):
+        opt.optimize_pose_first_order(
+            sats, grds, K, grd_image_hw=GRD, cfg=LMConfig(), optimizer="rmsprop"
+        )
+    with pytest.raises(ValueError, match="net_params"):
+        opt.optimize_pose_first_order(
+            sats, grds, K, grd_image_hw=GRD, cfg=LMConfig(), optimizer="net"
+        )
+    with pytest.raises(ValueError, match="levels"):
+        opt.optimize_pose_first_order(
+            sats,
+            grds,
+            K,
+            grd_image_hw=GRD,
+            cfg=LMConfig(),
+            optimizer="net",
+            net_params={0: opt.init_net_params(jax.random.PRNGKey(0), 3)},
+        )
+    with pytest.raises(ValueError, match="ModelConfig.optimizer"):
+        ModelConfig(optimizer="newton")
+
+
+@pytest.mark.slow
+def test_lm_beats_sgd_on_the_textured_plane(scene):
+    """Table 4's ordering on a clean scene: 15 LM steps land closer than 15 SGD steps."""
+    sats, grds, K, truth = scene
+    cfg = LMConfig()
+    kw = dict(grd_image_hw=GRD, cfg=cfg, sat_extent_m=100.0)
+    lm_res = lm.optimize_pose(sats, grds, K, **kw)
+    sgd_res = opt.optimize_pose_first_order(sats, grds, K, optimizer="sgd", **kw)
+    err = lambda p: float(np.linalg.norm(np.asarray(p)[:2] - truth[:2]))  # noqa: E731
+    assert err(lm_res.pose) < 0.5 * err(np.zeros(3))
+    assert err(lm_res.pose) < err(sgd_res.pose)
+
+
+# ----------------------------------------------------------------------------------------------
+# Through the model
+
+
+@pytest.fixture(scope="module")
+def tiny_batch():
+    _, _, K, _ = textured_plane_scene(SAT, GRD, (-3.0, 1.5, 2.0), seed=2)
+    rng = np.random.default_rng(0)
+    sat = jnp.asarray(rng.uniform(0, 1, (2, 32, 32, 3)).astype(np.float32))
+    grd = jnp.asarray(rng.uniform(0, 1, (2, 16, 64, 3)).astype(np.float32))
+    K = jnp.asarray(np.asarray(K) * np.array([[0.5], [0.5], [1.0]], np.float32))
+    return sat, grd, jnp.stack([K, K])
+
+
+def test_model_with_the_net_optimizer(tiny_batch):
+    """Net parameters live in the model (one refiner per level), and the loss reaches them and
+    the U-Nets through the unrolled updates."""
+    sat, grd, K = tiny_batch
+    mc = ModelConfig(unet=UNetConfig.compact(16), lm=LMConfig(n_iters=1), optimizer="net")
+    variables = init_model(mc, jax.random.PRNGKey(0))
+    model = CrossViewLocalizer(mc)
+    refine = variables["params"]["refine"]
+    assert sorted(refine) == ["level0", "level1", "level2"]
+    for level in (0, 1, 2):
+        assert refine[f"level{level}"]["conv_w"].shape[2] == mc.unet.level_channels(level)
+    shapes = jax.eval_shape(model.init, jax.random.PRNGKey(1), sat, grd, K)
+    assert jax.tree.structure(shapes) == jax.tree.structure(variables)  # flax init agrees
+    gt = jnp.asarray([[0.1, -0.2, 0.3]] * 2)
+
+    @jax.jit
+    def loss_and_grad(params):
+        def loss(p):
+            r = model.apply({"params": p}, sat, grd, K)
+            return pose_loss(r.poses, gt, mc.lm), r.poses
+
+        return jax.value_and_grad(loss, has_aux=True)(params)
+
+    (value, poses), grads = loss_and_grad(variables["params"])
+    assert poses.shape == (2, 3, 3) and np.all(np.isfinite(np.asarray(poses)))
+    assert np.all(np.abs(np.asarray(poses)) < 3)  # three tanh steps
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+    assert float(jnp.sum(jnp.abs(grads["refine"]["level2"]["fc2_w"]))) > 0
+    feat = sum(float(jnp.sum(jnp.abs(g))) for g in jax.tree.leaves(grads["features"]))
+    assert feat > 0
+
+
+def test_model_dispatches_to_the_first_order_optimizer(tiny_batch):
+    sat, grd, K = tiny_batch
+    mc = ModelConfig(unet=UNetConfig.compact(16), lm=LMConfig(n_iters=1), optimizer="sgd")
+    variables = init_model(mc, jax.random.PRNGKey(0))
+    assert "refine" not in variables["params"]
+    model = CrossViewLocalizer(mc)
+
+    @jax.jit
+    def both(params):
+        res = model.apply({"params": params}, sat, grd, K)
+        sf, gf, _ = model.apply({"params": params}, sat, grd, method=CrossViewLocalizer.extract)
+        direct = opt.optimize_pose_first_order_batched(
+            sf,
+            gf,
+            K,
+            grd_image_hw=(16, 64),
+            cfg=mc.lm,
+            optimizer="sgd",
+            sat_extent_m=mc.sat_extent_m,
+        )
+        return res.poses, direct.poses
+
+    got, direct = both(variables["params"])
+    np.testing.assert_allclose(got, direct, atol=1e-7)
+    assert float(jnp.max(jnp.abs(got))) > 0
+
+
+def test_default_model_config_is_unchanged():
+    assert ModelConfig().optimizer == "lm"
+    assert "refine" not in init_model(ModelConfig.compact(16), jax.random.PRNGKey(0))["params"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss without the longitudinal term
+
+
+def test_loss_without_longitudinal_term():
+    rng = np.random.default_rng(0)
+    poses = jnp.asarray(rng.normal(size=(4, 6, 3)).astype(np.float32))
+    gt = jnp.asarray(rng.normal(size=(4, 3)).astype(np.float32))
+    cfg = LMConfig()
+    a = pose_loss(poses, gt, cfg, form="no_longitudinal")
+    b = pose_loss(poses, gt, cfg, form="reference", weights=(100.0, 0.0, 100.0))
+    assert float(a) == pytest.approx(float(b), rel=1e-6)
+    moved = poses.at[..., 0].add(5.0)  # only the longitudinal component
+    assert float(pose_loss(moved, gt, cfg, form="no_longitudinal")) == pytest.approx(
+        float(a), rel=1e-6
+    )
+    assert float(pose_loss(moved, gt, cfg)) > float(pose_loss(poses, gt, cfg)) + 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Named configs
+
+
+def test_every_ablation_name_resolves_and_differs_only_as_intended():
+    base = {s: configs.describe(configs.get_config(s)) for s in ablations.SCALES}
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[f"{prefix}{k}"] = v
+        return out
+
+    expected = {
+        ("schedule", "level_first"): {"model.lm.schedule"},
+        ("loss", "no_longitudinal"): {"train.loss_form"},
+        ("orientation", "known"): {"model.lm.rotation_range_deg"},
+        ("search", "20m"): {"model.lm.shift_range_lon_m", "model.lm.shift_range_lat_m"},
+        ("search", "10m"): {"model.lm.shift_range_lon_m", "model.lm.shift_range_lat_m"},
+        ("optimizer", "sgd"): {"model.optimizer"},
+        ("optimizer", "adam"): {"model.optimizer"},
+        ("optimizer", "net"): {"model.optimizer"},
+    }
+    n = 0
+    for scale in ablations.SCALES:
+        b = flat(base[scale])
+        for family, variants in ablations.FAMILIES.items():
+            for variant in variants:
+                name = ablations.config_name(scale, family, variant)
+                exp = configs.get_config(name)
+                assert exp.name == name
+                d = flat(configs.describe(exp))
+                changed = {k for k in d if d[k] != b[k]} - {"name", "description"}
+                assert changed == expected.get((family, variant), set()), name
+                n += 1
+    assert n == len(ablations.named_configs()) == 2 * sum(map(len, ablations.FAMILIES.values()))
+    assert configs.get_config("cpu-search-10m").model.lm.shift_range_lat_m == 5.0
+    assert configs.get_config("paper-optimizer-net").data.grd_hw == (256, 1024)
+    with pytest.raises(ValueError, match="cpu-optimizer-adam"):
+        configs.get_config("cpu-optimizer-rmsprop")
+    for bad in (("gpu", "schedule", "level_first"), ("cpu", "dropout", "x"), ("cpu", "loss", "l2")):
+        with pytest.raises(ValueError, match="unknown"):
+            ablations.ablation_config(*bad)
+
+
+def test_cli_accepts_ablation_names():
+    args = cli.parse_args(["train", "--config", "cpu-schedule-level_first", "train.max_steps=1"])
+    assert args.config == "cpu-schedule-level_first" and args.overrides == ["train.max_steps=1"]
+    with pytest.raises(SystemExit):
+        cli.parse_args(["train", "--config", "cpu-schedule-spiral"])
+    exp = ablations.ablation_config("cpu", "optimizer", "net", ["train.max_steps=3"])
+    assert exp.train.max_steps == 3 and exp.model.optimizer == "net"
+    assert dataclasses.replace(exp, name="x").model == exp.model

@@ -1,0 +1,115 @@
+"""Every ablation notebook executes top to bottom (nbclient) at a tiny config and shows its table
+and its plot.
+
+The default test evaluates the untrained tiny models (``train: false``: compile + evaluate, no
+training step) on a 10-frame synthetic world; the ``slow`` one also trains each variant for one
+step. All notebooks share one world, one run folder (the method's row is computed once) and one
+persistent JAX compilation cache.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+from experiments import ablations
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((REPO / "notebooks").glob("ablation_*.ipynb"))
+
+TINY = [
+    "synthetic.frames=10",
+    "synthetic.seed=5",
+    "synthetic.frames_per_drive=3",
+    "synthetic.town_side_m=80",
+    "synthetic.town_margin_m=52",
+    "synthetic.road_spacing_m=[35,50]",
+    "synthetic.workers=1",
+    "data.sat_side_px=64",
+    "data.grd_hw=[32,128]",
+    "data.num_workers=0",
+    "model.lm.n_iters=1",
+    "train.epochs=1",
+    "train.max_steps=1",
+    "train.batch_size=1",
+    "train.eval_batch_size=1",
+    "train.val_fraction=0.3",
+    "train.val_max_samples=1",
+    "eval.batch_size=1",
+    "eval.figure_samples=0",
+    'eval.splits=["test1"]',
+]
+
+
+def test_every_family_has_a_notebook():
+    assert [p.stem for p in NOTEBOOKS] == sorted(f"ablation_{f}" for f in ablations.FAMILIES)
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    return tmp_path_factory.mktemp("notebooks")
+
+
+def _execute(path: Path, base: Path, train: bool, monkeypatch) -> nbformat.NotebookNode:
+    params = {
+        "scale": "cpu",
+        "out_root": str(base / ("runs_trained" if train else "runs")),
+        "cache_dir": str(base / "cache"),
+        "overrides": TINY,
+        "train": train,
+    }
+    monkeypatch.setenv("HIACC_ABLATION_PARAMS", json.dumps(params))
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(base / "jax_cache"))
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.setenv("PYTHONPATH", str(REPO))
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(
+        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(REPO)}}
+    )
+    client.execute()
+    return nb
+
+
+def _outputs(nb, kind):
+    for cell in nb.cells:
+        for out in cell.get("outputs", []):
+            if kind == "text" and out.get("output_type") == "stream":
+                yield out["text"]
+            if kind in out.get("data", {}):
+                yield out["data"][kind]
+
+
+def _check(nb, family: str):
+    text = "".join(_outputs(nb, "text"))
+    assert f"ABLATION TABLE {family}" in text
+    table = text.split(f"ABLATION TABLE {family}", 1)[1]
+    for variant in ablations.FAMILIES[family]:
+        assert f"\n{variant}" in table or f" {variant} " in table, (family, variant, table)
+    markdown = "".join(_outputs(nb, "text/markdown"))
+    assert "| variant |" in markdown and "lat<1m" in markdown
+    assert any(_outputs(nb, "image/png")), f"{family}: no plot"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs_untrained_tiny(path, shared, monkeypatch):
+    nb = _execute(path, shared, False, monkeypatch)
+    _check(nb, path.stem[len("ablation_") :])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs_trained_tiny(path, shared, monkeypatch):
+    nb = _execute(path, shared, True, monkeypatch)
+    family = path.stem[len("ablation_") :]
+    _check(nb, family)
+    runs = sorted((shared / "runs_trained").glob("cpu-*/ablation_result.json"))
+    records = [json.loads(p.read_text()) for p in runs]
+    assert all(r["trained"] and r["train_seconds"] > 0 for r in records)
+    names = {r["name"] for r in records}
+    for variant in list(ablations.FAMILIES[family])[1:]:
+        assert ablations.config_name("cpu", family, variant) in names
