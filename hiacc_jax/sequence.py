@@ -252,6 +252,10 @@ class KalmanConfig:
       sigma_walk_m, sigma_walk_rad: extra random walk per second (unmodelled motion).
       gate_chi2: reject a measurement whose innovation's squared Mahalanobis distance exceeds
         this (None: accept all). Default: χ²₃ 99.9 %.
+      reinit_after: after this many consecutive gated-out measurements, re-initialise the state
+        at the latest one (``x = z``, ``P = R + P_pred``): recovery from a wrong start (e.g. the
+        first frame in a wrong local minimum), at the price of following a run of that many
+        consistent outliers. None (default): never.
     """
 
     sigma_velocity_mps: float = 0.1
@@ -259,6 +263,7 @@ class KalmanConfig:
     sigma_walk_m: float = 0.05
     sigma_walk_rad: float = math.radians(0.05)
     gate_chi2: float | None = CHI2_3_999
+    reinit_after: int | None = None
 
     def __post_init__(self):
         for name in (
@@ -272,6 +277,12 @@ class KalmanConfig:
                 raise ValueError(f"KalmanConfig.{name} must be finite and >= 0, got {v}")
         if self.gate_chi2 is not None and not self.gate_chi2 > 0:
             raise ValueError(f"KalmanConfig.gate_chi2 must be > 0 or None, got {self.gate_chi2}")
+        if self.reinit_after is not None and not (
+            isinstance(self.reinit_after, int) and self.reinit_after >= 1
+        ):
+            raise ValueError(
+                f"KalmanConfig.reinit_after must be an int >= 1 or None, got {self.reinit_after}"
+            )
 
 
 def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
@@ -329,7 +340,8 @@ def update(x, P, z, R, cfg: KalmanConfig):
 class FilterResult:
     """x (F, 3) filtered camera poses (E, N, ψ); P (F, 3, 3); x_pred, P_pred the predictions
     (before each frame's update; frame 0: the initial state); d2 (F,) innovation distances;
-    accepted (F,) bool."""
+    accepted (F,) bool; reinit (F,) bool, the state was re-initialised at this frame's
+    measurement (``KalmanConfig.reinit_after``)."""
 
     x: np.ndarray
     P: np.ndarray
@@ -337,6 +349,7 @@ class FilterResult:
     P_pred: np.ndarray
     d2: np.ndarray
     accepted: np.ndarray
+    reinit: np.ndarray
 
 
 def run_filter(
@@ -364,7 +377,8 @@ def run_filter(
         np.zeros((F_, 3)),
         np.zeros((F_, 3, 3)),
     )
-    d2s, acc = np.full(F_, np.nan), np.zeros(F_, bool)
+    d2s, acc, reinit = np.full(F_, np.nan), np.zeros(F_, bool), np.zeros(F_, bool)
+    rejected_run = 0
     x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
     o = odometry
     for k in range(F_):
@@ -382,8 +396,15 @@ def run_filter(
         xps[k], Pps[k] = x, P
         if valid[k]:
             x, P, d2s[k], acc[k] = update(x, P, z[k], R[k], cfg)
+            if acc[k]:
+                rejected_run = 0
+            elif np.isfinite(d2s[k]):
+                rejected_run += 1
+                if cfg.reinit_after is not None and rejected_run >= cfg.reinit_after:
+                    x, P = z[k].copy(), 0.5 * (R[k] + R[k].T) + P
+                    reinit[k], rejected_run = True, 0
         xs[k], Ps[k] = x, P
-    return FilterResult(xs, Ps, xps, Pps, d2s, acc)
+    return FilterResult(xs, Ps, xps, Pps, d2s, acc, reinit)
 
 
 def dead_reckoning(odometry: Odometry, x0) -> np.ndarray:

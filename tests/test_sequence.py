@@ -233,6 +233,25 @@ def test_kalman_gate_rejects_outliers_and_wrong_signs_fail():
     assert err_bad > 1.5 * err_ok
 
 
+def test_reinit_recovers_from_a_wrong_start_and_is_off_by_default():
+    truth, odo, z, R, cfg = _simulate(2, n=60)
+    z_bad = z.copy()
+    z_bad[0, :2] += 30.0  # the first frame in a wrong minimum, and the filter started there
+    locked = sq.run_filter(z_bad, R, odo, z_bad[0], R[0], cfg)
+    assert locked.accepted[1:].mean() < 0.2 and not locked.reinit.any()
+    err_locked = np.median(np.abs(sq.errors_in_camera_frame(locked.x, truth))[10:, :2])
+    cfg3 = sq.KalmanConfig(
+        sigma_velocity_mps=0.1, sigma_yaw_rate_radps=math.radians(0.5), reinit_after=3
+    )
+    res = sq.run_filter(z_bad, R, odo, z_bad[0], R[0], cfg3)
+    assert res.reinit[3] and res.reinit.sum() == 1 and not res.accepted[1:4].any()
+    assert res.accepted[4:].mean() > 0.9
+    err = np.median(np.abs(sq.errors_in_camera_frame(res.x, truth))[10:, :2])
+    assert err < 1.0 and err_locked > 10.0, (err, err_locked)
+    with pytest.raises(ValueError, match="reinit_after"):
+        sq.KalmanConfig(reinit_after=0)
+
+
 def test_filter_input_errors():
     odo = sq.Odometry(np.arange(3.0), np.ones(3), np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="need z"):
