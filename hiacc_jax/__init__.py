@@ -16,6 +16,12 @@ _EXPORTS = {
     "optimize_pose_batched": "hiacc_jax.lm",
     "project_sat_to_grd": "hiacc_jax.projection",
     "project_grd_to_sat": "hiacc_jax.projection",
+    "ModelConfig": "hiacc_jax.models.localizer",
+    "CrossViewLocalizer": "hiacc_jax.models.localizer",
+    "Localizer": "hiacc_jax.inference",
+    "LocalizationResult": "hiacc_jax.inference",
+    "InferenceOptions": "hiacc_jax.inference",
+    "localize": "hiacc_jax.inference",
 }
 
 __all__ = sorted(_EXPORTS)
