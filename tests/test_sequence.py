@@ -263,3 +263,74 @@ def test_filter_input_errors():
     z[1] = np.nan
     res = sq.run_filter(z, np.broadcast_to(np.eye(3), (3, 3, 3)), odo, np.zeros(3), np.eye(3))
     assert not res.accepted[1] and np.all(np.isfinite(res.x))
+
+
+# ----------------------------------------------------------------------------------------------
+# python -m experiments.sequence, end to end on a tiny synthetic drive
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    from hiacc_jax.data.synthetic import write_dataset
+    from hiacc_jax.data.synthetic_town import TownConfig
+
+    root = tmp_path_factory.mktemp("world")
+    write_dataset(
+        root,
+        frames=12,
+        frames_per_drive=6,
+        ground_scale=0.25,
+        split_fractions=(0.17, 0.5, 0.33),
+        town=TownConfig(side_m=120.0, margin_m=55.0),
+        objects=False,
+        photometric=False,
+    )
+    return root
+
+
+def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path):
+    import json
+
+    from experiments import sequence as exp
+    from hiacc_jax.data.kitti_layout import read_png_rgb, read_split_file
+
+    out = tmp_path / "out"
+    # the raw-RGB LM config and batch of tests/test_inference.py's scene: in one pytest process
+    # the compiled function is shared (run alone, this test compiles it: ~10 s more)
+    argv = ["--raw-rgb", "--data-root", str(tiny_world), "--sat-side", "128", "--grd-hw", "64",
+            "256", "--levels", "1", "2", "--n-iters", "4", "--batch-size", "3",
+            "--covariance-scale", "100", "--out", str(out), "--quiet"]  # fmt: skip
+    r = exp.run(argv)
+    entries = read_split_file(tiny_world / "test1_files.txt", with_offsets=True)
+    assert len(entries) == 6 and len(r["drives"]) == 1 and r["synthetic"] is False
+    d = r["drives"][0]
+    assert d.frames == [e.rel_path.split("/")[2][:-4] for e in entries]
+    # the prior's error is the label, through the oxts files, the world frame and back
+    lab = np.abs(np.array([e.offsets for e in entries]) * [20.0, 20.0, 10.0])
+    init = r["summaries"]["init (tile centre)"]
+    assert init["n"] == 6
+    assert init["median_lateral_m"] == pytest.approx(np.median(lab[:, 1]), abs=0.02)
+    assert init["median_longitudinal_m"] == pytest.approx(np.median(lab[:, 0]), abs=0.02)
+    assert init["median_heading_deg"] == pytest.approx(np.median(lab[:, 2]), abs=0.01)
+    # between frames whose measurement was gated out the fused track moves with the odometry:
+    # the displacement in its own heading frame is the true one in the camera's (exact oxts)
+    coast = [k for k in range(1, 6) if d.usable[k] and not d.accepted[k] and not d.reinit[k]]
+    assert coast, (d.accepted, d.reinit)
+    for k in coast:
+        body_f = sq.rot2(d.fused[k - 1, 2]).T @ (d.fused[k, :2] - d.fused[k - 1, :2])
+        body_t = sq.rot2(d.truth[k - 1, 2]).T @ (d.truth[k, :2] - d.truth[k - 1, :2])
+        assert np.linalg.norm(body_t) > 0.3  # the vehicle moves
+        np.testing.assert_allclose(body_f, body_t, atol=0.01)
+        turn_f, turn_t = (sq.wrap_angle(x[k, 2] - x[k - 1, 2]) for x in (d.fused, d.truth))
+        assert turn_f == pytest.approx(turn_t, abs=1e-3)
+    # files: the record, the report and the figure
+    rec = json.loads((out / "sequence_results.json").read_text())
+    assert rec["summaries"]["sequence-fused"] == pytest.approx(r["summaries"]["sequence-fused"])
+    assert rec["coverage"]["kappa"] == 100.0 and rec["command"][3:] == argv
+    fig = read_png_rgb(r["figures"][0], "figure")
+    assert fig.shape[0] > 300 and fig.shape[1] > 300 and fig.std() > 10
+    assert "sequence-fused" in (out / "sequence_report.txt").read_text()
+    with pytest.raises(SystemExit, match="not in"):
+        exp.run(argv[:-3] + ["--drive", "2000_01_01_drive_9999_sync", "--quiet"])
+    with pytest.raises(SystemExit, match="does not exist"):
+        exp.run(argv + ["--split", "nope"])
