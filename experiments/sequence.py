@@ -244,6 +244,7 @@ class DriveResult:
     R: np.ndarray  # (N, 3, 3) their covariances, world
     fused: np.ndarray  # (N, 3) filtered poses at the listed frames
     fused_P: np.ndarray  # (N, 3, 3)
+    fused_priors: np.ndarray  # (N, 3) the same filter fed the tile priors only (no model)
     accepted: np.ndarray  # (N,) measurement passed the gate
     usable: np.ndarray  # (N,) measurement given to the filter (not degenerate / off the map)
     reinit: np.ndarray  # (N,) the filter was re-initialised at this frame
@@ -294,6 +295,19 @@ def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, k
     P0[2, 2] = max(s_rot**2 / 3, 1e-8)
     P0[:2, :2] += np.eye(2) * 1e-6
     res = sq.run_filter(z_all, R_all, odo, prior[0], P0, kcfg, valid=valid)
+    # Baseline: the benchmark's priors are independent per frame, so fusing them alone (each with
+    # its uniform search-range covariance, heading-rotated) already averages their noise down.
+    zp_all = np.full((F_, 3), np.nan)
+    Rp_all = np.full((F_, 3, 3), np.nan)
+    zp_all[k] = prior
+    for j, kk in enumerate(k):
+        c_, s_ = math.cos(prior[j, 2]), math.sin(prior[j, 2])
+        rj = np.array([[c_, -s_], [s_, c_]])
+        Rp = np.zeros((3, 3))
+        Rp[:2, :2] = rj @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rj.T + np.eye(2) * 1e-6
+        Rp[2, 2] = P0[2, 2]
+        Rp_all[kk] = Rp
+    base = sq.run_filter(zp_all, Rp_all, odo, prior[0], P0, kcfg, valid=np.isfinite(zp_all[:, 0]))
     sat_paths = [str(root / "satmap" / day / drive / f"{f}.png") for f in frames]
     return DriveResult(
         drive,
@@ -305,6 +319,7 @@ def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, k
         R,
         res.x[k],
         res.P[k],
+        base.x[k],
         res.accepted[k],
         usable,
         res.reinit[k],
@@ -491,6 +506,9 @@ def run(argv: list[str] | None = None) -> dict:
         ),
         "single frame": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.z), truth)[usable]),
         "sequence-fused": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.fused), truth)),
+        "fused priors (no model)": error_summary(
+            sq.errors_in_camera_frame(cat(lambda d: d.fused_priors), truth)
+        ),
     }
     err = est["pose"] - est["label"]
     err[:, 2] = (err[:, 2] + 180) % 360 - 180
@@ -500,6 +518,9 @@ def run(argv: list[str] | None = None) -> dict:
         "single_frame_95": inf.coverage_95(err[ok], est["covariance"][ok], active),
         "single_frame_95_position": inf.coverage_95(
             err[ok][:, :2], est["covariance"][ok][:, :2, :2], (True, True)
+        ),
+        "single_frame_95_uncalibrated": inf.coverage_95(
+            err[ok], est["covariance"][ok] / kappa, active
         ),
         "kappa": kappa,
         "n": int(ok.sum()),
@@ -518,8 +539,10 @@ def run(argv: list[str] | None = None) -> dict:
         f"{len(truth)} frames; starts: {args.starts}; covariance scale κ = {kappa:.4g}",
         format_table(rows),
         f"fraction of single-frame errors inside their 95 % ellipse: "
-        f"{coverage['single_frame_95']:.3f} (3-DoF), {coverage['single_frame_95_position']:.3f}"
-        f" (position); fused track inside its 95 % ellipsoid: {coverage['fused_95']:.3f}; "
+        f"{coverage['single_frame_95']:.3f} (3-DoF; κ = 1: "
+        f"{coverage['single_frame_95_uncalibrated']:.3f}), "
+        f"{coverage['single_frame_95_position']:.3f} (position); "
+        f"fused track inside its 95 % ellipsoid: {coverage['fused_95']:.3f}; "
         f"{coverage['degenerate_or_off_map']} degenerate/off-map frames skipped, "
         f"{coverage['rejected_by_gate']} rejected by the gate, "
         f"{coverage['reinitialised']} re-initialisations",

@@ -384,7 +384,7 @@ def test_bad_inputs_are_rejected_before_tracing(tiny_inputs, change, match):
     assert I.TRACE_COUNT["core"] == before
 
 
-def test_zero_range_dof_needs_a_zero_prior_and_uint8_is_accepted(tiny_inputs):
+def test_zero_range_dof_needs_a_zero_prior_and_uint8_is_accepted(tiny_inputs, tmp_path):
     sat, grd = tiny_inputs
     cfg = ModelConfig(unet=UNetConfig.compact(16), lm=LMConfig(rotation_range_deg=0.0))
     with pytest.raises(ValueError, match="fixed by a zero range"):
@@ -397,3 +397,5 @@ def test_zero_range_dof_needs_a_zero_prior_and_uint8_is_accepted(tiny_inputs):
     np.testing.assert_allclose(ext, EXTENT_M, rtol=1e-6)
     with pytest.raises(FileNotFoundError, match="missing.pth"):
         I.Localizer.from_reference("missing.pth")
+    with pytest.raises(FileNotFoundError, match="not a training run"):
+        I.Localizer.from_checkpoint(tmp_path)
