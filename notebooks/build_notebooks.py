@@ -41,6 +41,14 @@ FAMILIES = {
         "40 m (the paper's setting, ±20 m), 20 m or 10 m, in training and test. The paper "
         '(supplementary, Table "search_region") finds accuracy rising as the region shrinks.',
     ),
+    "projection": (
+        "Geometry projection: S2GP homography vs S2GP polar transform vs G2SP homography",
+        "The LM matches satellite features projected into the ground view through the ground-"
+        "plane homography (the method), through a polar transform about the current camera "
+        "position (panorama-style: column = ray azimuth, row = linear radius), or the other way "
+        "round, ground features projected onto the satellite map (G2SP). The paper (Table 3) "
+        'finds S2GP with the homography best; its learned G2SP "NN" row is not built here.',
+    ),
     "optimizer": (
         'Pose optimizer: LM vs SGD, ADAM and a learned update ("Net")',
         "The Levenberg-Marquardt step is replaced, inside the same coarse-to-fine schedule and "

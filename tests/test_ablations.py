@@ -16,6 +16,7 @@ from experiments import ablations, configs
 from experiments import kitti as cli
 from hiacc_jax import lm
 from hiacc_jax.ablations import optimizers as opt
+from hiacc_jax.ablations import projections as prj
 from hiacc_jax.config import LMConfig
 from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model, pose_loss
 from hiacc_jax.models.unet import UNetConfig
@@ -322,6 +323,8 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
         ("optimizer", "sgd"): {"model.optimizer"},
         ("optimizer", "adam"): {"model.optimizer"},
         ("optimizer", "net"): {"model.optimizer"},
+        ("projection", "s2gp_polar"): {"model.projection"},
+        ("projection", "g2sp_homography"): {"model.projection"},
     }
     n = 0
     for scale in ablations.SCALES:
@@ -353,3 +356,119 @@ def test_cli_accepts_ablation_names():
     exp = ablations.ablation_config("cpu", "optimizer", "net", ["train.max_steps=3"])
     assert exp.train.max_steps == 3 and exp.model.optimizer == "net"
     assert dataclasses.replace(exp, name="x").model == exp.model
+
+
+# ----------------------------------------------------------------------------------------------
+# Projection variants (Table 3)
+
+
+def test_polar_points_geometry():
+    K = jnp.asarray([[50.0, 0.0, 31.5], [0.0, 50.0, 8.0], [0.0, 0.0, 1.0]])
+    pts = np.asarray(prj.polar_points(K, (8, 64), 40.0, 1.65))
+    rho = np.hypot(pts[..., 0], pts[..., 2])
+    np.testing.assert_allclose(rho[:, 0], 40.0 * (8 - np.arange(8) - 0.5) / 8, rtol=1e-5)
+    assert np.all(np.diff(rho[:, 5]) < 0)  # top rows far, bottom rows near
+    np.testing.assert_allclose(pts[..., 1], 1.65)
+    # each column is its pin-hole ray's azimuth: x/z = (j − c_x)/f_x
+    j = np.arange(64)
+    np.testing.assert_allclose(pts[3, :, 0] / pts[3, :, 2], (j - 31.5) / 50.0, rtol=1e-4, atol=1e-6)
+
+
+def test_g2sp_residual_is_smallest_at_the_true_pose(scene):
+    sats, grds, K, truth = scene
+    cfg = LMConfig()
+    level = 2
+    K_l = lm.level_intrinsics(K, GRD, grds[level].shape[:2], cfg)
+
+    def cost(xi):
+        e, valid = prj.g2sp_residual(jnp.asarray(xi), sats[level], grds[level], K_l, 100.0, cfg)
+        return float(jnp.sum(e * e)), int(jnp.sum(valid))
+
+    at_truth, n_truth = cost(truth)
+    assert n_truth > 100
+    for wrong in (np.zeros(3), truth + [0.1, 0, 0], truth + [0, 0.1, 0], truth + [0, 0, 0.5]):
+        assert cost(wrong)[0] > 1.05 * at_truth, wrong  # a shallow basin, but the minimum
+    # only satellite pixels landing in the used rows of the ground view count
+    _, fewer = prj.g2sp_residual(
+        jnp.asarray(truth),
+        sats[level],
+        grds[level],
+        K_l,
+        100.0,
+        cfg.replace(residual_row_start=0.75),
+    )
+    assert 0 < int(jnp.sum(fewer)) < n_truth
+
+
+@pytest.mark.parametrize(
+    "projection", ["g2sp_homography", pytest.param("s2gp_polar", marks=pytest.mark.slow)]
+)
+def test_projected_lm_runs_the_schedule(projection, scene):
+    sats, grds, K, truth = scene
+    cfg = LMConfig()
+    res = jax.jit(
+        lambda s, g, k: prj.optimize_pose_projected(
+            s, g, k, grd_image_hw=GRD, cfg=cfg, projection=projection, sat_extent_m=100.0
+        )
+    )(sats, grds, K)
+    assert res.poses.shape == (15, 3) and int(res.status) & lm.STATUS_NONFINITE == 0
+    np.testing.assert_allclose(res.poses[-1], res.pose)
+    if projection == "g2sp_homography":
+        # the geometry is right for this scene (rendered by the homography): it gets closer
+        err = lambda p: float(np.linalg.norm(np.asarray(p)[:2] - truth[:2]))  # noqa: E731
+        assert err(res.pose) < 0.6 * err(np.zeros(3))
+    else:
+        # every ground pixel (all rows, no horizon mask) is used at every step
+        sizes = {lv: grds[lv].shape[0] * grds[lv].shape[1] for lv in (0, 1, 2)}
+        assert [int(n) for n in res.n_valid] == [sizes[lv] for lv in cfg.step_levels]
+
+
+def test_polar_lm_recovers_a_polar_rendered_pose():
+    """Self-consistency: ground features made by the polar transform at a pose are matched back."""
+    rng = np.random.default_rng(3)
+    from lm_scenes import texture
+
+    tex = jnp.asarray(texture(64, 4))
+    K = jnp.asarray([[40.0, 0.0, 31.5], [0.0, 40.0, 4.0], [0.0, 0.0, 1.0]])
+    cfg = LMConfig(levels=(0,), n_iters=8)
+    truth = jnp.asarray([0.08, -0.05, 0.1])
+    pose_m = truth * jnp.asarray([20.0, 20.0, math.radians(10.0)])
+    pts = prj.polar_points(K, (16, 64), 50.0, cfg.camera_height_m)
+    from hiacc_jax import geometry, warp
+
+    origin = geometry.satellite_origin_px(64, "center")
+    uv = geometry.sat_uv_from_ground_points(pts, pose_m, 100.0 / 64, origin, cfg.camera_height_m)
+    grd, _ = warp.bilinear_sample(tex, uv)
+    del rng
+    res = prj.optimize_pose_projected(
+        [tex],
+        [grd],
+        K,
+        grd_image_hw=(16, 64),
+        cfg=cfg,
+        projection="s2gp_polar",
+        sat_extent_m=100.0,
+    )
+    np.testing.assert_allclose(res.pose, truth, atol=0.02)
+
+
+def test_projection_config_validation_and_model_wiring(tiny_batch):
+    with pytest.raises(ValueError, match="ModelConfig.projection"):
+        ModelConfig(projection="cylindrical")
+    with pytest.raises(ValueError, match="LM only"):
+        ModelConfig(projection="s2gp_polar", optimizer="sgd")
+    with pytest.raises(ValueError, match="reset"):
+        prj.optimize_pose_projected(
+            [jnp.zeros((8, 8, 2))],
+            [jnp.zeros((4, 8, 2))],
+            jnp.eye(3),
+            grd_image_hw=(4, 8),
+            cfg=LMConfig(levels=(0,), reset="reference"),
+            projection="g2sp_homography",
+        )
+    sat, grd, K = tiny_batch
+    for projection in ("s2gp_polar", "g2sp_homography"):
+        mc = ModelConfig(unet=UNetConfig.compact(16), lm=LMConfig(n_iters=1), projection=projection)
+        variables = init_model(mc, jax.random.PRNGKey(0))
+        out = jax.eval_shape(CrossViewLocalizer(mc).apply, variables, sat, grd, K)
+        assert out.poses.shape == (2, 3, 3)

@@ -33,7 +33,6 @@ input pose, ``gradient`` ``Jᵀr``; both are diagnostics the first-order methods
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -42,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
+from hiacc_jax.ablations.schedule import by_level, outside_map, run_schedule
 from hiacc_jax.config import LMConfig
 
 OPTIMIZERS = ("lm", "sgd", "adam", "net")
@@ -143,20 +143,6 @@ def net_update(params: dict, residual):
 # One step and the schedule (one sample)
 
 
-def _by_level(feats):
-    return dict(feats) if isinstance(feats, Mapping) else dict(enumerate(feats))
-
-
-def _outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
-    """The final camera centre lies outside the satellite map (or the pose is not finite)."""
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
-    offset_m = geometry.camera_position_px(pose_m, 1.0, 0.0)
-    half = jnp.asarray(sat_extent_m, pose_norm.dtype) / 2
-    return jnp.any(jnp.abs(offset_m) > half) | ~jnp.all(jnp.isfinite(pose_norm))
-
-
 def projected_residual(pose_norm, inp: lm.LevelInputs, cfg: LMConfig):
     """``F_s2g(ξ)·m − F_g`` over the used rows, (Hc, W, C) (no re-normalisation)."""
     Hc, W = inp.xyz_cam.shape[:2]
@@ -241,7 +227,7 @@ def optimize_pose_first_order(
         missing = [lv for lv in cfg.levels if lv not in net_params]
         if missing:
             raise ValueError(f"net_params has no refiner for levels {missing}")
-    sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
+    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
     for level in cfg.levels:
         if level not in sat_feats or level not in grd_feats:
             raise ValueError(
@@ -266,35 +252,10 @@ def optimize_pose_first_order(
 
     zeros = jnp.zeros(3, dtype)
     carry = _Carry(init_pose, zeros, zeros, jnp.asarray(0, jnp.int32))
-    S = cfg.n_steps
-    if cfg.schedule == "iteration_first":
-
-        def body(c, _):
-            infos = []
-            for level in cfg.levels:
-                c, info = step(c, level)
-                infos.append((c.pose, info))
-            return c, jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
-
-        carry, (poses, infos) = jax.lax.scan(body, carry, None, length=cfg.n_iters)
-        flat = lambda x: x.reshape(S, *x.shape[2:])  # noqa: E731
-        poses, infos = flat(poses), jax.tree.map(flat, infos)
-    else:
-        parts = []
-        for level in cfg.levels:
-
-            def body(c, _, level=level):
-                c, info = step(c, level)
-                return c, (c.pose, info)
-
-            carry, out = jax.lax.scan(body, carry, None, length=cfg.n_iters)
-            parts.append(out)
-        poses, infos = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-
-    final = carry.pose
+    final, poses, infos = run_schedule(step, carry, lambda c: c.pose, cfg)
     status = jax.lax.reduce(infos.status, np.int32(0), jax.lax.bitwise_or, (0,))
     status |= jnp.where(bad_init, lm.STATUS_INVALID_INIT, 0).astype(jnp.int32)
-    status |= jnp.where(_outside_map(final, sat_extent_m, cfg), lm.STATUS_LEFT_MAP, 0).astype(
+    status |= jnp.where(outside_map(final, sat_extent_m, cfg), lm.STATUS_LEFT_MAP, 0).astype(
         jnp.int32
     )
     return lm.LMResult(
@@ -325,7 +286,7 @@ def optimize_pose_first_order_batched(
 ):
     """:func:`optimize_pose_first_order` ``vmap``-ped over a leading batch axis (``net_params``
     shared)."""
-    sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
+    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
     B = sat_feats[cfg.levels[0]].shape[0]
     if sat_extent_m is None:
         sat_extent_m = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX

@@ -30,7 +30,8 @@ MEAN_COLUMNS = (
 
 _OURS = (35.54, 70.77, 80.36, 5.22, 15.88, 26.13, 19.64, 51.76, 71.72)
 #: The paper's KITTI Test1 percentages (the :data:`PCT_COLUMNS` order) per family and variant:
-#: Table 4 (optimizers), supplementary tables "search_region" and "abla" (C2F Global, w/o Long).
+#: Table 3 (projections; its learned "G2SP NN" row is not implemented here), Table 4
+#: (optimizers), supplementary tables "search_region" and "abla" (C2F Global, w/o Long).
 #: The known-orientation result is only a figure (Fig. 5), so it has no row here.
 PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
     "optimizer": {
@@ -38,6 +39,11 @@ PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
         "sgd": (16.86, 39.60, 51.15, 4.72, 15.29, 25.39, 10.05, 30.37, 49.80),
         "adam": (7.13, 21.15, 32.97, 4.96, 15.13, 25.63, 10.36, 30.32, 50.49),
         "net": (27.14, 58.28, 71.91, 4.53, 15.19, 25.36, 45.56, 93.19, 99.76),
+    },
+    "projection": {
+        "s2gp_homography": _OURS,
+        "s2gp_polar": (18.98, 45.93, 55.79, 5.14, 14.95, 24.99, 13.31, 39.25, 61.20),
+        "g2sp_homography": (27.72, 59.98, 71.91, 5.75, 16.80, 26.13, 18.13, 48.77, 69.26),
     },
     "search": {
         "40m": _OURS,

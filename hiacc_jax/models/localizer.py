@@ -22,6 +22,7 @@ from hiacc_jax.ablations.optimizers import (
     init_net_params,
     optimize_pose_first_order_batched,
 )
+from hiacc_jax.ablations.projections import PROJECTIONS, optimize_pose_projected_batched
 from hiacc_jax.lm import LMResult, optimize_pose_batched
 from hiacc_jax.models.unet import FeatureExtractor, UNetConfig, init_feature_extractor
 
@@ -39,16 +40,28 @@ class ModelConfig:
       sat_extent_m: default side of the satellite map in metres (per call overridable).
       optimizer: the pose update inside the coarse-to-fine schedule: ``"lm"`` (the method) or
         the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.ablations.optimizers`).
+      projection: ``"s2gp_homography"`` (the method) or the ablation's ``"s2gp_polar"``,
+        ``"g2sp_homography"`` (:mod:`hiacc_jax.ablations.projections`; LM only).
     """
 
     unet: UNetConfig = UNetConfig.default()
     lm: LMConfig = LMConfig()
     sat_extent_m: float = KITTI_SAT_EXTENT_M
     optimizer: str = "lm"
+    projection: str = "s2gp_homography"
 
     def __post_init__(self):
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ModelConfig.optimizer={self.optimizer!r} is not one of {OPTIMIZERS}")
+        if self.projection not in PROJECTIONS:
+            raise ValueError(
+                f"ModelConfig.projection={self.projection!r} is not one of {PROJECTIONS}"
+            )
+        if self.projection != PROJECTIONS[0] and self.optimizer != "lm":
+            raise ValueError(
+                f"ModelConfig.projection={self.projection!r} is implemented for the LM only, "
+                f"not optimizer={self.optimizer!r}"
+            )
         missing = [level for level in self.lm.levels if level not in self.unet.levels]
         if missing:
             raise ValueError(
@@ -128,6 +141,18 @@ class CrossViewLocalizer(nn.Module):
                 net_params=(
                     _refiners_by_level(self.refine) if self.config.optimizer == "net" else None
                 ),
+            )
+        if self.config.projection != PROJECTIONS[0]:
+            return optimize_pose_projected_batched(
+                sat_feats,
+                grd_feats,
+                K,
+                grd_image_hw=tuple(grd.shape[1:3]),
+                cfg=cfg,
+                projection=self.config.projection,
+                sat_extent_m=self.config.sat_extent_m if sat_extent_m is None else sat_extent_m,
+                init_pose=init_pose,
+                damping_param=self.damping if cfg.damping == "trainable" else None,
             )
         return optimize_pose_batched(
             sat_feats,
