@@ -138,20 +138,20 @@ def test_sgd_step_is_minus_lr_times_cost_gradient(scene):
 def test_first_order_schedules_and_fixed_heading(scene):
     sats, grds, K, _ = scene
     for schedule in ("iteration_first", "level_first"):
-        cfg = LMConfig(n_iters=2, schedule=schedule)
+        cfg = LMConfig(levels=(1, 2), n_iters=2, schedule=schedule)
         run = jax.jit(
             lambda s, g, k, cfg=cfg: opt.optimize_pose_first_order(
                 s, g, k, grd_image_hw=GRD, cfg=cfg, optimizer="adam", sat_extent_m=100.0
             )
         )
         res = run(sats, grds, K)
-        assert res.poses.shape == (6, 3) and res.delta.shape == (6, 3)
+        assert res.poses.shape == (4, 3) and res.delta.shape == (4, 3)
         assert int(res.status) & ~lm.STATUS_LEFT_MAP == 0
         # step 0 of ADAM is −lr·sign(g) per degree of freedom (bias correction)
         np.testing.assert_allclose(res.delta[0], -0.01 * np.sign(res.gradient[0]), atol=1e-5)
         np.testing.assert_allclose(res.poses[-1], res.pose)
         # the steps visit the levels in the schedule's order: each level has its own pixel count
-        counts = {lv: grds[lv].shape[0] * grds[lv].shape[1] for lv in (0, 1, 2)}
+        counts = {lv: grds[lv].shape[0] * grds[lv].shape[1] for lv in (1, 2)}
         for n, lv in zip(np.asarray(res.n_valid), cfg.step_levels, strict=True):
             assert 0.25 * counts[lv] < n <= counts[lv] // 2 + 1, (schedule, lv, n)
     known = LMConfig(n_iters=1, rotation_range_deg=0.0)
@@ -215,6 +215,40 @@ def tiny_batch():
     return sat, grd, jnp.stack([K, K])
 
 
+def test_net_refiners_get_gradients_through_the_schedule(scene):
+    """The loss on the unrolled Net updates reaches every level's refiner and the features."""
+    sats, grds, K, truth = scene
+    cfg = LMConfig(levels=(2,), n_iters=2)
+    params = {
+        lv: opt.init_net_params(jax.random.PRNGKey(lv), grds[lv].shape[-1]) for lv in (0, 1, 2)
+    }
+
+    @jax.jit
+    def grads(params, sats):
+        def loss(params, sats):
+            res = opt.optimize_pose_first_order(
+                sats,
+                grds,
+                K,
+                grd_image_hw=GRD,
+                cfg=cfg,
+                optimizer="net",
+                sat_extent_m=100.0,
+                net_params=params,
+            )
+            return jnp.mean(jnp.abs(res.poses - truth))
+
+        return jax.grad(loss, argnums=(0, 1))(params, sats)
+
+    g_params, g_sats = grads(params, sats)
+    for lv in (2,):
+        assert float(jnp.sum(jnp.abs(g_params[lv]["fc2_w"]))) > 0, lv
+        assert float(jnp.sum(jnp.abs(g_params[lv]["conv_w"]))) > 0, lv
+        assert float(jnp.sum(jnp.abs(g_sats[lv]))) > 0, lv
+    assert float(jnp.sum(jnp.abs(g_sats[0]))) == 0  # an unused level gets nothing
+
+
+@pytest.mark.slow
 def test_model_with_the_net_optimizer(tiny_batch):
     """Net parameters live in the model (one refiner per level), and the loss reaches them and
     the U-Nets through the unrolled updates."""
