@@ -34,7 +34,7 @@ from typing import Any
 from hiacc_jax.config import LMConfig
 from hiacc_jax.models.localizer import ModelConfig
 from hiacc_jax.models.unet import UNetConfig
-from hiacc_jax.train import DataConfig, TrainConfig, config_to_dict
+from hiacc_jax.train import DataConfig, TrainConfig, config_from_dict, config_to_dict
 
 
 @dataclass(frozen=True)
@@ -227,6 +227,29 @@ def describe(exp: ExperimentConfig) -> dict:
     return config_to_dict(exp)
 
 
+def experiment_from_record(record: dict) -> ExperimentConfig:
+    """The :class:`ExperimentConfig` of a training run's ``config.json`` (see
+    :mod:`hiacc_jax.train`): its ``model``, ``data``, ``train`` sections and, when recorded, its
+    ``eval`` section, its synthetic world (``synthetic_world``) and its name (``experiment``).
+    Sections it lacks keep the ``cpu`` config's values. Unknown keys in a section raise."""
+    for key in ("model", "data", "train"):
+        if not isinstance(record.get(key), dict):
+            raise ValueError(f"run config lacks its {key!r} section")
+    kw = dict(
+        model=config_from_dict(ModelConfig, record["model"]),
+        data=config_from_dict(DataConfig, record["data"]),
+        train=config_from_dict(TrainConfig, record["train"]),
+    )
+    if isinstance(record.get("eval"), dict):
+        kw["eval"] = config_from_dict(EvalConfig, record["eval"])
+    if isinstance(record.get("synthetic_world"), dict):
+        kw["synthetic"] = config_from_dict(SyntheticConfig, record["synthetic_world"])
+    base = cpu()
+    return dataclasses.replace(
+        base, name=str(record.get("experiment", "run")), description="from a run's config", **kw
+    )
+
+
 # ----------------------------------------------------------------------------------------------
 # The synthetic world, generated once
 
@@ -295,6 +318,7 @@ __all__ = [
     "default_cache_dir",
     "describe",
     "ensure_synthetic_dataset",
+    "experiment_from_record",
     "get_config",
     "synthetic_key",
 ]

@@ -76,12 +76,36 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def _data_root(exp, args) -> tuple[str, bool]:
+def _data_root(exp, args, record: dict | None = None) -> tuple[str, bool]:
+    """The dataset root and whether it is the synthetic world.
+
+    ``--data-root`` wins. Otherwise, for an existing run (``record``, its ``config.json``): the
+    synthetic world it was trained on (regenerated from its recorded spec into the cache if it
+    is gone) or the real root it was trained on. Otherwise the synthetic world of ``exp``.
+    """
     if args.data_root:
         root = Path(args.data_root)
         if not root.is_dir():
             raise SystemExit(f"--data-root {root} is not a directory")
         return str(root.absolute()), False
+    if record is not None and not record.get("synthetic", False):
+        root = Path(record.get("data", {}).get("root", ""))
+        if not root.is_dir():
+            raise SystemExit(
+                f"the run was trained on {str(root)!r}, which is not a directory now; "
+                "pass --data-root"
+            )
+        return str(root.absolute()), False
+    if record is not None:
+        root = Path(record.get("data", {}).get("root", ""))
+        if (root / "synthetic_world.json").is_file():
+            return str(root.absolute()), True
+        if not isinstance(record.get("synthetic_world"), dict):
+            raise SystemExit(
+                f"the run's synthetic world {str(root)!r} is gone and the run does not record "
+                "how it was generated; pass --data-root"
+            )
+        # Gone (a cleared cache): regenerated below from the recorded spec (``exp.synthetic``).
     root, generated = configs.ensure_synthetic_dataset(
         exp.synthetic, args.cache_dir, progress=not args.quiet
     )
@@ -89,6 +113,23 @@ def _data_root(exp, args) -> tuple[str, bool]:
         ("generated" if generated else "using cached") + f" synthetic world at {root}", flush=True
     )
     return str(root.absolute()), True
+
+
+def _fresh_dir(path: Path, explicit: bool) -> Path:
+    """``path`` if it is absent or empty; otherwise an error (``explicit``, the user named it) or
+    the first free ``<path>-2``, ``<path>-3``, ... (results already written are never replaced).
+    """
+    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+        return path
+    if explicit:
+        raise SystemExit(
+            f"--out {path} already holds files; results are never overwritten: choose another --out"
+        )
+    for k in range(2, 10_000):
+        cand = path.with_name(f"{path.name}-{k}")
+        if not cand.exists() or (cand.is_dir() and not any(cand.iterdir())):
+            return cand
+    raise SystemExit(f"no free output directory next to {path}")
 
 
 def _print_tables(title: str, summaries: dict, notice: str | None) -> str:
@@ -110,24 +151,24 @@ def run(argv: list[str] | None = None) -> dict:
 
     args = parse_args(argv)
     t0 = time.perf_counter()
-    name = args.config or "cpu"
-    exp = configs.get_config(name)
     run_record = None
-    if args.mode == "eval" and args.run_dir and not args.config:
+    if args.run_dir and (args.mode == "eval" or args.resume):
         run_record = tr.read_run_config(Path(args.run_dir))
         if run_record is None:
-            raise SystemExit(f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}")
-        exp = dataclasses.replace(
-            exp,
-            model=tr.config_from_dict(tr.ModelConfig, run_record["model"]),
-            data=tr.config_from_dict(tr.DataConfig, run_record["data"]),
-        )
+            raise SystemExit(
+                f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
+            )
+    if run_record is not None and not args.config:
+        # The run's own configuration (every section it recorded), then the overrides.
+        exp = configs.experiment_from_record(run_record)
+    else:
+        exp = configs.get_config(args.config or "cpu")
     exp = configs.apply_overrides(exp, args.overrides)
     if args.vgg16:
         exp = dataclasses.replace(
             exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)
         )
-    root, synthetic = _data_root(exp, args)
+    root, synthetic = _data_root(exp, args, run_record if not args.config else None)
     exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=root))
     notice = SYNTHETIC_NOTICE.format(root=root) if synthetic else None
 
@@ -178,8 +219,10 @@ def run(argv: list[str] | None = None) -> dict:
             mesh=mesh,
             progress=not args.quiet,
             extra_record={
+                "experiment": exp.name,
                 "eval": configs.describe(exp)["eval"],
                 "synthetic": synthetic,
+                "synthetic_world": configs.describe(exp)["synthetic"] if synthetic else None,
                 "command": record["command"],
             },
         )
@@ -194,11 +237,16 @@ def run(argv: list[str] | None = None) -> dict:
             params0 = tr.init_train_state(exp.model, exp.train).params
             params0 = jax.device_put(params0, ev.replicated(mesh))
             base = ev.evaluate_splits(
-                params0, exp.model, splits, run_dir / "eval_untrained", title="untrained", **common
+                params0,
+                exp.model,
+                splits,
+                _fresh_dir(run_dir / "eval_untrained", False),
+                title="untrained",
+                **common,
             )
             rows.update({f"{k} untrained": v for k, v in base.items()})
         params, _ = tr.load_run_params(run_dir, "best")
-        out_dir = Path(args.out) if args.out else run_dir / "eval"
+        out_dir = _fresh_dir(Path(args.out) if args.out else run_dir / "eval", bool(args.out))
         title = f"trained ({exp.name}, step {result.best_step})"
         record["train_seconds"] = result.train_seconds
     else:
@@ -220,7 +268,7 @@ def run(argv: list[str] | None = None) -> dict:
             if args.run_dir
             else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         )
-        out_dir = Path(args.out) if args.out else default_out
+        out_dir = _fresh_dir(Path(args.out) if args.out else default_out, bool(args.out))
         run_dir = None
     params = jax.device_put(params, ev.replicated(mesh))
     summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
@@ -233,7 +281,13 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    run(argv)
+    """The command line: errors in the input (a bad override, a missing file, a run directory
+    that would be overwritten) end with one ``error:`` line and exit status 2."""
+    try:
+        run(argv)
+    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -102,10 +102,19 @@ class ModelInputs:
 
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
-    """A 1-D ``("data",)`` mesh over ``devices`` (default: every local device)."""
-    devices = list(jax.local_devices() if devices is None else devices)
+    """A 1-D ``("data",)`` mesh over ``devices`` (default: every local device).
+
+    The same device list gives the same Mesh object, so the jitted steps and forwards cached per
+    mesh (:func:`make_forward`, :func:`hiacc_jax.train.make_train_step`) are compiled once per
+    process (a Mesh's hash is not a function of its devices alone)."""
+    devices = tuple(jax.local_devices() if devices is None else devices)
     if not devices:
         raise ValueError("no devices for the mesh")
+    return _mesh_for(devices)
+
+
+@functools.lru_cache(maxsize=8)
+def _mesh_for(devices: tuple) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.asarray(devices), ("data",))
 
 
@@ -394,6 +403,7 @@ def evaluate_splits(
     title: str = "",
     forward: Callable | None = None,
     zero_motion: bool = False,
+    overwrite: bool = False,
 ) -> dict[str, dict]:
     """Evaluate every split, write the result files into ``out_dir`` and return the summaries.
 
@@ -403,10 +413,17 @@ def evaluate_splits(
       figure_samples: samples per split drawn in ``figure_<split>.png`` (0: no figure).
       config_record: the resolved configuration, stored in ``results.json``.
       zero_motion: evaluate the zero-motion prior (every prediction 0) instead of the model.
+      overwrite: replace the results of an earlier evaluation in ``out_dir``; without it a
+        folder that already holds ``results.json`` is refused before anything is computed.
     """
     from hiacc_jax import viz
 
     out = Path(out_dir)
+    if (out / "results.json").exists() and not overwrite:
+        raise ValueError(
+            f"{out} already holds results.json (an earlier evaluation); choose another output "
+            "directory (or pass overwrite=True)"
+        )
     out.mkdir(parents=True, exist_ok=True)
     if forward is None and not zero_motion:
         forward = make_forward(model_config, mesh)

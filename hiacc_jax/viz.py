@@ -76,7 +76,7 @@ def pose_arrows_px(poses_norm, sat_side_px: int, model_config: ModelConfig):
 
 
 def warp_satellite_to_ground(sample: LocalizationSample, pose_norm, model_config: ModelConfig):
-    """The satellite tile as seen from ``pose_norm`` in the ground camera: (H, W, 3), valid (H, W)."""
+    """The satellite tile seen from ``pose_norm`` in the ground camera: (H, W, 3), valid (H, W)."""
     side = sample.sat.shape[0]
     pm = metric_pose(pose_norm, model_config)
     values, valid = project_sat_to_grd(

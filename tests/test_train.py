@@ -3,7 +3,6 @@ data parallelism (2 CPU devices in a subprocess)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -78,11 +77,15 @@ def test_one_step_smoke(data_cfg):
     cfg = tiny_train_config()
     mesh = ev.make_mesh()
     state = tr.replicate_state(tr.init_train_state(TINY_MODEL, cfg), mesh)
-    before = jax.tree.map(np.asarray, state.params)
+    # (a separate copy: a numpy view of the state's own buffers would pin them against donation)
+    before = jax.tree.map(np.asarray, tr.init_train_state(TINY_MODEL, cfg).params)
     step = tr.make_train_step(TINY_MODEL, cfg, mesh=mesh)
+    old = state
     state, m = step(state, ev.shard_batch(_batch(data_cfg), mesh))
     m = jax.device_get(m)
     assert int(state.step) == 1
+    # the step donates its input state: the old buffers are reused for the new state
+    assert all(leaf.is_deleted() for leaf in jax.tree.leaves(old.params))
     assert np.isfinite(m["loss"]) and m["loss"] > 0 and m["grad_norm"] > 0
     assert float(m["lr"]) == pytest.approx(1e-3)
     after = jax.tree.map(np.asarray, state.params)
@@ -109,6 +112,95 @@ def test_loss_decreases_on_a_fixed_batch(data_cfg):
         state, m = step(state, batch)
         losses.append(float(m["loss"]))
     assert np.mean(losses[-5:]) < 0.7 * losses[0], losses
+
+
+@pytest.mark.slow
+def test_loss_forms_and_remat_in_the_step(data_cfg):
+    """The step's loss is pose_loss of the forward's iterates in the configured form (the sum
+    form is the paper's Eq. 8, not the reference mean); remat changes nothing but memory: same
+    loss, same gradient (hence the same Adam moments), same new parameters."""
+    from hiacc_jax.models.localizer import pose_loss
+
+    batch = _batch(data_cfg, n=1)
+    params0 = tr.init_train_state(TINY_MODEL, tiny_train_config()).params
+    fwd = ev.make_forward(TINY_MODEL)
+    draws = ev.reset_draws_for(jax.random.PRNGKey(0), 1, TINY_MODEL)
+    poses = fwd(params0, batch["sat"], batch["grd"], batch["K"], draws)["poses"]
+    out = {}
+    for form, remat in (("reference", False), ("sum", False), ("sum", True)):
+        cfg = tiny_train_config(loss_form=form, remat=remat)
+        state = tr.init_train_state(TINY_MODEL, cfg)
+        state, m = tr.make_train_step(TINY_MODEL, cfg)(state, ev.shard_batch(batch, None))
+        expect = float(pose_loss(poses, jnp.asarray(batch["pose"]), TINY_MODEL.lm, form=form))
+        assert float(m["loss"]) == pytest.approx(expect, rel=1e-4), (form, remat)
+        out[form, remat] = (float(m["loss"]), jax.device_get(state))
+    assert out["sum", False][0] != pytest.approx(out["reference", False][0], rel=1e-2)
+    a, b = out["sum", False][1], out["sum", True][1]
+    mu_a = jax.tree.leaves(a.opt_state.inner_state[0].mu)
+    mu_b = jax.tree.leaves(b.opt_state.inner_state[0].mu)
+    for x, y in zip(mu_a, mu_b, strict=True):
+        scale = max(float(np.max(np.abs(x))), 1e-12)
+        assert float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) <= 1e-4 * scale
+    assert isinstance(tr.build_model(TINY_MODEL, remat=True), tr.RematLocalizer)
+
+
+def test_optimizer_is_adam_with_the_papers_betas():
+    """Two updates of make_optimizer against Adam written out (β1 0.9, β2 0.999, ε 1e-8, bias
+    correction): a different optimizer or different β would give different updates."""
+    cfg = tr.TrainConfig(learning_rate=1e-4)
+    assert (cfg.beta1, cfg.beta2, cfg.eps) == (0.9, 0.999, 1e-8)
+    tx = tr.make_optimizer(cfg)
+    params = {"w": jnp.array([0.5, -1.0, 2.0])}
+    state = tx.init(params)
+    grads = [np.array([0.3, -2.0, 1e-3]), np.array([-0.1, 0.5, 4.0])]
+    m = v = np.zeros(3)
+    for t, g in enumerate(grads, start=1):
+        upd, state = tx.update({"w": jnp.asarray(g, jnp.float32)}, state, params)
+        m = 0.9 * m + 0.1 * g
+        v = 0.999 * v + 0.001 * g * g
+        expect = -1e-4 * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + 1e-8)
+        np.testing.assert_allclose(np.asarray(upd["w"]), expect, rtol=1e-5)
+
+
+def test_vgg16_initialisation_when_its_file_is_given(tmp_path):
+    """TrainConfig.vgg16_weights puts torchvision VGG16's features.{0..14} into both encoders
+    (the rest stays at the seeded init); a missing file is an error naming it."""
+    from hiacc_jax.models.localizer import init_model
+
+    rng = np.random.default_rng(0)
+    convs = {0: (64, 3), 2: (64, 64), 5: (128, 64), 7: (128, 128), 10: (256, 128)}
+    convs.update({12: (256, 256), 14: (256, 256)})
+    sd = {}
+    for idx, (o, i) in convs.items():
+        sd[f"features.{idx}.weight"] = rng.standard_normal((o, i, 3, 3)).astype(np.float32)
+        sd[f"features.{idx}.bias"] = rng.standard_normal(o).astype(np.float32)
+    path = tmp_path / "vgg16.npz"
+    np.savez(path, **sd)
+    model = ModelConfig()
+    state = tr.init_train_state(model, tr.TrainConfig(vgg16_weights=str(path)))
+    plain = tr.init_train_state(model, tr.TrainConfig()).params
+    feats = state.params["features"]
+    for branch in ("sat_net", "grd_net"):
+        for idx in convs:
+            np.testing.assert_array_equal(
+                np.asarray(feats[branch][f"conv{idx}"]["kernel"]),
+                sd[f"features.{idx}.weight"].transpose(2, 3, 1, 0),
+            )
+        dec = [k for k in feats[branch] if k.startswith("conv_dec")]
+        assert dec
+        for k in dec:  # decoders keep the seeded init
+            np.testing.assert_array_equal(
+                np.asarray(feats[branch][k]["kernel"]),
+                np.asarray(plain["features"][branch][k]["kernel"]),
+            )
+    # the seeded init is init_model's with the first half of the split key
+    ref = init_model(model, jax.random.split(jax.random.PRNGKey(0))[0])["params"]
+    np.testing.assert_array_equal(
+        np.asarray(ref["features"]["sat_net"]["conv0"]["kernel"]),
+        np.asarray(plain["features"]["sat_net"]["conv0"]["kernel"]),
+    )
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        tr.init_train_state(model, tr.TrainConfig(vgg16_weights=str(tmp_path / "nope.pth")))
 
 
 def test_learning_rate_schedule_and_reset():

@@ -1,0 +1,219 @@
+"""``python -m experiments.kitti``: configs, overrides, the synthetic cache, train -> eval end to
+end on a tiny synthetic world, evaluation of imported weights."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import configs
+from experiments import kitti as cli
+
+REPO = Path(__file__).resolve().parents[1]
+#: A tiny world and the tiny model of tests/test_train.py (same shapes: compilations are shared).
+TINY = [
+    "synthetic.frames=10",
+    "synthetic.seed=5",
+    "synthetic.frames_per_drive=3",
+    "synthetic.town_side_m=80",
+    "synthetic.town_margin_m=52",
+    "synthetic.road_spacing_m=[35,50]",
+    "synthetic.workers=1",
+    "data.sat_side_px=64",
+    "data.grd_hw=[32,128]",
+    "data.num_workers=0",
+    "model.lm.n_iters=1",
+    "train.epochs=1",
+    "train.batch_size=1",
+    "train.eval_batch_size=1",
+    "train.val_fraction=0.3",
+    "train.learning_rate=0.001",
+    "eval.batch_size=1",
+    "eval.figure_samples=1",
+]
+
+
+def test_named_configs_and_overrides():
+    cpu = configs.get_config("cpu")
+    assert cpu.data.sat_side_px == 256 and cpu.data.grd_hw == (128, 512)
+    assert cpu.model.unet.encoder_widths == (8, 16, 32)
+    paper = configs.get_config("paper")
+    assert paper.data.grd_hw == (256, 1024) and paper.train.batch_size == 3
+    assert paper.train.learning_rate == 1e-4 and paper.train.epochs == 2
+    ref = configs.get_config("reference")
+    assert ref.model.lm.intrinsics == "reference" and ref.data.preset == "reference"
+    assert ref.train.lr_schedule == "reference" and ref.train.reset_optimizer_each_epoch
+    exp = configs.apply_overrides(
+        cpu,
+        [
+            "train.epochs=3",
+            "model.lm.n_iters=2",
+            "data.grd_hw=[64,256]",
+            "train.remat=true",
+            "data.preset=reference",
+            "train.learning_rate=1",
+        ],
+    )
+    assert exp.train.epochs == 3 and exp.model.lm.n_iters == 2 and exp.data.grd_hw == (64, 256)
+    assert exp.train.remat is True and exp.data.preset == "reference"
+    assert isinstance(exp.train.learning_rate, float)
+    assert cpu.train.epochs != 3  # frozen, not mutated
+    for bad, msg in (
+        ("train.epoch=3", "no field 'epoch'.*epochs"),
+        ("train.epochs=x", "integer"),
+        ("train.remat=1", "true/false"),
+        ("model.lm=3", "section"),
+        ("model.lm.schedule=spiral", "schedule"),
+        ("epochs", "key=value"),
+        ("train.batch_size=0", "batch_size"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            configs.apply_overrides(cpu, [bad])
+    with pytest.raises(ValueError, match="unknown config"):
+        configs.get_config("gpu")
+
+
+def test_synthetic_world_is_generated_once(tmp_path):
+    spec = configs.apply_overrides(configs.get_config("cpu"), TINY).synthetic
+    root, generated = configs.ensure_synthetic_dataset(spec, tmp_path, progress=False)
+    assert generated and (root / "synthetic_world.json").is_file()
+    stamp = (root / "train_files.txt").stat().st_mtime_ns
+    again, generated = configs.ensure_synthetic_dataset(spec, tmp_path, progress=False)
+    assert again == root and not generated
+    assert (root / "train_files.txt").stat().st_mtime_ns == stamp
+    assert [p.name for p in tmp_path.iterdir()] == [root.name]  # no partial folder left
+    other = configs.apply_overrides(configs.get_config("cpu"), TINY + ["synthetic.seed=6"])
+    assert configs.synthetic_key(other.synthetic) != root.name
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    base = tmp_path_factory.mktemp("cli")
+    run_dir = base / "run"
+    argv = [
+        "train",
+        "--cache-dir",
+        str(base / "cache"),
+        "--run-dir",
+        str(run_dir),
+        "--quiet",
+        *TINY,
+    ]
+    out = cli.run(argv)
+    return base, run_dir, argv, out
+
+
+def test_cli_train_then_eval_end_to_end(trained, capsys):
+    base, run_dir, argv, out = trained
+    assert out["synthetic"] is True
+    rows = out["summaries"]
+    assert set(rows) == {"Test1 untrained", "Test2 untrained", "Test1 trained", "Test2 trained"}
+    record = json.loads((run_dir / "config.json").read_text())
+    assert record["synthetic"] is True and record["model"]["lm"]["n_iters"] == 1
+    assert record["command"][:3] == ["python", "-m", "experiments.kitti"]
+    assert record["synthetic_world"]["frames"] == 10 and record["eval"]["batch_size"] == 1
+    for sub in ("eval", "eval_untrained"):
+        for name in (
+            "results.json",
+            "results.csv",
+            "table.txt",
+            "per_sample_test1.csv",
+            "per_sample_test2.csv",
+            "predictions_test1.npz",
+        ):
+            assert (run_dir / sub / name).is_file(), (sub, name)
+    assert (run_dir / "eval" / "figure_test2.png").stat().st_size > 10_000
+    assert any((run_dir / "best").iterdir()) and any((run_dir / "checkpoints").iterdir())
+    written = {p: p.read_bytes() for p in (run_dir / "eval").iterdir()}
+    # eval of the run's best checkpoint, with nothing but the run directory: the run's own
+    # config and world (no other world generated), the numbers written after training, and
+    # the earlier results kept (the new ones go to eval-2)
+    capsys.readouterr()
+    again = cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "--cache-dir", str(base / "c2")])
+    printed = capsys.readouterr().out
+    assert "SYNTHETIC" in printed and "lat<1m" in printed
+    assert not (base / "c2").exists()
+    assert (
+        again["out_dir"] == run_dir / "eval-2" and (run_dir / "eval-2" / "results.json").is_file()
+    )
+    assert {p: p.read_bytes() for p in (run_dir / "eval").iterdir()} == written
+    for split in ("Test1", "Test2"):
+        a, b = rows[f"{split} trained"], again["summaries"][f"{split} model"]
+        for k in ("mean_lateral_m", "mean_longitudinal_m", "mean_angle_deg", "loss", "num_samples"):
+            assert a[k] == pytest.approx(b[k], abs=1e-6), (split, k)
+    # the untrained row is a different model: training moved it
+    assert rows["Test1 untrained"]["loss"] != rows["Test1 trained"]["loss"]
+    # an explicit --out that holds results is refused before anything is computed
+    with pytest.raises(SystemExit, match="never overwritten"):
+        cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "--out", str(run_dir / "eval")])
+    assert {p: p.read_bytes() for p in (run_dir / "eval").iterdir()} == written
+
+
+def test_cli_refuses_to_overwrite_a_run(trained):
+    base, run_dir, argv, _ = trained
+    before = (run_dir / "config.json").read_text()
+    with pytest.raises(ValueError, match="--resume"):
+        cli.run(argv)
+    changed = [
+        a if not a.startswith("train.learning_rate") else "train.learning_rate=0.01" for a in argv
+    ]
+    with pytest.raises(ValueError, match="learning_rate"):
+        cli.run(changed + ["--resume"])
+    assert (run_dir / "config.json").read_text() == before
+
+
+def test_cli_eval_imported_weights(trained, tmp_path):
+    """``eval --weights`` reads an authors'-format state_dict (here written from known params)
+    and evaluates exactly those parameters."""
+    from hiacc_jax import train as tr
+    from hiacc_jax.models.weights import export_reference_state_dict
+
+    base, run_dir, _, out = trained
+    params, _ = tr.load_run_params(run_dir, "best")
+    sd = export_reference_state_dict(params["features"])
+    path = tmp_path / "model.npz"
+    np.savez(path, **sd)
+    got = cli.run(
+        [
+            "eval",
+            "--weights",
+            str(path),
+            "--out",
+            str(tmp_path / "ev"),
+            "--quiet",
+            "--cache-dir",
+            str(base / "cache"),
+            *TINY,
+        ]
+    )
+    for split in ("Test1", "Test2"):
+        a, b = out["summaries"][f"{split} trained"], got["summaries"][f"{split} model"]
+        assert a["mean_lateral_m"] == pytest.approx(b["mean_lateral_m"], abs=1e-6)
+    with pytest.raises(SystemExit, match="exactly one"):
+        cli.run(["eval", "--quiet", "--cache-dir", str(base / "cache"), *TINY])
+
+
+def test_main_reports_bad_input_in_one_line(capsys, tmp_path):
+    assert cli.main(["train", "train.epoch=3", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: override 'train.epoch=3'") and "epochs" in err
+    with pytest.raises(SystemExit, match="not a directory"):
+        cli.run(["eval", "--untrained", "--data-root", str(tmp_path / "absent"), "--quiet"])
+    with pytest.raises(SystemExit, match="not a training run directory"):
+        cli.run(["eval", "--run-dir", str(tmp_path), "--quiet"])
+
+
+def test_cli_help_runs():
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.kitti", "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0 and "--data-root" in proc.stdout and "key=value" in proc.stdout
