@@ -131,8 +131,9 @@ def run_variant(
     evaluate the untrained, seeded initialisation only: a smoke run, not a result).
 
     The run goes to ``<out_root>/<resolved config name>-<digest of its overrides>``; with
-    ``reuse`` a finished run of the identical resolved config there is read back. The method's
-    own variant of every family resolves to the same config, so it is trained once.
+    ``reuse`` a finished run of the identical resolved config there is read back, and an
+    interrupted one is resumed (``--resume``). The method's own variant of every family
+    resolves to the same config, so it is trained once.
 
     Returns ``{"name", "family", "variant", "run_dir", "summaries": {"Test1": {...}, ...},
     "train_seconds", "reused"}``.
@@ -159,6 +160,8 @@ def run_variant(
     name = config_name(scale, family, variant)
     if train:
         argv = ["train", "--config", name, "--run-dir", str(run_dir)]
+        if (run_dir / "config.json").is_file():
+            argv.append("--resume")  # an interrupted run of this very config: continue it
     else:
         argv = ["eval", "--config", name, "--untrained", "--out", str(run_dir)]
     argv += ["--quiet"]
