@@ -115,6 +115,75 @@ def named_configs() -> dict:
 DONE_FILE = "ablation_result.json"
 
 
+def variant_run_dir(
+    scale, family, variant, out_root, *, overrides=(), data_root=None, train=True
+) -> tuple[Path, dict]:
+    """``(run directory, resolved config key)`` of one variant under ``out_root``."""
+    import hashlib
+
+    from experiments import configs
+
+    exp = ablation_config(scale, family, variant, overrides)
+    resolved = configs.describe(exp)
+    key = {k: v for k, v in resolved.items() if k not in ("name", "description")}
+    key["data_root"] = data_root or ""
+    key["trained"] = bool(train)
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
+    return Path(out_root) / f"{scale}-{digest}", key
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _same_config(recorded: dict, key: dict, scale: str) -> bool:
+    """``recorded`` (a finished run's config) is ``key``; a field the record lacks (added to the
+    code after the run) must hold its default, i.e. the value of the ``scale`` base config."""
+    from experiments import configs
+
+    rec, cur = _flat(recorded), _flat(key)
+    if any(k not in cur or cur[k] != v for k, v in rec.items()):
+        return False
+    missing = set(cur) - set(rec)
+    if not missing:
+        return True
+    base = _flat(configs.describe(configs.get_config(scale)))
+    return all(k in base and base[k] == cur[k] for k in missing)
+
+
+def find_record(out_root, key: dict, scale: str) -> dict | None:
+    """The finished record under ``out_root`` whose resolved config is ``key`` (or None)."""
+    for done in sorted(Path(out_root).glob(f"{scale}-*/{DONE_FILE}")):
+        record = json.loads(done.read_text())
+        if _same_config(record.get("config", {}), key, scale):
+            return record
+    return None
+
+
+def load_family(family, out_root, *, scale="cpu", overrides=(), data_root=None, train=True):
+    """The finished records of ``family`` under ``out_root`` (nothing is run) and the names of
+    the variants without one: ``(records, missing)``."""
+    _check(scale, family)
+    records, missing = [], []
+    for variant in FAMILIES[family]:
+        run_dir, key = variant_run_dir(
+            scale, family, variant, out_root, overrides=overrides, data_root=data_root, train=train
+        )
+        record = find_record(out_root, key, scale)
+        if record is None:
+            missing.append(variant)
+            continue
+        record.update(family=family, variant=variant, name=config_name(scale, family, variant))
+        records.append(record)
+    return records, missing
+
+
 def run_variant(
     scale: str,
     family: str,
@@ -130,7 +199,7 @@ def run_variant(
     """Train and evaluate one variant via :func:`experiments.kitti.run` (``train=False``:
     evaluate the untrained, seeded initialisation only: a smoke run, not a result).
 
-    The run goes to ``<out_root>/<resolved config name>-<digest of its overrides>``; with
+    The run goes to ``<out_root>/<scale>-<digest of the resolved config>``; with
     ``reuse`` a finished run of the identical resolved config there is read back, and an
     interrupted one is resumed (``--resume``). The method's own variant of every family
     resolves to the same config, so it is trained once.
@@ -138,26 +207,17 @@ def run_variant(
     Returns ``{"name", "family", "variant", "run_dir", "summaries": {"Test1": {...}, ...},
     "train_seconds", "reused"}``.
     """
-    import hashlib
-
-    from experiments import configs
     from experiments import kitti as cli
 
-    exp = ablation_config(scale, family, variant, overrides)
-    # the method's variant is identical in every family: key its run by the resolved config
-    resolved = configs.describe(exp)
-    resolved_key = {k: v for k, v in resolved.items() if k not in ("name", "description")}
-    resolved_key["data_root"] = data_root or ""
-    resolved_key["trained"] = bool(train)
-    digest = hashlib.sha1(json.dumps(resolved_key, sort_keys=True).encode()).hexdigest()[:10]
-    run_dir = Path(out_root) / f"{scale}-{digest}"
-    done = run_dir / DONE_FILE
-    if reuse and done.is_file():
-        record = json.loads(done.read_text())
-        if record.get("config") == resolved_key:
-            record.update(family=family, variant=variant, reused=True)
-            return record
+    run_dir, resolved_key = variant_run_dir(
+        scale, family, variant, out_root, overrides=overrides, data_root=data_root, train=train
+    )
     name = config_name(scale, family, variant)
+    done = run_dir / DONE_FILE
+    found = find_record(out_root, resolved_key, scale) if reuse else None
+    if found is not None:
+        found.update(family=family, variant=variant, name=name, reused=True)
+        return found
     if train:
         argv = ["train", "--config", name, "--run-dir", str(run_dir)]
         if (run_dir / "config.json").is_file():
@@ -245,7 +305,10 @@ __all__ = [
     "SCALES",
     "ablation_config",
     "config_name",
+    "find_record",
+    "load_family",
     "named_configs",
     "run_family",
     "run_variant",
+    "variant_run_dir",
 ]

@@ -506,3 +506,31 @@ def test_projection_config_validation_and_model_wiring(tiny_batch):
         variables = init_model(mc, jax.random.PRNGKey(0))
         out = jax.eval_shape(CrossViewLocalizer(mc).apply, variables, sat, grd, K)
         assert out.poses.shape == (2, 3, 3)
+
+
+def test_finished_runs_are_found_by_their_resolved_config(tmp_path):
+    import json
+
+    def write(name, config):
+        d = tmp_path / name
+        d.mkdir()
+        (d / ablations.DONE_FILE).write_text(json.dumps({"config": config, "summaries": {}}))
+
+    _, key = ablations.variant_run_dir("cpu", "optimizer", "sgd", tmp_path)
+    old = json.loads(json.dumps(key))
+    del old["model"]["projection"]  # a record written before the field existed
+    write("cpu-a", old)
+    assert ablations.find_record(tmp_path, key, "cpu") is not None
+    _, polar = ablations.variant_run_dir("cpu", "projection", "s2gp_polar", tmp_path)
+    # the same record must not stand for a variant that changes the missing field
+    assert ablations.find_record(tmp_path, polar, "cpu") is None
+    records, missing = ablations.load_family("optimizer", tmp_path)
+    assert [r["variant"] for r in records] == ["sgd"] and missing == ["lm", "adam", "net"]
+    _, lm_key = ablations.variant_run_dir("cpu", "optimizer", "lm", tmp_path)
+    write("cpu-b", lm_key)
+    # the method's run serves every family
+    records, missing = ablations.load_family("schedule", tmp_path)
+    assert [r["variant"] for r in records] == ["iteration_first"] and missing == ["level_first"]
+    assert records[0]["name"] == "cpu-schedule-iteration_first"
+    _, trained_key = ablations.variant_run_dir("cpu", "optimizer", "lm", tmp_path, train=False)
+    assert ablations.find_record(tmp_path, trained_key, "cpu") is None  # untrained is another run
