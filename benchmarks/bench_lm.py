@@ -5,12 +5,17 @@ Satellite features 64²/128²/256² with 256/128/64 channels, ground features 32
 warm-up. The reference (PyTorch, no_grad, 2 threads) takes 1.92 s for this on the 2-core CPU;
 the target is ≤ 0.3 s.
 
-    python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian gram|fused|jacfwd]
+    python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian fused|gram|jacfwd]
+                                  [--xla-options project|default]
+
+``--xla-options project`` (default) compiles with :mod:`hiacc_jax.compile`'s options, as the
+library's entry points do; ``default`` with XLA's own defaults.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -21,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants
+from hiacc_jax.compile import compiler_options
 from hiacc_jax.config import LMConfig
 from hiacc_jax.lm import optimize_pose_batched
 
@@ -50,7 +56,8 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--preset", choices=("default", "reference"), default="default")
-    ap.add_argument("--jacobian", choices=("gram", "fused", "jacfwd"), default="gram")
+    ap.add_argument("--jacobian", choices=("fused", "gram", "jacfwd"), default="fused")
+    ap.add_argument("--xla-options", choices=("project", "default"), default="project")
     ap.add_argument("--json", help="write the result here")
     args = ap.parse_args(argv)
 
@@ -58,7 +65,9 @@ def main(argv=None):
     cfg = cfg.replace(jacobian=args.jacobian)
     sats, grds, K, init = make_inputs(args.batch)
 
-    @jax.jit
+    options = compiler_options() if args.xla_options == "project" else None
+
+    @functools.partial(jax.jit, compiler_options=options)
     def run(sats, grds, K, init):
         return optimize_pose_batched(
             sats, grds, K, grd_image_hw=constants.GRD_IMAGE_HW, cfg=cfg, init_pose=init
@@ -67,19 +76,23 @@ def main(argv=None):
     t0 = time.perf_counter()
     jax.block_until_ready(run(sats, grds, K, init))
     compile_s = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(args.runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), os.times()
         jax.block_until_ready(run(sats, grds, K, init))
-        times.append(time.perf_counter() - t0)
+        t1, c1 = time.perf_counter(), os.times()
+        times.append(t1 - t0)
+        cpu.append(c1.user - c0.user + c1.system - c0.system)
     result = {
         "what": "15 LM steps, full resolution",
         "batch": args.batch,
         "preset": args.preset,
         "jacobian": args.jacobian,
+        "xla_options": options,
         "device": str(jax.devices()[0]),
         "cpu_count": os.cpu_count(),
         "first_call_s": round(compile_s, 3),
+        "cpu_time_median_s": round(statistics.median(cpu), 4),
         "median_s": round(statistics.median(times), 4),
         "min_s": round(min(times), 4),
         "max_s": round(max(times), 4),

@@ -8,11 +8,13 @@ Runs unchanged on a GPU (the device is printed). The reference (PyTorch, no_grad
 6.45 s per query on the 2-core CPU; the target is <= 3.3 s (<= 20 ms on an H100).
 
     python benchmarks/bench_query.py [--runs 5] [--batches 1,4] [--preset default|reference]
+                                     [--xla-options project|default]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -28,6 +30,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
+from hiacc_jax.compile import compiler_options  # noqa: E402
 from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model  # noqa: E402
 
 
@@ -48,6 +51,7 @@ def main(argv=None):
     ap.add_argument("--preset", choices=("default", "reference"), default="default")
     ap.add_argument("--sat", type=int, default=512)
     ap.add_argument("--grd", default="256x1024")
+    ap.add_argument("--xla-options", choices=("project", "default"), default="project")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -56,11 +60,13 @@ def main(argv=None):
     variables = init_model(cfg, jax.random.key(0), sat_hw=(args.sat, args.sat), grd_hw=(gh, gw))
     model = CrossViewLocalizer(cfg)
 
-    @jax.jit
+    options = compiler_options() if args.xla_options == "project" else None
+
+    @functools.partial(jax.jit, compiler_options=options)
     def query(variables, sat, grd, K):
         return model.apply(variables, sat, grd, K).pose
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=options)
     def features(variables, sat, grd):
         return model.apply(variables, sat, grd, method=CrossViewLocalizer.extract)
 
@@ -82,6 +88,7 @@ def main(argv=None):
         row = {
             "batch": batch,
             "preset": args.preset,
+            "xla_options": options,
             "query_median_s": round(statistics.median(tq), 4),
             "query_min_s": round(min(tq), 4),
             "query_max_s": round(max(tq), 4),

@@ -11,7 +11,7 @@ SCHEDULES = ("iteration_first", "level_first")
 DAMPINGS = ("fixed", "trainable", "marquardt")
 RESETS = ("reference", "prior", "clip", "none")
 INTRINSICS = ("per_sample", "reference")
-JACOBIANS = ("gram", "fused", "jacfwd")
+JACOBIANS = ("fused", "gram", "jacfwd")
 ORIGINS = ("center", "reference")
 BORDERS = ("reference", "clean")
 
@@ -52,11 +52,14 @@ class LMConfig:
         clipped to the bound, ``"none"`` left alone.
       intrinsics: ``"per_sample"`` or ``"reference"`` (the hard-coded 256×1024 KITTI K).
       jacobian: how JᵀWJ and JᵀWe are formed; all three give the same numbers up to float
-        rounding. ``"gram"`` (default, fastest): per-pixel sums from each satellite cell's stored
-        inner products (``warp.cell_basis``, once per map) and one contraction of the gathered
-        cells with the ground features, with ``jax.jacfwd`` of the projection; ``"fused"``: the
-        same sums from the sampler's value and spatial gradient; ``"jacfwd"``: ``jax.jacfwd`` of
-        the whole projected feature map (the straightforward form; materialises the (P, C, 3) J).
+        rounding. ``"fused"`` (default): 9 per-pixel channel sums from the sampler's value and
+        spatial gradient (one gather of the four corners) and ``jax.jacfwd`` of the projection;
+        J is never materialised. ``"gram"``: the same sums from each satellite cell's stored
+        inner products (``warp.cell_basis``, once per map, 4x the map's memory) and one
+        contraction of the gathered cells with the ground features; as fast as ``"fused"`` on
+        the 2-core CPU with :mod:`hiacc_jax.compile`'s options (2x faster without them).
+        ``"jacfwd"``: ``jax.jacfwd`` of the whole projected feature map (the straightforward
+        form; materialises the (P, C, 3) J; 8x slower).
       shift_range_lon_m, shift_range_lat_m, rotation_range_deg: units of the normalised pose; a
         zero range fixes that degree of freedom (spec §7.10).
       estimate_heading: ``False`` fixes the heading (known orientation, 2-DoF).
@@ -77,7 +80,7 @@ class LMConfig:
     satellite_origin: str = "center"
     intrinsics: str = "per_sample"
     cell_center_intrinsics: bool = True
-    jacobian: str = "gram"
+    jacobian: str = "fused"
     shift_range_lon_m: float = constants.SHIFT_RANGE_LON_M
     shift_range_lat_m: float = constants.SHIFT_RANGE_LAT_M
     rotation_range_deg: float = constants.ROTATION_RANGE_DEG

@@ -127,8 +127,7 @@ def test_gram_fused_and_jacfwd_jacobians_agree(border):
     sats, grds = random_features(rng)
     init = jnp.asarray([0.1, 0.05, -0.2])
     base = LMConfig(n_iters=2, border=border)
-    assert base.jacobian == "gram"
-    gram = run(sats, grds, base, init_pose=init)
+    gram = run(sats, grds, base.replace(jacobian="gram"), init_pose=init)
     for other in ("fused", "jacfwd"):
         res = run(sats, grds, base.replace(jacobian=other), init_pose=init)
         np.testing.assert_allclose(np.asarray(gram.poses), np.asarray(res.poses), atol=1e-5)
