@@ -258,6 +258,67 @@ def run_variant(
     return record
 
 
+def run_retrieval(
+    out_root: str | Path,
+    *,
+    grid: int = 4,
+    scale: str = "cpu",
+    overrides=(),
+    data_root: str | None = None,
+    cache_dir: str | None = None,
+    train: bool = True,
+    reuse: bool = True,
+) -> dict:
+    """The fine-grained retrieval baseline (:mod:`hiacc_jax.ablations.retrieval`) on the
+    method's config of ``scale`` (same U-Nets, data, batch, learning rate, seed, training
+    length), ``grid × grid`` candidates; a record like :func:`run_variant`'s with the variant
+    ``retrieval_<g>x<g>``. Finished runs are reused by resolved config."""
+    import dataclasses
+
+    from experiments import configs
+    from hiacc_jax.ablations import retrieval
+
+    rcfg = retrieval.RetrievalConfig(grid=grid)
+    family, method = "optimizer", BASELINE["optimizer"]
+    exp = ablation_config(scale, family, method, overrides)
+    run_dir, key = variant_run_dir(
+        scale, family, method, out_root, overrides=overrides, data_root=data_root, train=train
+    )
+    key["retrieval"] = dataclasses.asdict(rcfg)
+    key["retrieval"]["levels"] = list(rcfg.levels)
+    name = f"{scale}-retrieval-{grid}x{grid}"
+    run_dir = run_dir.with_name(f"{run_dir.name}-retrieval{grid}")
+    found = find_record(out_root, key, scale) if reuse else None
+    if found is not None:
+        return {**found, "reused": True}
+    if data_root:
+        root = Path(data_root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"data_root {root} is not a directory")
+        synthetic = False
+    else:
+        root, _ = configs.ensure_synthetic_dataset(exp.synthetic, cache_dir, progress=False)
+        synthetic = True
+    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=str(root)))
+    out = retrieval.train_and_evaluate(exp, run_dir, rcfg, train=train)
+    record = {
+        "name": name,
+        "family": "retrieval",
+        "variant": f"retrieval_{grid}x{grid}",
+        "trained": bool(train),
+        "train_seconds": out["train_seconds"],
+        "steps": out["steps"],
+        "run_dir": str(run_dir),
+        "summaries": out["summaries"],
+        "command": ["python", "-c", f"experiments.ablations.run_retrieval(grid={grid}, ...)"],
+        "config": key,
+        "synthetic": synthetic,
+        "reused": False,
+    }
+    (run_dir / DONE_FILE).write_text(json.dumps(record, indent=1, sort_keys=True))
+    return record
+
+
 def _train_seconds(result: dict) -> float:
     """Training time recorded by :func:`experiments.kitti.run` in ``<out>/results.json``."""
     path = Path(result["out_dir"]) / "results.json"
@@ -309,6 +370,7 @@ __all__ = [
     "load_family",
     "named_configs",
     "run_family",
+    "run_retrieval",
     "run_variant",
     "variant_run_dir",
 ]

@@ -121,6 +121,59 @@ fig = tables.plot_family(rows, title=f"{FAMILY} ({PARAMS['split']})")
 fig"""
 
 
+RETRIEVAL = (
+    "Fine-grained retrieval baseline vs the LM (the paper's Table 1 setting)",
+    "The search region is split into a grid of candidate positions (4×4 as in the paper; 5×5 to "
+    "7×7 in its supplementary); each candidate's satellite patch and the ground view are pooled "
+    "into global descriptors by the same U-Nets, trained with a soft-margin triplet loss, and the "
+    "best candidate is the estimate (heading: the prior). The paper finds retrieval far less "
+    "accurate than pose optimization, and no gain from denser grids.",
+)
+
+RETRIEVAL_RUN_CELL = """\
+from experiments.ablations import run_retrieval, run_variant
+from hiacc_jax.ablations import tables
+
+common = dict(
+    scale=PARAMS["scale"],
+    overrides=PARAMS["overrides"],
+    data_root=PARAMS["data_root"],
+    cache_dir=PARAMS["cache_dir"],
+    train=PARAMS["train"],
+)
+records = [run_variant(family="optimizer", variant="lm", out_root=PARAMS["out_root"], **common)]
+records += [run_retrieval(PARAMS["out_root"], grid=g, **common) for g in PARAMS["grids"]]
+for r in records:
+    print(r["name"], "->", r["run_dir"], "(reused)" if r["reused"] else "")"""
+
+
+def build_retrieval() -> nbformat.NotebookNode:
+    title, text = RETRIEVAL
+    nb = new_notebook()
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    params = new_code_cell(
+        PARAMS_CELL.replace(
+            '    "variants": None,  # None = every variant of the family\n',
+            '    "grids": [4],  # candidate grids, e.g. [4, 5, 6, 7]\n',
+        )
+    )
+    params.metadata["tags"] = ["parameters"]
+    nb.cells = [
+        new_markdown_cell(f"# Ablation: {title}\n\n{text}"),
+        params,
+        new_code_cell('FAMILY = "retrieval"\n%matplotlib inline'),
+        new_code_cell(RETRIEVAL_RUN_CELL),
+        new_code_cell(TABLE_CELL),
+        new_code_cell(PAPER_CELL),
+        new_code_cell(PLOT_CELL),
+    ]
+    return nb
+
+
 def build(family: str) -> nbformat.NotebookNode:
     title, text = FAMILIES[family]
     nb = new_notebook()
@@ -148,6 +201,9 @@ def main() -> None:
         path = HERE / f"ablation_{family}.ipynb"
         nbformat.write(build(family), path)
         print("wrote", path)
+    path = HERE / "ablation_retrieval.ipynb"
+    nbformat.write(build_retrieval(), path)
+    print("wrote", path)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,8 @@ TINY = [
 
 
 def test_every_family_has_a_notebook():
-    assert [p.stem for p in NOTEBOOKS] == sorted(f"ablation_{f}" for f in ablations.FAMILIES)
+    expected = [f"ablation_{f}" for f in [*ablations.FAMILIES, "retrieval"]]
+    assert [p.stem for p in NOTEBOOKS] == sorted(expected)
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +89,8 @@ def _check(nb, family: str):
     text = "".join(_outputs(nb, "text"))
     assert f"ABLATION TABLE {family}" in text
     table = text.split(f"ABLATION TABLE {family}", 1)[1]
-    for variant in ablations.FAMILIES[family]:
+    variants = ["lm", "retrieval_4x4"] if family == "retrieval" else ablations.FAMILIES[family]
+    for variant in variants:
         assert f"\n{variant}" in table or f" {variant} " in table, (family, variant, table)
     markdown = "".join(_outputs(nb, "text/markdown"))
     assert "| variant |" in markdown and "lat<1m" in markdown
@@ -111,5 +113,8 @@ def test_notebook_runs_trained_tiny(path, shared, monkeypatch):
     records = [json.loads(p.read_text()) for p in runs]
     assert all(r["trained"] and r["train_seconds"] > 0 for r in records)
     names = {r["name"] for r in records}
-    for variant in list(ablations.FAMILIES[family])[1:]:
-        assert ablations.config_name("cpu", family, variant) in names
+    if family == "retrieval":
+        expected = ["cpu-retrieval-4x4"]
+    else:
+        expected = [ablations.config_name("cpu", family, v) for v in ablations.FAMILIES[family]]
+    assert set(expected[1:] if family != "retrieval" else expected) <= names

@@ -45,6 +45,15 @@ PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
         "s2gp_polar": (18.98, 45.93, 55.79, 5.14, 14.95, 24.99, 13.31, 39.25, 61.20),
         "g2sp_homography": (27.72, 59.98, 71.91, 5.75, 16.80, 26.13, 18.13, 48.77, 69.26),
     },
+    # Supplementary Table "IR_grid": DSM (the retrieval method that also estimates the heading)
+    # with 4×4 to 7×7 candidate grids, against the LM.
+    "retrieval": {
+        "lm": _OURS,
+        "retrieval_4x4": (12.00, 35.29, 53.67, 4.33, 12.48, 21.43, 3.52, 13.33, 23.67),
+        "retrieval_5x5": (11.69, 33.34, 50.25, 4.51, 13.68, 21.55, 3.66, 13.65, 24.49),
+        "retrieval_6x6": (12.72, 34.35, 50.15, 4.53, 12.70, 21.89, 3.45, 13.65, 24.44),
+        "retrieval_7x7": (12.80, 35.38, 50.41, 4.93, 13.60, 22.55, 3.60, 13.91, 25.10),
+    },
     "search": {
         "40m": _OURS,
         "20m": (44.66, 73.92, 81.18, 12.06, 35.62, 54.73, 25.31, 57.41, 74.48),
