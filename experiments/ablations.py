@@ -142,12 +142,21 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+#: Fields that choose how a number is computed, not which number (``LMConfig.jacobian``: the
+#: same normal equations by different contractions); a run is reused across them.
+IMPLEMENTATION_ONLY = frozenset({"model.lm.jacobian"})
+
+
 def _same_config(recorded: dict, key: dict, scale: str) -> bool:
-    """``recorded`` (a finished run's config) is ``key``; a field the record lacks (added to the
-    code after the run) must hold its default, i.e. the value of the ``scale`` base config."""
+    """``recorded`` (a finished run's config) is ``key`` up to :data:`IMPLEMENTATION_ONLY`; a
+    field the record lacks (added to the code after the run) must hold its default, i.e. the
+    value of the ``scale`` base config."""
     from experiments import configs
 
     rec, cur = _flat(recorded), _flat(key)
+    for name in IMPLEMENTATION_ONLY:
+        rec.pop(name, None)
+        cur.pop(name, None)
     if any(k not in cur or cur[k] != v for k, v in rec.items()):
         return False
     missing = set(cur) - set(rec)

@@ -70,9 +70,20 @@ PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
 }
 
 
-def ablation_rows(records: Sequence[Mapping], split: str = "Test1") -> list[dict]:
-    """One row per record: ``{"variant", <label>: value, ..., "samples"}`` for ``split``."""
+def ablation_rows(
+    records: Sequence[Mapping], split: str = "Test1", with_prior: bool = False
+) -> list[dict]:
+    """One row per record: ``{"variant", <label>: value, ..., "samples"}`` for ``split``;
+    ``with_prior`` first adds the zero-motion prior's row (the ``init_`` values of the first
+    record, the errors before any optimisation)."""
     rows = []
+    if with_prior and records:
+        s = records[0]["summaries"][split]
+        row = {"variant": "prior (no motion)"}
+        for label, key in PCT_COLUMNS + MEAN_COLUMNS:
+            row[label] = float(s[f"init_{key}"])
+        row["samples"] = int(s.get("num_samples", 0) or 0)
+        rows.append(row)
     for rec in records:
         if split not in rec["summaries"]:
             raise KeyError(
