@@ -37,7 +37,7 @@ def _unet_case(levels):
     grd = rng.uniform(size=(2, 32, 128, 3)).astype(np.float32)
     before = I.TRACE_COUNT["core"]
     result = loc.localize(sat, grd, K_TINY)
-    return loc, sat, grd, result, before
+    return loc, sat, grd, result, I.TRACE_COUNT["core"] - before
 
 
 @pytest.fixture(scope="module")
@@ -78,16 +78,13 @@ def test_same_pose_as_the_training_forward_three_levels():
 
 
 def test_no_recompilation_on_a_second_call(unet_case):
-    loc, sat, grd, result, before = unet_case
-    assert I.TRACE_COUNT["core"] == before + 1
-    cache = I._core._cache_size()
-    again = loc.localize(
-        sat[::-1].copy(), grd[::-1].copy(), np.stack([K_TINY, K_TINY])
-    )  # new values
-    assert I.TRACE_COUNT["core"] == before + 1 and I._core._cache_size() == cache
-    np.testing.assert_allclose(
-        again.pose[::-1], result.pose, atol=1e-5
-    )  # and batch-order independent
+    loc, sat, grd, result, first_traces = unet_case
+    assert first_traces == 1  # the first call traced once
+    before, cache = I.TRACE_COUNT["core"], I._core._cache_size()
+    # new values, per-sample K: no new trace, no new executable
+    again = loc.localize(sat[::-1].copy(), grd[::-1].copy(), np.stack([K_TINY, K_TINY]))
+    assert I.TRACE_COUNT["core"] == before and I._core._cache_size() == cache
+    np.testing.assert_allclose(again.pose[::-1], result.pose, atol=1e-5)  # batch-order independent
 
 
 def test_exported_artefact_reproduces_the_live_function(unet_case, tmp_path):
