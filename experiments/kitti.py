@@ -7,7 +7,13 @@
 * ``train``: train a config (``--resume`` continues ``--run-dir``), then evaluate its best
   (validation) checkpoint on the test splits.
 * ``eval``: evaluate ``--weights`` (the authors' ``.pth``/``.npz``; use ``--config reference``),
-  a run's best checkpoint (``--run-dir``), or the untrained model (``--untrained``).
+  a run's best checkpoint (``--run-dir``: the run's own config and data unless ``--config`` /
+  ``--data-root`` say otherwise), or the untrained model (``--untrained``).
+
+Nothing written is replaced: a run directory is continued only with ``--resume`` (same config up
+to runtime keys), an evaluation goes to a fresh folder (``<run>/eval``, else ``eval-2``, ...), and
+an explicit ``--out`` that already holds files is refused. Bad input ends with one ``error:`` line
+(exit status 2) from :func:`main`.
 
 Everything is importable: :func:`run` returns the summaries; the logic lives in
 :mod:`hiacc_jax.train`, :mod:`hiacc_jax.evaluate` and :mod:`experiments.configs`.
@@ -65,6 +71,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--untrained", action="store_true", help="eval: the randomly initialised model")
     ap.add_argument("--out", default=None, help="eval: output directory (default <run-dir>/eval)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: call jax.distributed.initialize() first (cluster from the environment)",
+    )
     ap.epilog = "key=value overrides (anywhere on the line): e.g. train.epochs=3 model.lm.n_iters=2"
     argv = list(sys.argv[1:] if argv is None else argv)
     # key=value tokens are overrides wherever they stand (argparse cannot mix an optional
@@ -151,6 +162,8 @@ def run(argv: list[str] | None = None) -> dict:
 
     args = parse_args(argv)
     t0 = time.perf_counter()
+    if args.distributed:
+        jax.distributed.initialize()
     run_record = None
     if args.run_dir and (args.mode == "eval" or args.resume):
         run_record = tr.read_run_config(Path(args.run_dir))

@@ -102,12 +102,13 @@ class ModelInputs:
 
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
-    """A 1-D ``("data",)`` mesh over ``devices`` (default: every local device).
+    """A 1-D ``("data",)`` mesh over ``devices`` (default: every device of every process, i.e.
+    the local ones without ``jax.distributed``).
 
     The same device list gives the same Mesh object, so the jitted steps and forwards cached per
     mesh (:func:`make_forward`, :func:`hiacc_jax.train.make_train_step`) are compiled once per
     process (a Mesh's hash is not a function of its devices alone)."""
-    devices = tuple(jax.local_devices() if devices is None else devices)
+    devices = tuple(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("no devices for the mesh")
     return _mesh_for(devices)
@@ -142,10 +143,31 @@ def shard_batch(
                 f"batch of {value.shape[0]} samples cannot be split over {n_dev} devices; "
                 "use a batch size divisible by the device count"
             )
-        out[key] = (
-            jnp.asarray(value) if mesh is None else jax.device_put(value, batch_sharding(mesh))
-        )
+        out[key] = jnp.asarray(value) if mesh is None else global_batch_array(value, mesh)
     return out
+
+
+def global_batch_array(value: np.ndarray, mesh: jax.sharding.Mesh) -> jax.Array:
+    """The global batch ``value`` (every process holds all of it) as one array sharded over the
+    mesh's ``data`` axis: each addressable device receives exactly its rows.
+
+    With one process this equals ``jax.device_put(value, batch_sharding(mesh))``; with several
+    (``jax.distributed``) each process places only its own devices' rows, so every process must
+    build the same global batch (the loaders are deterministic in the seed and the epoch)."""
+    value = np.asarray(value)
+    sharding = batch_sharding(mesh)
+    rows = sharding.addressable_devices_indices_map(value.shape)
+    shards = [jax.device_put(value[idx], dev) for dev, idx in rows.items()]
+    return jax.make_array_from_single_device_arrays(value.shape, sharding, shards)
+
+
+def to_host(tree):
+    """Device arrays -> numpy, whole (global) arrays also when they span several processes."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,9 +278,9 @@ def predict(
             dev = shard_batch(host, mesh)
             draws = reset_draws_for(jax.random.fold_in(key, b), batch_size, model_config)
             if mesh is not None:
-                draws = jax.device_put(draws, batch_sharding(mesh))
+                draws = global_batch_array(np.asarray(draws), mesh)
             out = forward(params, dev["sat"], dev["grd"], dev["K"], draws)
-            out = jax.device_get(out)
+            out = to_host(out)
             for k in outs:
                 outs[k].append(np.asarray(out[k])[:n])
             gts.append(np.asarray(host["pose"])[:n])
@@ -515,6 +537,7 @@ __all__ = [
     "evaluate_predictions",
     "evaluate_splits",
     "format_tables",
+    "global_batch_array",
     "kitti_test_splits",
     "make_forward",
     "make_mesh",
@@ -522,6 +545,7 @@ __all__ = [
     "replicated",
     "reset_draws_for",
     "shard_batch",
+    "to_host",
     "write_predictions_npz",
     "zero_motion_predictions",
 ]

@@ -747,7 +747,7 @@ def train(
                 )
             n_batches = min(steps_per_epoch, position + total - step) - position
             batches = epoch_batches(train_ds, cfg, epoch, position, data.num_workers)
-            t_epoch = time.perf_counter()
+            t_window, k_window = time.perf_counter(), 0
             for k, host in enumerate(batches):
                 if k >= n_batches:
                     break
@@ -756,7 +756,11 @@ def train(
                 step += 1
                 if step % cfg.log_every_steps == 0 or step == total:
                     m = {key: float(v) for key, v in jax.device_get(m).items()}
-                    rate = (k + 1) * cfg.batch_size / (time.perf_counter() - t_epoch)
+                    # Throughput over the steps since the last log line (data loading and, for
+                    # the first window, the compilation included).
+                    now = time.perf_counter()
+                    rate = (k + 1 - k_window) * cfg.batch_size / max(now - t_window, 1e-9)
+                    t_window, k_window = now, k + 1
                     entry = {
                         "step": step,
                         "epoch": epoch,

@@ -30,10 +30,10 @@ TINY = [
     "model.lm.n_iters=1",
     "train.epochs=1",
     "train.batch_size=1",
-    "train.eval_batch_size=1",
+    "train.eval_batch_size=2",
     "train.val_fraction=0.3",
     "train.learning_rate=0.001",
-    "eval.batch_size=1",
+    "eval.batch_size=2",
     "eval.figure_samples=1",
 ]
 
@@ -78,27 +78,57 @@ def test_named_configs_and_overrides():
         configs.get_config("gpu")
 
 
-def test_synthetic_world_is_generated_once(tmp_path):
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """The tiny world generated once into a cache folder (shared by the CLI runs below)."""
+    base = tmp_path_factory.mktemp("cache")
     spec = configs.apply_overrides(configs.get_config("cpu"), TINY).synthetic
-    root, generated = configs.ensure_synthetic_dataset(spec, tmp_path, progress=False)
-    assert generated and (root / "synthetic_world.json").is_file()
+    root, generated = configs.ensure_synthetic_dataset(spec, base, progress=False)
+    assert generated
+    return base, root
+
+
+def test_synthetic_world_is_generated_once(cache):
+    base, root = cache
+    assert (root / "synthetic_world.json").is_file() and root.name == configs.synthetic_key(
+        configs.apply_overrides(configs.get_config("cpu"), TINY).synthetic
+    )
     stamp = (root / "train_files.txt").stat().st_mtime_ns
-    again, generated = configs.ensure_synthetic_dataset(spec, tmp_path, progress=False)
+    spec = configs.apply_overrides(configs.get_config("cpu"), TINY).synthetic
+    again, generated = configs.ensure_synthetic_dataset(spec, base, progress=False)
     assert again == root and not generated
     assert (root / "train_files.txt").stat().st_mtime_ns == stamp
-    assert [p.name for p in tmp_path.iterdir()] == [root.name]  # no partial folder left
+    assert [p.name for p in base.iterdir()] == [root.name]  # no partial folder left
     other = configs.apply_overrides(configs.get_config("cpu"), TINY + ["synthetic.seed=6"])
     assert configs.synthetic_key(other.synthetic) != root.name
+    # `workers` does not change the world, so it does not change the key
+    faster = configs.apply_overrides(configs.get_config("cpu"), TINY + ["synthetic.workers=4"])
+    assert configs.synthetic_key(faster.synthetic) == root.name
+
+
+def test_interrupted_generation_leaves_no_world(tmp_path, monkeypatch):
+    """A generation killed half-way leaves neither a world nor a partial folder in the cache."""
+    import hiacc_jax.data.synthetic as syn
+
+    def killed(root, **kw):
+        (Path(root) / "train_files.txt").write_text("half\n")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(syn, "write_dataset", killed)
+    spec = configs.apply_overrides(configs.get_config("cpu"), TINY).synthetic
+    with pytest.raises(KeyboardInterrupt):
+        configs.ensure_synthetic_dataset(spec, tmp_path, progress=False)
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(tmp_path_factory, cache):
     base = tmp_path_factory.mktemp("cli")
     run_dir = base / "run"
     argv = [
         "train",
         "--cache-dir",
-        str(base / "cache"),
+        str(cache[0]),
         "--run-dir",
         str(run_dir),
         "--quiet",
@@ -116,7 +146,7 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
     record = json.loads((run_dir / "config.json").read_text())
     assert record["synthetic"] is True and record["model"]["lm"]["n_iters"] == 1
     assert record["command"][:3] == ["python", "-m", "experiments.kitti"]
-    assert record["synthetic_world"]["frames"] == 10 and record["eval"]["batch_size"] == 1
+    assert record["synthetic_world"]["frames"] == 10 and record["eval"]["batch_size"] == 2
     for sub in ("eval", "eval_untrained"):
         for name in (
             "results.json",
@@ -167,7 +197,7 @@ def test_cli_refuses_to_overwrite_a_run(trained):
     assert (run_dir / "config.json").read_text() == before
 
 
-def test_cli_eval_imported_weights(trained, tmp_path):
+def test_cli_eval_imported_weights(trained, cache, tmp_path):
     """``eval --weights`` reads an authors'-format state_dict (here written from known params)
     and evaluates exactly those parameters."""
     from hiacc_jax import train as tr
@@ -187,7 +217,7 @@ def test_cli_eval_imported_weights(trained, tmp_path):
             str(tmp_path / "ev"),
             "--quiet",
             "--cache-dir",
-            str(base / "cache"),
+            str(cache[0]),
             *TINY,
         ]
     )
@@ -195,7 +225,7 @@ def test_cli_eval_imported_weights(trained, tmp_path):
         a, b = out["summaries"][f"{split} trained"], got["summaries"][f"{split} model"]
         assert a["mean_lateral_m"] == pytest.approx(b["mean_lateral_m"], abs=1e-6)
     with pytest.raises(SystemExit, match="exactly one"):
-        cli.run(["eval", "--quiet", "--cache-dir", str(base / "cache"), *TINY])
+        cli.run(["eval", "--quiet", "--cache-dir", str(cache[0]), *TINY])
 
 
 def test_main_reports_bad_input_in_one_line(capsys, tmp_path):
@@ -206,6 +236,21 @@ def test_main_reports_bad_input_in_one_line(capsys, tmp_path):
         cli.run(["eval", "--untrained", "--data-root", str(tmp_path / "absent"), "--quiet"])
     with pytest.raises(SystemExit, match="not a training run directory"):
         cli.run(["eval", "--run-dir", str(tmp_path), "--quiet"])
+
+
+def test_distributed_flag_initialises_first(monkeypatch, tmp_path):
+    import jax
+
+    calls = []
+
+    def initialize(*a, **k):
+        calls.append(a)
+        raise RuntimeError("stop after initialize")
+
+    monkeypatch.setattr(jax.distributed, "initialize", initialize)
+    with pytest.raises(RuntimeError, match="stop after initialize"):
+        cli.run(["eval", "--untrained", "--distributed", "--data-root", str(tmp_path)])
+    assert calls == [()]
 
 
 def test_cli_help_runs():

@@ -128,9 +128,8 @@ def test_predict_pads_the_last_batch_and_keeps_order(params):
     mesh = ev.make_mesh()
     fwd = ev.make_forward(TINY_MODEL, mesh)
     assert ev.make_forward(TINY_MODEL, mesh) is fwd  # one compilation per (model, mesh)
-    pred = ev.predict(
-        fwd, jax.device_put(params, ev.replicated(mesh)), ds, TINY_MODEL, batch_size=2, mesh=mesh
-    )
+    rep = jax.device_put(params, ev.replicated(mesh))
+    pred = ev.predict(fwd, rep, ds, TINY_MODEL, batch_size=2, mesh=mesh)
     assert (
         len(pred) == 3
         and pred.batches == 2
@@ -142,7 +141,7 @@ def test_predict_pads_the_last_batch_and_keeps_order(params):
     # sample 2 alone (a padded batch) gives the same pose as in a full batch with sample 1
     solo = ev.predict(
         fwd,
-        params,
+        rep,
         ev.ModelInputs(_Subset(ds.dataset, [1, 2]), None),
         TINY_MODEL,
         batch_size=2,

@@ -36,7 +36,7 @@ def tiny_train_config(**kw) -> tr.TrainConfig:
         epochs=2,
         learning_rate=1e-3,
         val_fraction=0.3,
-        eval_batch_size=1,
+        eval_batch_size=2,  # the forward of tests/test_evaluate.py (one compilation)
         log_every_steps=1,
         checkpoint_every_steps=2,
         keep_checkpoints=2,
@@ -265,9 +265,11 @@ def test_kill_and_resume_gives_the_same_parameters(data_cfg, tmp_path):
     )
 
 
-def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path):
+def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path, capsys):
     cfg = tiny_train_config(epochs=3)
-    res = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=ev.make_mesh(), progress=False)
+    res = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=ev.make_mesh(), progress=True)
+    bars = capsys.readouterr().err  # the progress bars, with loss and throughput
+    assert "train:" in bars and "loss=" in bars and "samples_per_s=" in bars and "val:" in bars
     vals = [(h["step"], h["val"]["loss"]) for h in res.history if "val" in h]
     assert [s for s, _ in vals] == [3, 6, 9]
     step, loss = min(vals, key=lambda t: t[1])
@@ -277,6 +279,7 @@ def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path):
         json.loads(line) for line in (tmp_path / "r" / "train_log.jsonl").read_text().splitlines()
     ]
     assert [e["step"] for e in log if "loss" in e] == list(range(1, 10))
+    assert all(e["samples_per_s"] > 0 and np.isfinite(e["loss"]) for e in log if "loss" in e)
 
 
 # ----------------------------------------------------------------------------------------------
