@@ -5,11 +5,14 @@ For every selected drive of a test split the per-frame estimates of :func:`hiacc
 (pose + Laplace covariance in each aligned tile's frame) are mapped into one world frame and
 fused with the drive's oxts odometry by the extended Kalman filter of :mod:`hiacc_jax.sequence`
 (the paper's conclusion: sequences resolve the longitudinal ambiguity). It prints the
-single-frame vs fused errors (lateral / longitudinal / heading medians and means), the fraction of
-single-frame errors inside their 95 % ellipse, and plots every drive's fused trajectory over the
+single-frame vs fused errors (lateral / longitudinal / heading medians and means) next to a
+baseline that fuses the tile priors alone (the benchmark's priors are independent per frame, so
+averaging them already helps), the fraction of single-frame errors inside their 95 % ellipse,
+and plots every drive's fused trajectory over the
 satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``).
 
-* no ``--data-root``: the synthetic world of ``experiments.kitti`` (generated once, cached);
+* no ``--data-root``: the run's own data root, else the synthetic world of ``experiments.kitti``
+  (generated once, cached); results on a synthetic world (``synthetic_world.json``) say so;
 * the model: ``--run-dir`` (a training run, its best checkpoint and its data sizes; the default
   is the newest ``runs/*`` with a checkpoint, announced), ``--weights`` (the authors' checkpoint,
   reference config) or ``--raw-rgb`` (no network: raw RGB features, a pipeline check);
@@ -127,6 +130,7 @@ def load_model(args):
             "sat_side_px": int(rec["data"]["sat_side_px"]),
             "grd_hw": tuple(rec["data"]["grd_hw"]),
             "preset": rec["data"]["preset"],
+            "root": rec["data"].get("root") or None,
         }
         what = f"run {run_dir} (best checkpoint)"
     if args.levels and not args.raw_rgb:
@@ -141,12 +145,19 @@ def load_model(args):
     return loc, sizes, run_dir, what
 
 
-def _data_root(args) -> tuple[Path, bool]:
+def _data_root(args, run_root: str | None = None) -> tuple[Path, bool]:
     if args.data_root:
         root = Path(args.data_root)
         if not root.is_dir():
             raise SystemExit(f"--data-root {root} is not a directory")
-        return root, False
+        return root, (root / "synthetic_world.json").is_file()  # the generator's marker
+    if run_root:  # the run's own data (its validation list refers to it)
+        root = Path(run_root)
+        if not root.is_dir():
+            raise SystemExit(f"the run's data root {root} is not a directory; pass --data-root")
+        print(f"using the run's data root {root}", flush=True)
+        synthetic = (root / "synthetic_world.json").is_file()
+        return root, synthetic
     spec = configs.get_config("cpu").synthetic
     root, generated = configs.ensure_synthetic_dataset(spec, args.cache_dir, not args.quiet)
     print(("generated" if generated else "using cached") + f" synthetic world at {root}")
@@ -427,7 +438,7 @@ def run(argv: list[str] | None = None) -> dict:
     if args.batch_size < 1:
         raise SystemExit(f"--batch-size must be >= 1, got {args.batch_size}")
     loc, sizes, run_dir, what = load_model(args)
-    root, synthetic = _data_root(args)
+    root, synthetic = _data_root(args, sizes.get("root"))
     split_list = root / f"{args.split}_files.txt"
     if not split_list.is_file():
         raise SystemExit(f"--split {args.split}: {split_list} does not exist")

@@ -302,7 +302,7 @@ def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path):
             "--covariance-scale", "100", "--out", str(out), "--quiet"]  # fmt: skip
     r = exp.run(argv)
     entries = read_split_file(tiny_world / "test1_files.txt", with_offsets=True)
-    assert len(entries) == 6 and len(r["drives"]) == 1 and r["synthetic"] is False
+    assert len(entries) == 6 and len(r["drives"]) == 1 and r["synthetic"] is True
     d = r["drives"][0]
     assert d.frames == [e.rel_path.split("/")[2][:-4] for e in entries]
     # the prior's error is the label, through the oxts files, the world frame and back
