@@ -99,7 +99,7 @@ for r in records:
 TABLE_CELL = """\
 from IPython.display import Markdown, display
 
-rows = tables.ablation_rows(records, PARAMS["split"])
+rows = tables.ablation_rows(records, PARAMS["split"], with_prior=True)
 note = "" if PARAMS["train"] else " (UNTRAINED models: a smoke run, not a result)"
 data = "KITTI" if PARAMS["data_root"] else "the synthetic world"
 display(Markdown(f"**{FAMILY}: {PARAMS['split']}, {data}, scale {PARAMS['scale']}{note}**"))
