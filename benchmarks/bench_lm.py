@@ -8,7 +8,7 @@ the target is ≤ 0.3 s.
     python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian fused|gram|jacfwd]
                                   [--xla-options project|default]
 
-``--xla-options project`` (default) compiles with :mod:`hiacc_jax.compile`'s options, as the
+``--xla-options project`` (default) compiles with :mod:`hiacc_jax.compilation`'s options, as the
 library's entry points do; ``default`` with XLA's own defaults.
 """
 
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants
-from hiacc_jax.compile import compiler_options
+from hiacc_jax.compilation import compiler_options
 from hiacc_jax.config import LMConfig
 from hiacc_jax.lm import optimize_pose_batched
 

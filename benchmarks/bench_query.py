@@ -30,7 +30,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
-from hiacc_jax.compile import compiler_options  # noqa: E402
+from hiacc_jax.compilation import compiler_options  # noqa: E402
 from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model  # noqa: E402
 
 

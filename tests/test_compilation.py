@@ -1,4 +1,4 @@
-"""hiacc_jax.compile: the project's jit options (CPU only), their opt-out, and unchanged numbers."""
+"""hiacc_jax.compilation: the project's jit options (CPU only), their opt-out, and unchanged numbers."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hiacc_jax import compile as hc
+from hiacc_jax import compilation as hc
 
 
 def _channel_sums(x, g):
@@ -48,3 +48,18 @@ def test_decorator_forms_and_explicit_options_pass_through():
     assert float(h(jnp.float32(2), 3)) == 6.0
     k = hc.jit(lambda x: x + 1, compiler_options=None)
     assert float(k(jnp.float32(1))) == 2.0
+
+
+def test_defining_a_jitted_function_does_not_start_a_backend():
+    import subprocess
+    import sys
+
+    code = (
+        "from hiacc_jax import compilation as c\n"
+        "f = c.jit(lambda x: x + 1)\n"
+        "from jax._src import xla_bridge as xb\n"
+        "print(len(xb._backends))\n"
+        "print(float(f(1.0)), len(xb._backends) > 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["0", "2.0", "True"], out.stdout + out.stderr

@@ -52,13 +52,37 @@ def compiler_options(backend: str | None = None) -> dict | None:
     return dict(CPU_COMPILER_OPTIONS) if _supported(backend) else None
 
 
+class _Jitted:
+    """``jax.jit(fun, ...)`` created on first use, so that defining one (e.g. at import time)
+    neither initialises a JAX backend nor fixes the options before the backend is known."""
+
+    def __init__(self, fun, kwargs):
+        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        functools.update_wrapper(self, fun)
+
+    def _get(self):
+        if self._jitted is None:
+            kwargs = dict(self._kwargs)
+            if "compiler_options" not in kwargs:
+                kwargs["compiler_options"] = compiler_options()
+            self._jitted = jax.jit(self._fun, **kwargs)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        return self._get()(*args, **kwargs)
+
+    def __getattr__(self, name):  # lower, trace, eval_shape, clear_cache, ...
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
 def jit(fun=None, **kwargs):
     """``jax.jit(fun, **kwargs)`` plus :func:`compiler_options` (unless given explicitly).
 
     Usable as ``jit(f, static_argnames=...)`` or as a decorator ``@jit`` / ``@jit(donate_argnums=0)``.
+    The underlying ``jax.jit`` object is made on the first call (or attribute access).
     """
     if fun is None:
         return functools.partial(jit, **kwargs)
-    if "compiler_options" not in kwargs:
-        kwargs["compiler_options"] = compiler_options()
-    return jax.jit(fun, **kwargs)
+    return _Jitted(fun, kwargs)
