@@ -57,7 +57,8 @@ class LMConfig:
         J is never materialised. ``"gram"``: the same sums from each satellite cell's stored
         inner products (``warp.cell_basis``, once per map, 4x the map's memory) and one
         contraction of the gathered cells with the ground features; as fast as ``"fused"`` on
-        the 2-core CPU with :mod:`hiacc_jax.compilation`'s options (2x faster without them).
+        the 2-core CPU with :mod:`hiacc_jax.compilation`'s options (about 1.6x faster than
+        ``"fused"`` without them).
         ``"jacfwd"``: ``jax.jacfwd`` of the whole projected feature map (the straightforward
         form; materialises the (P, C, 3) J; 8x slower).
       shift_range_lon_m, shift_range_lat_m, rotation_range_deg: units of the normalised pose; a
