@@ -382,7 +382,7 @@ def _core_impl(
             pose, poses, costs, status, n_steps, small = _lm_early_stop(
                 inputs, start, cfg, tol, damping
             )
-            status = status | jnp.where(lm._outside_map(pose, ext, cfg), lm.STATUS_LEFT_MAP, 0)
+            status = status | jnp.where(lm.outside_map(pose, ext, cfg), lm.STATUS_LEFT_MAP, 0)
         else:
             res = lm.optimize_pose(
                 sf,

@@ -425,9 +425,16 @@ def optimize_pose(
         poses = jnp.concatenate(all_poses)
         infos = jax.tree.map(lambda *xs: jnp.concatenate(xs), *all_infos)
 
+    return result_from_steps(final, poses, infos, bad_init, sat_extent_m, cfg)
+
+
+def result_from_steps(final, poses, infos: StepInfo, bad_init, sat_extent_m, cfg: LMConfig) -> LMResult:
+    """An :class:`LMResult` from a schedule's final pose, per-step poses and stacked
+    :class:`StepInfo`: the status ORs every step's bits with the invalid-init and left-map checks.
+    (Shared by every pose optimizer that runs the coarse-to-fine schedule.)"""
     status = jax.lax.reduce(infos.status, np.int32(0), jax.lax.bitwise_or, (0,))
     status |= jnp.where(bad_init, STATUS_INVALID_INIT, 0).astype(jnp.int32)
-    status |= jnp.where(_outside_map(final, sat_extent_m, cfg), STATUS_LEFT_MAP, 0).astype(jnp.int32)
+    status |= jnp.where(outside_map(final, sat_extent_m, cfg), STATUS_LEFT_MAP, 0).astype(jnp.int32)
     return LMResult(
         pose=final,
         poses=poses,
@@ -448,7 +455,8 @@ def _by_level(feats):
     return dict(enumerate(feats))
 
 
-def _outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
+def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
+    """Whether the camera at ``pose_norm`` lies outside the satellite map (or is not finite)."""
     pose_m = geometry.denormalize_pose(
         pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
     )
