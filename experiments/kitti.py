@@ -162,6 +162,12 @@ def run(argv: list[str] | None = None) -> dict:
 
     args = parse_args(argv)
     t0 = time.perf_counter()
+    if args.resume and not args.run_dir:
+        raise SystemExit("--resume needs the --run-dir to continue")
+    if args.mode == "train" and (args.weights or args.untrained or args.out):
+        raise SystemExit(
+            "--weights, --untrained and --out are eval options (train writes <run>/eval)"
+        )
     if args.distributed:
         jax.distributed.initialize()
     run_record = None

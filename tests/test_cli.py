@@ -236,6 +236,11 @@ def test_main_reports_bad_input_in_one_line(capsys, tmp_path):
         cli.run(["eval", "--untrained", "--data-root", str(tmp_path / "absent"), "--quiet"])
     with pytest.raises(SystemExit, match="not a training run directory"):
         cli.run(["eval", "--run-dir", str(tmp_path), "--quiet"])
+    with pytest.raises(SystemExit, match="--resume needs"):
+        cli.run(["train", "--resume", "--quiet"])
+    with pytest.raises(SystemExit, match="eval options"):
+        cli.run(["train", "--weights", "model.pth", "--quiet"])
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_distributed_flag_initialises_first(monkeypatch, tmp_path):
