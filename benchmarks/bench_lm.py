@@ -5,7 +5,7 @@ Satellite features 64²/128²/256² with 256/128/64 channels, ground features 32
 warm-up. The reference (PyTorch, no_grad, 2 threads) takes 1.92 s for this on the 2-core CPU;
 the target is ≤ 0.3 s.
 
-    python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian fused|gram|jacfwd]
+    python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian fused|jacfwd]
                                   [--xla-options project|default]
 
 ``--xla-options project`` (default) compiles with :mod:`hiacc_jax.compilation`'s options, as the
@@ -56,7 +56,7 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--preset", choices=("default", "reference"), default="default")
-    ap.add_argument("--jacobian", choices=("fused", "gram", "jacfwd"), default="fused")
+    ap.add_argument("--jacobian", choices=("fused", "jacfwd"), default="fused")
     ap.add_argument("--xla-options", choices=("project", "default"), default="project")
     ap.add_argument("--json", help="write the result here")
     args = ap.parse_args(argv)

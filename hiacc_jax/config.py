@@ -11,7 +11,7 @@ SCHEDULES = ("iteration_first", "level_first")
 DAMPINGS = ("fixed", "trainable", "marquardt")
 RESETS = ("reference", "prior", "clip", "none")
 INTRINSICS = ("per_sample", "reference")
-JACOBIANS = ("fused", "gram", "jacfwd")
+JACOBIANS = ("fused", "jacfwd")
 ORIGINS = ("center", "reference")
 BORDERS = ("reference", "clean")
 
@@ -51,16 +51,12 @@ class LMConfig:
         ``"reference"`` a U(−1, 1) draw (injectable), ``"prior"`` the initial value, ``"clip"``
         clipped to the bound, ``"none"`` left alone.
       intrinsics: ``"per_sample"`` or ``"reference"`` (the hard-coded 256×1024 KITTI K).
-      jacobian: how JᵀWJ and JᵀWe are formed; all three give the same numbers up to float
-        rounding. ``"fused"`` (default): 9 per-pixel channel sums from the sampler's value and
-        spatial gradient (one gather of the four corners) and ``jax.jacfwd`` of the projection;
-        J is never materialised. ``"gram"``: the same sums from each satellite cell's stored
-        inner products (``warp.cell_basis``, once per map, 4x the map's memory) and one
-        contraction of the gathered cells with the ground features; as fast as ``"fused"`` on
-        the 2-core CPU with :mod:`hiacc_jax.compilation`'s options (about 1.6x faster than
-        ``"fused"`` without them).
-        ``"jacfwd"``: ``jax.jacfwd`` of the whole projected feature map (the straightforward
-        form; materialises the (P, C, 3) J; 8x slower).
+      jacobian: how JᵀWJ and JᵀWe are formed; both give the same numbers up to float rounding.
+        ``"fused"`` (default): 9 per-pixel channel sums from the sampler's value and spatial
+        gradient (one gather of the four corners, one variadic reduction,
+        :func:`hiacc_jax.lm.channel_sums`) and ``jax.jacfwd`` of the projection; J is never
+        materialised. ``"jacfwd"``: ``jax.jacfwd`` of the whole projected feature map (the
+        straightforward form; materialises the (P, C, 3) J; about 25x slower).
       shift_range_lon_m, shift_range_lat_m, rotation_range_deg: units of the normalised pose; a
         zero range fixes that degree of freedom (spec §7.10).
       estimate_heading: ``False`` fixes the heading (known orientation, 2-DoF).

@@ -69,7 +69,6 @@ class LevelInputs(NamedTuple):
     below_horizon: jax.Array  # (Hc, W) float mask
     meters_per_pixel: jax.Array  # () α of the satellite map
     origin_px: float  # map pixel of the prior position
-    sat_cells: warp.CellMap | None = None  # the map's cells, for ``jacobian="gram"``
 
 
 class StepInfo(NamedTuple):
@@ -118,6 +117,31 @@ def _safe_norm_from_sq(sq, floor=1e-6):
     return jnp.maximum(jnp.where(sq > 0, jnp.sqrt(safe), 0.0), floor)
 
 
+def _add_tuples(xs, ys):
+    return tuple(x + y for x, y in zip(xs, ys, strict=True))
+
+
+@jax.custom_jvp
+def channel_sums(products):
+    """``tuple(jnp.sum(p, axis=-1) for p in products)`` as ONE variadic reduction.
+
+    XLA:CPU emits a single loop for it, with every product fused in, where separate sums
+    materialise the operands and re-read them once per sum: 10x faster for the LM's nine per-pixel
+    sums at the finest level (32768 pixels x 64 channels) on the 2-core CPU. ``lax.reduce`` with a
+    tuple has no differentiation rule, so the JVP (linear: the sums of the tangents) is given
+    with ``jnp.sum``, which reverse mode transposes into broadcasts.
+    """
+    products = tuple(products)
+    zeros = tuple(jnp.zeros((), p.dtype) for p in products)
+    return tuple(jax.lax.reduce(products, zeros, _add_tuples, (products[0].ndim - 1,)))
+
+
+@channel_sums.defjvp
+def _channel_sums_jvp(primals, tangents):
+    (products,), (dproducts,) = primals, tangents
+    return channel_sums(products), tuple(jnp.sum(d, axis=-1) for d in dproducts)
+
+
 def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
     """Gauss-Newton normal equations at ``pose_norm`` for one level.
 
@@ -134,33 +158,14 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
 
     g_n = inp.grd_feat.reshape(P, C)  # ground features, already re-normalised
 
-    if cfg.jacobian in ("fused", "gram"):
+    if cfg.jacobian == "fused":
         # Per-pixel channel sums; the (P, C) Jacobian is never formed:
         # J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 9 sums per pixel.
-        if cfg.jacobian == "fused":
-            val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
-            sums = (
-                jnp.sum(dfu * dfu, axis=-1), jnp.sum(dfu * dfv, axis=-1), jnp.sum(dfv * dfv, axis=-1),
-                jnp.sum(dfu * val, axis=-1), jnp.sum(dfv * val, axis=-1),
-                jnp.sum(dfu * g_n, axis=-1), jnp.sum(dfv * g_n, axis=-1),
-                jnp.sum(val * val, axis=-1), jnp.sum(val * g_n, axis=-1),
-            )
-        else:
-            # The same sums from the cell map: quadratic forms of the cells' stored inner
-            # products, and one contraction of the gathered cells with the ground features.
-            if inp.sat_cells is None:
-                raise ValueError('jacobian="gram" needs LevelInputs.sat_cells (prepare_level makes it)')
-            sc = warp.sample_cells(inp.sat_cells, inp.sat_feat.shape[:2], uv, cfg.border)
-            inside = sc.inside
-            fg = jnp.einsum("pkc,pc->pk", sc.cells, g_n)  # <basis_k, g> per pixel
-            qf = warp.quadratic_form
-            sums = (
-                qf(sc.gram, sc.q_du, sc.q_du), qf(sc.gram, sc.q_du, sc.q_dv),
-                qf(sc.gram, sc.q_dv, sc.q_dv), qf(sc.gram, sc.q_du, sc.q_value),
-                qf(sc.gram, sc.q_dv, sc.q_value),
-                jnp.sum(sc.q_du * fg, axis=-1), jnp.sum(sc.q_dv * fg, axis=-1),
-                qf(sc.gram, sc.q_value, sc.q_value), jnp.sum(sc.q_value * fg, axis=-1),
-            )
+        val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
+        sums = channel_sums((
+            dfu * dfu, dfu * dfv, dfv * dfv, dfu * val, dfv * val,
+            dfu * g_n, dfv * g_n, val * val, val * g_n,
+        ))
         s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_g, s_v_g, s_val_val, s_val_g = (
             x * m for x in sums
         )
@@ -310,7 +315,6 @@ def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: 
         below_horizon=below[r0:],
         meters_per_pixel=jnp.asarray(sat_extent_m, sat_feat.dtype) / A,
         origin_px=geometry.satellite_origin_px(A, cfg.satellite_origin),
-        sat_cells=warp.cell_basis(sat_feat) if cfg.jacobian == "gram" else None,
     )
 
 

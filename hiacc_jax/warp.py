@@ -12,15 +12,6 @@ Two border rules:
 Floors are constants for differentiation (as in the reference); values and their spatial
 derivatives are plain JAX, so reverse-mode differentiation through them (w.r.t. the map and the
 coordinates) is exact.
-
-For the LM's normal equations, :func:`cell_basis` / :func:`sample_cells` offer a faster form of the
-same interpolant: each bilinear cell is stored once, in the difference basis
-``(f00, Δx = f10−f00, Δy = f01−f00, Δxy = f11−f10−f01+f00)``, beside the 10 channel inner products
-of those four vectors (pose-independent, computed once per map). Every channel sum the LM needs
-(``Σ_c a·b`` for ``a, b`` ∈ {value, ∂F/∂u, ∂F/∂v}) is then a 4×4 quadratic form in per-pixel
-coefficients, and only the sums against the ground features touch the gathered channels. The
-difference basis keeps those forms free of the cancellation that raw corners would suffer where
-neighbouring cells are nearly equal.
 """
 
 from __future__ import annotations
@@ -143,79 +134,3 @@ def bilinear_sample_with_gradient(feat, uv, border: str = "clean"):
         c.inside.reshape(lead),
     )
 
-
-# ----------------------------------------------------------------------------------------------
-# Cells in the difference basis (the LM's fast path)
-
-#: (i, j) of the 10 stored inner products of the difference-basis vectors, i <= j.
-GRAM_PAIRS = tuple((i, j) for i in range(4) for j in range(i, 4))
-
-
-class CellMap(NamedTuple):
-    """Every bilinear cell of an (H, W, C) map in the difference basis (see module docstring).
-
-    The cell at (y, x) has corners (y, x), (y, x+1), (y+1, x), (y+1, x+1) with the last row and
-    column replicated, which is what the clamping of both border rules selects.
-    """
-
-    cells: jax.Array  # (H*W, 4, C): f00, Δx, Δy, Δxy
-    gram: jax.Array  # (H*W, 10): Σ_c of products of those, in GRAM_PAIRS order
-
-
-def cell_basis(feat) -> CellMap:
-    """The :class:`CellMap` of an (H, W, C) map (pose-independent; compute once per map)."""
-    Hm, Wm, C = feat.shape
-    p = jnp.pad(feat, ((0, 1), (0, 1), (0, 0)), mode="edge")
-    f00, f10, f01, f11 = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
-    basis = (f00, f10 - f00, f01 - f00, (f11 - f10) - (f01 - f00))
-    gram = jnp.stack([jnp.sum(basis[i] * basis[j], axis=-1) for i, j in GRAM_PAIRS], axis=-1)
-    cells = jnp.stack(basis, axis=2).reshape(Hm * Wm, 4, C)
-    return CellMap(cells, gram.reshape(Hm * Wm, 10))
-
-
-class SampledCells(NamedTuple):
-    """Per-point coefficients of value and spatial derivatives in the cell's difference basis."""
-
-    cells: jax.Array  # (N, 4, C) gathered cells
-    gram: jax.Array  # (N, 10) their inner products
-    q_value: jax.Array  # (N, 4): F = Σ_k q_value[k]·basis_k
-    q_du: jax.Array  # (N, 4): ∂F/∂u
-    q_dv: jax.Array  # (N, 4): ∂F/∂v
-    inside: jax.Array  # (N,) bool
-
-
-def _to_difference_basis(c00, c10, c01, c11):
-    # Σ c_k f_k over the raw corners == Σ q_k basis_k with these q (exact algebra).
-    return jnp.stack([c00 + c10 + c01 + c11, c10 + c11, c01 + c11, c11], axis=-1)
-
-
-def sample_cells(cmap: CellMap, hw: tuple[int, int], uv, border: str = "clean") -> SampledCells:
-    """Gather the cells under ``uv`` (N, 2) of a map of size ``hw`` with the weights of ``border``.
-
-    ``Σ_k q_value[k]·cells[:, k]`` equals :func:`bilinear_sample`'s value and the ``q_du``/``q_dv``
-    forms :func:`bilinear_sample_with_gradient`'s derivatives (up to float rounding), with the same
-    border rule and validity.
-    """
-    Hm, Wm = hw
-    ix, iy, inside, x0c, x1c, y0c, y1c = _cell_coords(Hm, Wm, uv, border)
-    b = inside.astype(cmap.cells.dtype)
-    wx1, wx0 = (x1c - ix) * b, (ix - x0c) * b
-    wy1, wy0 = y1c - iy, iy - y0c
-    index = y0c.astype(jnp.int32) * Wm + x0c.astype(jnp.int32)
-    cells = cmap.cells[index]
-    gram = cmap.gram[index]
-    q_value = _to_difference_basis(wx1 * wy1, wx0 * wy1, wx1 * wy0, wx0 * wy0)
-    q_du = _to_difference_basis(-wy1 * b, wy1 * b, -wy0 * b, wy0 * b)
-    q_dv = _to_difference_basis(-wx1, -wx0, wx1, wx0)
-    return SampledCells(cells, gram, q_value, q_du, q_dv, inside)
-
-
-def quadratic_form(gram, qa, qb):
-    """Σ_c a·b per point, for a = Σ qa_k basis_k and b = Σ qb_k basis_k: (N,) from (N, 10), (N, 4)."""
-    total = 0.0
-    for n, (i, j) in enumerate(GRAM_PAIRS):
-        term = qa[:, i] * qb[:, j]
-        if i != j:
-            term = term + qa[:, j] * qb[:, i]
-        total = total + gram[:, n] * term
-    return total

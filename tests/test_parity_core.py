@@ -137,7 +137,7 @@ def test_projected_features_and_jacobians(setup):
         assert_rel(jnp.transpose(J_chain, (3, 2, 0, 1)), ref_J, REL, f"chain-rule Jacobian level {level}")
 
 
-@pytest.mark.parametrize("jacobian", ["gram", "fused", "jacfwd"])
+@pytest.mark.parametrize("jacobian", ["fused", "jacfwd"])
 def test_one_lm_step_per_level(setup, jacobian):
     cfg = setup.cfg.replace(jacobian=jacobian)
     for level in setup.levels_with("fixed/lm_pose_out_level"):

@@ -95,36 +95,3 @@ def test_unknown_border_rule_is_rejected(image):
     with pytest.raises(ValueError, match="border"):
         warp.bilinear_sample(jnp.asarray(image), jnp.zeros((1, 2)), "wrap")
 
-
-@pytest.mark.parametrize("border", warp.BORDER_RULES)
-def test_cell_map_reproduces_values_derivatives_and_channel_sums(border):
-    rng = np.random.default_rng(3)
-    H, W, C = 6, 8, 4
-    # A smooth map plus a little noise: neighbouring cells nearly equal (the cancellation case).
-    yy, xx = np.mgrid[0:H, 0:W]
-    smooth = np.stack([np.sin(0.3 * xx + k) + 0.2 * yy for k in range(C)], -1)
-    feat = jnp.asarray((smooth + 1e-3 * rng.standard_normal((H, W, C))).astype(np.float32))
-    uv = np.stack([rng.uniform(-1.0, W, 300), rng.uniform(-1.0, H, 300)], -1).astype(np.float32)
-    uv[:20, 0] = W - 1  # exactly on the last column / row: the reference rule's zero
-    uv[20:40, 1] = H - 1
-    uv[40:45] = np.nan
-    uv = jnp.asarray(uv)
-    val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(feat, uv, border)
-    sc = warp.sample_cells(warp.cell_basis(feat), (H, W), uv, border)
-    np.testing.assert_array_equal(np.asarray(sc.inside), np.asarray(inside))
-
-    def rebuild(q):
-        return jnp.einsum("pk,pkc->pc", q, sc.cells)
-
-    for ref, q in ((val, sc.q_value), (dfu, sc.q_du), (dfv, sc.q_dv)):
-        np.testing.assert_allclose(np.asarray(rebuild(q)), np.asarray(ref), atol=2e-6)
-    pairs = {"uu": (dfu, dfu, sc.q_du, sc.q_du), "uv": (dfu, dfv, sc.q_du, sc.q_dv),
-             "u_val": (dfu, val, sc.q_du, sc.q_value), "val_val": (val, val, sc.q_value, sc.q_value)}
-    for name, (a, b, qa, qb) in pairs.items():
-        want = np.sum(np.asarray(a, np.float64) * np.asarray(b, np.float64), -1)
-        got = np.asarray(warp.quadratic_form(sc.gram, qa, qb))
-        scale = np.max(np.abs(want)) + 1e-12
-        assert np.max(np.abs(got - want)) <= 1e-5 * scale, name
-    if border == "reference":
-        on_edge = np.asarray(uv[:40])
-        assert np.all(np.asarray(rebuild(sc.q_value))[:40][np.isfinite(on_edge[:, 0])] == 0.0)
