@@ -6,16 +6,12 @@ warm-up. The reference (PyTorch, no_grad, 2 threads) takes 1.92 s for this on th
 the target is ≤ 0.3 s.
 
     python benchmarks/bench_lm.py [--runs 5] [--preset default|reference] [--jacobian fused|jacfwd]
-                                  [--xla-options project|default]
 
-``--xla-options project`` (default) compiles with :mod:`hiacc_jax.compilation`'s options, as the
-library's entry points do; ``default`` with XLA's own defaults.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import statistics
@@ -26,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants
-from hiacc_jax.compilation import compiler_options
 from hiacc_jax.config import LMConfig
 from hiacc_jax.lm import optimize_pose_batched
 
@@ -38,7 +33,7 @@ CHANNELS = (256, 128, 64)
 def make_inputs(batch: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     sats, grds = [], []
-    for A, (h, w), c in zip(SAT_SIDES, GRD_HW, CHANNELS):
+    for A, (h, w), c in zip(SAT_SIDES, GRD_HW, CHANNELS, strict=True):
         s = rng.standard_normal((batch, A, A, c)).astype(np.float32)
         g = rng.standard_normal((batch, h, w, c)).astype(np.float32)
         s /= np.linalg.norm(s.reshape(batch, -1), axis=1)[:, None, None, None]
@@ -57,7 +52,6 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--preset", choices=("default", "reference"), default="default")
     ap.add_argument("--jacobian", choices=("fused", "jacfwd"), default="fused")
-    ap.add_argument("--xla-options", choices=("project", "default"), default="project")
     ap.add_argument("--json", help="write the result here")
     args = ap.parse_args(argv)
 
@@ -65,9 +59,7 @@ def main(argv=None):
     cfg = cfg.replace(jacobian=args.jacobian)
     sats, grds, K, init = make_inputs(args.batch)
 
-    options = compiler_options() if args.xla_options == "project" else None
-
-    @functools.partial(jax.jit, compiler_options=options)
+    @jax.jit
     def run(sats, grds, K, init):
         return optimize_pose_batched(
             sats, grds, K, grd_image_hw=constants.GRD_IMAGE_HW, cfg=cfg, init_pose=init
@@ -88,7 +80,6 @@ def main(argv=None):
         "batch": args.batch,
         "preset": args.preset,
         "jacobian": args.jacobian,
-        "xla_options": options,
         "device": str(jax.devices()[0]),
         "cpu_count": os.cpu_count(),
         "first_call_s": round(compile_s, 3),

@@ -8,13 +8,11 @@ Runs unchanged on a GPU (the device is printed). The reference (PyTorch, no_grad
 6.45 s per query on the 2-core CPU; the target is <= 3.3 s (<= 20 ms on an H100).
 
     python benchmarks/bench_query.py [--runs 5] [--batches 1,4] [--preset default|reference]
-                                     [--xla-options project|default]
-"""
+   """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import resource
@@ -30,7 +28,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
-from hiacc_jax.compilation import compiler_options  # noqa: E402
 from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model  # noqa: E402
 
 
@@ -51,7 +48,6 @@ def main(argv=None):
     ap.add_argument("--preset", choices=("default", "reference"), default="default")
     ap.add_argument("--sat", type=int, default=512)
     ap.add_argument("--grd", default="256x1024")
-    ap.add_argument("--xla-options", choices=("project", "default"), default="project")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -60,13 +56,11 @@ def main(argv=None):
     variables = init_model(cfg, jax.random.key(0), sat_hw=(args.sat, args.sat), grd_hw=(gh, gw))
     model = CrossViewLocalizer(cfg)
 
-    options = compiler_options() if args.xla_options == "project" else None
-
-    @functools.partial(jax.jit, compiler_options=options)
+    @jax.jit
     def query(variables, sat, grd, K):
         return model.apply(variables, sat, grd, K).pose
 
-    @functools.partial(jax.jit, compiler_options=options)
+    @jax.jit
     def features(variables, sat, grd):
         return model.apply(variables, sat, grd, method=CrossViewLocalizer.extract)
 
@@ -88,8 +82,7 @@ def main(argv=None):
         row = {
             "batch": batch,
             "preset": args.preset,
-            "xla_options": options,
-            "query_median_s": round(statistics.median(tq), 4),
+                "query_median_s": round(statistics.median(tq), 4),
             "query_min_s": round(min(tq), 4),
             "query_max_s": round(max(tq), 4),
             "features_median_s": round(statistics.median(tf), 4),
@@ -102,7 +95,7 @@ def main(argv=None):
         print(json.dumps(row), flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     summary = {"rows": rows, "peak_rss_mib": round(peak), "loadavg_after": os.getloadavg()}
-    print(json.dumps({"peak_rss_mib": summary["peak_rss_mib"], "loadavg_after": summary["loadavg_after"]}))
+    print(json.dumps({k: summary[k] for k in ("peak_rss_mib", "loadavg_after")}))
     if args.json:
         args.json.write_text(json.dumps(summary, indent=2))
     return summary

@@ -37,7 +37,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hiacc_jax import compilation
 from hiacc_jax.data.loader import BatchLoader
 from hiacc_jax.eval import metrics
 from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, pose_loss
@@ -216,7 +215,7 @@ def _cached_forward(model_config: ModelConfig, mesh):
         res = model.apply({"params": params}, sat, grd, K, reset_draws=reset_draws)
         return {"pose": res.pose, "poses": res.poses, "status": res.status, "cost": res.cost}
 
-    return compilation.jit(forward)
+    return jax.jit(forward)
 
 
 def reset_draws_for(rng: jax.Array, batch_size: int, model_config: ModelConfig) -> jax.Array:

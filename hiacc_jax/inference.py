@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hiacc_jax import compilation, geometry, lm
+from hiacc_jax import geometry, lm
 from hiacc_jax.config import LMConfig
 from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model
 from hiacc_jax.models.unet import UNetConfig, global_l2_normalize
@@ -483,7 +483,7 @@ def _core_impl(
     return jax.vmap(one_sample)(sat_feats, grd_feats, grd_confs, K, sat_extent_m, init_pose_norm)
 
 
-_core = compilation.jit(_core_impl, static_argnames=("model_config", "options", "feature_mode"))
+_core = jax.jit(_core_impl, static_argnames=("model_config", "options", "feature_mode"))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -62,7 +62,7 @@ class LevelInputs(NamedTuple):
     """What one LM step at one feature level needs (one sample)."""
 
     sat_feat: jax.Array  # (A, A, C) satellite features, channels last
-    grd_feat: jax.Array  # (Hc, W, C) ground features of the used rows, horizon-masked, re-normalised
+    grd_feat: jax.Array  # (Hc, W, C) used rows' ground features, horizon-masked, re-normalised
     grd_sq: jax.Array  # (Hc, W) Σ_c grd_feat²
     grd_weight: jax.Array  # (Hc, W) per-pixel residual weight (1 or the ground confidence)
     xyz_cam: jax.Array  # (Hc, W, 3) ground-plane points of the used rows, camera frame (m)
@@ -432,7 +432,9 @@ def optimize_pose(
     return result_from_steps(final, poses, infos, bad_init, sat_extent_m, cfg)
 
 
-def result_from_steps(final, poses, infos: StepInfo, bad_init, sat_extent_m, cfg: LMConfig) -> LMResult:
+def result_from_steps(
+    final, poses, infos: StepInfo, bad_init, sat_extent_m, cfg: LMConfig
+) -> LMResult:
     """An :class:`LMResult` from a schedule's final pose, per-step poses and stacked
     :class:`StepInfo`: the status ORs every step's bits with the invalid-init and left-map checks.
     (Shared by every pose optimizer that runs the coarse-to-fine schedule.)"""
@@ -495,4 +497,6 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
             grd_confs=gc, damping_param=damping_param, reset_draws=draws,
         )
 
-    return jax.vmap(one)(sat_feats, grd_feats, K_image, sat_extent_m, init_pose, grd_confs, reset_draws)
+    return jax.vmap(one)(
+        sat_feats, grd_feats, K_image, sat_extent_m, init_pose, grd_confs, reset_draws
+    )

@@ -44,7 +44,6 @@ import numpy as np
 import optax
 from flax import struct
 
-from hiacc_jax import compilation
 from hiacc_jax import evaluate as ev
 from hiacc_jax.data.kitti import KittiCrossView
 from hiacc_jax.data.kitti_layout import read_split_file
@@ -331,9 +330,9 @@ def _build_train_step(model_config: ModelConfig, remat: bool, loss_form: str, tx
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), out
 
     if mesh is None:
-        return compilation.jit(step, donate_argnums=(0,))
+        return jax.jit(step, donate_argnums=(0,))
     rep = ev.replicated(mesh)
-    return compilation.jit(step, donate_argnums=(0,), out_shardings=(rep, rep))
+    return jax.jit(step, donate_argnums=(0,), out_shardings=(rep, rep))
 
 
 def replicate_state(state: TrainState, mesh: jax.sharding.Mesh | None) -> TrainState:
