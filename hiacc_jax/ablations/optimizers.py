@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
-from hiacc_jax.ablations.schedule import by_level, outside_map, run_schedule
+from hiacc_jax.ablations.schedule import by_level, run_schedule
 from hiacc_jax.config import LMConfig
 
 OPTIMIZERS = ("lm", "sgd", "adam", "net")
@@ -253,22 +253,7 @@ def optimize_pose_first_order(
     zeros = jnp.zeros(3, dtype)
     carry = _Carry(init_pose, zeros, zeros, jnp.asarray(0, jnp.int32))
     final, poses, infos = run_schedule(step, carry, lambda c: c.pose, cfg)
-    status = jax.lax.reduce(infos.status, np.int32(0), jax.lax.bitwise_or, (0,))
-    status |= jnp.where(bad_init, lm.STATUS_INVALID_INIT, 0).astype(jnp.int32)
-    status |= jnp.where(outside_map(final, sat_extent_m, cfg), lm.STATUS_LEFT_MAP, 0).astype(
-        jnp.int32
-    )
-    return lm.LMResult(
-        pose=final,
-        poses=poses,
-        cost=infos.cost,
-        hessian=infos.hessian,
-        gradient=infos.gradient,
-        delta=infos.delta,
-        n_valid=infos.n_valid,
-        step_status=infos.status,
-        status=status,
-    )
+    return lm.result_from_steps(final, poses, infos, bad_init, sat_extent_m, cfg)
 
 
 def optimize_pose_first_order_batched(

@@ -11,23 +11,12 @@ from collections.abc import Callable, Mapping
 import jax
 import jax.numpy as jnp
 
-from hiacc_jax import geometry
 from hiacc_jax.config import LMConfig
 
 
 def by_level(feats) -> dict:
     """Per-level arrays as ``{level: array}`` from a mapping or a sequence indexed by level."""
     return dict(feats) if isinstance(feats, Mapping) else dict(enumerate(feats))
-
-
-def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
-    """The camera centre of ``pose_norm`` lies outside the satellite map (or is not finite)."""
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
-    offset_m = geometry.camera_position_px(pose_m, 1.0, 0.0)
-    half = jnp.asarray(sat_extent_m, pose_norm.dtype) / 2
-    return jnp.any(jnp.abs(offset_m) > half) | ~jnp.all(jnp.isfinite(pose_norm))
 
 
 def run_schedule(step: Callable, carry, pose_of: Callable, cfg: LMConfig):
