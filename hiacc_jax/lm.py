@@ -472,6 +472,18 @@ def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
     return jnp.any(jnp.abs(offset) > half) | ~jnp.all(jnp.isfinite(pose_norm))
 
 
+def batch_defaults(sat_feats_by_level, cfg: LMConfig, sat_extent_m=None, init_pose=None):
+    """``(B, sat_extent_m (B,), init_pose (B, 3))`` for a batched optimizer call: the batch size
+    from the first used level, the KITTI tile side and the prior (zeros) where not given."""
+    B = sat_feats_by_level[cfg.levels[0]].shape[0]
+    if sat_extent_m is None:
+        sat_extent_m = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
+    sat_extent_m = jnp.broadcast_to(jnp.asarray(sat_extent_m, jnp.float32), (B,))
+    if init_pose is None:
+        init_pose = jnp.zeros((B, 3), jnp.float32)
+    return B, sat_extent_m, init_pose
+
+
 def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, sat_extent_m=None,
                           init_pose=None, grd_confs=None, damping_param=None, reset_draws=None):
     """:func:`optimize_pose` ``vmap``-ped over a leading batch axis of every array argument.
@@ -480,12 +492,7 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
     """
     sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
     grd_confs = None if grd_confs is None else _by_level(grd_confs)
-    B = sat_feats[cfg.levels[0]].shape[0]
-    if sat_extent_m is None:
-        sat_extent_m = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
-    sat_extent_m = jnp.broadcast_to(jnp.asarray(sat_extent_m, jnp.float32), (B,))
-    if init_pose is None:
-        init_pose = jnp.zeros((B, 3), jnp.float32)
+    B, sat_extent_m, init_pose = batch_defaults(sat_feats, cfg, sat_extent_m, init_pose)
     if reset_draws is None:
         reset_draws = jnp.zeros((B, cfg.n_steps, 2), jnp.float32)
     if damping_param is None:

@@ -272,12 +272,7 @@ def optimize_pose_first_order_batched(
     """:func:`optimize_pose_first_order` ``vmap``-ped over a leading batch axis (``net_params``
     shared)."""
     sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
-    B = sat_feats[cfg.levels[0]].shape[0]
-    if sat_extent_m is None:
-        sat_extent_m = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
-    sat_extent_m = jnp.broadcast_to(jnp.asarray(sat_extent_m, jnp.float32), (B,))
-    if init_pose is None:
-        init_pose = jnp.zeros((B, 3), jnp.float32)
+    _, sat_extent_m, init_pose = lm.batch_defaults(sat_feats, cfg, sat_extent_m, init_pose)
 
     def one(sf, gf, K, ext, init):
         return optimize_pose_first_order(
