@@ -358,12 +358,7 @@ def optimize_pose(
     """
     sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
     grd_confs = None if grd_confs is None else _by_level(grd_confs)
-    for level in cfg.levels:
-        if level not in sat_feats or level not in grd_feats:
-            raise ValueError(
-                f"cfg.levels={cfg.levels} needs level {level}; got satellite levels "
-                f"{sorted(sat_feats)} and ground levels {sorted(grd_feats)}"
-            )
+    check_levels(sat_feats, grd_feats, cfg)
     dtype = jnp.promote_types(jnp.result_type(sat_feats[cfg.levels[0]]), jnp.float32)
     if init_pose is None:
         init_pose = jnp.zeros(3, dtype)
@@ -452,6 +447,17 @@ def result_from_steps(
         step_status=infos.status,
         status=status,
     )
+
+
+def check_levels(sat_feats, grd_feats, cfg: LMConfig) -> None:
+    """Raise a ValueError naming the level when ``cfg.levels`` needs a level either
+    ``{level: array}`` mapping lacks."""
+    for level in cfg.levels:
+        if level not in sat_feats or level not in grd_feats:
+            raise ValueError(
+                f"cfg.levels={cfg.levels} needs level {level}; got satellite levels "
+                f"{sorted(sat_feats)} and ground levels {sorted(grd_feats)}"
+            )
 
 
 def _by_level(feats):

@@ -228,12 +228,7 @@ def optimize_pose_first_order(
         if missing:
             raise ValueError(f"net_params has no refiner for levels {missing}")
     sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
-    for level in cfg.levels:
-        if level not in sat_feats or level not in grd_feats:
-            raise ValueError(
-                f"cfg.levels={cfg.levels} needs level {level}; got satellite levels "
-                f"{sorted(sat_feats)} and ground levels {sorted(grd_feats)}"
-            )
+    lm.check_levels(sat_feats, grd_feats, cfg)
     plain = cfg.replace(renormalize=False, use_confidence=False)
     dtype = jnp.promote_types(jnp.result_type(sat_feats[cfg.levels[0]]), jnp.float32)
     init_pose = jnp.zeros(3, dtype) if init_pose is None else jnp.asarray(init_pose, dtype)
