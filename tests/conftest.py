@@ -16,6 +16,23 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SUBSET_PATH = REPO_ROOT / "tests" / "data" / "parity" / "core_subset.npz"
 
+#: `key=value` overrides of a tiny synthetic world and model shared by the CLI and notebook tests
+#: (one cached world for both).
+TINY_WORLD_AND_MODEL = [
+    "synthetic.frames=10",
+    "synthetic.seed=5",
+    "synthetic.frames_per_drive=3",
+    "synthetic.town_side_m=80",
+    "synthetic.town_margin_m=52",
+    "synthetic.road_spacing_m=[35,50]",
+    "synthetic.workers=1",
+    "data.sat_side_px=64",
+    "data.grd_hw=[32,128]",
+    "data.num_workers=0",
+    "model.lm.n_iters=1",
+    "train.epochs=1",
+]
+
 
 def parity_dir() -> Path:
     return Path(os.environ.get("HIACC_PARITY_DIR", REPO_ROOT / ".." / "shared" / "parity")).resolve()

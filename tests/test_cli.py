@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_WORLD_AND_MODEL
 
 from experiments import configs
 from experiments import kitti as cli
@@ -17,18 +18,7 @@ from experiments import kitti as cli
 REPO = Path(__file__).resolve().parents[1]
 #: A tiny world and the tiny model of tests/test_train.py (same shapes: compilations are shared).
 TINY = [
-    "synthetic.frames=10",
-    "synthetic.seed=5",
-    "synthetic.frames_per_drive=3",
-    "synthetic.town_side_m=80",
-    "synthetic.town_margin_m=52",
-    "synthetic.road_spacing_m=[35,50]",
-    "synthetic.workers=1",
-    "data.sat_side_px=64",
-    "data.grd_hw=[32,128]",
-    "data.num_workers=0",
-    "model.lm.n_iters=1",
-    "train.epochs=1",
+    *TINY_WORLD_AND_MODEL,
     "train.batch_size=1",
     "train.eval_batch_size=2",
     "train.val_fraction=0.3",

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import nbformat
 import pytest
+from conftest import TINY_WORLD_AND_MODEL
 from nbclient import NotebookClient
 
 from experiments import ablations
@@ -22,18 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((REPO / "notebooks").glob("ablation_*.ipynb"))
 
 TINY = [
-    "synthetic.frames=10",
-    "synthetic.seed=5",
-    "synthetic.frames_per_drive=3",
-    "synthetic.town_side_m=80",
-    "synthetic.town_margin_m=52",
-    "synthetic.road_spacing_m=[35,50]",
-    "synthetic.workers=1",
-    "data.sat_side_px=64",
-    "data.grd_hw=[32,128]",
-    "data.num_workers=0",
-    "model.lm.n_iters=1",
-    "train.epochs=1",
+    *TINY_WORLD_AND_MODEL,
     "train.max_steps=1",
     "train.batch_size=1",
     "train.eval_batch_size=1",
