@@ -2,30 +2,40 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import REPO_ROOT, load_full_dump, parity_dir
+from reference_training import run_reference_training
 
 from hiacc_jax.config import LMConfig
-from hiacc_jax.models import weights as W
 from hiacc_jax.models.localizer import (
     CrossViewLocalizer,
     ModelConfig,
     init_model,
-    params_from_reference_checkpoint,
     pose_loss,
 )
 from hiacc_jax.models.unet import UNetConfig
 
-from conftest import load_full_dump, parity_dir
-
-# Sat-encoder layers whose gradient norms differ from the dump by 1e-4..4.3e-3 (see
-# test_sat_encoder_gradient_norms_known_deviation): float64 JAX agrees with float32 JAX to 1e-6
-# and the fused and jacfwd Jacobians give the same gradients, so the deviation is not rounding.
-SAT_ENCODER_DEVIATING = tuple(
+# The shallow satellite-encoder layers whose gradients XLA:CPU's default build computes off the
+# dump by 1e-4..4.3e-3 relative (conv10 and everything before it). Cause, measured: one
+# pre-activation of the dump's satellite conv10 (channel 128, pixel (9, 26)) is -3.9e-8 in torch
+# float32 (-3.5e-8 in float64), i.e. zero to rounding. XLA:CPU's YNNPACK convolutions sum in
+# another order and get a tiny positive value, so that one ReLU passes its gradient (2.36) where
+# torch's blocks it; conv12, conv14, the decoder and the whole ground branch are unaffected.
+# With YNNPACK's fusions off every gradient norm agrees to 2e-5:
+# test_gradient_norms_match_without_ynnpack_convolutions checks that in a fresh process.
+SAT_ENCODER_KNIFE_EDGE = tuple(
     f"SatFeatureNet.{name}" for name in ("conv0", "conv2", "conv5", "conv7", "conv10")
 )
+NO_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
 @pytest.fixture(scope="module")
@@ -34,26 +44,8 @@ def reference_training_run():
     weights = parity_dir() / "peer_weights.npz"
     if not weights.is_file():
         pytest.skip(f"reference weights not found at {weights}")
-    cfg = ModelConfig.reference(sat_extent_m=float(d["meta/meter_per_pixel_512"]) * 512)
-    variables = params_from_reference_checkpoint(weights, cfg)
-    model = CrossViewLocalizer(cfg)
-    sat = jnp.asarray(d["inputs/sat"].transpose(0, 2, 3, 1))
-    grd = jnp.asarray(d["inputs/grd"].transpose(0, 2, 3, 1))
-    K = jnp.asarray(d["inputs/K_image"])[None]
-    gt = jnp.asarray(d["train/gt_pose"])
-    draws = jnp.asarray(d["train/reset_draws"]).transpose(1, 0, 2)
-
-    def loss_fn(params):
-        result = model.apply({"params": params}, sat, grd, K, reset_draws=draws)
-        return pose_loss(result.poses, gt, cfg.lm), result
-
-    (loss, result), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(variables["params"])
-    flat = {}
-    for branch, modules in grads["features"].items():
-        for module, leaves in modules.items():
-            for leaf, g in leaves.items():
-                flat[W._flax_to_reference_key(branch, module, leaf)] = np.asarray(g)
-    return d, float(loss), result, flat
+    loss, result, flat = run_reference_training(d)
+    return d, loss, result, flat
 
 
 def test_training_forward_loss_and_trajectory(reference_training_run):
@@ -76,29 +68,50 @@ def test_full_parameter_gradients(reference_training_run):
 
 
 def test_gradient_norms(reference_training_run):
+    """In this process (XLA's default CPU build): every layer to 1e-3 but the five shallow
+    satellite layers behind the knife-edge ReLU above, and those to 1e-2."""
     d, _, _, grads = reference_training_run
     checked = 0
     for k in d:
         if not k.startswith("train/grad_norm/"):
             continue
         key = k[len("train/grad_norm/"):]
-        if key.startswith(SAT_ENCODER_DEVIATING):
-            continue
         ref = float(d[k])
         err = abs(np.linalg.norm(grads[key]) - ref) / ref
-        assert err <= 1e-3, f"{key}: gradient norm relative error {err:.3g}"
+        bound = 1e-2 if key.startswith(SAT_ENCODER_KNIFE_EDGE) else 1e-3
+        assert err <= bound, f"{key}: gradient norm relative error {err:.3g} > {bound}"
         checked += 1
-    assert checked >= 20
+    assert checked >= 30
 
 
-@pytest.mark.xfail(strict=True, reason="known deviation of the shallow satellite-encoder gradients "
-                   "from the reference dump (up to 4.3e-3 relative); unexplained, see the issue note")
-def test_sat_encoder_gradient_norms_known_deviation(reference_training_run):
-    d, _, _, grads = reference_training_run
-    for key in grads:
-        if key.startswith(SAT_ENCODER_DEVIATING):
-            ref = float(d[f"train/grad_norm/{key}"])
-            assert abs(np.linalg.norm(grads[key]) - ref) / ref <= 1e-3, key
+def test_gradient_norms_match_without_ynnpack_convolutions(reference_training_run, tmp_path):
+    """Every gradient norm the dump holds to 1e-3, in a fresh process with YNNPACK's fusions
+    off (XLA reads its flags once per process)."""
+    d = reference_training_run[0]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + NO_YNN_FLAG).strip()
+    env["HIACC_PARITY_DIR"] = str(parity_dir())
+    env["PYTHONPATH"] = os.pathsep.join(
+        p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p
+    )
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).with_name("reference_training.py"))],
+        env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )
+    if proc.returncode != 0 and "xla_cpu_experimental_ynn_fusion_type" in proc.stderr:
+        pytest.skip(f"this jaxlib does not know {NO_YNN_FLAG}: {proc.stderr[-300:]}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(out["loss"], float(d["train/loss"]), rtol=1e-4)
+    checked = 0
+    for k in d:
+        if k.startswith("train/grad_norm/"):
+            key = k[len("train/grad_norm/"):]
+            ref = float(d[k])
+            err = abs(out["grad_norms"][key] - ref) / ref
+            assert err <= 1e-3, f"{key}: gradient norm relative error {err:.3g}"
+            checked += 1
+    assert checked >= 30
 
 
 def _tiny_model(**lm_overrides):
