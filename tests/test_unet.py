@@ -276,3 +276,88 @@ def test_auto_layout_resolves_per_backend_and_matches_explicit_layouts():
     ]
     for a, b in zip(outs[0][0].feats + outs[0][1].feats, outs[1][0].feats + outs[1][1].feats):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+
+
+# Overhead reshape (the ground branch of the learned G2SP projection) ---------------------------
+
+
+def _nchw_overhead_reference(x: np.ndarray) -> np.ndarray:
+    """new[c, i, j] = old[c, i // 2, (i % 2) * (W / 2) + j], by explicit indexing (no reshape)."""
+    B, C, H, W = x.shape
+    out = np.empty((B, C, 2 * H, W // 2), x.dtype)
+    for i in range(2 * H):
+        for j in range(W // 2):
+            out[:, :, i, j] = x[:, :, i // 2, (i % 2) * (W // 2) + j]
+    return out
+
+
+def test_overhead_reshape_is_the_nchw_row_major_reshape_in_both_layouts():
+    from hiacc_jax.models.unet import overhead_reshape
+
+    x = np.random.default_rng(0).normal(size=(2, 3, 4, 10)).astype(np.float32)  # NCHW
+    want = _nchw_overhead_reference(x)
+    assert want[0, 1, 1, 0] == x[0, 1, 0, 5] and want[0, 1, 2, 4] == x[0, 1, 1, 4]
+    got = overhead_reshape(jnp.asarray(x), "NCHW")
+    np.testing.assert_array_equal(np.asarray(got), want)
+    got = overhead_reshape(jnp.asarray(x.transpose(0, 2, 3, 1)), "NHWC")
+    np.testing.assert_array_equal(np.asarray(got).transpose(0, 3, 1, 2), want)
+    with pytest.raises(ValueError, match="even width"):
+        overhead_reshape(jnp.zeros((1, 2, 4, 5)), "NCHW")
+
+
+def test_overhead_unet_squares_layouts_and_level0():
+    plain_cfg = UNetConfig.compact(divisor=16, levels=(0, 1, 2, 3), layout="NHWC")
+    variables = init_feature_extractor(plain_cfg, jax.random.key(5))
+    params = {"params": variables["params"]["grd_net"]}
+    x = _images(6, (2, 16, 64, 3))
+    outs = {}
+    for layout in ("NHWC", "NCHW"):
+        cfg = dataclasses.replace(plain_cfg, layout=layout, overhead_reshape=True)
+        outs[layout] = jax.jit(UNet(cfg).apply)(params, x)
+    for k, level in enumerate(plain_cfg.levels):
+        side = 2 * UNetConfig.level_hw(level, (16, 64))[0]
+        for pyr in outs.values():
+            assert pyr.feats[k].shape == (2, side, side, plain_cfg.level_channels(level))
+            assert pyr.confs[k].shape == (2, side, side, 1)
+        for a, b in zip(outs["NHWC"], outs["NCHW"], strict=True):
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-5, atol=1e-6)
+    plain = jax.jit(UNet(plain_cfg).apply)(params, x)
+    # level 0 is the pooled encoder map itself: the overhead one is its NCHW reshape
+    want = _nchw_overhead_reference(np.asarray(plain.feats[0]).transpose(0, 3, 1, 2))
+    np.testing.assert_allclose(
+        np.asarray(outs["NHWC"].feats[0]).transpose(0, 3, 1, 2), want, rtol=1e-5, atol=1e-7
+    )
+    # the decoder sees other maps: the finer levels change
+    assert not np.allclose(
+        np.asarray(outs["NHWC"].feats[1]).reshape(2, -1),
+        np.asarray(plain.feats[1]).reshape(2, -1),
+        atol=1e-3,
+    )
+
+
+def test_overhead_reshape_size_rule_and_validation():
+    init = UNet(UNetConfig.compact(overhead_reshape=True)).init
+    for hw in ((16, 60), (16, 32), (12, 48)):
+        with pytest.raises(ValueError, match=rf"W == 4\*H.*{hw[0]}, {hw[1]}"):
+            jax.eval_shape(init, jax.random.key(0), jax.ShapeDtypeStruct((1, *hw, 3), jnp.float32))
+    jax.eval_shape(init, jax.random.key(0), jax.ShapeDtypeStruct((1, 8, 32, 3), jnp.float32))
+    with pytest.raises(ValueError, match="UNetConfig.overhead_reshape"):
+        UNetConfig(overhead_reshape=1)
+    cfg = UNetConfig.compact(divisor=16)
+    ext = FeatureExtractor(cfg, grd_config=dataclasses.replace(cfg, overhead_reshape=True))
+    shapes = jax.eval_shape(
+        ext.init,
+        jax.random.key(0),
+        jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32),
+        jax.ShapeDtypeStruct((1, 16, 64, 3), jnp.float32),
+    )
+    plain = init_feature_extractor(cfg, jax.random.key(0))
+    assert jax.tree.map(lambda a: a.shape, shapes) == jax.tree.map(jnp.shape, plain)
+    bad = FeatureExtractor(cfg, grd_config=UNetConfig.compact(divisor=8))
+    with pytest.raises(ValueError, match="only in overhead_reshape"):
+        jax.eval_shape(
+            bad.init,
+            jax.random.key(0),
+            jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32),
+            jax.ShapeDtypeStruct((1, 16, 64, 3), jnp.float32),
+        )

@@ -45,6 +45,19 @@ into either variant; but a network trained as one variant must be run as that va
 published checkpoints: "reference"). The fixes are reasoned (ImageNet VGG16 weights were trained on
 normalised inputs and post-ReLU block outputs; the double sigmoid wastes the head's range), not yet
 shown here to localise better.
+
+Overhead reshape (`UNetConfig.overhead_reshape`, the ground branch of the learned "G2SP NN"
+projection of the paper's Table 3; the reference's `VGGUnet_G2S`): every encoder map that feeds
+the decoder or the output (x2, x3, x8, x15) is *reshaped*, not resampled, from (C, H, W) to
+(C, 2H, W/2) with NCHW row-major semantics, `new[c, i, j] = old[c, i // 2, (i % 2) * (W/2) + j]`,
+before the skip concatenations: the decoder then works on a square grid that the network has to
+learn to fill with an overhead ("bird's-eye") view (:mod:`hiacc_jax.ablations.projections`). The
+encoder itself still runs on the perspective image. The rule for image sizes: the input must
+have `W == 4 * H` with `H` a multiple of 8 (a `ValueError` otherwise), so that every level is a
+square of side `2 * H_l` (`H / 4`, `H / 2`, `H`, `2 * H` at levels 0..3; 64/128/256 for a 256x1024
+image, the satellite levels of a 512 tile). Confidences are computed from the reshaped level
+maps (the reference computes c0 from the un-reshaped x15; they are unused either way), so
+`confs[k]` keeps the shape of `feats[k]`. Parameter shapes are unchanged.
 """
 
 from __future__ import annotations
@@ -98,6 +111,9 @@ class UNetConfig:
         NHWC on GPUs/TPUs; resolved when the network is traced.
       precision: lax precision of the convolutions ("default", "high", "highest"); matters on
         GPUs (TF32), not on CPUs.
+      overhead_reshape: reshape the encoder maps x2/x3/x8/x15 from (H, W) to (2H, W/2) before the
+        decoder (module docstring; the ground branch of the ``"g2sp_learned"`` projection). Needs
+        images with ``W == 4 * H``, ``H % 8 == 0``. Default False.
     """
 
     variant: Variant = "default"
@@ -110,8 +126,13 @@ class UNetConfig:
     levels: tuple[int, ...] = (0, 1, 2)
     layout: Layout = "auto"
     precision: str = "default"
+    overhead_reshape: bool = False
 
     def __post_init__(self):
+        if not isinstance(self.overhead_reshape, bool):
+            raise ValueError(
+                f"UNetConfig.overhead_reshape must be a bool, got {self.overhead_reshape!r}"
+            )
         if self.variant not in _VARIANTS:
             raise ValueError(f"UNetConfig.variant must be one of {_VARIANTS}, got {self.variant!r}")
         if self.layout not in _LAYOUTS:
@@ -256,6 +277,22 @@ def resize_nearest(x: jax.Array, out_hw: tuple[int, int], layout: str) -> jax.Ar
     return x
 
 
+def overhead_reshape(x: jax.Array, layout: str) -> jax.Array:
+    """(C, H, W) -> (C, 2H, W/2) with NCHW row-major semantics in either layout:
+    ``new[c, i, j] = old[c, i // 2, (i % 2) * (W / 2) + j]`` (module docstring).
+
+    The spatial axes are adjacent and row-major in both NCHW and NHWC, so reshaping them alone
+    (channels left where they are) is the same map.
+    """
+    h_ax, w_ax = _spatial_axes(layout)
+    H, W = x.shape[h_ax], x.shape[w_ax]
+    if W % 2:
+        raise ValueError(f"overhead_reshape needs an even width, got a map of H, W = {H}, {W}")
+    shape = list(x.shape)
+    shape[h_ax], shape[w_ax] = 2 * H, W // 2
+    return x.reshape(shape)
+
+
 def global_l2_normalize(x: jax.Array) -> jax.Array:
     """Divide each sample by its L2 norm over all non-batch axes: `x / max(||x||, 1e-12)`."""
     norm = jnp.sqrt(jnp.sum(jnp.square(x), axis=tuple(range(1, x.ndim)), keepdims=True))
@@ -311,6 +348,13 @@ class UNet(nn.Module):
             raise ValueError(f"UNet expects images of shape (B, H, W, 3), got {images.shape}")
         if min(images.shape[1:3]) < 8:
             raise ValueError(f"UNet needs H, W >= 8 (three 2x2 pools), got {images.shape[1:3]}")
+        if cfg.overhead_reshape:
+            H, W = images.shape[1:3]
+            if W != 4 * H or H % 8:
+                raise ValueError(
+                    "UNetConfig.overhead_reshape needs images with W == 4*H and H a multiple of 8 "
+                    f"(every level then a square of side 2*H_l), got H, W = {H}, {W}"
+                )
         layout = resolve_layout(cfg.layout)
         cax = _channel_axis(layout)
         conv = lambda name, ch, bias: Conv3x3(  # noqa: E731
@@ -333,6 +377,8 @@ class UNet(nn.Module):
         x14 = conv("conv14", w2, True)(relu(conv("conv12", w2, True)(relu(x14))))
         x15 = max_pool_2x2(relu(x14) if cfg.variant == "default" else x14, layout)
 
+        if cfg.overhead_reshape:
+            x2, x3, x8, x15 = (overhead_reshape(t, layout) for t in (x2, x3, x8, x15))
         by_level = {0: x15}
         skips = {1: x8, 2: x3, 3: x2}
         x = x15
@@ -368,13 +414,24 @@ class FeatureExtractor(nn.Module):
     Parameters live under `sat_net` and `grd_net` (the reference's `SatFeatureNet` and
     `GrdFeatureNet`). Call as a whole, or one branch via `method=FeatureExtractor.sat` /
     `method=FeatureExtractor.grd`.
+
+    `grd_config` (default: `config`) lets the ground branch differ in options that keep the
+    parameter shapes, i.e. `overhead_reshape` (the learned G2SP projection); anything else must
+    equal `config`, so `init_feature_extractor(config, ...)` initialises both branches.
     """
 
     config: UNetConfig
+    grd_config: UNetConfig | None = None
 
     def setup(self):
+        grd = self.config if self.grd_config is None else self.grd_config
+        if dataclasses.replace(grd, overhead_reshape=self.config.overhead_reshape) != self.config:
+            raise ValueError(
+                "FeatureExtractor.grd_config may differ from config only in overhead_reshape; "
+                f"got config={self.config!r}, grd_config={grd!r}"
+            )
         self.sat_net = UNet(self.config)
-        self.grd_net = UNet(self.config)
+        self.grd_net = UNet(grd)
 
     def __call__(
         self, sat_images: jax.Array, grd_images: jax.Array
