@@ -361,6 +361,7 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
         ("optimizer", "net"): {"model.optimizer"},
         ("projection", "s2gp_polar"): {"model.projection"},
         ("projection", "g2sp_homography"): {"model.projection"},
+        ("projection", "g2sp_learned"): {"model.projection"},
     }
     n = 0
     for scale in ablations.SCALES:
@@ -645,3 +646,185 @@ def test_tables_rows_ordering_and_plot():
     assert len(fig.axes[0].patches) == 3 * len(tables.PCT_COLUMNS)
     with pytest.raises(KeyError, match="Test2"):
         tables.ablation_rows(records, "Test2")
+
+
+# ----------------------------------------------------------------------------------------------
+# G2SP learned ("G2SP NN", Table 3's first row)
+
+LEARNED_CFG = LMConfig(levels=(0,), n_iters=8)  # ranges 20 m / 20 m / 10°
+
+
+def test_learned_inplane_mapping_hand_points():
+    """q = R(h)(p − o) + T + o, T = (−su/α, sv/α): 2 m forward samples the ground map 2 px to
+    the left of p, 2 m to the left 2 px below; +90° turns p − o = (1, 0) into (0, 1)."""
+    A, o, mpp = 8, 3.5, 1.0
+    cfg = LMConfig()
+
+    def q(xi, cfg=cfg):
+        return np.asarray(prj.inplane_uv(A, jnp.asarray(xi, jnp.float32), mpp, o, cfg))
+
+    u, v = np.meshgrid(np.arange(A, dtype=np.float32), np.arange(A, dtype=np.float32))
+    np.testing.assert_allclose(q([0, 0, 0]), np.stack([u, v], -1), atol=1e-6)
+    np.testing.assert_allclose(q([0.1, 0, 0]), np.stack([u - 2, v], -1), atol=1e-5)  # lon 2 m
+    np.testing.assert_allclose(q([0, 0.1, 0]), np.stack([u, v + 2], -1), atol=1e-5)  # lat 2 m
+    turn = cfg.replace(rotation_range_deg=90.0)
+    got = q([0, 0, 1.0], turn)
+    np.testing.assert_allclose(got[3, 5], [4.0, 5.0], atol=1e-5)  # p − o = (1.5, −0.5)
+    np.testing.assert_allclose(got[0, 0], [7.0, 0.0], atol=1e-5)  # (−3.5, −3.5) -> (3.5, −3.5)
+    # with a 2× map scale the shifts are in pixels of α
+    np.testing.assert_allclose(
+        np.asarray(prj.inplane_uv(A, jnp.asarray([0.1, -0.1, 0.0]), 2.0, o, cfg)),
+        np.stack([u - 1, v - 1], -1),
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize("xi", [(0.3, -0.2, 0.7), (-0.15, 0.4, -1.3), (0.0, 0.25, 2.0)])
+def test_learned_mapping_puts_the_ground_map_centre_on_the_camera(xi):
+    """In the library's frames: the ground map's centre lands on geometry.camera_position_px and
+    its +u axis along geometry.camera_forward_px (a lateral/longitudinal swap or a sign flip of
+    any term moves them)."""
+    A, o, mpp = 16, 7.5, 0.8
+    cfg = LMConfig()
+    grid = np.asarray(prj.inplane_uv(A, jnp.asarray(xi), mpp, o, cfg), np.float64)
+    q0, du, dv = grid[0, 0], grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]  # q is affine in p
+    pose_m = geometry.denormalize_pose(jnp.asarray(xi), 20.0, 20.0, 10.0)
+    cam = np.asarray(geometry.camera_position_px(pose_m, mpp, o), np.float64)
+    fwd = np.asarray(geometry.camera_forward_px(pose_m[2]), np.float64)
+    at = lambda p: q0 + p[0] * du + p[1] * dv  # noqa: E731
+    np.testing.assert_allclose(at(cam), [o, o], atol=1e-4)
+    np.testing.assert_allclose(at(cam + fwd) - at(cam), [1.0, 0.0], atol=1e-5)
+
+
+def test_learned_jacobians_match_autodiff():
+    A, o = 12, 5.5
+    cfg = LMConfig()
+    xi = jnp.asarray([0.2, -0.3, 0.6])
+    J = prj.inplane_uv_jacobian(A, xi, 0.7, o, cfg)
+    J_ad = jax.jacfwd(lambda x: prj.inplane_uv(A, x, 0.7, o, cfg))(xi)
+    np.testing.assert_allclose(J, J_ad, rtol=1e-5, atol=1e-5)
+    rng = np.random.default_rng(4)
+    sat = jnp.asarray(rng.normal(size=(A, A, 3)).astype(np.float32))
+    grd = jnp.asarray(rng.normal(size=(A, A, 3)).astype(np.float32))
+    for c in (cfg, cfg.replace(renormalize=False), cfg.replace(border="reference")):
+        H, g, cost, n = prj.g2sp_learned_normal_equations(xi, sat, grd, 9.0, c)
+        e, valid = prj.g2sp_learned_residual(xi, sat, grd, 9.0, c)
+        Je = jax.jacfwd(lambda x, c=c: prj.g2sp_learned_residual(x, sat, grd, 9.0, c)[0])(xi)
+        assert 0 < int(n) == int(jnp.sum(valid)) < A * A  # some samples fall off the map
+        np.testing.assert_allclose(H, Je.T @ Je, rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(g, Je.T @ e, rtol=2e-4, atol=1e-6)
+        np.testing.assert_allclose(cost, jnp.sum(e * e), rtol=2e-4, atol=1e-6)
+    with pytest.raises(ValueError, match=r"same shape.*\(12, 12, 3\).*\(6, 24, 3\)"):
+        prj.g2sp_learned_residual(xi, sat, grd.reshape(6, 24, 3), 9.0, cfg)
+
+
+def _overhead_view(tex, xi, extent_m, cfg):
+    """The ground map made exactly: g(q) = tex(p(q)), p(q) = R(h)ᵀ(q − o − T) + o, computed here
+    from the camera pose (geometry.camera_position_px / camera_forward_px), not inplane_uv."""
+    from hiacc_jax import warp
+
+    A = tex.shape[0]
+    mpp, o = extent_m / A, geometry.satellite_origin_px(A, cfg.satellite_origin)
+    pose_m = geometry.denormalize_pose(jnp.asarray(xi), 20.0, 20.0, cfg.rotation_range_deg)
+    cam = geometry.camera_position_px(pose_m, mpp, o)
+    fwd = geometry.camera_forward_px(pose_m[2])  # ground map +u
+    left = jnp.stack([fwd[1], -fwd[0]])  # ground map +v: the camera's right
+    right = -left
+    r = jnp.arange(A, dtype=jnp.float32) - o
+    p = cam + r[None, :, None] * fwd + r[:, None, None] * right
+    values, _ = warp.bilinear_sample(tex, p)
+    return values
+
+
+def test_learned_lm_recovers_a_made_overhead_view():
+    from lm_scenes import texture
+
+    tex = jnp.asarray(texture(64, 7))
+    truth = jnp.asarray([0.12, -0.08, 0.6])  # 2.4 m forward, 1.6 m right, 6° counter-clockwise
+    grd = _overhead_view(tex, truth, 100.0, LEARNED_CFG)
+    run = jax.jit(
+        lambda s, g: prj.optimize_pose_projected(
+            [s], [g], jnp.eye(3), grd_image_hw=(16, 64), cfg=LEARNED_CFG,
+            projection="g2sp_learned", sat_extent_m=100.0,
+        )
+    )  # fmt: skip
+    res = run(tex, grd)
+    assert int(res.status) == 0
+    np.testing.assert_allclose(res.pose, truth, atol=0.01)
+    # (the ground map is a resampled texture, so the residual at the truth is small, not zero)
+    assert float(res.cost[-1]) < 0.1 * float(res.cost[0])
+    # the swapped (lat ↔ lon) or mirrored scene is recovered as such, not as the truth
+    swapped = jnp.asarray([-0.08, 0.12, 0.6])
+    res_swap = run(tex, _overhead_view(tex, swapped, 100.0, LEARNED_CFG))
+    np.testing.assert_allclose(res_swap.pose, swapped, atol=0.01)
+
+
+def test_learned_batched_jit_and_gradients():
+    from lm_scenes import texture
+
+    tex = jnp.asarray(texture(32, 2))
+    truths = jnp.asarray([[0.1, 0.05, -0.4], [0.0, 0.0, 0.0]])
+    cfg = LMConfig(levels=(0,), n_iters=2)
+    grd = jnp.stack([_overhead_view(tex, t, 60.0, cfg) for t in truths])
+    sat = jnp.stack([tex, tex])
+
+    @jax.jit
+    def loss_and_grads(sat, grd):
+        def loss(sat, grd):
+            res = prj.optimize_pose_projected_batched(
+                {0: sat}, {0: grd}, jnp.stack([jnp.eye(3)] * 2), grd_image_hw=(8, 32),
+                cfg=cfg, projection="g2sp_learned", sat_extent_m=60.0,
+            )  # fmt: skip
+            return jnp.mean(jnp.abs(res.poses - truths[:, None])), res
+
+        return jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(sat, grd)
+
+    (value, res), (g_sat, g_grd) = loss_and_grads(sat, grd)
+    assert res.poses.shape == (2, 2, 3) and np.all(np.asarray(res.status) == 0)
+    np.testing.assert_allclose(res.pose[1], 0.0, atol=1e-4)  # the zero pose, zero residual
+    for g in (g_sat, g_grd):
+        assert np.all(np.isfinite(np.asarray(g))) and float(jnp.sum(jnp.abs(g))) > 0
+    # the sample at the zero pose with a zero residual has a finite gradient too
+    assert np.all(np.isfinite(np.asarray(g_grd[1]))) and np.all(np.isfinite(np.asarray(g_sat[1])))
+    # vmap agrees with one sample at a time
+    one = jax.jit(
+        lambda s, g: prj.optimize_pose_projected(
+            [s], [g], jnp.eye(3), grd_image_hw=(8, 32), cfg=cfg,
+            projection="g2sp_learned", sat_extent_m=60.0,
+        )
+    )(sat[0], grd[0])  # fmt: skip
+    np.testing.assert_allclose(res.poses[0], one.poses, atol=1e-5)
+
+
+def test_learned_model_wiring_and_named_config_train_step(tiny_batch):
+    from hiacc_jax import train as tr
+
+    for scale in ablations.SCALES:
+        exp = configs.get_config(f"{scale}-projection-g2sp_learned")
+        assert exp.model.projection == "g2sp_learned" and not exp.model.unet.overhead_reshape
+        assert exp.model.grd_unet.overhead_reshape and not exp.model.unet.overhead_reshape
+        H, W = exp.data.grd_hw
+        assert W == 4 * H and exp.data.sat_side_px == 2 * H  # the sizes the reshape needs
+    with pytest.raises(ValueError, match="overhead_reshape must be False"):
+        ModelConfig(unet=UNetConfig.compact(16, overhead_reshape=True))
+    sat, grd, K = tiny_batch  # sat 32², ground 16×64: overhead maps 4², 8², 16²
+    mc = exp.model.replace(unet=UNetConfig.compact(16), lm=exp.model.lm.replace(n_iters=1))
+    variables = init_model(mc, jax.random.PRNGKey(0))
+    model = CrossViewLocalizer(mc)
+    sf, gf, _ = jax.jit(lambda v: model.apply(v, sat, grd, method=CrossViewLocalizer.extract))(
+        variables
+    )
+    assert all(gf[lv].shape == sf[lv].shape for lv in (0, 1, 2))
+    train_cfg = dataclasses.replace(exp.train, vgg16_weights=None, remat=False)
+    state = tr.init_train_state(mc, train_cfg)
+    before = jax.tree.map(np.asarray, state.params)
+    batch = {"sat": sat, "grd": grd, "K": K, "pose": jnp.asarray([[0.2, -0.1, 0.3]] * 2)}
+    state, metrics = tr.make_train_step(mc, train_cfg)(state, batch)
+    assert np.isfinite(float(metrics["loss"])) and float(metrics["grad_norm"]) > 0
+    moved = jax.tree.map(
+        lambda a, b: bool(np.any(np.asarray(a) != b)), state.params["features"]["grd_net"],
+        before["features"]["grd_net"],
+    )  # fmt: skip
+    assert moved["conv_dec2_3"]["kernel"] and moved["conv0"]["kernel"]
+    with pytest.raises(ValueError, match="W == 4\\*H"):
+        jax.eval_shape(model.apply, variables, sat, grd[:, :, :60], K)

@@ -26,6 +26,38 @@ coarse-to-fine Levenberg-Marquardt schedule.
   The reset rule of ``LMConfig.reset`` is applied as :func:`hiacc_jax.lm.lm_step` does
   (``"reference"`` draws are not supported here: the prior is used instead, and that is
   refused up front rather than silently).
+* ``"g2sp_learned"`` (Table 3's "G2SP NN"; the reference's ``LM_G2SP`` with ``--proj nn``): no
+  geometry at all on the ground side. The ground U-Net reshapes its encoder maps into square
+  "overhead" grids of the satellite level's side (``UNetConfig.overhead_reshape``), so the
+  network has to *learn* the ground-to-overhead mapping; the pose then acts as an in-plane rigid
+  motion of that ground map onto the satellite grid. For satellite pixel ``p = (u, v)`` of a
+  level with side ``A``, ``α`` metres per pixel and the prior at ``o``
+  (:func:`hiacc_jax.geometry.satellite_origin_px`, ``LMConfig.satellite_origin``), the ground
+  map is sampled at
+
+      q(p; ξ) = R(h)·(p − o) + T + o,   R(h) = [[cos h, −sin h], [sin h, cos h]],
+      T = (−su/α, +sv/α),   (su, sv, h) = (ŝu·range_lon, ŝv·range_lat, θ̂·range_rot·π/180)
+
+  (:func:`inplane_uv`; the reference's ``inplane_grd_to_map`` with ``o = A/2``). In the
+  library's frames (README "Frames and signs"): inverting, ``p = R(h)ᵀ(q − o − T) + o``, so the
+  ground map's centre ``q = o`` lands on the satellite pixel
+  ``o + ((su cos h − sv sin h)/α, −(sv cos h + su sin h)/α)`` =
+  :func:`hiacc_jax.geometry.camera_position_px`, and its ``+u`` axis on ``(cos h, −sin h)`` =
+  :func:`hiacc_jax.geometry.camera_forward_px`: the ground map is meant to be the overhead view in
+  the camera's own frame, camera at its centre, forward along ``+u``, the vehicle's left along
+  ``−v`` (a positive ``ŝu`` moves the camera forward, a positive ``ŝv`` to its left, a positive
+  ``θ̂`` turns it counter-clockwise as displayed, as for every other projection). The residual is
+  ``e(ξ) = F̃_grd(q(p; ξ)) − F̃_sat(p)`` over the satellite pixels whose ``q`` falls inside the
+  ground map (bilinear, ``LMConfig.border``); both sides re-normalised over those pixels with the
+  norms held constant in the Jacobian (spec §7.1-2). ``J`` is analytic:
+  ``∂q/∂ŝu = (−range_lon/α, 0)``, ``∂q/∂ŝv = (0, range_lat/α)``,
+  ``∂q/∂θ̂ = (range_rot·π/180)·[[−sin h, −cos h], [cos h, −sin h]]·(p − o)``, chained with the
+  bilinear interpolant's spatial derivatives; the normal equations are reduced per pixel
+  (:func:`hiacc_jax.lm.channel_sums`) without forming the (A·A·C, 3) Jacobian. The damping, fixed
+  degrees of freedom, status bits and reset rule are those of the LM (``"reference"`` reset
+  draws refused as above). The row crop (``residual_row_start``), the horizon mask and ``K`` do
+  not apply: the whole ground map takes part. The reference uses no masks or re-normalisation
+  here (``LMConfig.renormalize=False`` gives its residual; it zeroes samples outside the map too).
 
 Everything is one sample; the ``_batched`` function is its ``vmap``.
 """
@@ -40,7 +72,7 @@ from hiacc_jax import constants, geometry, lm, warp
 from hiacc_jax.ablations.schedule import by_level, run_schedule
 from hiacc_jax.config import LMConfig
 
-PROJECTIONS = ("s2gp_homography", "s2gp_polar", "g2sp_homography")
+PROJECTIONS = ("s2gp_homography", "s2gp_polar", "g2sp_homography", "g2sp_learned")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -131,6 +163,126 @@ def g2sp_step(
     return _solve_and_update(pose, H, g, cost, n_valid, cfg, damping_param, prior_pose)
 
 
+# ----------------------------------------------------------------------------------------------
+# G2SP with the learned overhead map ("G2SP NN")
+
+
+def _inplane_scales(pose_norm, meters_per_pixel, cfg: LMConfig):
+    pose_m = geometry.denormalize_pose(
+        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
+    )
+    return pose_m, jnp.asarray(meters_per_pixel, pose_m.dtype)
+
+
+def inplane_uv(side_px: int, pose_norm, meters_per_pixel, origin_px, cfg: LMConfig):
+    """Ground-map pixel ``q (A, A, 2)`` = (column, row) sampled for every satellite pixel
+    ``p`` (row-major, ``q[v, u]`` belongs to ``p = (u, v)``) at ``pose_norm`` (3,) (module
+    docstring: ``q = R(h)(p − o) + T + o``, ``T = (−su/α, sv/α)``); ``meters_per_pixel`` α of
+    the level, ``origin_px`` the prior's map pixel ``o``."""
+    pose_m, mpp = _inplane_scales(pose_norm, meters_per_pixel, cfg)
+    su, sv, h = pose_m[0], pose_m[1], pose_m[2]
+    c, s = jnp.cos(h), jnp.sin(h)
+    rng = jnp.arange(side_px, dtype=pose_m.dtype) - origin_px
+    du, dv = rng[None, :], rng[:, None]  # p − o, broadcast to (A, A)
+    qu = c * du - s * dv - su / mpp + origin_px
+    qv = s * du + c * dv + sv / mpp + origin_px
+    return jnp.stack(jnp.broadcast_arrays(qu, qv), axis=-1)
+
+
+def inplane_uv_jacobian(side_px: int, pose_norm, meters_per_pixel, origin_px, cfg: LMConfig):
+    """``∂q/∂ξ (A, A, 2, 3)`` of :func:`inplane_uv`, analytic (module docstring)."""
+    pose_m, mpp = _inplane_scales(pose_norm, meters_per_pixel, cfg)
+    h = pose_m[2]
+    c, s = jnp.cos(h), jnp.sin(h)
+    kappa = cfg.rotation_range_deg * np.pi / 180.0
+    rng = jnp.arange(side_px, dtype=pose_m.dtype) - origin_px
+    du, dv = jnp.broadcast_arrays(rng[None, :], rng[:, None])
+    zero = jnp.zeros_like(du)
+    dq_du = jnp.stack([zero - cfg.shift_range_lon_m / mpp, zero, kappa * (-s * du - c * dv)], -1)
+    dq_dv = jnp.stack([zero, zero + cfg.shift_range_lat_m / mpp, kappa * (c * du - s * dv)], -1)
+    return jnp.stack([dq_du, dq_dv], axis=-2)
+
+
+def _check_overhead(sat_feat, grd_feat):
+    A = sat_feat.shape[0]
+    if sat_feat.shape[1] != A or grd_feat.shape != sat_feat.shape:
+        raise ValueError(
+            "projection 'g2sp_learned' needs a square satellite map and a ground overhead map of "
+            f"the same shape (A, A, C) (UNetConfig.overhead_reshape on a W = 4H ground image with "
+            f"satellite side = 2H); got satellite {sat_feat.shape}, ground {grd_feat.shape}"
+        )
+    return A
+
+
+def g2sp_learned_residual(pose_norm, sat_feat, grd_feat, sat_extent_m, cfg: LMConfig):
+    """``(e (A·A·C,), valid (A, A))`` of the learned G2SP variant at ``pose_norm`` (3,).
+
+    ``sat_feat`` and ``grd_feat`` (the ground overhead map) are (A, A, C). The norms are held
+    constant (``stop_gradient``), so ``jax.jacfwd`` of ``e`` is the Jacobian the LM step uses;
+    :func:`g2sp_learned_normal_equations` computes the same system without forming it.
+    """
+    A = _check_overhead(sat_feat, grd_feat)
+    mpp = jnp.asarray(sat_extent_m, sat_feat.dtype) / A
+    origin = geometry.satellite_origin_px(A, cfg.satellite_origin)
+    q = inplane_uv(A, pose_norm, mpp, origin, cfg)
+    values, valid = warp.bilinear_sample(grd_feat, q, cfg.border)
+    m = jax.lax.stop_gradient(valid.astype(sat_feat.dtype))[..., None]
+    f_g, f_s = values * m, sat_feat * m
+    if cfg.renormalize:
+        n_g = jax.lax.stop_gradient(lm._safe_norm(f_g))
+        n_s = jax.lax.stop_gradient(lm._safe_norm(f_s))
+        f_g, f_s = f_g / n_g, f_s / n_s
+    return (f_g - f_s).reshape(-1), valid
+
+
+def g2sp_learned_normal_equations(pose_norm, sat_feat, grd_feat, sat_extent_m, cfg: LMConfig):
+    """``(H (3, 3), g (3,), cost (), n_valid ())`` of :func:`g2sp_learned_residual`: ``JᵀJ``,
+    ``Jᵀe``, ``‖e‖²`` from ten per-pixel channel sums and the analytic ``∂q/∂ξ``."""
+    A = _check_overhead(sat_feat, grd_feat)
+    P, C = A * A, sat_feat.shape[-1]
+    mpp = jnp.asarray(sat_extent_m, sat_feat.dtype) / A
+    origin = geometry.satellite_origin_px(A, cfg.satellite_origin)
+    q = inplane_uv(A, pose_norm, mpp, origin, cfg).reshape(P, 2)
+    dq = inplane_uv_jacobian(A, pose_norm, mpp, origin, cfg).reshape(P, 2, 3)
+    val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(grd_feat, q, cfg.border)
+    f_s = sat_feat.reshape(P, C)
+    m = inside.astype(sat_feat.dtype)
+    sums = lm.channel_sums((
+        dfu * dfu, dfu * dfv, dfv * dfv, dfu * val, dfv * val,
+        dfu * f_s, dfv * f_s, val * val, val * f_s, f_s * f_s,
+    ))  # fmt: skip
+    s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_s, s_v_s, s_val_val, s_val_s, s_ss = (
+        x * m for x in sums
+    )
+    if cfg.renormalize:
+        inv_g = 1.0 / lm._safe_norm_from_sq(jnp.sum(s_val_val))
+        inv_s = 1.0 / lm._safe_norm_from_sq(jnp.sum(s_ss))
+    else:
+        inv_g = inv_s = 1.0
+    ju, jv = dq[:, 0, :], dq[:, 1, :]
+    k2 = inv_g * inv_g
+    H = (
+        jnp.einsum("p,pi,pj->ij", s_uu * k2, ju, ju)
+        + jnp.einsum("p,pi,pj->ij", s_uv * k2, ju, jv)
+        + jnp.einsum("p,pi,pj->ij", s_uv * k2, jv, ju)
+        + jnp.einsum("p,pi,pj->ij", s_vv * k2, jv, jv)
+    )
+    gu = (s_u_val * inv_g - s_u_s * inv_s) * inv_g
+    gv = (s_v_val * inv_g - s_v_s * inv_s) * inv_g
+    g = ju.T @ gu + jv.T @ gv
+    cost = jnp.sum(s_val_val * k2 - 2.0 * s_val_s * (inv_g * inv_s) + s_ss * (inv_s * inv_s))
+    return H, g, cost, jnp.sum(inside.astype(jnp.int32))
+
+
+def g2sp_learned_step(
+    pose, sat_feat, grd_feat, sat_extent_m, cfg: LMConfig, damping_param, prior_pose
+):
+    """One damped Gauss-Newton step of the learned G2SP variant. Returns ``(new_pose,
+    StepInfo)``."""
+    H, g, cost, n_valid = g2sp_learned_normal_equations(pose, sat_feat, grd_feat, sat_extent_m, cfg)
+    return _solve_and_update(pose, H, g, cost, n_valid, cfg, damping_param, prior_pose)
+
+
 def _solve_and_update(pose, H, g, cost, n_valid, cfg: LMConfig, damping_param, prior_pose):
     # The damping, fixed degrees of freedom, safety checks and reset rule of lm.lm_step.
     if cfg.damping == "fixed":
@@ -183,8 +335,10 @@ def optimize_pose_projected(
     init_pose=None,
     damping_param=None,
 ) -> lm.LMResult:
-    """Coarse-to-fine LM with the ``"s2gp_polar"`` or ``"g2sp_homography"`` projection (one
-    sample; arguments as :func:`hiacc_jax.lm.optimize_pose`). Returns an :class:`LMResult`."""
+    """Coarse-to-fine LM with the ``"s2gp_polar"``, ``"g2sp_homography"`` or ``"g2sp_learned"``
+    projection (one sample; arguments as :func:`hiacc_jax.lm.optimize_pose`). Returns an
+    :class:`LMResult`. For ``"g2sp_learned"`` ``grd_feats`` are the ground overhead maps
+    (A_l, A_l, C_l) and ``K_image``, ``grd_image_hw`` are not used."""
     if projection not in PROJECTIONS[1:]:
         raise ValueError(f"unknown projection {projection!r}; use one of {PROJECTIONS[1:]}")
     if cfg.reset == "reference":
@@ -213,6 +367,20 @@ def optimize_pose_projected(
 
         def step(pose, level):
             return lm.lm_step(pose, inputs[level], cfg, damping_param, draw, init_pose)
+    elif projection == "g2sp_learned":
+        for lv in cfg.levels:
+            _check_overhead(sat_feats[lv], grd_feats[lv])
+
+        def step(pose, level):
+            return g2sp_learned_step(
+                pose,
+                sat_feats[level],
+                grd_feats[level],
+                sat_extent_m,
+                cfg,
+                damping_param,
+                init_pose,
+            )
     else:
         K_levels = {
             lv: lm.level_intrinsics(K_image, grd_image_hw, grd_feats[lv].shape[:2], cfg)
