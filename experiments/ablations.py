@@ -14,8 +14,10 @@ The families (paper table in brackets; the first variant of each is the method i
 ``search``       40m / 20m / 10m (search region side; shift ranges ±20/±10/±5 m, supp. Table
                  "search_region")
 ``optimizer``    lm / sgd / adam / net (Table 4; spec §9, :mod:`hiacc_jax.ablations.optimizers`)
-``projection``   s2gp_homography / s2gp_polar / g2sp_homography (Table 3 without its learned
-                 "G2SP NN" row; :mod:`hiacc_jax.ablations.projections`)
+``projection``   s2gp_homography / s2gp_polar / g2sp_homography / g2sp_learned (Table 3; the
+                 last is its learned "G2SP NN" row: the ground U-Net reshapes its maps into an
+                 overhead grid, the pose moves it in-plane; :mod:`hiacc_jax.ablations.projections`.
+                 It needs ground images W = 4H and satellite side 2H, as both scales have)
 
 :func:`run_family` trains and evaluates every variant of a family through
 :func:`experiments.kitti.run` (the same code path as the CLI) and returns the table rows; a
@@ -57,6 +59,7 @@ FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
         "s2gp_homography": (),
         "s2gp_polar": ("model.projection=s2gp_polar",),
         "g2sp_homography": ("model.projection=g2sp_homography",),
+        "g2sp_learned": ("model.projection=g2sp_learned",),
     },
 }
 

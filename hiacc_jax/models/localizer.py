@@ -41,7 +41,11 @@ class ModelConfig:
       optimizer: the pose update inside the coarse-to-fine schedule: ``"lm"`` (the method) or
         the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.ablations.optimizers`).
       projection: ``"s2gp_homography"`` (the method) or the ablation's ``"s2gp_polar"``,
-        ``"g2sp_homography"`` (:mod:`hiacc_jax.ablations.projections`; LM only).
+        ``"g2sp_homography"``, ``"g2sp_learned"`` (:mod:`hiacc_jax.ablations.projections`; LM
+        only). ``"g2sp_learned"`` ("G2SP NN") gives the ground branch
+        ``UNetConfig.overhead_reshape=True`` (set here, not in ``unet``, which stays the
+        satellite branch's config): ground images must then be ``W = 4H`` with ``H % 8 == 0``
+        and the satellite tile side ``2H`` (e.g. 256x1024 with 512, 128x512 with 256).
     """
 
     unet: UNetConfig = UNetConfig.default()
@@ -61,6 +65,11 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.projection={self.projection!r} is implemented for the LM only, "
                 f"not optimizer={self.optimizer!r}"
+            )
+        if self.unet.overhead_reshape:
+            raise ValueError(
+                "ModelConfig.unet.overhead_reshape must be False (it would reshape the satellite "
+                "branch too); projection='g2sp_learned' turns it on for the ground branch"
             )
         missing = [level for level in self.lm.levels if level not in self.unet.levels]
         if missing:
@@ -82,6 +91,14 @@ class ModelConfig:
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
 
+    @property
+    def grd_unet(self) -> UNetConfig:
+        """The ground branch's :class:`UNetConfig`: ``unet``, with ``overhead_reshape`` for the
+        ``"g2sp_learned"`` projection."""
+        if self.projection == "g2sp_learned":
+            return dataclasses.replace(self.unet, overhead_reshape=True)
+        return self.unet
+
 
 class CrossViewLocalizer(nn.Module):
     """Satellite + ground U-Nets and the LM pose optimizer.
@@ -94,7 +111,7 @@ class CrossViewLocalizer(nn.Module):
     config: ModelConfig
 
     def setup(self):
-        self.features = FeatureExtractor(self.config.unet)
+        self.features = FeatureExtractor(self.config.unet, grd_config=self.config.grd_unet)
         if self.config.lm.damping == "trainable":
             self.damping = self.param("damping", nn.initializers.zeros, (3,), jnp.float32)
         if self.config.optimizer == "net":
