@@ -42,12 +42,16 @@ FAMILIES = {
         '(supplementary, Table "search_region") finds accuracy rising as the region shrinks.',
     ),
     "projection": (
-        "Geometry projection: S2GP homography vs S2GP polar transform vs G2SP homography",
+        "Geometry projection: S2GP homography vs S2GP polar transform vs G2SP homography vs "
+        'G2SP learned ("NN")',
         "The LM matches satellite features projected into the ground view through the ground-"
         "plane homography (the method), through a polar transform about the current camera "
         "position (panorama-style: column = ray azimuth, row = linear radius), or the other way "
-        "round, ground features projected onto the satellite map (G2SP). The paper (Table 3) "
-        'finds S2GP with the homography best; its learned G2SP "NN" row is not built here.',
+        "round, ground features projected onto the satellite map (G2SP), either through the "
+        'homography or learned ("NN": the ground U-Net reshapes its maps into a square overhead '
+        "grid and must learn the mapping; the pose moves that grid in-plane over the satellite "
+        "map). The paper (Table 3) finds S2GP with the homography best, and the learned G2SP "
+        "best on heading but weak on translation.",
     ),
     "optimizer": (
         'Pose optimizer: LM vs SGD, ADAM and a learned update ("Net")',
