@@ -56,8 +56,11 @@ coarse-to-fine Levenberg-Marquardt schedule.
   (:func:`hiacc_jax.lm.channel_sums`) without forming the (A·A·C, 3) Jacobian. The damping, fixed
   degrees of freedom, status bits and reset rule are those of the LM (``"reference"`` reset
   draws refused as above). The row crop (``residual_row_start``), the horizon mask and ``K`` do
-  not apply: the whole ground map takes part. The reference uses no masks or re-normalisation
-  here (``LMConfig.renormalize=False`` gives its residual; it zeroes samples outside the map too).
+  not apply: the whole ground map takes part. The reference does not re-normalise here and
+  keeps the satellite features of the pixels whose ``q`` leaves the map in its residual; ``J`` is
+  zero there, so its steps are those of ``LMConfig.renormalize=False`` (with
+  ``satellite_origin="reference"``, ``o = A/2``, and ``border="reference"``); only its cost
+  differs.
 
 Everything is one sample; the ``_batched`` function is its ``vmap``.
 """
