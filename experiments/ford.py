@@ -1,0 +1,321 @@
+"""``python -m experiments.ford [train|eval] --data-root FORD [--logs 0 1 | --logs LOG ...]
+[--config cpu|paper] [--weights W | --run-dir D | --untrained] [--camera-height-m 1.65]
+[key=value ...]``
+
+* ``train``: train a config on the training logs (``--logs i``: the paper's i-th training log,
+  evaluated on its i-th test log; or log paths, with ``--test-logs``), then evaluate the best
+  (validation) checkpoint on the test logs.
+* ``eval``: evaluate ``--weights`` (``.npz``/``.pth`` of this model), a run's best checkpoint
+  (``--run-dir``: its own config and data unless told otherwise) or the untrained model on the
+  test logs (``--logs i``: the paper's i-th test log, or log paths).
+
+Every ground image is rectified to a virtual level camera at the real camera's centre
+(:mod:`hiacc_jax.data.ford_rectify`) and the labels are the camera's; the camera height above the
+road is ``--camera-height-m`` (= ``model.lm.camera_height_m``; not in the calibration, the
+reference assumes 1.65 m). Output: the paper's Ford table per log (lateral / longitudinal within
+1/3/5 m, azimuth within 1/3/5°, with the zero-motion ``init`` rows) and the mean/median table,
+``results.json``, ``results.csv``, ``per_sample_<log>.csv``, ``predictions_<log>.npz``,
+``table.txt`` and figures in the output folder (never overwritten). Bad input ends with one
+``error:`` line (exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from experiments import configs
+from experiments.kitti import _fresh_dir, _print_tables
+from hiacc_jax.data import ford as F
+from hiacc_jax.eval.ford import FORD_SAT_EXTENT_M, FordConfig
+from hiacc_jax.models.localizer import ModelConfig
+from hiacc_jax.train import DataConfig, TrainConfig
+
+
+@dataclass(frozen=True)
+class FordExperiment:
+    """A Ford experiment: the KITTI experiment's sections plus ``ford`` (logs and frames).
+    ``data.root`` is the Ford root; ``data.train_list`` is unused."""
+
+    name: str
+    model: ModelConfig
+    data: DataConfig
+    train: TrainConfig
+    eval: configs.EvalConfig
+    ford: FordConfig = FordConfig()
+    description: str = ""
+
+
+def _from_kitti(exp: configs.ExperimentConfig, description: str) -> FordExperiment:
+    return FordExperiment(
+        name=f"ford-{exp.name}",
+        model=dataclasses.replace(exp.model, sat_extent_m=FORD_SAT_EXTENT_M),
+        data=exp.data,
+        train=exp.train,
+        eval=dataclasses.replace(exp.eval, splits=()),
+        description=description,
+    )
+
+
+def paper() -> FordExperiment:
+    """The paper's recipe (``experiments.configs.paper``) on Ford: satellite 512² over 112.64 m."""
+    return _from_kitti(configs.paper(), "paper recipe on Ford, default (fixed) model")
+
+
+def cpu() -> FordExperiment:
+    """CPU scale (``experiments.configs.cpu``): compact U-Nets, satellite 256², ground 128×512."""
+    return _from_kitti(configs.cpu(), "CPU scale on Ford: compact U-Nets, 12 minutes of training")
+
+
+CONFIGS = {"paper": paper, "cpu": cpu}
+
+
+def get_config(name: str) -> FordExperiment:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown Ford config {name!r}; choose one of {sorted(CONFIGS)}")
+    return CONFIGS[name]()
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.ford", description=__doc__.split("\n\n")[0].replace("``", "")
+    )
+    ap.add_argument("mode", nargs="?", choices=("train", "eval"), default="eval")
+    ap.add_argument("--config", default=None, choices=sorted(CONFIGS), help="default: cpu")
+    ap.add_argument("--data-root", default=None, help="Ford multi-AV root (Calibration-V2, logs)")
+    ap.add_argument(
+        "--logs",
+        nargs="+",
+        default=None,
+        help="paper log pair indices (train: train log i, tested on test log i; eval: test log "
+        "i) or log paths like 2017-08-04/V2/Log1 (train: training logs; eval: test logs)",
+    )
+    ap.add_argument("--test-logs", nargs="+", default=None, help="train: the logs to test on")
+    ap.add_argument(
+        "--camera-height-m",
+        type=float,
+        default=None,
+        help="camera height above the road (model.lm.camera_height_m; the reference: 1.65)",
+    )
+    ap.add_argument("--weights", default=None, help="eval: parameters (.npz, or .pth)")
+    ap.add_argument("--vgg16", default=None, help="train: torchvision VGG16 for the encoders")
+    ap.add_argument("--run-dir", default=None, help="training run directory")
+    ap.add_argument("--resume", action="store_true", help="train: continue --run-dir")
+    ap.add_argument("--untrained", action="store_true", help="eval: the initialised model")
+    ap.add_argument("--out", default=None, help="eval: output directory")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.epilog = "key=value overrides: e.g. ford.max_test_samples=200 train.epochs=1"
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
+    rest = [a for a in argv if not ("=" in a and not a.startswith("-"))]
+    args = ap.parse_args(rest)
+    args.overrides = overrides
+    return args
+
+
+def _paper_log(token: str, split: str) -> str | None:
+    """The paper's log of index ``token`` in ``split``, or None when ``token`` is a path."""
+    if not token.isdigit():
+        return None
+    table = F.FORD_TRAIN_LOGS if split == "train" else F.FORD_TEST_LOGS
+    i = int(token)
+    if not 0 <= i < len(table):
+        raise ValueError(f"--logs {token}: the paper has {split} logs 0..{len(table) - 1}")
+    return table[i][0]
+
+
+def select_logs(ford: FordConfig, mode: str, logs, test_logs) -> FordConfig:
+    """``ford`` with the logs of ``--logs`` / ``--test-logs`` (see :func:`parse_args`)."""
+    changes = {}
+    if logs:
+        split = "train" if mode == "train" else "test"
+        names = [_paper_log(t, split) for t in logs]
+        if any(n is None for n in names) and not all(n is None for n in names):
+            raise ValueError("--logs: give either paper log indices or log paths, not both")
+        if names[0] is None:
+            changes["train_logs" if mode == "train" else "test_logs"] = tuple(logs)
+        else:
+            changes["train_logs" if mode == "train" else "test_logs"] = tuple(names)
+            if mode == "train" and not test_logs:
+                changes["test_logs"] = tuple(_paper_log(t, "test") for t in logs)
+    if test_logs:
+        if mode != "train":
+            raise ValueError("--test-logs is a train option (eval: --logs names the test logs)")
+        changes["test_logs"] = tuple(_paper_log(t, "test") or t for t in test_logs)
+    return dataclasses.replace(ford, **changes)
+
+
+def experiment_from_record(record: dict) -> FordExperiment:
+    """The :class:`FordExperiment` of a Ford run's ``config.json``."""
+    from hiacc_jax.train import config_from_dict
+
+    if not isinstance(record.get("ford"), dict):
+        raise ValueError("the run's config.json has no 'ford' section: not a Ford run")
+    base = configs.experiment_from_record(record)
+    return FordExperiment(
+        name=base.name,
+        model=base.model,
+        data=base.data,
+        train=base.train,
+        eval=base.eval,
+        ford=config_from_dict(FordConfig, record["ford"]),
+        description="from a run's config",
+    )
+
+
+def run(argv: list[str] | None = None) -> dict:
+    """The CLI as a function; returns ``{"summaries", "run_dir", "out_dir"}``."""
+    import jax
+
+    from hiacc_jax import evaluate as ev
+    from hiacc_jax import train as tr
+    from hiacc_jax.eval import ford as fe
+
+    args = parse_args(argv)
+    t0 = time.perf_counter()
+    if args.resume and not args.run_dir:
+        raise SystemExit("--resume needs the --run-dir to continue")
+    if args.mode == "train" and (args.weights or args.untrained or args.out):
+        raise SystemExit("--weights, --untrained and --out are eval options")
+    record_in = None
+    if args.run_dir and (args.mode == "eval" or args.resume):
+        record_in = tr.read_run_config(Path(args.run_dir))
+        if record_in is None:
+            raise SystemExit(
+                f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
+            )
+    if record_in is not None and not args.config:
+        exp = experiment_from_record(record_in)
+    else:
+        exp = get_config(args.config or "cpu")
+    exp = configs.apply_overrides(exp, args.overrides)
+    if args.camera_height_m is not None:
+        exp = configs.apply_overrides(exp, [f"model.lm.camera_height_m={args.camera_height_m!r}"])
+    if not exp.model.lm.camera_height_m > 0:
+        raise ValueError(f"the camera height must be > 0 m, got {exp.model.lm.camera_height_m}")
+    if args.vgg16:
+        exp = dataclasses.replace(
+            exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)
+        )
+    exp = dataclasses.replace(exp, ford=select_logs(exp.ford, args.mode, args.logs, args.test_logs))
+    if args.data_root:
+        root = Path(args.data_root)
+    elif record_in is not None and record_in.get("data", {}).get("root"):
+        root = Path(record_in["data"]["root"])
+    else:
+        raise SystemExit("--data-root is required: the Ford multi-AV root (Calibration-V2, logs)")
+    if not root.is_dir():
+        raise SystemExit(f"Ford data root {root} is not a directory")
+    root = root.absolute()
+    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=str(root)))
+
+    mesh = ev.make_mesh()
+    splits = fe.ford_test_splits(root, exp.model, exp.data, exp.ford)
+    command = ["python", "-m", "experiments.ford", *(argv if argv is not None else sys.argv[1:])]
+    record = {"experiment": configs.describe(exp), "command": command}
+    common = dict(
+        batch_size=exp.eval.batch_size,
+        mesh=mesh,
+        seed=exp.train.seed,
+        num_workers=exp.data.num_workers,
+        progress=not args.quiet,
+        figure_samples=exp.eval.figure_samples,
+        config_record=record,
+    )
+    rows: dict[str, dict] = {}
+    if args.mode == "train":
+        run_dir = Path(args.run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        result = fe.train_ford(
+            exp.model,
+            exp.data,
+            exp.ford,
+            exp.train,
+            run_dir,
+            resume=args.resume,
+            mesh=mesh,
+            progress=not args.quiet,
+            extra_record={
+                "experiment": exp.name,
+                "eval": configs.describe(exp)["eval"],
+                "command": command,
+            },
+        )
+        print(
+            f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
+            f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
+            f"at step {result.best_step}",
+            flush=True,
+        )
+        if exp.eval.untrained_baseline:
+            params0 = jax.device_put(
+                tr.init_train_state(exp.model, exp.train).params, ev.replicated(mesh)
+            )
+            base = ev.evaluate_splits(
+                params0,
+                exp.model,
+                splits,
+                _fresh_dir(run_dir / "eval_untrained", False),
+                title="untrained",
+                **common,
+            )
+            rows.update({f"{k} untrained": v for k, v in base.items()})
+        params, _ = tr.load_run_params(run_dir, "best")
+        out_dir = _fresh_dir(run_dir / "eval", False)
+        title = f"trained ({exp.name}, step {result.best_step})"
+        record["train_seconds"] = result.train_seconds
+    else:
+        if sum(bool(x) for x in (args.weights, args.run_dir, args.untrained)) != 1:
+            raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
+        if args.weights:
+            from hiacc_jax.models.localizer import params_from_reference_checkpoint
+
+            if not Path(args.weights).is_file():
+                raise FileNotFoundError(f"--weights {args.weights} does not exist")
+            params = params_from_reference_checkpoint(args.weights, exp.model)["params"]
+            title = f"weights {Path(args.weights).name} ({exp.name})"
+        elif args.run_dir:
+            params, _ = tr.load_run_params(args.run_dir, "best")
+            title = f"run {args.run_dir} (best)"
+        else:
+            params = tr.init_train_state(
+                exp.model, dataclasses.replace(exp.train, vgg16_weights="")
+            ).params
+            title = f"untrained ({exp.name})"
+        default_out = (
+            Path(args.run_dir) / "eval"
+            if args.run_dir
+            else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        )
+        out_dir = _fresh_dir(Path(args.out) if args.out else default_out, bool(args.out))
+        run_dir = None
+    params = jax.device_put(params, ev.replicated(mesh))
+    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
+    rows.update(
+        {f"{k} {'trained' if args.mode == 'train' else 'model'}": v for k, v in summaries.items()}
+    )
+    notice = (
+        f"Ford multi-AV, camera {exp.ford.camera} rectified to a level camera "
+        f"{exp.model.lm.camera_height_m:g} m above the road (assumed, not calibrated)"
+    )
+    _print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
+    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+    return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: bad input (a bad override, a missing or corrupt file, an output folder
+    that would be overwritten) ends with one ``error:`` line and exit status 2."""
+    try:
+        run(argv)
+    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
