@@ -24,7 +24,9 @@ Conventions
 * Camera frame: x right, y down, z forward; ``R_body_cam``, ``t_body_cam_m`` map camera points into
   the body frame, ``X_b = R_body_cam · X_c + t_body_cam_m`` (the front-left camera's ``R`` is close
   to ``[[0,0,1],[1,0,0],[0,1,0]]``). Unlike KITTI's camera, it is not assumed to be level: a model
-  that wants the Ford geometry must apply these (the reference's Ford model does).
+  that wants the Ford geometry must apply these (the reference's Ford model does), or the image
+  is rectified to a virtual level camera (:mod:`hiacc_jax.data.ford_rectify`, which also makes
+  the labels the camera's).
 * Camera: the front-left camera ("FL", 1656×860 in the V2 calibration) as the paper; others can be
   chosen with ``camera=``. Its height above the ground is not in the calibration relative to a
   ground plane; the reference reuses KITTI's 1.65 m (``camera_height_m`` in each item).
