@@ -339,6 +339,32 @@ def test_cli_train_then_eval(tree, tmp_path, capsys):
     s2 = json.loads((run_dir / "eval-2" / "results.json").read_text())["splits"][name]
     assert s2["mean_angle_deg"] == pytest.approx(s["mean_angle_deg"], abs=1e-5)
 
+    # the same parameters as a weights file (the authors' state_dict names)
+    from hiacc_jax.models.weights import export_reference_state_dict
+    from hiacc_jax.train import load_run_params
+
+    params, _ = load_run_params(run_dir, "best")
+    npz = tmp_path / "w.npz"
+    np.savez(npz, **export_reference_state_dict(params["features"]))
+    out3 = cli.run(
+        [
+            "eval",
+            "--weights",
+            str(npz),
+            "--data-root",
+            tree,
+            "--quiet",
+            "--out",
+            str(tmp_path / "w_eval"),
+            "--logs",
+            "0",
+            *TINY,
+        ]
+    )
+    s3 = out3["summaries"][f"{name} model"]
+    assert s3["mean_lateral_m"] == pytest.approx(s["mean_lateral_m"], abs=1e-4)
+    assert s3["mean_angle_deg"] == pytest.approx(s["mean_angle_deg"], abs=1e-4)
+
 
 def test_cli_errors(tree, tmp_path, capsys):
     from experiments import ford as cli
