@@ -413,6 +413,21 @@ def test_validation_carve_and_a_resumed_run_with_other_logs(tree, tmp_path):
 
     from experiments import ford as cli
 
+    f0 = fe.FordConfig()
+    pair = cli.select_logs(f0, "train", ["1"], None)
+    assert pair.train_logs == ("2017-10-26/V2/Log2",) and pair.test_logs == ("2017-08-04/V2/Log2",)
+    ev_logs = cli.select_logs(f0, "eval", ["2", "3"], None)
+    assert ev_logs.test_logs == ("2017-08-04/V2/Log3", "2017-08-04/V2/Log4")
+    assert ev_logs.train_logs == f0.train_logs
+    own = cli.select_logs(f0, "train", ["a/V2/Log9"], ["5"])
+    assert own.train_logs == ("a/V2/Log9",) and own.test_logs == ("2017-10-26/V2/Log6",)
+    with pytest.raises(ValueError, match="not both"):
+        cli.select_logs(f0, "eval", ["1", "a/V2/Log9"], None)
+    with pytest.raises(ValueError, match="train option"):
+        cli.select_logs(f0, "eval", None, ["1"])
+
+    from experiments import ford as cli
+
     exp = configs_for_test(cli, tree)
     run_dir = tmp_path / "run"
     run_dir.mkdir()
