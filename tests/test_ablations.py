@@ -808,13 +808,19 @@ def test_learned_model_wiring_and_named_config_train_step(tiny_batch):
     with pytest.raises(ValueError, match="overhead_reshape must be False"):
         ModelConfig(unet=UNetConfig.compact(16, overhead_reshape=True))
     sat, grd, K = tiny_batch  # sat 32², ground 16×64: overhead maps 4², 8², 16²
-    mc = exp.model.replace(unet=UNetConfig.compact(16), lm=exp.model.lm.replace(n_iters=1))
+    # shrunk: compact widths, one LM step at the finest level (3 steps triple the compile time)
+    mc = exp.model.replace(
+        unet=UNetConfig.compact(16), lm=exp.model.lm.replace(n_iters=1, levels=(2,))
+    )
     variables = init_model(mc, jax.random.PRNGKey(0))
     model = CrossViewLocalizer(mc)
-    sf, gf, _ = jax.jit(lambda v: model.apply(v, sat, grd, method=CrossViewLocalizer.extract))(
-        variables
+    sf, gf, _ = jax.eval_shape(
+        lambda v: model.apply(v, sat, grd, method=CrossViewLocalizer.extract), variables
     )
-    assert all(gf[lv].shape == sf[lv].shape for lv in (0, 1, 2))
+    assert all(
+        gf[lv].shape == sf[lv].shape == (2, 4 * 2**lv, 4 * 2**lv, mc.unet.level_channels(lv))
+        for lv in (0, 1, 2)
+    )
     train_cfg = dataclasses.replace(exp.train, vgg16_weights=None, remat=False)
     state = tr.init_train_state(mc, train_cfg)
     before = jax.tree.map(np.asarray, state.params)
