@@ -14,7 +14,7 @@ from lm_scenes import textured_plane_scene
 
 from experiments import ablations, configs
 from experiments import kitti as cli
-from hiacc_jax import geometry, lm
+from hiacc_jax import geometry, lm, warp
 from hiacc_jax.ablations import optimizers as opt
 from hiacc_jax.ablations import projections as prj
 from hiacc_jax.ablations import retrieval as ret
@@ -714,6 +714,20 @@ def test_learned_jacobians_match_autodiff():
         np.testing.assert_allclose(H, Je.T @ Je, rtol=2e-4, atol=1e-6)
         np.testing.assert_allclose(g, Je.T @ e, rtol=2e-4, atol=1e-6)
         np.testing.assert_allclose(cost, jnp.sum(e * e), rtol=2e-4, atol=1e-6)
+    # the reference's unmasked residual r = F_grd(q) − F_sat over every pixel gives the same
+    # system without re-normalisation (J is zero where q leaves the map)
+    plain = cfg.replace(renormalize=False)
+    o_px = geometry.satellite_origin_px(A, plain.satellite_origin)
+
+    def sampled(x):
+        q = prj.inplane_uv(A, x, 9.0 / A, o_px, plain)
+        return warp.bilinear_sample(grd, q, plain.border)[0]
+
+    r_ref = (sampled(xi) - sat).reshape(-1)
+    J_ref = jax.jacfwd(lambda x: sampled(x).reshape(-1))(xi)
+    H, g, _, _ = prj.g2sp_learned_normal_equations(xi, sat, grd, 9.0, plain)
+    np.testing.assert_allclose(H, J_ref.T @ J_ref, rtol=2e-4, atol=1e-6)
+    np.testing.assert_allclose(g, J_ref.T @ r_ref, rtol=2e-4, atol=1e-6)
     with pytest.raises(ValueError, match=r"same shape.*\(12, 12, 3\).*\(6, 24, 3\)"):
         prj.g2sp_learned_residual(xi, sat, grd.reshape(6, 24, 3), 9.0, cfg)
 
@@ -721,8 +735,6 @@ def test_learned_jacobians_match_autodiff():
 def _overhead_view(tex, xi, extent_m, cfg):
     """The ground map made exactly: g(q) = tex(p(q)), p(q) = R(h)ᵀ(q − o − T) + o, computed here
     from the camera pose (geometry.camera_position_px / camera_forward_px), not inplane_uv."""
-    from hiacc_jax import warp
-
     A = tex.shape[0]
     mpp, o = extent_m / A, geometry.satellite_origin_px(A, cfg.satellite_origin)
     pose_m = geometry.denormalize_pose(jnp.asarray(xi), 20.0, 20.0, cfg.rotation_range_deg)
