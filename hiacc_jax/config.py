@@ -61,6 +61,9 @@ class LMConfig:
         zero range fixes that degree of freedom (spec §7.10).
       estimate_heading: ``False`` fixes the heading (known orientation, 2-DoF).
       camera_height_m: camera height above the ground plane.
+      remat_steps: ``jax.checkpoint`` every LM step: reverse mode keeps only each step's input
+        pose and recomputes its projection and normal equations during the backward pass
+        (memory for compute; the same numbers). For training at full resolution.
     """
 
     levels: tuple[int, ...] = (0, 1, 2)
@@ -83,6 +86,7 @@ class LMConfig:
     rotation_range_deg: float = constants.ROTATION_RANGE_DEG
     estimate_heading: bool = True
     camera_height_m: float = constants.CAMERA_HEIGHT_M
+    remat_steps: bool = False
 
     def __post_init__(self):
         for name, allowed in (

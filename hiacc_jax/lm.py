@@ -388,8 +388,14 @@ def optimize_pose(
         for level in cfg.levels
     }
 
+    def one_step(pose, draw, level_inputs):
+        return lm_step(pose, level_inputs, cfg, damping_param, draw, init_pose)
+
+    if cfg.remat_steps:
+        one_step = jax.checkpoint(one_step)
+
     def step(pose, level, draw):
-        return lm_step(pose, inputs[level], cfg, damping_param, draw, init_pose)
+        return one_step(pose, draw, inputs[level])
 
     L = len(cfg.levels)
     if cfg.schedule == "iteration_first":

@@ -10,8 +10,12 @@
   the loss of spec §10 (``loss_form="reference"``, the mean over the iterates, or ``"sum"``, the
   paper's Eq. 8) differentiated through every LM step into both U-Nets. With a mesh, the batch is
   sharded over its ``data`` axis and the state replicated; the gradient all-reduce is inserted by
-  XLA. ``remat=True`` wraps both feature networks in ``jax.checkpoint`` (their activations are
-  recomputed in the backward pass instead of kept through the 15 LM steps).
+  XLA. ``remat=True`` puts every LM step under ``jax.checkpoint`` (``LMConfig.remat_steps``):
+  the backward pass keeps each step's input pose and recomputes its projection and normal
+  equations. Measured with ``benchmarks/bench_train_memory.py`` (XLA:CPU, default model, full
+  resolution, batch 1): the LM part of the step's temporaries falls from 1.04 GiB to 0.27 GiB.
+  The U-Nets are not checkpointed: wrapping them in ``jax.checkpoint`` (whole, or each branch on
+  its own) did not lower the compiled step's peak there (1.68 -> 1.82 GiB), so it is not done.
 * :func:`train`: the loop. Orbax checkpoints every ``checkpoint_every_steps`` and at each epoch end
   (the last ``keep_checkpoints`` kept, in ``<run>/checkpoints``), validation at each epoch end on a
   split carved deterministically from the training list by drive (never from a test split; the
@@ -55,7 +59,6 @@ from hiacc_jax.models.localizer import (
     init_model,
     pose_loss,
 )
-from hiacc_jax.models.unet import FeatureExtractor
 
 LR_SCHEDULES = ("constant", "reference")
 CONFIG_FILE = "config.json"
@@ -234,17 +237,13 @@ def with_learning_rate(opt_state, lr: float):
     return opt_state._replace(hyperparams=hyper)
 
 
-class RematLocalizer(CrossViewLocalizer):
-    """:class:`CrossViewLocalizer` with both U-Nets under ``jax.checkpoint`` (same parameters)."""
-
-    def setup(self):
-        self.features = nn.remat(FeatureExtractor)(self.config.unet)
-        if self.config.lm.damping == "trainable":
-            self.damping = self.param("damping", nn.initializers.zeros, (3,), jnp.float32)
-
-
 def build_model(model_config: ModelConfig, remat: bool = False) -> nn.Module:
-    return (RematLocalizer if remat else CrossViewLocalizer)(model_config)
+    """The model a training step differentiates; ``remat`` checkpoints every LM step."""
+    if remat:
+        model_config = model_config.replace(
+            lm=dataclasses.replace(model_config.lm, remat_steps=True)
+        )
+    return CrossViewLocalizer(model_config)
 
 
 def init_train_state(

@@ -279,3 +279,27 @@ def test_bad_configuration_and_inputs_are_rejected():
         run(sats, grds, LMConfig(), reset_draws=jnp.zeros((3, 2)))
     with pytest.raises(ValueError, match="square"):
         run([s[:, :-1] for s in sats], grds, LMConfig())
+
+
+def test_remat_steps_changes_nothing_but_memory():
+    """``remat_steps`` recomputes each step in the backward pass: the same value and the same
+    gradients with respect to both feature pyramids and the initial pose (both schedules share
+    the checkpointed step function)."""
+    rng = np.random.default_rng(11)
+    sats, grds = random_features(rng)
+    init = jnp.asarray([0.08, -0.05, 0.15])
+    w = jnp.asarray([1.0, -0.7, 0.4])
+    out = {}
+    for remat in (False, True):
+        cfg = LMConfig(n_iters=2, remat_steps=remat)
+
+        def objective(s, g, p, cfg=cfg):
+            return jnp.sum(run(s, g, cfg, init_pose=p).poses * w)
+
+        value, grads = jax.value_and_grad(objective, argnums=(0, 1, 2))(sats, grds, init)
+        out[remat] = (float(value), grads)
+    assert out[True][0] == pytest.approx(out[False][0], rel=1e-6)
+    for a, b in zip(jax.tree.leaves(out[True][1]), jax.tree.leaves(out[False][1]), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(b).max() > 0
+        assert np.max(np.abs(a - b)) <= 1e-5 * np.max(np.abs(b))

@@ -141,7 +141,8 @@ def test_loss_forms_and_remat_in_the_step(data_cfg):
     for x, y in zip(mu_a, mu_b, strict=True):
         scale = max(float(np.max(np.abs(x))), 1e-12)
         assert float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) <= 1e-4 * scale
-    assert isinstance(tr.build_model(TINY_MODEL, remat=True), tr.RematLocalizer)
+    assert tr.build_model(TINY_MODEL, remat=True).config.lm.remat_steps
+    assert not tr.build_model(TINY_MODEL).config.lm.remat_steps
 
 
 def test_optimizer_is_adam_with_the_papers_betas():
