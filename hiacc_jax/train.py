@@ -643,6 +643,7 @@ def train(
     progress: bool = True,
     on_step: Callable[[int, dict], None] | None = None,
     extra_record: Mapping | None = None,
+    datasets: Callable | None = None,
 ) -> TrainResult:
     """Train ``model_config`` on ``data`` with ``cfg``, writing into ``run_dir``.
 
@@ -651,6 +652,11 @@ def train(
       on_step: called after every step with ``(step, metrics)`` on the host (after the step's
         checkpoint, if any); an exception from it stops training (tests use it to simulate a kill).
       extra_record: more entries for ``config.json`` (e.g. the command line).
+      datasets: ``datasets(model_config, data, cfg, split_dir) -> (train, validation)``, the
+        builder of the training and validation inputs (default :func:`training_datasets`, the
+        KITTI lists of ``data``; the Ford logs use
+        :func:`hiacc_jax.eval.ford.ford_training_datasets`). It must be deterministic: a resumed
+        run rebuilds them.
     Returns a :class:`TrainResult`; the final state is also checkpointed.
     """
     run = Path(run_dir)
@@ -667,7 +673,8 @@ def train(
     }
     continuing = prepare_run_dir(run, record, resume=resume)
 
-    train_ds, val_ds = training_datasets(model_config, data, cfg, run / "splits")
+    build = training_datasets if datasets is None else datasets
+    train_ds, val_ds = build(model_config, data, cfg, run / "splits")
     steps_per_epoch = len(train_ds) // cfg.batch_size
     if steps_per_epoch < 1:
         raise ValueError(f"{len(train_ds)} training samples < batch_size {cfg.batch_size}")

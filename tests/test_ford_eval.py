@@ -435,10 +435,6 @@ def test_validation_carve_and_a_resumed_run_with_other_logs(tree, tmp_path):
     (run_dir / "config.json").write_text(json.dumps({"ford": {**vars(old)}}))
     with pytest.raises(ValueError, match="different Ford config.*train_logs"):
         fe.train_ford(exp.model, exp.data, exp.ford, TrainConfig(), run_dir, resume=True)
-    # the Ford builder is only in place during train_ford
-    from hiacc_jax import train as tr
-
-    assert tr.training_datasets.__module__ == "hiacc_jax.train"
 
 
 def configs_for_test(cli, tree):

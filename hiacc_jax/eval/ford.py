@@ -19,10 +19,8 @@ offsets. The paper trains one model per (train log i, test log i) pair.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,30 +245,6 @@ def ford_training_datasets(
     return ConcatInputs(trains), ConcatInputs(vals)
 
 
-_TRAIN_LOCK = threading.Lock()
-
-
-@contextlib.contextmanager
-def _ford_datasets_in_train(root, ford: FordConfig):
-    """Make :func:`hiacc_jax.train.train` read Ford data.
-
-    ``train.train`` builds its datasets with the module-level ``training_datasets`` (KITTI
-    lists); while this context is active that name points at the Ford builder (one training at a
-    time in a process, guarded by a lock). A ``datasets=`` argument of ``train.train`` would make
-    this unnecessary; ``train.py`` is not changed here.
-    """
-    from hiacc_jax import train as tr
-
-    def ford_datasets(model_config, data, cfg, split_dir):
-        return ford_training_datasets(root, model_config, data, ford, cfg, split_dir)
-
-    with _TRAIN_LOCK:
-        original = tr.training_datasets
-        tr.training_datasets = ford_datasets
-        try:
-            yield
-        finally:
-            tr.training_datasets = original
 
 
 def train_ford(model_config: ModelConfig, data, ford: FordConfig, cfg, run_dir, **kwargs):
@@ -302,8 +276,13 @@ def train_ford(model_config: ModelConfig, data, ford: FordConfig, cfg, run_dir, 
             )
     extra = dict(kwargs.pop("extra_record", None) or {})
     extra["ford"] = ford_record
-    with _ford_datasets_in_train(str(root), ford):
-        return tr.train(model_config, data, cfg, run_dir, extra_record=extra, **kwargs)
+
+    def ford_datasets(model_config, data, cfg, split_dir):
+        return ford_training_datasets(str(root), model_config, data, ford, cfg, split_dir)
+
+    return tr.train(
+        model_config, data, cfg, run_dir, extra_record=extra, datasets=ford_datasets, **kwargs
+    )
 
 
 __all__ = [
