@@ -846,3 +846,24 @@ def test_learned_model_wiring_and_named_config_train_step(tiny_batch):
     assert moved["conv_dec2_3"]["kernel"] and moved["conv0"]["kernel"]
     with pytest.raises(ValueError, match="W == 4\\*H"):
         jax.eval_shape(model.apply, variables, sat, grd[:, :, :60], K)
+
+
+def test_every_ablation_variant_has_the_papers_row():
+    """The paper's KITTI Test1 numbers exist for every variant the paper tabulates (the
+    known-orientation result is only a figure) and each row has the nine percentage columns."""
+    from experiments.ablations import FAMILIES
+    from hiacc_jax.ablations.tables import PAPER_KITTI_TEST1, PCT_COLUMNS
+
+    for family, variants in FAMILIES.items():
+        if family == "orientation":
+            assert family not in PAPER_KITTI_TEST1
+            continue
+        for variant in variants:
+            row = PAPER_KITTI_TEST1[family].get(variant)
+            assert row is not None, (family, variant)
+            assert len(row) == len(PCT_COLUMNS), (family, variant)
+            assert all(0.0 <= v <= 100.0 for v in row), (family, variant)
+    # G2SP NN (Table 3): laterally worse than the method, better in azimuth.
+    paper = PAPER_KITTI_TEST1["projection"]
+    nn, ours = paper["g2sp_learned"], paper["s2gp_homography"]
+    assert nn[0] < ours[0] and nn[6] > ours[6]

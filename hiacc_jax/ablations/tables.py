@@ -30,7 +30,7 @@ MEAN_COLUMNS = (
 
 _OURS = (35.54, 70.77, 80.36, 5.22, 15.88, 26.13, 19.64, 51.76, 71.72)
 #: The paper's KITTI Test1 percentages (the :data:`PCT_COLUMNS` order) per family and variant:
-#: Table 3 (projections; its learned "G2SP NN" row is not implemented here), Table 4
+#: Table 3 (projections; "g2sp_learned" is its "G2SP NN" row), Table 4
 #: (optimizers), supplementary tables "search_region" and "abla" (C2F Global, w/o Long).
 #: The known-orientation result is only a figure (Fig. 5), so it has no row here.
 PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
@@ -44,6 +44,7 @@ PAPER_KITTI_TEST1: dict[str, dict[str, tuple[float, ...]]] = {
         "s2gp_homography": _OURS,
         "s2gp_polar": (18.98, 45.93, 55.79, 5.14, 14.95, 24.99, 13.31, 39.25, 61.20),
         "g2sp_homography": (27.72, 59.98, 71.91, 5.75, 16.80, 26.13, 18.13, 48.77, 69.26),
+        "g2sp_learned": (20.30, 53.25, 72.12, 4.93, 15.08, 25.31, 21.65, 54.44, 71.88),
     },
     # Supplementary Table "IR_grid": DSM (the retrieval method that also estimates the heading)
     # with 4×4 to 7×7 candidate grids, against the LM.
