@@ -641,6 +641,13 @@ class Localizer:
             raise ValueError(
                 f"feature_mode must be one of {FEATURE_MODES}, got {self.feature_mode!r}"
             )
+        if self.config.optimizer != "lm" or self.config.projection != "s2gp_homography":
+            raise ValueError(
+                "Localizer runs the method (LM with the S2GP homography); this ModelConfig is an "
+                f"ablation (optimizer={self.config.optimizer!r}, "
+                f"projection={self.config.projection!r}): evaluate it with "
+                "`python -m experiments.kitti eval` (hiacc_jax.evaluate runs the model's forward)"
+            )
 
     @classmethod
     def random(cls, config: ModelConfig | None = None, seed: int = 0) -> Localizer:

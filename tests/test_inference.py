@@ -396,3 +396,13 @@ def test_zero_range_dof_needs_a_zero_prior_and_uint8_is_accepted(tiny_inputs, tm
         I.Localizer.from_reference("missing.pth")
     with pytest.raises(FileNotFoundError, match="not a training run"):
         I.Localizer.from_checkpoint(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "change", [{"optimizer": "sgd"}, {"projection": "g2sp_learned"}, {"projection": "s2gp_polar"}]
+)
+def test_ablation_models_are_refused_not_run_as_the_method(change):
+    """``localize`` runs the LM with the S2GP homography; an ablation's ModelConfig would silently
+    get the method's optimizer, so it is refused up front."""
+    with pytest.raises(ValueError, match="ablation"):
+        I.Localizer({}, ModelConfig(**change))
