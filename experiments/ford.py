@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments import configs
-from experiments.kitti import _fresh_dir, _print_tables
+from experiments.kitti import _evaluate_and_print, _params_after_training, _params_to_evaluate
 from hiacc_jax.data import ford as F
 from hiacc_jax.eval.ford import FORD_SAT_EXTENT_M, FordConfig
 from hiacc_jax.models.localizer import ModelConfig
@@ -169,7 +169,6 @@ def experiment_from_record(record: dict) -> FordExperiment:
 
 def run(argv: list[str] | None = None) -> dict:
     """The CLI as a function; returns ``{"summaries", "run_dir", "out_dir"}``."""
-    import jax
 
     from hiacc_jax import evaluate as ev
     from hiacc_jax import train as tr
@@ -244,65 +243,20 @@ def run(argv: list[str] | None = None) -> dict:
                 "command": command,
             },
         )
-        print(
-            f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
-            f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
-            f"at step {result.best_step}",
-            flush=True,
+        params, title, out_dir = _params_after_training(
+            result, exp, run_dir, splits, mesh, common, rows
         )
-        if exp.eval.untrained_baseline:
-            params0 = jax.device_put(
-                tr.init_train_state(exp.model, exp.train).params, ev.replicated(mesh)
-            )
-            base = ev.evaluate_splits(
-                params0,
-                exp.model,
-                splits,
-                _fresh_dir(run_dir / "eval_untrained", False),
-                title="untrained",
-                **common,
-            )
-            rows.update({f"{k} untrained": v for k, v in base.items()})
-        params, _ = tr.load_run_params(run_dir, "best")
-        out_dir = _fresh_dir(run_dir / "eval", False)
-        title = f"trained ({exp.name}, step {result.best_step})"
         record["train_seconds"] = result.train_seconds
     else:
-        if sum(bool(x) for x in (args.weights, args.run_dir, args.untrained)) != 1:
-            raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
-        if args.weights:
-            from hiacc_jax.models.localizer import params_from_reference_checkpoint
-
-            if not Path(args.weights).is_file():
-                raise FileNotFoundError(f"--weights {args.weights} does not exist")
-            params = params_from_reference_checkpoint(args.weights, exp.model)["params"]
-            title = f"weights {Path(args.weights).name} ({exp.name})"
-        elif args.run_dir:
-            params, _ = tr.load_run_params(args.run_dir, "best")
-            title = f"run {args.run_dir} (best)"
-        else:
-            params = tr.init_train_state(
-                exp.model, dataclasses.replace(exp.train, vgg16_weights="")
-            ).params
-            title = f"untrained ({exp.name})"
-        default_out = (
-            Path(args.run_dir) / "eval"
-            if args.run_dir
-            else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        )
-        out_dir = _fresh_dir(Path(args.out) if args.out else default_out, bool(args.out))
+        params, title, out_dir = _params_to_evaluate(args, exp)
         run_dir = None
-    params = jax.device_put(params, ev.replicated(mesh))
-    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
-    rows.update(
-        {f"{k} {'trained' if args.mode == 'train' else 'model'}": v for k, v in summaries.items()}
-    )
     notice = (
         f"Ford multi-AV, camera {exp.ford.camera} rectified to a level camera "
         f"{exp.model.lm.camera_height_m:g} m above the road (assumed, not calibrated)"
     )
-    _print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
-    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+    _evaluate_and_print(
+        params, exp, splits, out_dir, title, args.mode, mesh, common, rows, notice, t0
+    )
     return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir}
 
 

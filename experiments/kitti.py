@@ -153,6 +153,86 @@ def _print_tables(title: str, summaries: dict, notice: str | None) -> str:
     return text
 
 
+def _params_to_evaluate(args, exp):
+    """Eval mode: ``(params, title, out_dir)`` for exactly one of ``--weights``, ``--run-dir``,
+    ``--untrained``; the output folder is ``--out`` (must be new or empty) or a fresh default."""
+    from hiacc_jax import train as tr
+
+    if sum(bool(x) for x in (args.weights, args.run_dir, args.untrained)) != 1:
+        raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
+    if args.weights:
+        from hiacc_jax.models.localizer import params_from_reference_checkpoint
+
+        if not Path(args.weights).is_file():
+            raise FileNotFoundError(f"--weights {args.weights} does not exist")
+        params = params_from_reference_checkpoint(args.weights, exp.model)["params"]
+        title = f"weights {Path(args.weights).name} ({exp.name})"
+    elif args.run_dir:
+        params, _ = tr.load_run_params(args.run_dir, "best")
+        title = f"run {args.run_dir} (best)"
+    else:
+        params = tr.init_train_state(
+            exp.model, dataclasses.replace(exp.train, vgg16_weights="")
+        ).params
+        title = f"untrained ({exp.name})"
+    default_out = (
+        Path(args.run_dir) / "eval"
+        if args.run_dir
+        else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    )
+    out_dir = _fresh_dir(Path(args.out) if args.out else default_out, bool(args.out))
+    return params, title, out_dir
+
+
+def _params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows: dict):
+    """Train mode: evaluate the run's starting point (``eval.untrained_baseline``, rows
+    ``<split> untrained``) and return ``(best params, title, out_dir)`` for the trained rows."""
+    import jax
+
+    from hiacc_jax import evaluate as ev
+    from hiacc_jax import train as tr
+
+    print(
+        f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
+        f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
+        f"at step {result.best_step}",
+        flush=True,
+    )
+    if exp.eval.untrained_baseline:
+        # The run's starting point (seeded init, plus VGG16 encoders when given).
+        params0 = jax.device_put(
+            tr.init_train_state(exp.model, exp.train).params, ev.replicated(mesh)
+        )
+        base = ev.evaluate_splits(
+            params0,
+            exp.model,
+            splits,
+            _fresh_dir(run_dir / "eval_untrained", False),
+            title="untrained",
+            **common,
+        )
+        rows.update({f"{k} untrained": v for k, v in base.items()})
+    params, _ = tr.load_run_params(run_dir, "best")
+    title = f"trained ({exp.name}, step {result.best_step})"
+    return params, title, _fresh_dir(run_dir / "eval", False)
+
+
+def _evaluate_and_print(params, exp, splits, out_dir, title, mode, mesh, common, rows, notice, t0):
+    """Evaluate ``params`` on ``splits`` into ``out_dir`` (rows ``<split> trained`` or
+    ``<split> model``), print every row's tables and the wall time since ``t0``."""
+    import jax
+
+    from hiacc_jax import evaluate as ev
+
+    params = jax.device_put(params, ev.replicated(mesh))
+    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
+    rows.update(
+        {f"{k} {'trained' if mode == 'train' else 'model'}": v for k, v in summaries.items()}
+    )
+    _print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
+    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+
+
 def run(argv: list[str] | None = None) -> dict:
     """The CLI as a function; returns ``{"summaries": {row name: summary}, "run_dir": ...}``."""
     import jax
@@ -221,11 +301,6 @@ def run(argv: list[str] | None = None) -> dict:
     )
     rows: dict[str, dict] = {}
 
-    def untrained_params():
-        return tr.init_train_state(
-            exp.model, dataclasses.replace(exp.train, vgg16_weights="")
-        ).params
-
     if args.mode == "train":
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = Path(args.run_dir or f"runs/{exp.name}-{stamp}")
@@ -245,57 +320,16 @@ def run(argv: list[str] | None = None) -> dict:
                 "command": record["command"],
             },
         )
-        print(
-            f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
-            f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
-            f"at step {result.best_step}",
-            flush=True,
+        params, title, out_dir = _params_after_training(
+            result, exp, run_dir, splits, mesh, common, rows
         )
-        if exp.eval.untrained_baseline:
-            # The run's starting point (seeded init, plus VGG16 encoders when given).
-            params0 = tr.init_train_state(exp.model, exp.train).params
-            params0 = jax.device_put(params0, ev.replicated(mesh))
-            base = ev.evaluate_splits(
-                params0,
-                exp.model,
-                splits,
-                _fresh_dir(run_dir / "eval_untrained", False),
-                title="untrained",
-                **common,
-            )
-            rows.update({f"{k} untrained": v for k, v in base.items()})
-        params, _ = tr.load_run_params(run_dir, "best")
-        out_dir = _fresh_dir(Path(args.out) if args.out else run_dir / "eval", bool(args.out))
-        title = f"trained ({exp.name}, step {result.best_step})"
         record["train_seconds"] = result.train_seconds
     else:
-        if sum(bool(x) for x in (args.weights, args.run_dir, args.untrained)) != 1:
-            raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
-        if args.weights:
-            from hiacc_jax.models.localizer import params_from_reference_checkpoint
-
-            params = params_from_reference_checkpoint(args.weights, exp.model)["params"]
-            title = f"weights {Path(args.weights).name} ({exp.name})"
-        elif args.run_dir:
-            params, _ = tr.load_run_params(args.run_dir, "best")
-            title = f"run {args.run_dir} (best)"
-        else:
-            params = untrained_params()
-            title = f"untrained ({exp.name})"
-        default_out = (
-            Path(args.run_dir) / "eval"
-            if args.run_dir
-            else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        )
-        out_dir = _fresh_dir(Path(args.out) if args.out else default_out, bool(args.out))
+        params, title, out_dir = _params_to_evaluate(args, exp)
         run_dir = None
-    params = jax.device_put(params, ev.replicated(mesh))
-    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
-    rows.update(
-        {f"{k} {'trained' if args.mode == 'train' else 'model'}": v for k, v in summaries.items()}
+    _evaluate_and_print(
+        params, exp, splits, out_dir, title, args.mode, mesh, common, rows, notice, t0
     )
-    _print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
-    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
     return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir, "synthetic": synthetic}
 
 
