@@ -29,7 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments import configs
-from experiments.kitti import _evaluate_and_print, _params_after_training, _params_to_evaluate
+from experiments.kitti import (
+    _evaluate_and_print,
+    _params_after_training,
+    _params_to_evaluate,
+    run_cli,
+)
 from hiacc_jax.data import ford as F
 from hiacc_jax.eval.ford import FORD_SAT_EXTENT_M, FordConfig
 from hiacc_jax.models.localizer import ModelConfig
@@ -261,14 +266,8 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The command line: bad input (a bad override, a missing or corrupt file, an output folder
-    that would be overwritten) ends with one ``error:`` line and exit status 2."""
-    try:
-        run(argv)
-    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    """The command line: bad input ends with one ``error:`` line and exit status 2."""
+    return run_cli(run, argv)
 
 
 if __name__ == "__main__":

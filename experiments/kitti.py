@@ -333,15 +333,20 @@ def run(argv: list[str] | None = None) -> dict:
     return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir, "synthetic": synthetic}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """The command line: errors in the input (a bad override, a missing file, a run directory
-    that would be overwritten) end with one ``error:`` line and exit status 2."""
+def run_cli(run_fn, argv: list[str] | None = None) -> int:
+    """``run_fn(argv)`` as a command: errors in the input (a bad override, a missing or corrupt
+    file, a folder that would be overwritten) end with one ``error:`` line and exit status 2."""
     try:
-        run(argv)
+        run_fn(argv)
     except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line (:func:`run_cli` of :func:`run`)."""
+    return run_cli(run, argv)
 
 
 if __name__ == "__main__":
