@@ -30,6 +30,7 @@ from pathlib import Path
 
 from experiments import configs
 from experiments.kitti import (
+    _check_args_and_read_run,
     _evaluate_and_print,
     _params_after_training,
     _params_to_evaluate,
@@ -174,24 +175,12 @@ def experiment_from_record(record: dict) -> FordExperiment:
 
 def run(argv: list[str] | None = None) -> dict:
     """The CLI as a function; returns ``{"summaries", "run_dir", "out_dir"}``."""
-
     from hiacc_jax import evaluate as ev
-    from hiacc_jax import train as tr
     from hiacc_jax.eval import ford as fe
 
     args = parse_args(argv)
     t0 = time.perf_counter()
-    if args.resume and not args.run_dir:
-        raise SystemExit("--resume needs the --run-dir to continue")
-    if args.mode == "train" and (args.weights or args.untrained or args.out):
-        raise SystemExit("--weights, --untrained and --out are eval options")
-    record_in = None
-    if args.run_dir and (args.mode == "eval" or args.resume):
-        record_in = tr.read_run_config(Path(args.run_dir))
-        if record_in is None:
-            raise SystemExit(
-                f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
-            )
+    record_in = _check_args_and_read_run(args)
     if record_in is not None and not args.config:
         exp = experiment_from_record(record_in)
     else:

@@ -233,6 +233,27 @@ def _evaluate_and_print(params, exp, splits, out_dir, title, mode, mesh, common,
     print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
 
 
+def _check_args_and_read_run(args) -> dict | None:
+    """The option checks both commands share, and the ``config.json`` of ``--run-dir`` when the
+    run is evaluated or resumed (None otherwise)."""
+    from hiacc_jax import train as tr
+
+    if args.resume and not args.run_dir:
+        raise SystemExit("--resume needs the --run-dir to continue")
+    if args.mode == "train" and (args.weights or args.untrained or args.out):
+        raise SystemExit(
+            "--weights, --untrained and --out are eval options (train writes <run>/eval)"
+        )
+    if not (args.run_dir and (args.mode == "eval" or args.resume)):
+        return None
+    record = tr.read_run_config(Path(args.run_dir))
+    if record is None:
+        raise SystemExit(
+            f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
+        )
+    return record
+
+
 def run(argv: list[str] | None = None) -> dict:
     """The CLI as a function; returns ``{"summaries": {row name: summary}, "run_dir": ...}``."""
     import jax
@@ -242,21 +263,9 @@ def run(argv: list[str] | None = None) -> dict:
 
     args = parse_args(argv)
     t0 = time.perf_counter()
-    if args.resume and not args.run_dir:
-        raise SystemExit("--resume needs the --run-dir to continue")
-    if args.mode == "train" and (args.weights or args.untrained or args.out):
-        raise SystemExit(
-            "--weights, --untrained and --out are eval options (train writes <run>/eval)"
-        )
+    run_record = _check_args_and_read_run(args)
     if args.distributed:
         jax.distributed.initialize()
-    run_record = None
-    if args.run_dir and (args.mode == "eval" or args.resume):
-        run_record = tr.read_run_config(Path(args.run_dir))
-        if run_record is None:
-            raise SystemExit(
-                f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
-            )
     if run_record is not None and not args.config:
         # The run's own configuration (every section it recorded), then the overrides.
         exp = configs.experiment_from_record(run_record)
