@@ -32,6 +32,7 @@ from experiments import configs
 from experiments.kitti import (
     _check_args_and_read_run,
     _evaluate_and_print,
+    _evaluation_options,
     _params_after_training,
     _params_to_evaluate,
     run_cli,
@@ -210,15 +211,7 @@ def run(argv: list[str] | None = None) -> dict:
     splits = fe.ford_test_splits(root, exp.model, exp.data, exp.ford)
     command = ["python", "-m", "experiments.ford", *(argv if argv is not None else sys.argv[1:])]
     record = {"experiment": configs.describe(exp), "command": command}
-    common = dict(
-        batch_size=exp.eval.batch_size,
-        mesh=mesh,
-        seed=exp.train.seed,
-        num_workers=exp.data.num_workers,
-        progress=not args.quiet,
-        figure_samples=exp.eval.figure_samples,
-        config_record=record,
-    )
+    common = _evaluation_options(exp, args, mesh, record)
     rows: dict[str, dict] = {}
     if args.mode == "train":
         run_dir = Path(args.run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -153,6 +153,19 @@ def _print_tables(title: str, summaries: dict, notice: str | None) -> str:
     return text
 
 
+def _evaluation_options(exp, args, mesh, record: dict) -> dict:
+    """The keyword arguments of every ``evaluate_splits`` call of one command."""
+    return dict(
+        batch_size=exp.eval.batch_size,
+        mesh=mesh,
+        seed=exp.train.seed,
+        num_workers=exp.data.num_workers,
+        progress=not args.quiet,
+        figure_samples=exp.eval.figure_samples,
+        config_record=record,
+    )
+
+
 def _params_to_evaluate(args, exp):
     """Eval mode: ``(params, title, out_dir)`` for exactly one of ``--weights``, ``--run-dir``,
     ``--untrained``; the output folder is ``--out`` (must be new or empty) or a fresh default."""
@@ -299,15 +312,7 @@ def run(argv: list[str] | None = None) -> dict:
             *(argv if argv is not None else sys.argv[1:]),
         ],
     }
-    common = dict(
-        batch_size=exp.eval.batch_size,
-        mesh=mesh,
-        seed=exp.train.seed,
-        num_workers=exp.data.num_workers,
-        progress=not args.quiet,
-        figure_samples=exp.eval.figure_samples,
-        config_record=record,
-    )
+    common = _evaluation_options(exp, args, mesh, record)
     rows: dict[str, dict] = {}
 
     if args.mode == "train":
