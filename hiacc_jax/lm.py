@@ -24,7 +24,7 @@ Everything here is for one sample; :func:`optimize_pose_batched` is its ``vmap``
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
 import jax
@@ -356,8 +356,8 @@ def optimize_pose(
     Returns:
       :class:`LMResult`.
     """
-    sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
-    grd_confs = None if grd_confs is None else _by_level(grd_confs)
+    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
+    grd_confs = None if grd_confs is None else by_level(grd_confs)
     check_levels(sat_feats, grd_feats, cfg)
     dtype = jnp.promote_types(jnp.result_type(sat_feats[cfg.levels[0]]), jnp.float32)
     if init_pose is None:
@@ -397,39 +397,7 @@ def optimize_pose(
     def step(pose, level, draw):
         return one_step(pose, draw, inputs[level])
 
-    L = len(cfg.levels)
-    if cfg.schedule == "iteration_first":
-        draws = reset_draws.reshape(cfg.n_iters, L, 2)
-
-        def body(pose, draws_round):
-            infos, poses = [], []
-            for i, level in enumerate(cfg.levels):
-                pose, info = step(pose, level, draws_round[i])
-                infos.append(info)
-                poses.append(pose)
-            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *infos)
-            return pose, (jnp.stack(poses), stacked)
-
-        final, (poses, infos) = jax.lax.scan(body, init_pose, draws)
-        flat = lambda x: x.reshape(S, *x.shape[2:])  # noqa: E731
-        poses, infos = flat(poses), jax.tree.map(flat, infos)
-    else:
-        draws = reset_draws.reshape(L, cfg.n_iters, 2)
-        pose = init_pose
-        all_poses, all_infos = [], []
-        for i, level in enumerate(cfg.levels):
-
-            def body(p, d, level=level):
-                p, info = step(p, level, d)
-                return p, (p, info)
-
-            pose, (poses_l, infos_l) = jax.lax.scan(body, pose, draws[i])
-            all_poses.append(poses_l)
-            all_infos.append(infos_l)
-        final = pose
-        poses = jnp.concatenate(all_poses)
-        infos = jax.tree.map(lambda *xs: jnp.concatenate(xs), *all_infos)
-
+    final, poses, infos = run_schedule(step, init_pose, lambda pose: pose, cfg, xs=reset_draws)
     return result_from_steps(final, poses, infos, bad_init, sat_extent_m, cfg)
 
 
@@ -466,11 +434,55 @@ def check_levels(sat_feats, grd_feats, cfg: LMConfig) -> None:
             )
 
 
-def _by_level(feats):
+def by_level(feats) -> dict:
     """Per-level arrays as ``{level: array}`` from a mapping or a sequence indexed by level."""
     if isinstance(feats, Mapping):
         return dict(feats)
     return dict(enumerate(feats))
+
+
+def run_schedule(step: Callable, carry, pose_of: Callable, cfg: LMConfig, xs=None):
+    """The coarse-to-fine schedule of spec §8 for any per-level step, under ``lax.scan``.
+
+    ``step(carry, level, x) -> (carry, info)`` is called for the ``cfg.n_steps`` steps in
+    schedule order: ``"iteration_first"`` (one scan over the ``n_iters`` rounds, the levels
+    unrolled inside: 0,1,2,0,1,2,...) or ``"level_first"`` (one scan of ``n_iters`` steps per
+    level: 0,0,...,1,1,...). ``xs``: per-step inputs with a leading axis of ``cfg.n_steps`` in
+    that order (e.g. the LM's reset draws), or None (``x`` is then None). Returns ``(final
+    carry's pose, poses (S, 3), infos stacked over the S steps)``; ``pose_of(carry)`` extracts
+    the pose. The LM (:func:`optimize_pose`) and the ablations' optimizers and projections all
+    run through it.
+    """
+    S, L, n = cfg.n_steps, len(cfg.levels), cfg.n_iters
+    if cfg.schedule == "iteration_first":
+        per_round = (
+            None if xs is None else jax.tree.map(lambda x: x.reshape(n, L, *x.shape[1:]), xs)
+        )
+
+        def body(c, x_round):
+            outs = []
+            for i, level in enumerate(cfg.levels):
+                x = None if x_round is None else jax.tree.map(lambda v, i=i: v[i], x_round)
+                c, info = step(c, level, x)
+                outs.append((pose_of(c), info))
+            return c, jax.tree.map(lambda *vs: jnp.stack(vs), *outs)
+
+        carry, (poses, infos) = jax.lax.scan(body, carry, per_round, length=n)
+        flat = lambda v: v.reshape(S, *v.shape[2:])  # noqa: E731
+        return pose_of(carry), flat(poses), jax.tree.map(flat, infos)
+    per_level = None if xs is None else jax.tree.map(lambda x: x.reshape(L, n, *x.shape[1:]), xs)
+    parts = []
+    for i, level in enumerate(cfg.levels):
+        x_level = None if per_level is None else jax.tree.map(lambda v, i=i: v[i], per_level)
+
+        def body(c, x, level=level):
+            c, info = step(c, level, x)
+            return c, (pose_of(c), info)
+
+        carry, out = jax.lax.scan(body, carry, x_level, length=n)
+        parts.append(out)
+    poses, infos = jax.tree.map(lambda *vs: jnp.concatenate(vs), *parts)
+    return pose_of(carry), poses, infos
 
 
 def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
@@ -502,8 +514,8 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
 
     ``damping_param`` (3,) is shared across the batch; ``sat_extent_m`` may be a scalar or (B,).
     """
-    sat_feats, grd_feats = _by_level(sat_feats), _by_level(grd_feats)
-    grd_confs = None if grd_confs is None else _by_level(grd_confs)
+    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
+    grd_confs = None if grd_confs is None else by_level(grd_confs)
     B, sat_extent_m, init_pose = batch_defaults(sat_feats, cfg, sat_extent_m, init_pose)
     if reset_draws is None:
         reset_draws = jnp.zeros((B, cfg.n_steps, 2), jnp.float32)

@@ -41,7 +41,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
-from hiacc_jax.ablations.schedule import by_level, run_schedule
 from hiacc_jax.config import LMConfig
 
 OPTIMIZERS = ("lm", "sgd", "adam", "net")
@@ -227,7 +226,7 @@ def optimize_pose_first_order(
         missing = [lv for lv in cfg.levels if lv not in net_params]
         if missing:
             raise ValueError(f"net_params has no refiner for levels {missing}")
-    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
+    sat_feats, grd_feats = lm.by_level(sat_feats), lm.by_level(grd_feats)
     lm.check_levels(sat_feats, grd_feats, cfg)
     plain = cfg.replace(renormalize=False, use_confidence=False)
     dtype = jnp.promote_types(jnp.result_type(sat_feats[cfg.levels[0]]), jnp.float32)
@@ -241,13 +240,13 @@ def optimize_pose_first_order(
         for level in cfg.levels
     }
 
-    def step(carry, level):
+    def step(carry, level, _x):
         params = None if net_params is None else net_params[level]
         return first_order_step(carry, inputs[level], plain, optimizer, first_order, params)
 
     zeros = jnp.zeros(3, dtype)
     carry = _Carry(init_pose, zeros, zeros, jnp.asarray(0, jnp.int32))
-    final, poses, infos = run_schedule(step, carry, lambda c: c.pose, cfg)
+    final, poses, infos = lm.run_schedule(step, carry, lambda c: c.pose, cfg)
     return lm.result_from_steps(final, poses, infos, bad_init, sat_extent_m, cfg)
 
 
@@ -266,7 +265,7 @@ def optimize_pose_first_order_batched(
 ):
     """:func:`optimize_pose_first_order` ``vmap``-ped over a leading batch axis (``net_params``
     shared)."""
-    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
+    sat_feats, grd_feats = lm.by_level(sat_feats), lm.by_level(grd_feats)
     _, sat_extent_m, init_pose = lm.batch_defaults(sat_feats, cfg, sat_extent_m, init_pose)
 
     def one(sf, gf, K, ext, init):

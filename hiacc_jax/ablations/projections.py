@@ -72,7 +72,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
-from hiacc_jax.ablations.schedule import by_level, run_schedule
 from hiacc_jax.config import LMConfig
 
 PROJECTIONS = ("s2gp_homography", "s2gp_polar", "g2sp_homography", "g2sp_learned")
@@ -351,7 +350,7 @@ def optimize_pose_projected(
         )
     if cfg.use_confidence:
         raise ValueError(f"projection {projection!r} does not weight by confidences")
-    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
+    sat_feats, grd_feats = lm.by_level(sat_feats), lm.by_level(grd_feats)
     lm.check_levels(sat_feats, grd_feats, cfg)
     dtype = jnp.promote_types(jnp.result_type(sat_feats[cfg.levels[0]]), jnp.float32)
     init_pose = jnp.zeros(3, dtype) if init_pose is None else jnp.asarray(init_pose, dtype)
@@ -368,13 +367,13 @@ def optimize_pose_projected(
         }
         draw = jnp.zeros(2, dtype)
 
-        def step(pose, level):
+        def step(pose, level, _x):
             return lm.lm_step(pose, inputs[level], cfg, damping_param, draw, init_pose)
     elif projection == "g2sp_learned":
         for lv in cfg.levels:
             _check_overhead(sat_feats[lv], grd_feats[lv])
 
-        def step(pose, level):
+        def step(pose, level, _x):
             return g2sp_learned_step(
                 pose,
                 sat_feats[level],
@@ -390,7 +389,7 @@ def optimize_pose_projected(
             for lv in cfg.levels
         }
 
-        def step(pose, level):
+        def step(pose, level, _x):
             return g2sp_step(
                 pose,
                 sat_feats[level],
@@ -402,7 +401,7 @@ def optimize_pose_projected(
                 init_pose,
             )
 
-    final, poses, infos = run_schedule(step, init_pose, lambda c: c, cfg)
+    final, poses, infos = lm.run_schedule(step, init_pose, lambda c: c, cfg)
     return lm.result_from_steps(final, poses, infos, bad_init, sat_extent_m, cfg)
 
 
@@ -419,7 +418,7 @@ def optimize_pose_projected_batched(
     damping_param=None,
 ):
     """:func:`optimize_pose_projected` ``vmap``-ped over a leading batch axis."""
-    sat_feats, grd_feats = by_level(sat_feats), by_level(grd_feats)
+    sat_feats, grd_feats = lm.by_level(sat_feats), lm.by_level(grd_feats)
     _, sat_extent_m, init_pose = lm.batch_defaults(sat_feats, cfg, sat_extent_m, init_pose)
 
     def one(sf, gf, K, ext, init):
