@@ -64,6 +64,18 @@ FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
 }
 
 SCALES = ("cpu", "paper")
+
+#: Training length of every ``cpu``-scale variant: a fixed number of steps, not the ``cpu``
+#: config's 12-minute budget. Variants differ in step cost (on 2 CPU cores: the method ~1.0 s per
+#: step, G2SP-H ~1.8 s, the learned "Net" optimizer ~3.1 s), so a time budget would give them
+#: different amounts of training and make their rows depend on the machine's load; a fixed count
+#: gives each the same number of updates on the same batches (the ``paper`` scale is epoch-based
+#: already). 500 steps is about 45% of what the plain ``cpu`` config reaches in 12 minutes here.
+CPU_ABLATION_TRAINING: tuple[str, ...] = ("train.max_steps=500", "train.max_train_seconds=0")
+
+#: Base overrides of each scale, applied before the family's.
+SCALE_OVERRIDES: dict[str, tuple[str, ...]] = {"cpu": CPU_ABLATION_TRAINING, "paper": ()}
+
 BASELINE = {family: next(iter(variants)) for family, variants in FAMILIES.items()}
 
 
@@ -91,11 +103,18 @@ def ablation_config(scale: str, family: str, variant: str, overrides=()):
 
     _check(scale, family, variant)
     base = configs.get_config(scale)
-    exp = configs.apply_overrides(base, list(FAMILIES[family][variant]))
+    exp = configs.apply_overrides(
+        base, list(SCALE_OVERRIDES[scale]) + list(FAMILIES[family][variant])
+    )
+    length = (
+        f", {exp.train.max_steps} training steps instead of the time budget"
+        if scale == "cpu"
+        else ""
+    )
     exp = dataclasses.replace(
         exp,
         name=config_name(scale, family, variant),
-        description=f"{base.description}; ablation {family}={variant}",
+        description=f"{base.description}; ablation {family}={variant}{length}",
     )
     return configs.apply_overrides(exp, list(overrides))
 
@@ -374,7 +393,9 @@ def run_family(
 
 __all__ = [
     "BASELINE",
+    "CPU_ABLATION_TRAINING",
     "FAMILIES",
+    "SCALE_OVERRIDES",
     "SCALES",
     "ablation_config",
     "config_name",

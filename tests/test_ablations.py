@@ -373,7 +373,11 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
                 assert exp.name == name
                 d = flat(configs.describe(exp))
                 changed = {k for k in d if d[k] != b[k]} - {"name", "description"}
-                assert changed == expected.get((family, variant), set()), name
+                # the cpu scale trains every variant a fixed number of steps, not 12 minutes
+                length = {"train.max_steps", "train.max_train_seconds"} if scale == "cpu" else set()
+                assert changed == expected.get((family, variant), set()) | length, name
+                if scale == "cpu":
+                    assert (exp.train.max_steps, exp.train.max_train_seconds) == (500, 0.0)
                 n += 1
     assert n == len(ablations.named_configs()) == 2 * sum(map(len, ablations.FAMILIES.values()))
     assert configs.get_config("cpu-search-10m").model.lm.shift_range_lat_m == 5.0
