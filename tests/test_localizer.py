@@ -119,24 +119,55 @@ def _tiny_model(**lm_overrides):
     return ModelConfig(unet=UNetConfig.compact(16), lm=lm)
 
 
-def test_forward_shapes_and_trainable_damping_gradient():
-    cfg = _tiny_model(damping="trainable")
-    variables = init_model(cfg, jax.random.key(0))
-    assert variables["params"]["damping"].shape == (3,)
+def _tiny_inputs():
     rng = np.random.default_rng(0)
     sat = jnp.asarray(rng.uniform(size=(2, 64, 64, 3)).astype(np.float32))
     grd = jnp.asarray(rng.uniform(size=(2, 32, 128, 3)).astype(np.float32))
     K = jnp.asarray(np.broadcast_to(np.array([[72.9, 0, 62.0], [0, 60.3, 15.6], [0, 0, 1]], np.float32), (2, 3, 3)))
     gt = jnp.asarray([[0.1, -0.2, 0.3], [-0.1, 0.05, -0.2]], jnp.float32)
+    return sat, grd, K, gt
+
+
+def test_forward_shapes_and_trainable_damping_reaches_the_lm():
+    """The model's ``damping`` parameter is the LM's: a huge heading damping freezes the heading
+    (a forward-only check; the gradient through the whole model is the slow test below, the LM's
+    damping gradient is tests/test_lm.py's)."""
+    cfg = _tiny_model(damping="trainable")
+    variables = init_model(cfg, jax.random.key(0))
+    assert variables["params"]["damping"].shape == (3,)
+    sat, grd, K, _ = _tiny_inputs()
+    model = CrossViewLocalizer(cfg)
+
+    def poses_and_pose(params):
+        result = model.apply({"params": params}, sat, grd, K)
+        return result.poses, result.pose
+
+    forward = jax.jit(poses_and_pose)
+    poses, pose = map(np.asarray, forward(variables["params"]))
+    assert poses.shape == (2, cfg.lm.n_steps, 3) and np.all(np.isfinite(poses))
+    # λ = 10^(−6 + 11·sigmoid(p)) per DoF (lat, lon, heading): a huge heading λ freezes heading
+    params = dict(variables["params"])
+    params["damping"] = variables["params"]["damping"] + jnp.asarray([0.0, 0.0, 10.0])
+    frozen = np.asarray(forward(params)[0])
+    assert np.abs(poses[:, 0, 2]).max() > 1e-4
+    assert np.abs(frozen[:, :, 2]).max() < 0.01 * np.abs(poses[:, 0, 2]).max()
+    assert np.abs(frozen[:, :, :2] - poses[:, :, :2]).max() > 1e-6
+    assert pose.shape == (2, 3)
+    np.testing.assert_array_equal(pose, poses[:, -1])
+
+
+@pytest.mark.slow
+def test_trainable_damping_gradient_through_the_whole_model():
+    cfg = _tiny_model(damping="trainable")
+    variables = init_model(cfg, jax.random.key(0))
+    sat, grd, K, gt = _tiny_inputs()
     model = CrossViewLocalizer(cfg)
 
     def loss_fn(params):
         result = model.apply({"params": params}, sat, grd, K)
         return pose_loss(result.poses, gt, cfg.lm)
 
-    loss, grads = jax.value_and_grad(loss_fn)(variables["params"])
-    result = model.apply(variables, sat, grd, K)
-    assert result.pose.shape == (2, 3) and result.poses.shape == (2, cfg.lm.n_steps, 3)
+    loss, grads = jax.jit(jax.value_and_grad(loss_fn))(variables["params"])
     assert np.isfinite(float(loss))
     g = np.asarray(grads["damping"])
     assert np.all(np.isfinite(g)) and np.any(g != 0)
