@@ -123,7 +123,8 @@ def _tiny_inputs():
     rng = np.random.default_rng(0)
     sat = jnp.asarray(rng.uniform(size=(2, 64, 64, 3)).astype(np.float32))
     grd = jnp.asarray(rng.uniform(size=(2, 32, 128, 3)).astype(np.float32))
-    K = jnp.asarray(np.broadcast_to(np.array([[72.9, 0, 62.0], [0, 60.3, 15.6], [0, 0, 1]], np.float32), (2, 3, 3)))
+    K1 = np.array([[72.9, 0, 62.0], [0, 60.3, 15.6], [0, 0, 1]], np.float32)
+    K = jnp.asarray(np.broadcast_to(K1, (2, 3, 3)))
     gt = jnp.asarray([[0.1, -0.2, 0.3], [-0.1, 0.05, -0.2]], jnp.float32)
     return sat, grd, K, gt
 
