@@ -258,8 +258,8 @@ def test_trainable_damping_changes_the_step_and_has_a_gradient():
     rng = np.random.default_rng(14)
     sats, grds = random_features(rng)
     cfg = LMConfig(n_iters=1, damping="trainable")
-    f = lambda p: jnp.sum(run(sats, grds, cfg, damping_param=p).pose ** 2)  # noqa: E731
-    g = jax.grad(f)(jnp.zeros(3))
+    f = jax.jit(lambda p: jnp.sum(run(sats, grds, cfg, damping_param=p).pose ** 2))
+    g = jax.jit(jax.grad(f))(jnp.zeros(3))
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
     assert float(f(jnp.full(3, -3.0))) != pytest.approx(float(f(jnp.full(3, 3.0))))
 
@@ -284,22 +284,26 @@ def test_bad_configuration_and_inputs_are_rejected():
 def test_remat_steps_changes_nothing_but_memory():
     """``remat_steps`` recomputes each step in the backward pass: the same value and the same
     gradients with respect to both feature pyramids and the initial pose (both schedules share
-    the checkpointed step function)."""
+    the checkpointed step function; one level, three steps, to keep the compile short)."""
     rng = np.random.default_rng(11)
     sats, grds = random_features(rng)
     init = jnp.asarray([0.08, -0.05, 0.15])
     w = jnp.asarray([1.0, -0.7, 0.4])
     out = {}
     for remat in (False, True):
-        cfg = LMConfig(n_iters=2, remat_steps=remat)
+        cfg = LMConfig(n_iters=3, levels=(2,), remat_steps=remat)
 
         def objective(s, g, p, cfg=cfg):
             return jnp.sum(run(s, g, cfg, init_pose=p).poses * w)
 
-        value, grads = jax.value_and_grad(objective, argnums=(0, 1, 2))(sats, grds, init)
+        value, grads = jax.jit(jax.value_and_grad(objective, argnums=(0, 1, 2)))(sats, grds, init)
         out[remat] = (float(value), grads)
     assert out[True][0] == pytest.approx(out[False][0], rel=1e-6)
-    for a, b in zip(jax.tree.leaves(out[True][1]), jax.tree.leaves(out[False][1]), strict=True):
+    (gs_t, gg_t, gp_t), (gs_f, gg_f, gp_f) = out[True][1], out[False][1]
+    # the unused levels 0 and 1 get exactly zero gradients either way
+    for a, b in zip(gs_t[:2] + gg_t[:2], gs_f[:2] + gg_f[:2], strict=True):
+        assert not np.any(np.asarray(a)) and not np.any(np.asarray(b))
+    for a, b in ((gs_t[2], gs_f[2]), (gg_t[2], gg_f[2]), (gp_t, gp_f)):
         a, b = np.asarray(a), np.asarray(b)
         assert np.abs(b).max() > 0
         assert np.max(np.abs(a - b)) <= 1e-5 * np.max(np.abs(b))
