@@ -116,8 +116,9 @@ def test_no_nan_gradient_at_the_zero_pose_and_zero_features():
     rng = np.random.default_rng(4)
     sats, grds = random_features(rng)
     cfg = LMConfig(n_iters=1)
+    grad = jax.jit(jax.grad(lambda s: jnp.sum(run(s, grds, cfg).poses)))
     for s in (sats, [jnp.zeros_like(x) for x in sats]):
-        g = jax.grad(lambda s: jnp.sum(run(s, grds, cfg).poses))(s)
+        g = grad(s)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
 
 
