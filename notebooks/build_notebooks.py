@@ -70,7 +70,7 @@ import json
 import os
 
 PARAMS = {
-    "scale": "cpu",  # "cpu" (synthetic world, 12 min per variant) or "paper" (full size)
+    "scale": "cpu",  # "cpu" (synthetic world, 500 steps per variant) or "paper" (full size)
     "data_root": None,  # KITTI-layout root; None = the synthetic world (generated once)
     "out_root": "runs/ablations",  # one run directory per resolved config, shared by families
     "cache_dir": None,  # where the synthetic world is cached (None = ~/.cache/hiacc_jax)
@@ -151,6 +151,14 @@ for r in records:
     print(r["name"], "->", r["run_dir"], "(reused)" if r["reused"] else "")"""
 
 
+def _stable_ids(nb: nbformat.NotebookNode, name: str) -> nbformat.NotebookNode:
+    """Cell ids from the notebook's name and the cell's index, so that rebuilding a notebook
+    changes only what its cells say (nbformat's default ids are random)."""
+    for i, cell in enumerate(nb.cells):
+        cell["id"] = f"{name}-{i}"
+    return nb
+
+
 def build_retrieval() -> nbformat.NotebookNode:
     title, text = RETRIEVAL
     nb = new_notebook()
@@ -203,10 +211,10 @@ def build(family: str) -> nbformat.NotebookNode:
 def main() -> None:
     for family in FAMILIES:
         path = HERE / f"ablation_{family}.ipynb"
-        nbformat.write(build(family), path)
+        nbformat.write(_stable_ids(build(family), f"ablation-{family}"), path)
         print("wrote", path)
     path = HERE / "ablation_retrieval.ipynb"
-    nbformat.write(build_retrieval(), path)
+    nbformat.write(_stable_ids(build_retrieval(), "ablation-retrieval"), path)
     print("wrote", path)
 
 
