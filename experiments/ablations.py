@@ -108,7 +108,7 @@ def ablation_config(scale: str, family: str, variant: str, overrides=()):
     )
     length = (
         f", {exp.train.max_steps} training steps instead of the time budget"
-        if scale == "cpu"
+        if SCALE_OVERRIDES[scale]
         else ""
     )
     exp = dataclasses.replace(

@@ -183,7 +183,7 @@ def build_retrieval() -> nbformat.NotebookNode:
         new_code_cell(PAPER_CELL),
         new_code_cell(PLOT_CELL),
     ]
-    return nb
+    return _stable_ids(nb, "ablation-retrieval")
 
 
 def build(family: str) -> nbformat.NotebookNode:
@@ -205,16 +205,16 @@ def build(family: str) -> nbformat.NotebookNode:
         new_code_cell(PAPER_CELL),
         new_code_cell(PLOT_CELL),
     ]
-    return nb
+    return _stable_ids(nb, f"ablation-{family}")
 
 
 def main() -> None:
     for family in FAMILIES:
         path = HERE / f"ablation_{family}.ipynb"
-        nbformat.write(_stable_ids(build(family), f"ablation-{family}"), path)
+        nbformat.write(build(family), path)
         print("wrote", path)
     path = HERE / "ablation_retrieval.ipynb"
-    nbformat.write(_stable_ids(build_retrieval(), "ablation-retrieval"), path)
+    nbformat.write(build_retrieval(), path)
     print("wrote", path)
 
 
