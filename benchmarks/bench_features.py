@@ -34,12 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from hiacc_jax.models.unet import (  # noqa: E402
-    FeatureExtractor,
-    UNetConfig,
-    count_conv_flops,
-    init_feature_extractor,
-)
+from hiacc_jax.config import UNetConfig
+from hiacc_jax.models.unet import FeatureExtractor, count_conv_flops, init_feature_extractor
 
 
 def _hw(text: str) -> tuple[int, int]:

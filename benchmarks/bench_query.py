@@ -28,7 +28,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
-from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model  # noqa: E402
+from hiacc_jax.config import ModelConfig
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
 
 
 def _time(fn, args, runs):

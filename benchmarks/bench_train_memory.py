@@ -30,8 +30,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
-from hiacc_jax.models.localizer import ModelConfig  # noqa: E402
-from hiacc_jax.train import TrainConfig, init_train_state, make_train_step  # noqa: E402
+from hiacc_jax.config import ModelConfig, TrainConfig
+from hiacc_jax.train import init_train_state, make_train_step
 
 GIB = 1024**3
 

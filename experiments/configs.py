@@ -31,10 +31,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hiacc_jax.config import LMConfig
-from hiacc_jax.models.localizer import ModelConfig
-from hiacc_jax.models.unet import UNetConfig
-from hiacc_jax.train import DataConfig, TrainConfig, config_from_dict, config_to_dict
+from hiacc_jax.config import (
+    DataConfig,
+    LMConfig,
+    ModelConfig,
+    TrainConfig,
+    UNetConfig,
+    from_dict,
+    to_dict,
+)
 
 
 @dataclass(frozen=True)
@@ -224,7 +229,7 @@ def apply_overrides(exp: ExperimentConfig, overrides: list[str]) -> ExperimentCo
 
 
 def describe(exp: ExperimentConfig) -> dict:
-    return config_to_dict(exp)
+    return to_dict(exp)
 
 
 def experiment_from_record(record: dict) -> ExperimentConfig:
@@ -236,14 +241,14 @@ def experiment_from_record(record: dict) -> ExperimentConfig:
         if not isinstance(record.get(key), dict):
             raise ValueError(f"run config lacks its {key!r} section")
     kw = dict(
-        model=config_from_dict(ModelConfig, record["model"]),
-        data=config_from_dict(DataConfig, record["data"]),
-        train=config_from_dict(TrainConfig, record["train"]),
+        model=from_dict(ModelConfig, record["model"]),
+        data=from_dict(DataConfig, record["data"]),
+        train=from_dict(TrainConfig, record["train"]),
     )
     if isinstance(record.get("eval"), dict):
-        kw["eval"] = config_from_dict(EvalConfig, record["eval"])
+        kw["eval"] = from_dict(EvalConfig, record["eval"])
     if isinstance(record.get("synthetic_world"), dict):
-        kw["synthetic"] = config_from_dict(SyntheticConfig, record["synthetic_world"])
+        kw["synthetic"] = from_dict(SyntheticConfig, record["synthetic_world"])
     base = cpu()
     return dataclasses.replace(
         base, name=str(record.get("experiment", "run")), description="from a run's config", **kw

@@ -37,10 +37,9 @@ from experiments.kitti import (
     _params_to_evaluate,
     run_cli,
 )
+from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, from_dict
 from hiacc_jax.data import ford as F
 from hiacc_jax.eval.ford import FORD_SAT_EXTENT_M, FordConfig
-from hiacc_jax.models.localizer import ModelConfig
-from hiacc_jax.train import DataConfig, TrainConfig
 
 
 @dataclass(frozen=True)
@@ -158,7 +157,6 @@ def select_logs(ford: FordConfig, mode: str, logs, test_logs) -> FordConfig:
 
 def experiment_from_record(record: dict) -> FordExperiment:
     """The :class:`FordExperiment` of a Ford run's ``config.json``."""
-    from hiacc_jax.train import config_from_dict
 
     if not isinstance(record.get("ford"), dict):
         raise ValueError("the run's config.json has no 'ford' section: not a Ford run")
@@ -169,7 +167,7 @@ def experiment_from_record(record: dict) -> FordExperiment:
         data=base.data,
         train=base.train,
         eval=base.eval,
-        ford=config_from_dict(FordConfig, record["ford"]),
+        ford=from_dict(FordConfig, record["ford"]),
         description="from a run's config",
     )
 

@@ -1,9 +1,18 @@
-"""Static configuration of the pose optimizer (hashable, usable as a `jit` static argument)."""
+"""Every static configuration (frozen, validated, hashable: usable as a ``jit`` static argument).
+
+:class:`LMConfig` (the pose optimizer), :class:`UNetConfig` (one feature branch),
+:class:`ModelConfig` (networks + optimizer), :class:`DataConfig` (what is fed), :class:`TrainConfig`
+(the recipe); :func:`to_dict` / :func:`from_dict` are their one JSON (de)serialisation, used by run
+directories, checkpoints and exported localizers alike.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from hiacc_jax import constants
 
@@ -14,6 +23,13 @@ INTRINSICS = ("per_sample", "reference")
 JACOBIANS = ("fused", "jacfwd")
 ORIGINS = ("center", "reference")
 BORDERS = ("reference", "clean")
+OPTIMIZERS = ("lm", "sgd", "adam", "net")
+PROJECTIONS = ("s2gp_homography", "s2gp_polar", "g2sp_homography", "g2sp_learned")
+LOSS_FORMS = ("reference", "sum", "no_longitudinal")
+LR_SCHEDULES = ("constant", "reference")
+UNET_VARIANTS = ("reference", "default")
+UNET_LAYOUTS = ("auto", "NHWC", "NCHW")
+UNET_PRECISIONS = ("default", "high", "highest")
 
 
 @dataclass(frozen=True)
@@ -167,3 +183,323 @@ DEFAULT_FIXES = {
     "border": "bilinear sampling valid on the last row/column (spec §14.3)",
     "reset": "deterministic reset to the prior instead of a random draw (spec §14.4)",
 }
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Static configuration of one U-Net branch (hashable: usable as a jit static argument).
+
+    Attributes:
+      variant: "reference" (the authors' numerics) or "default" (the three fixes listed in
+        :mod:`hiacc_jax.models.unet`'s docstring).
+      encoder_widths: output channels of the three VGG blocks (conv0/2, conv5/7, conv10/12/14);
+        level 0 has `encoder_widths[2]` channels.
+      decoder_widths: (mid, out) channels of dec1, dec2, dec3; level l >= 1 has
+        `decoder_widths[l - 1][1]` channels.
+      levels: the feature levels to return, strictly increasing, from {0, 1, 2, 3}
+        (0 = coarsest, stride 8).
+      layout: the layout the convolutions run in ("NHWC" or "NCHW"; the interface is NHWC
+        either way). "auto" (default) picks NCHW on CPUs, where XLA's NHWC convolutions were
+        measured 1.5x slower on the 256x1024 ground image (benchmarks/bench_features.py), and
+        NHWC on GPUs/TPUs; resolved when the network is traced.
+      precision: lax precision of the convolutions ("default", "high", "highest"); matters on
+        GPUs (TF32), not on CPUs.
+      overhead_reshape: reshape the encoder maps x2/x3/x8/x15 from (H, W) to (2H, W/2) before the
+        decoder (:mod:`hiacc_jax.models.unet`; the ground branch of the ``"g2sp_learned"``
+        projection). Needs images with ``W == 4 * H``, ``H % 8 == 0``. Default False.
+    """
+
+    variant: str = "default"
+    encoder_widths: tuple[int, int, int] = (64, 128, 256)
+    decoder_widths: tuple[tuple[int, int], tuple[int, int], tuple[int, int]] = (
+        (128, 128),
+        (64, 64),
+        (32, 16),
+    )
+    levels: tuple[int, ...] = (0, 1, 2)
+    layout: str = "auto"
+    precision: str = "default"
+    overhead_reshape: bool = False
+
+    def __post_init__(self):
+        if not isinstance(self.overhead_reshape, bool):
+            raise ValueError(
+                f"UNetConfig.overhead_reshape must be a bool, got {self.overhead_reshape!r}"
+            )
+        if self.variant not in UNET_VARIANTS:
+            raise ValueError(f"UNetConfig.variant must be one of {UNET_VARIANTS}, got {self.variant!r}")
+        if self.layout not in UNET_LAYOUTS:
+            raise ValueError(f"UNetConfig.layout must be one of {UNET_LAYOUTS}, got {self.layout!r}")
+        if self.precision not in UNET_PRECISIONS:
+            raise ValueError(
+                f"UNetConfig.precision must be one of {UNET_PRECISIONS}, got {self.precision!r}"
+            )
+        levels = tuple(self.levels)
+        if (
+            not levels
+            or any(not isinstance(lv, int) or lv not in (0, 1, 2, 3) for lv in levels)
+            or list(levels) != sorted(set(levels))
+        ):
+            raise ValueError(
+                f"UNetConfig.levels must increase strictly, values in (0, 1, 2, 3), got {levels!r}"
+            )
+        enc = tuple(self.encoder_widths)
+        dec = tuple(tuple(d) for d in self.decoder_widths)
+        if len(enc) != 3 or any(int(w) < 1 for w in enc):
+            raise ValueError(f"UNetConfig.encoder_widths must be 3 positive ints, got {enc!r}")
+        if len(dec) != 3 or any(len(d) != 2 or min(d) < 1 for d in dec):
+            raise ValueError(
+                f"UNetConfig.decoder_widths must be 3 (mid, out) pairs of ints > 0, got {dec!r}"
+            )
+        # Normalise to tuples so that equal configs hash equally.
+        object.__setattr__(self, "levels", levels)
+        object.__setattr__(self, "encoder_widths", enc)
+        object.__setattr__(self, "decoder_widths", dec)
+
+    # Presets -------------------------------------------------------------------------------
+    @classmethod
+    def reference(cls, **overrides) -> UNetConfig:
+        """The authors' VGGUnet numerics: VGG16 widths, levels 0/1/2, reference quirks."""
+        return cls(variant="reference", **overrides)
+
+    @classmethod
+    def default(cls, **overrides) -> UNetConfig:
+        """VGG16 widths, levels 0/1/2, with the fixes of :mod:`hiacc_jax.models.unet`."""
+        return cls(variant="default", **overrides)
+
+    @classmethod
+    def compact(cls, divisor: int = 8, **overrides) -> UNetConfig:
+        """The same structure with every width divided by `divisor` (CPU training, demos, tests).
+
+        `divisor=8` gives encoder widths 8/16/32 and level channels 32/16/8 (level 3: 2);
+        about 64x fewer FLOPs than VGG16.
+        """
+        if not isinstance(divisor, int) or divisor < 1 or 64 % divisor:
+            raise ValueError(f"compact divisor must be a positive divisor of 64, got {divisor!r}")
+        base = cls()
+        enc = tuple(w // divisor for w in base.encoder_widths)
+        dec = tuple((max(m // divisor, 1), max(o // divisor, 1)) for m, o in base.decoder_widths)
+        return cls(encoder_widths=enc, decoder_widths=dec, **overrides)
+
+    # Derived -------------------------------------------------------------------------------
+    @property
+    def max_level(self) -> int:
+        return self.levels[-1]
+
+    def level_channels(self, level: int) -> int:
+        """Channels of the feature map at `level`."""
+        return self.encoder_widths[2] if level == 0 else self.decoder_widths[level - 1][1]
+
+    @staticmethod
+    def level_stride(level: int) -> int:
+        """Stride (input pixels per feature pixel) of `level`: 8, 4, 2, 1."""
+        return 2 ** (3 - level)
+
+    @staticmethod
+    def level_hw(level: int, image_hw: tuple[int, int]) -> tuple[int, int]:
+        """Feature-map size at `level` for an input of `image_hw` (floor-mode pooling)."""
+        h, w = image_hw
+        for _ in range(3 - level):
+            h, w = h // 2, w // 2
+        return h, w
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The networks and the optimizer (hashable: a jit static argument).
+
+    Attributes:
+      unet: both branches' :class:`UNetConfig` (same architecture, separate weights).
+      lm: the pose optimizer; its levels must be among ``unet.levels``.
+      sat_extent_m: default side of the satellite map in metres (per call overridable).
+      optimizer: the pose update inside the coarse-to-fine schedule: ``"lm"`` (the method) or
+        the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.ablations.optimizers`).
+      projection: ``"s2gp_homography"`` (the method) or the ablation's ``"s2gp_polar"``,
+        ``"g2sp_homography"``, ``"g2sp_learned"`` (:mod:`hiacc_jax.ablations.projections`; LM
+        only). ``"g2sp_learned"`` ("G2SP NN") gives the ground branch
+        ``UNetConfig.overhead_reshape=True`` (set here, not in ``unet``, which stays the
+        satellite branch's config): ground images must then be ``W = 4H`` with ``H % 8 == 0``
+        and the satellite tile side ``2H`` (e.g. 256x1024 with 512, 128x512 with 256).
+    """
+
+    unet: UNetConfig = UNetConfig.default()
+    lm: LMConfig = LMConfig()
+    sat_extent_m: float = constants.KITTI_SAT_EXTENT_M
+    optimizer: str = "lm"
+    projection: str = "s2gp_homography"
+
+    def __post_init__(self):
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"ModelConfig.optimizer={self.optimizer!r} is not one of {OPTIMIZERS}")
+        if self.projection not in PROJECTIONS:
+            raise ValueError(
+                f"ModelConfig.projection={self.projection!r} is not one of {PROJECTIONS}"
+            )
+        if self.projection != PROJECTIONS[0] and self.optimizer != "lm":
+            raise ValueError(
+                f"ModelConfig.projection={self.projection!r} is implemented for the LM only, "
+                f"not optimizer={self.optimizer!r}"
+            )
+        if self.unet.overhead_reshape:
+            raise ValueError(
+                "ModelConfig.unet.overhead_reshape must be False (it would reshape the satellite "
+                "branch too); projection='g2sp_learned' turns it on for the ground branch"
+            )
+        missing = [level for level in self.lm.levels if level not in self.unet.levels]
+        if missing:
+            raise ValueError(
+                f"LMConfig.levels {self.lm.levels} uses levels {missing} that UNetConfig.levels "
+                f"{self.unet.levels} does not compute"
+            )
+
+    @classmethod
+    def reference(cls, **overrides) -> ModelConfig:
+        """The authors' model and optimizer exactly (VGG16 U-Nets with their quirks, spec §4, §7)."""
+        return cls(unet=UNetConfig.reference(), lm=LMConfig.reference(), **overrides)
+
+    @classmethod
+    def compact(cls, divisor: int = 8, **overrides) -> ModelConfig:
+        """The default model with every network width divided by ``divisor`` (CPU scale)."""
+        return cls(unet=UNetConfig.compact(divisor), **overrides)
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def grd_unet(self) -> UNetConfig:
+        """The ground branch's :class:`UNetConfig`: ``unet``, with ``overhead_reshape`` for the
+        ``"g2sp_learned"`` projection."""
+        if self.projection == "g2sp_learned":
+            return dataclasses.replace(self.unet, overhead_reshape=True)
+        return self.unet
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the KITTI-layout data is and how it is fed.
+
+    Attributes:
+      root: dataset root (``raw_data/``, ``satmap/``, the split lists).
+      train_list: training split list, relative to ``root`` (the validation split is carved from
+        it, :func:`carve_validation`).
+      sat_side_px: satellite side fed to the network (the 512-px tile is resized; its metric
+        extent stays 100.26 m).
+      grd_hw: ground image size fed to the network.
+      preset: the reader's preset, ``"default"`` or ``"reference"``.
+      num_workers: loader threads.
+    """
+
+    root: str = ""
+    train_list: str = "train_files.txt"
+    sat_side_px: int = 512
+    grd_hw: tuple[int, int] = (256, 1024)
+    preset: str = "default"
+    num_workers: int = 2
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training recipe (spec §10; the paper: Adam lr 1e-4, β 0.9/0.999, batch 3, 2 epochs).
+
+    Attributes:
+      seed: parameter init, data order, training offsets and LM reset draws.
+      batch_size: global batch (split over the devices; must divide by their number).
+      epochs: passes over the training split (drop-last batches).
+      learning_rate, beta1, beta2, eps: Adam.
+      lr_schedule: ``"constant"`` or ``"reference"``: ``lr·(1 − epoch/100)`` per epoch (spec §10).
+      reset_optimizer_each_epoch: a fresh Adam state every epoch, as the reference does.
+      loss_form: ``"reference"`` (mean over the iterates, weights 100) or ``"sum"`` (paper Eq. 8).
+      remat: ``jax.checkpoint`` the feature networks (memory for compute).
+      val_fraction: fraction of the training drives held out for validation.
+      val_max_samples: cap on validation samples (the first ones of the carved list); 0 = all.
+      vgg16_weights: torchvision ``vgg16-397923af.pth`` (or ``.npz``) for both encoders.
+      checkpoint_every_steps, keep_checkpoints: orbax cadence and how many recent ones to keep.
+      max_steps: stop after this many steps in total (0 = no limit).
+      max_train_seconds: stop (with a checkpoint and a validation) after this much training time
+        in this process (0 = no limit).
+      eval_batch_size: batch of the validation passes.
+      log_every_steps: cadence of ``train_log.jsonl`` lines.
+    """
+
+    seed: int = 0
+    batch_size: int = 3
+    epochs: int = 2
+    learning_rate: float = 1e-4
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    lr_schedule: str = "constant"
+    reset_optimizer_each_epoch: bool = False
+    loss_form: str = "reference"
+    remat: bool = False
+    val_fraction: float = 0.1
+    val_max_samples: int = 0
+    vgg16_weights: str = ""
+    checkpoint_every_steps: int = 500
+    keep_checkpoints: int = 3
+    max_steps: int = 0
+    max_train_seconds: float = 0.0
+    eval_batch_size: int = 4
+    log_every_steps: int = 10
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig.lr_schedule={self.lr_schedule!r} not in {LR_SCHEDULES}")
+        if self.loss_form not in LOSS_FORMS:
+            raise ValueError(f"TrainConfig.loss_form={self.loss_form!r} not in {LOSS_FORMS}")
+        for name in (
+            "batch_size",
+            "epochs",
+            "checkpoint_every_steps",
+            "keep_checkpoints",
+            "eval_batch_size",
+            "log_every_steps",
+        ):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.learning_rate <= 0:
+            raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate}")
+
+    def learning_rate_at(self, epoch: int) -> float:
+        if self.lr_schedule == "reference":
+            return self.learning_rate * (1.0 - epoch / 100.0)
+        return self.learning_rate
+
+
+def to_dict(obj) -> Any:
+    """A (nested) dataclass as JSON-ready dicts/lists."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _tuplify(v):
+    return tuple(_tuplify(x) for x in v) if isinstance(v, list) else v
+
+
+def from_dict(cls, data: Mapping, source: Any = None):
+    """Inverse of :func:`to_dict` for frozen dataclasses (lists become tuples; nested config
+    dataclasses rebuilt from their dicts).
+
+    Unknown keys raise ValueError (a config written by another version is not read silently);
+    ``source`` (a file name) is named in that error."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = f"{source}: " if source is not None else ""
+        raise ValueError(
+            f"{where}{cls.__name__}: unknown config keys {unknown} (written by another version?)"
+        )
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints.get(key)
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
+            kwargs[key] = from_dict(hint, value, source)
+        else:
+            kwargs[key] = _tuplify(value)
+    return cls(**kwargs)

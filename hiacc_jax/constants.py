@@ -17,6 +17,8 @@ KITTI_SAT_METERS_PER_PIXEL = (
 )
 #: Side of a satellite tile in pixels (file and processing side).
 KITTI_SAT_SIDE_PX = 512
+#: Side of a KITTI satellite tile in metres (512 px at 0.1958 m/px).
+KITTI_SAT_EXTENT_M = KITTI_SAT_METERS_PER_PIXEL * KITTI_SAT_SIDE_PX
 
 #: Camera height above the ground plane (metres).
 CAMERA_HEIGHT_M = 1.65

@@ -37,9 +37,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hiacc_jax.config import ModelConfig
 from hiacc_jax.data.loader import BatchLoader
 from hiacc_jax.eval import metrics
-from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, pose_loss
+from hiacc_jax.models.localizer import CrossViewLocalizer, pose_loss
 
 #: The arrays a batch holds for the model (everything else in a reader item stays on the host).
 MODEL_KEYS = ("sat", "grd", "K", "pose")

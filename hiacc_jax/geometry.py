@@ -24,7 +24,6 @@ The LM works on the *normalised* pose ``xi = (su / range_lon, sv / range_lat, h 
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from hiacc_jax.constants import CAMERA_HEIGHT_M

@@ -56,9 +56,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import geometry, lm
-from hiacc_jax.config import LMConfig
-from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model
-from hiacc_jax.models.unet import UNetConfig, global_l2_normalize
+from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig, from_dict, to_dict
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
+from hiacc_jax.models.unet import global_l2_normalize
 
 #: Order of the pose, its per-step trace and the covariance in :class:`LocalizationResult`.
 POSE_ORDER = ("lateral_m", "longitudinal_m", "heading_deg")
@@ -682,7 +682,7 @@ class Localizer:
         from hiacc_jax import train  # lazily: inference does not need the training code
 
         params, record = train.load_run_params(run_dir, which)
-        config = train.config_from_dict(ModelConfig, record["model"])
+        config = from_dict(ModelConfig, record["model"])
         return cls(params, config)
 
     def localize(
@@ -805,35 +805,6 @@ def calibrate_covariance_scale(errors, covariance, active=(True, True, True)) ->
 # Export (jax.export / StableHLO)
 
 
-def _config_to_dict(obj):
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _config_to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [_config_to_dict(v) for v in obj]
-    return obj
-
-
-def _tuplify(v):
-    return tuple(_tuplify(x) for x in v) if isinstance(v, list) else v
-
-
-def _dataclass_from_dict(cls, data: Mapping, source):
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(
-            f"{source}: unknown {cls.__name__} keys {unknown} (written by another version?)"
-        )
-    return cls(**{k: _tuplify(v) for k, v in data.items()})
-
-
-def _model_config_from_dict(d: Mapping, source) -> ModelConfig:
-    d = dict(d)
-    unet = _dataclass_from_dict(UNetConfig, d.pop("unet"), source)
-    lm_cfg = _dataclass_from_dict(LMConfig, d.pop("lm"), source)
-    return ModelConfig(unet=unet, lm=lm_cfg, **d)
-
-
 def export_localizer(
     localizer: Localizer,
     path: str | os.PathLike,
@@ -888,8 +859,8 @@ def export_localizer(
     meta = {
         "format": EXPORT_FORMAT,
         "jax_version": jax.__version__,
-        "model_config": _config_to_dict(localizer.config),
-        "options": _config_to_dict(options),
+        "model_config": to_dict(localizer.config),
+        "options": to_dict(options),
         "feature_mode": localizer.feature_mode,
         "sat_side": int(sat_side),
         "grd_hw": [H, W],
@@ -935,8 +906,8 @@ class ExportedLocalizer:
                 f"{self.path}: format {meta.get('format')!r}, expected {EXPORT_FORMAT!r}"
             )
         self.meta = meta
-        self.config = _model_config_from_dict(meta["model_config"], self.path)
-        self.options = _dataclass_from_dict(InferenceOptions, meta["options"], self.path)
+        self.config = from_dict(ModelConfig, meta["model_config"], self.path)
+        self.options = from_dict(InferenceOptions, meta["options"], self.path)
         self.feature_mode = meta["feature_mode"]
         self.exported = jex.deserialize(blob)
 

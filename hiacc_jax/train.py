@@ -49,18 +49,12 @@ import optax
 from flax import struct
 
 from hiacc_jax import evaluate as ev
+from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, from_dict, to_dict
 from hiacc_jax.data.kitti import KittiCrossView
 from hiacc_jax.data.kitti_layout import read_split_file
 from hiacc_jax.data.loader import BatchLoader
-from hiacc_jax.models.localizer import (
-    LOSS_FORMS,
-    CrossViewLocalizer,
-    ModelConfig,
-    init_model,
-    pose_loss,
-)
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model, pose_loss
 
-LR_SCHEDULES = ("constant", "reference")
 CONFIG_FILE = "config.json"
 #: Config keys that may change when a run is resumed (they do not change what a step computes).
 RUNTIME_KEYS = frozenset(
@@ -79,134 +73,6 @@ RUNTIME_KEYS = frozenset(
 
 # ----------------------------------------------------------------------------------------------
 # Configuration
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """Where the KITTI-layout data is and how it is fed.
-
-    Attributes:
-      root: dataset root (``raw_data/``, ``satmap/``, the split lists).
-      train_list: training split list, relative to ``root`` (the validation split is carved from
-        it, :func:`carve_validation`).
-      sat_side_px: satellite side fed to the network (the 512-px tile is resized; its metric
-        extent stays 100.26 m).
-      grd_hw: ground image size fed to the network.
-      preset: the reader's preset, ``"default"`` or ``"reference"``.
-      num_workers: loader threads.
-    """
-
-    root: str = ""
-    train_list: str = "train_files.txt"
-    sat_side_px: int = 512
-    grd_hw: tuple[int, int] = (256, 1024)
-    preset: str = "default"
-    num_workers: int = 2
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """The training recipe (spec §10; the paper: Adam lr 1e-4, β 0.9/0.999, batch 3, 2 epochs).
-
-    Attributes:
-      seed: parameter init, data order, training offsets and LM reset draws.
-      batch_size: global batch (split over the devices; must divide by their number).
-      epochs: passes over the training split (drop-last batches).
-      learning_rate, beta1, beta2, eps: Adam.
-      lr_schedule: ``"constant"`` or ``"reference"``: ``lr·(1 − epoch/100)`` per epoch (spec §10).
-      reset_optimizer_each_epoch: a fresh Adam state every epoch, as the reference does.
-      loss_form: ``"reference"`` (mean over the iterates, weights 100) or ``"sum"`` (paper Eq. 8).
-      remat: ``jax.checkpoint`` the feature networks (memory for compute).
-      val_fraction: fraction of the training drives held out for validation.
-      val_max_samples: cap on validation samples (the first ones of the carved list); 0 = all.
-      vgg16_weights: torchvision ``vgg16-397923af.pth`` (or ``.npz``) for both encoders.
-      checkpoint_every_steps, keep_checkpoints: orbax cadence and how many recent ones to keep.
-      max_steps: stop after this many steps in total (0 = no limit).
-      max_train_seconds: stop (with a checkpoint and a validation) after this much training time
-        in this process (0 = no limit).
-      eval_batch_size: batch of the validation passes.
-      log_every_steps: cadence of ``train_log.jsonl`` lines.
-    """
-
-    seed: int = 0
-    batch_size: int = 3
-    epochs: int = 2
-    learning_rate: float = 1e-4
-    beta1: float = 0.9
-    beta2: float = 0.999
-    eps: float = 1e-8
-    lr_schedule: str = "constant"
-    reset_optimizer_each_epoch: bool = False
-    loss_form: str = "reference"
-    remat: bool = False
-    val_fraction: float = 0.1
-    val_max_samples: int = 0
-    vgg16_weights: str = ""
-    checkpoint_every_steps: int = 500
-    keep_checkpoints: int = 3
-    max_steps: int = 0
-    max_train_seconds: float = 0.0
-    eval_batch_size: int = 4
-    log_every_steps: int = 10
-
-    def __post_init__(self):
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"TrainConfig.lr_schedule={self.lr_schedule!r} not in {LR_SCHEDULES}")
-        if self.loss_form not in LOSS_FORMS:
-            raise ValueError(f"TrainConfig.loss_form={self.loss_form!r} not in {LOSS_FORMS}")
-        for name in (
-            "batch_size",
-            "epochs",
-            "checkpoint_every_steps",
-            "keep_checkpoints",
-            "eval_batch_size",
-            "log_every_steps",
-        ):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
-        if self.learning_rate <= 0:
-            raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate}")
-
-    def learning_rate_at(self, epoch: int) -> float:
-        if self.lr_schedule == "reference":
-            return self.learning_rate * (1.0 - epoch / 100.0)
-        return self.learning_rate
-
-
-def config_to_dict(obj) -> Any:
-    """A (nested) dataclass as JSON-ready dicts/lists."""
-    if dataclasses.is_dataclass(obj):
-        return {f.name: config_to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [config_to_dict(v) for v in obj]
-    return obj
-
-
-def _tuplify(v):
-    return tuple(_tuplify(x) for x in v) if isinstance(v, list) else v
-
-
-def config_from_dict(cls, data: Mapping):
-    """Inverse of :func:`config_to_dict` for frozen dataclasses (lists become tuples).
-
-    Unknown keys raise ValueError (a config written by another version is not read silently)."""
-    import typing
-
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config keys {unknown}")
-    kwargs = {}
-    for key, value in data.items():
-        hint = hints.get(key)
-        if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
-            kwargs[key] = config_from_dict(hint, value)
-        else:
-            kwargs[key] = _tuplify(value)
-    return cls(**kwargs)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -502,8 +368,8 @@ def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[An
     record = read_run_config(run)
     if record is None:
         raise FileNotFoundError(f"{run / CONFIG_FILE} does not exist: not a training run directory")
-    model_config = config_from_dict(ModelConfig, record["model"])
-    train_cfg = config_from_dict(TrainConfig, record["train"])
+    model_config = from_dict(ModelConfig, record["model"])
+    train_cfg = from_dict(TrainConfig, record["train"])
     template = init_train_state(model_config, dataclasses.replace(train_cfg, vgg16_weights=""))
     latest, best = _managers(run, train_cfg.keep_checkpoints)
     order = {"best": (best, latest), "latest": (latest,)}
@@ -666,9 +532,9 @@ def train(
         if b % n_dev:
             raise ValueError(f"TrainConfig.{name}={b} is not divisible by the {n_dev} devices")
     record = {
-        "model": config_to_dict(model_config),
-        "data": config_to_dict(data),
-        "train": config_to_dict(cfg),
+        "model": to_dict(model_config),
+        "data": to_dict(data),
+        "train": to_dict(cfg),
         **dict(extra_record or {}),
     }
     continuing = prepare_run_dir(run, record, resume=resume)

@@ -26,7 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import geometry  # noqa: E402
-from hiacc_jax.models.localizer import ModelConfig  # noqa: E402
+from hiacc_jax.config import ModelConfig
 from hiacc_jax.projection import project_sat_to_grd  # noqa: E402
 
 #: Arrow colours: prior, iterates, final, truth.

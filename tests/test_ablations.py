@@ -19,9 +19,8 @@ from hiacc_jax.ablations import optimizers as opt
 from hiacc_jax.ablations import projections as prj
 from hiacc_jax.ablations import retrieval as ret
 from hiacc_jax.ablations import tables
-from hiacc_jax.config import LMConfig
-from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig, init_model, pose_loss
-from hiacc_jax.models.unet import UNetConfig
+from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model, pose_loss
 
 SAT, GRD = 64, (32, 128)
 

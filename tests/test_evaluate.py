@@ -13,9 +13,9 @@ import pytest
 
 from hiacc_jax import evaluate as ev
 from hiacc_jax import viz
-from hiacc_jax.config import LMConfig
+from hiacc_jax.config import LMConfig, ModelConfig
 from hiacc_jax.eval import metrics
-from hiacc_jax.models.localizer import ModelConfig, init_model
+from hiacc_jax.models.localizer import init_model
 
 TINY_MODEL = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
 

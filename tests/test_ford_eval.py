@@ -30,6 +30,7 @@ from test_data_ford import (
     build_log,
 )
 
+from hiacc_jax.config import TrainConfig
 from hiacc_jax.data import ford as F
 from hiacc_jax.data import ford_rectify as FR
 
@@ -402,7 +403,6 @@ def test_cli_errors(tree, tmp_path, capsys):
 
 def test_validation_carve_and_a_resumed_run_with_other_logs(tree, tmp_path):
     from hiacc_jax.eval import ford as fe
-    from hiacc_jax.train import TrainConfig
 
     train, val = fe.carve_validation_frames(np.arange(100), 0.1, 5, "log")
     np.testing.assert_array_equal(train, np.arange(85))

@@ -15,9 +15,8 @@ from lm_scenes import texture
 
 from hiacc_jax import constants, geometry, lm, project_sat_to_grd
 from hiacc_jax import inference as I
-from hiacc_jax.config import LMConfig
-from hiacc_jax.models.localizer import CrossViewLocalizer, ModelConfig
-from hiacc_jax.models.unet import UNetConfig
+from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig
+from hiacc_jax.models.localizer import CrossViewLocalizer
 
 EXTENT_M = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
 K_TINY = np.array([[72.9, 0, 62.0], [0, 60.3, 15.6], [0, 0, 1]], np.float32)  # 32x128 ground view

@@ -6,10 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from lm_scenes import EXTENT_M, random_features, textured_plane_scene
 
 from hiacc_jax import constants, geometry, lm
 from hiacc_jax.config import LMConfig
-from lm_scenes import EXTENT_M, random_features, textured_plane_scene
 
 SMALL_IMAGE_HW = (32, 128)
 K_SMALL = geometry.scale_intrinsics(

@@ -15,14 +15,8 @@ import pytest
 from conftest import REPO_ROOT, load_full_dump, parity_dir
 from reference_training import run_reference_training
 
-from hiacc_jax.config import LMConfig
-from hiacc_jax.models.localizer import (
-    CrossViewLocalizer,
-    ModelConfig,
-    init_model,
-    pose_loss,
-)
-from hiacc_jax.models.unet import UNetConfig
+from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model, pose_loss
 
 # The shallow satellite-encoder layers whose gradients XLA:CPU's default build computes off the
 # dump by 1e-4..4.3e-3 relative (conv10 and everything before it). Cause, measured: one

@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from lm_scenes import texture
 
 from hiacc_jax import constants, geometry, project_grd_to_sat, project_sat_to_grd
-from lm_scenes import texture
 
 K_64x256 = np.asarray(
     geometry.scale_intrinsics(jnp.asarray(constants.REFERENCE_K_256x1024), constants.GRD_IMAGE_HW, (64, 256), True)

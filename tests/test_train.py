@@ -15,13 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hiacc_jax import config
 from hiacc_jax import evaluate as ev
 from hiacc_jax import train as tr
-from hiacc_jax.config import LMConfig
+from hiacc_jax.config import DataConfig, LMConfig, ModelConfig, TrainConfig, UNetConfig
 from hiacc_jax.data import synthetic as syn
 from hiacc_jax.data.synthetic_town import TownConfig
-from hiacc_jax.models.localizer import ModelConfig
-from hiacc_jax.models.unet import UNetConfig
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_TOWN = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
@@ -30,7 +29,7 @@ TINY_MODEL = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
 TINY_SAT, TINY_GRD = 64, (32, 128)
 
 
-def tiny_train_config(**kw) -> tr.TrainConfig:
+def tiny_train_config(**kw) -> TrainConfig:
     base = dict(
         batch_size=1,
         epochs=2,
@@ -42,7 +41,7 @@ def tiny_train_config(**kw) -> tr.TrainConfig:
         keep_checkpoints=2,
     )
     base.update(kw)
-    return tr.TrainConfig(**base)
+    return TrainConfig(**base)
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +54,8 @@ def world(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def data_cfg(world) -> tr.DataConfig:
-    return tr.DataConfig(root=str(world), sat_side_px=TINY_SAT, grd_hw=TINY_GRD, num_workers=0)
+def data_cfg(world) -> DataConfig:
+    return DataConfig(root=str(world), sat_side_px=TINY_SAT, grd_hw=TINY_GRD, num_workers=0)
 
 
 def _batch(data_cfg, n=1, epoch=0):
@@ -148,7 +147,7 @@ def test_loss_forms_and_remat_in_the_step(data_cfg):
 def test_optimizer_is_adam_with_the_papers_betas():
     """Two updates of make_optimizer against Adam written out (β1 0.9, β2 0.999, ε 1e-8, bias
     correction): a different optimizer or different β would give different updates."""
-    cfg = tr.TrainConfig(learning_rate=1e-4)
+    cfg = TrainConfig(learning_rate=1e-4)
     assert (cfg.beta1, cfg.beta2, cfg.eps) == (0.9, 0.999, 1e-8)
     tx = tr.make_optimizer(cfg)
     params = {"w": jnp.array([0.5, -1.0, 2.0])}
@@ -178,8 +177,8 @@ def test_vgg16_initialisation_when_its_file_is_given(tmp_path):
     path = tmp_path / "vgg16.npz"
     np.savez(path, **sd)
     model = ModelConfig()
-    state = tr.init_train_state(model, tr.TrainConfig(vgg16_weights=str(path)))
-    plain = tr.init_train_state(model, tr.TrainConfig()).params
+    state = tr.init_train_state(model, TrainConfig(vgg16_weights=str(path)))
+    plain = tr.init_train_state(model, TrainConfig()).params
     feats = state.params["features"]
     for branch in ("sat_net", "grd_net"):
         for idx in convs:
@@ -201,7 +200,7 @@ def test_vgg16_initialisation_when_its_file_is_given(tmp_path):
         np.asarray(plain["features"]["sat_net"]["conv0"]["kernel"]),
     )
     with pytest.raises(FileNotFoundError, match="nope.pth"):
-        tr.init_train_state(model, tr.TrainConfig(vgg16_weights=str(tmp_path / "nope.pth")))
+        tr.init_train_state(model, TrainConfig(vgg16_weights=str(tmp_path / "nope.pth")))
 
 
 def test_learning_rate_schedule_and_reset():
@@ -213,9 +212,9 @@ def test_learning_rate_schedule_and_reset():
     s = tr.with_learning_rate(tx.init({"w": jnp.zeros(2)}), 0.5)
     assert float(s.hyperparams["learning_rate"]) == 0.5
     with pytest.raises(ValueError, match="lr_schedule"):
-        tr.TrainConfig(lr_schedule="cosine")
+        TrainConfig(lr_schedule="cosine")
     with pytest.raises(ValueError, match="loss_form"):
-        tr.TrainConfig(loss_form="l2")
+        TrainConfig(loss_form="l2")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -310,10 +309,10 @@ def test_run_dir_config_is_written_and_protected(tmp_path):
 
 def test_config_round_trip():
     for cfg in (TINY_MODEL, ModelConfig.reference(), ModelConfig(unet=UNetConfig.compact(4))):
-        again = tr.config_from_dict(ModelConfig, json.loads(json.dumps(tr.config_to_dict(cfg))))
+        again = config.from_dict(ModelConfig, json.loads(json.dumps(config.to_dict(cfg))))
         assert again == cfg and hash(again) == hash(cfg)
     with pytest.raises(ValueError, match="unknown config keys"):
-        tr.config_from_dict(tr.TrainConfig, {"batch": 3})
+        config.from_dict(TrainConfig, {"batch": 3})
 
 
 def _split_file(tmp_path, drives: int, per: int) -> Path:
@@ -357,10 +356,9 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent(
     import jax, numpy as np
     assert jax.device_count() == 2, jax.devices()
     from hiacc_jax import evaluate as ev, train as tr
-    from hiacc_jax.config import LMConfig
-    from hiacc_jax.models.localizer import ModelConfig
+    from hiacc_jax.config import LMConfig, ModelConfig
     model = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
-    cfg = tr.TrainConfig(batch_size=2, learning_rate=1e-3)
+    cfg = TrainConfig(batch_size=2, learning_rate=1e-3)
     rng = np.random.default_rng(0)
     A, H, W = 64, 32, 128
     K = np.array([[70.0, 0, 63.5], [0, 70.0, 15.5], [0, 0, 1]], np.float32)

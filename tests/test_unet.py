@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hiacc_jax.config import UNetConfig
 from hiacc_jax.models.unet import (
     IMAGENET_MEAN_RGB,
     IMAGENET_STD_RGB,
     FeatureExtractor,
     UNet,
-    UNetConfig,
     count_conv_flops,
     init_feature_extractor,
     nearest_indices,

@@ -8,7 +8,8 @@ import jax
 import numpy as np
 import pytest
 
-from hiacc_jax.models.unet import UNetConfig, init_feature_extractor
+from hiacc_jax.config import UNetConfig
+from hiacc_jax.models.unet import init_feature_extractor
 from hiacc_jax.models.weights import (
     VGG16_ENCODER_INDICES,
     detect_checkpoint_layout,

@@ -41,9 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
-from hiacc_jax.config import LMConfig
+from hiacc_jax.config import OPTIMIZERS, LMConfig
 
-OPTIMIZERS = ("lm", "sgd", "adam", "net")
 #: Hidden widths of the "Net" refiner (reference ``NNrefine``).
 NET_CONV_OUT = 64
 NET_HIDDEN = 16

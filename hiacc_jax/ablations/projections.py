@@ -72,10 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
-from hiacc_jax.config import LMConfig
-
-PROJECTIONS = ("s2gp_homography", "s2gp_polar", "g2sp_homography", "g2sp_learned")
-
+from hiacc_jax.config import PROJECTIONS, LMConfig
 
 # ----------------------------------------------------------------------------------------------
 # S2GP with the polar transform

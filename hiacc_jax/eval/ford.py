@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from hiacc_jax import evaluate as ev
+from hiacc_jax.config import ModelConfig, to_dict
 from hiacc_jax.data import ford as F
 from hiacc_jax.data.ford_rectify import FordLevelCamera
-from hiacc_jax.models.localizer import ModelConfig
 
 #: Side of the paper's Ford satellite input in metres (512 px at 0.22 m/px).
 FORD_SAT_EXTENT_M = F.FORD_SAT_SIDE_PX * F.FORD_SAT_METERS_PER_PIXEL
@@ -258,7 +258,7 @@ def train_ford(model_config: ModelConfig, data, ford: FordConfig, cfg, run_dir, 
     root = Path(data.root)
     if not root.is_dir():
         raise FileNotFoundError(f"Ford data root {root} is not a directory")
-    ford_record = tr.config_to_dict(ford)
+    ford_record = to_dict(ford)
     old = tr.read_run_config(Path(run_dir))
     if old is not None and isinstance(old.get("ford"), dict):
         keep = ("test_logs", "max_test_samples")

@@ -7,97 +7,18 @@ uses the pose after every step (the loss of spec §10) and inference the last on
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from hiacc_jax import constants
-from hiacc_jax.config import LMConfig
-from hiacc_jax.ablations.optimizers import (
-    OPTIMIZERS,
-    init_net_params,
-    optimize_pose_first_order_batched,
-)
-from hiacc_jax.ablations.projections import PROJECTIONS, optimize_pose_projected_batched
+from hiacc_jax.ablations.optimizers import init_net_params, optimize_pose_first_order_batched
+from hiacc_jax.ablations.projections import optimize_pose_projected_batched
+from hiacc_jax.config import LOSS_FORMS, PROJECTIONS, LMConfig, ModelConfig
 from hiacc_jax.lm import LMResult, optimize_pose_batched
-from hiacc_jax.models.unet import FeatureExtractor, UNetConfig, init_feature_extractor
-
-#: Side of a KITTI satellite tile in metres (512 px at 0.1958 m/px).
-KITTI_SAT_EXTENT_M = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """The networks and the optimizer (hashable: a jit static argument).
-
-    Attributes:
-      unet: both branches' :class:`UNetConfig` (same architecture, separate weights).
-      lm: the pose optimizer; its levels must be among ``unet.levels``.
-      sat_extent_m: default side of the satellite map in metres (per call overridable).
-      optimizer: the pose update inside the coarse-to-fine schedule: ``"lm"`` (the method) or
-        the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.ablations.optimizers`).
-      projection: ``"s2gp_homography"`` (the method) or the ablation's ``"s2gp_polar"``,
-        ``"g2sp_homography"``, ``"g2sp_learned"`` (:mod:`hiacc_jax.ablations.projections`; LM
-        only). ``"g2sp_learned"`` ("G2SP NN") gives the ground branch
-        ``UNetConfig.overhead_reshape=True`` (set here, not in ``unet``, which stays the
-        satellite branch's config): ground images must then be ``W = 4H`` with ``H % 8 == 0``
-        and the satellite tile side ``2H`` (e.g. 256x1024 with 512, 128x512 with 256).
-    """
-
-    unet: UNetConfig = UNetConfig.default()
-    lm: LMConfig = LMConfig()
-    sat_extent_m: float = KITTI_SAT_EXTENT_M
-    optimizer: str = "lm"
-    projection: str = "s2gp_homography"
-
-    def __post_init__(self):
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"ModelConfig.optimizer={self.optimizer!r} is not one of {OPTIMIZERS}")
-        if self.projection not in PROJECTIONS:
-            raise ValueError(
-                f"ModelConfig.projection={self.projection!r} is not one of {PROJECTIONS}"
-            )
-        if self.projection != PROJECTIONS[0] and self.optimizer != "lm":
-            raise ValueError(
-                f"ModelConfig.projection={self.projection!r} is implemented for the LM only, "
-                f"not optimizer={self.optimizer!r}"
-            )
-        if self.unet.overhead_reshape:
-            raise ValueError(
-                "ModelConfig.unet.overhead_reshape must be False (it would reshape the satellite "
-                "branch too); projection='g2sp_learned' turns it on for the ground branch"
-            )
-        missing = [level for level in self.lm.levels if level not in self.unet.levels]
-        if missing:
-            raise ValueError(
-                f"LMConfig.levels {self.lm.levels} uses levels {missing} that UNetConfig.levels "
-                f"{self.unet.levels} does not compute"
-            )
-
-    @classmethod
-    def reference(cls, **overrides) -> ModelConfig:
-        """The authors' model and optimizer exactly (VGG16 U-Nets with their quirks, spec §4, §7)."""
-        return cls(unet=UNetConfig.reference(), lm=LMConfig.reference(), **overrides)
-
-    @classmethod
-    def compact(cls, divisor: int = 8, **overrides) -> ModelConfig:
-        """The default model with every network width divided by ``divisor`` (CPU scale)."""
-        return cls(unet=UNetConfig.compact(divisor), **overrides)
-
-    def replace(self, **changes) -> ModelConfig:
-        return dataclasses.replace(self, **changes)
-
-    @property
-    def grd_unet(self) -> UNetConfig:
-        """The ground branch's :class:`UNetConfig`: ``unet``, with ``overhead_reshape`` for the
-        ``"g2sp_learned"`` projection."""
-        if self.projection == "g2sp_learned":
-            return dataclasses.replace(self.unet, overhead_reshape=True)
-        return self.unet
+from hiacc_jax.models.unet import FeatureExtractor, init_feature_extractor
 
 
 class CrossViewLocalizer(nn.Module):
@@ -228,9 +149,6 @@ def params_from_reference_checkpoint(source, config: ModelConfig) -> dict:
 
 # ----------------------------------------------------------------------------------------------
 # Loss (spec §10)
-
-LOSS_FORMS = ("reference", "sum", "no_longitudinal")
-
 
 def pose_loss(poses, gt_pose, lm_cfg: LMConfig, *, form: str = "reference",
               weights=(100.0, 100.0, 100.0)):

@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -72,8 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-Variant = Literal["reference", "default"]
-Layout = Literal["auto", "NHWC", "NCHW"]
+from hiacc_jax.config import UNetConfig
 
 #: ImageNet RGB statistics used by torchvision's VGG16 (for the "default" variant's input).
 IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
@@ -82,133 +81,12 @@ IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
 #: VGG16 encoder conv names (torchvision `features` indices) per block.
 ENCODER_CONVS = (("conv0", "conv2"), ("conv5", "conv7"), ("conv10", "conv12", "conv14"))
 
-_VARIANTS = ("reference", "default")
-_LAYOUTS = ("auto", "NHWC", "NCHW")
 _PRECISIONS = {
     "default": lax.Precision.DEFAULT,
     "high": lax.Precision.HIGH,
     "highest": lax.Precision.HIGHEST,
 }
 _NORM_EPS = 1e-12
-
-
-@dataclasses.dataclass(frozen=True)
-class UNetConfig:
-    """Static configuration of one U-Net branch (hashable: usable as a jit static argument).
-
-    Attributes:
-      variant: "reference" (the authors' numerics) or "default" (the three fixes in the module
-        docstring).
-      encoder_widths: output channels of the three VGG blocks (conv0/2, conv5/7, conv10/12/14);
-        level 0 has `encoder_widths[2]` channels.
-      decoder_widths: (mid, out) channels of dec1, dec2, dec3; level l >= 1 has
-        `decoder_widths[l - 1][1]` channels.
-      levels: the feature levels to return, strictly increasing, from {0, 1, 2, 3}
-        (0 = coarsest, stride 8).
-      layout: the layout the convolutions run in ("NHWC" or "NCHW"; the interface is NHWC
-        either way). "auto" (default) picks NCHW on CPUs, where XLA's NHWC convolutions were
-        measured 1.5x slower on the 256x1024 ground image (benchmarks/bench_features.py), and
-        NHWC on GPUs/TPUs; resolved when the network is traced.
-      precision: lax precision of the convolutions ("default", "high", "highest"); matters on
-        GPUs (TF32), not on CPUs.
-      overhead_reshape: reshape the encoder maps x2/x3/x8/x15 from (H, W) to (2H, W/2) before the
-        decoder (module docstring; the ground branch of the ``"g2sp_learned"`` projection). Needs
-        images with ``W == 4 * H``, ``H % 8 == 0``. Default False.
-    """
-
-    variant: Variant = "default"
-    encoder_widths: tuple[int, int, int] = (64, 128, 256)
-    decoder_widths: tuple[tuple[int, int], tuple[int, int], tuple[int, int]] = (
-        (128, 128),
-        (64, 64),
-        (32, 16),
-    )
-    levels: tuple[int, ...] = (0, 1, 2)
-    layout: Layout = "auto"
-    precision: str = "default"
-    overhead_reshape: bool = False
-
-    def __post_init__(self):
-        if not isinstance(self.overhead_reshape, bool):
-            raise ValueError(
-                f"UNetConfig.overhead_reshape must be a bool, got {self.overhead_reshape!r}"
-            )
-        if self.variant not in _VARIANTS:
-            raise ValueError(f"UNetConfig.variant must be one of {_VARIANTS}, got {self.variant!r}")
-        if self.layout not in _LAYOUTS:
-            raise ValueError(f"UNetConfig.layout must be one of {_LAYOUTS}, got {self.layout!r}")
-        if self.precision not in _PRECISIONS:
-            raise ValueError(
-                f"UNetConfig.precision must be one of {tuple(_PRECISIONS)}, got {self.precision!r}"
-            )
-        levels = tuple(self.levels)
-        if (
-            not levels
-            or any(not isinstance(lv, int) or lv not in (0, 1, 2, 3) for lv in levels)
-            or list(levels) != sorted(set(levels))
-        ):
-            raise ValueError(
-                f"UNetConfig.levels must increase strictly, values in (0, 1, 2, 3), got {levels!r}"
-            )
-        enc = tuple(self.encoder_widths)
-        dec = tuple(tuple(d) for d in self.decoder_widths)
-        if len(enc) != 3 or any(int(w) < 1 for w in enc):
-            raise ValueError(f"UNetConfig.encoder_widths must be 3 positive ints, got {enc!r}")
-        if len(dec) != 3 or any(len(d) != 2 or min(d) < 1 for d in dec):
-            raise ValueError(
-                f"UNetConfig.decoder_widths must be 3 (mid, out) pairs of ints > 0, got {dec!r}"
-            )
-        # Normalise to tuples so that equal configs hash equally.
-        object.__setattr__(self, "levels", levels)
-        object.__setattr__(self, "encoder_widths", enc)
-        object.__setattr__(self, "decoder_widths", dec)
-
-    # Presets -------------------------------------------------------------------------------
-    @classmethod
-    def reference(cls, **overrides) -> UNetConfig:
-        """The authors' VGGUnet numerics: VGG16 widths, levels 0/1/2, reference quirks."""
-        return cls(variant="reference", **overrides)
-
-    @classmethod
-    def default(cls, **overrides) -> UNetConfig:
-        """VGG16 widths, levels 0/1/2, with the fixes of the module docstring."""
-        return cls(variant="default", **overrides)
-
-    @classmethod
-    def compact(cls, divisor: int = 8, **overrides) -> UNetConfig:
-        """The same structure with every width divided by `divisor` (CPU training, demos, tests).
-
-        `divisor=8` gives encoder widths 8/16/32 and level channels 32/16/8 (level 3: 2);
-        about 64x fewer FLOPs than VGG16.
-        """
-        if not isinstance(divisor, int) or divisor < 1 or 64 % divisor:
-            raise ValueError(f"compact divisor must be a positive divisor of 64, got {divisor!r}")
-        base = cls()
-        enc = tuple(w // divisor for w in base.encoder_widths)
-        dec = tuple((max(m // divisor, 1), max(o // divisor, 1)) for m, o in base.decoder_widths)
-        return cls(encoder_widths=enc, decoder_widths=dec, **overrides)
-
-    # Derived -------------------------------------------------------------------------------
-    @property
-    def max_level(self) -> int:
-        return self.levels[-1]
-
-    def level_channels(self, level: int) -> int:
-        """Channels of the feature map at `level`."""
-        return self.encoder_widths[2] if level == 0 else self.decoder_widths[level - 1][1]
-
-    @staticmethod
-    def level_stride(level: int) -> int:
-        """Stride (input pixels per feature pixel) of `level`: 8, 4, 2, 1."""
-        return 2 ** (3 - level)
-
-    @staticmethod
-    def level_hw(level: int, image_hw: tuple[int, int]) -> tuple[int, int]:
-        """Feature-map size at `level` for an input of `image_hw` (floor-mode pooling)."""
-        h, w = image_hw
-        for _ in range(3 - level):
-            h, w = h // 2, w // 2
-        return h, w
 
 
 class FeaturePyramid(NamedTuple):

@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hiacc_jax.models.unet import ENCODER_CONVS, FeatureExtractor, UNetConfig
+from hiacc_jax.config import UNetConfig
+from hiacc_jax.models.unet import ENCODER_CONVS, FeatureExtractor
 
 #: Reference state_dict prefix of each branch -> Flax submodule name.
 BRANCHES = {"SatFeatureNet": "sat_net", "GrdFeatureNet": "grd_net"}
