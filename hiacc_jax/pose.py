@@ -157,6 +157,13 @@ class Pose(NamedTuple):
         return cls(c * du - s * dv, -s * du - c * dv, xp.asarray(heading_deg) + 0.0 * du)
 
     # Misc -----------------------------------------------------------------------------------------
+    def __array__(self, dtype=None, copy=None):
+        # A tuple of three (B,) fields would silently become a (3, B) array: refuse instead.
+        raise TypeError(
+            "a Pose has no implicit array form: use pose.as_array() (..., 3) in the order "
+            f"{POSE_ORDER}, or the named fields lon_m / lat_m / heading_deg"
+        )
+
     def __repr__(self) -> str:
         def f(x):
             shape = np.shape(x)

@@ -99,6 +99,18 @@ def test_repr_names_fields_and_survives_tracing():
     assert seen == ["Pose(lon_m=traced(), lat_m=array(2,), heading_deg=array(2,))"]
 
 
+def test_no_implicit_array_form():
+    # np.asarray of a tuple of (B,) fields would give (3, B): the classic silent lat/lon mix-up.
+    pose = Pose.from_array(METRIC)
+    with pytest.raises(TypeError, match="as_array"):
+        np.asarray(pose)
+    with pytest.raises(TypeError, match="as_array"):
+        np.stack([pose, pose])
+    with pytest.raises(TypeError, match="as_array"):
+        jnp.asarray(pose)
+    assert jax.tree_util.tree_map(lambda x: x * 2, pose).lon_m[0] == 2 * METRIC[0, 0]
+
+
 def test_bad_shapes_name_the_order():
     with pytest.raises(ValueError, match=r"\(\.\.\., 3\).*lon"):
         Pose.from_array(np.zeros((4, 2)))
