@@ -3,7 +3,7 @@
 Plain Python floats, importable without JAX (the data readers are numpy-only).
 """
 
-import math
+from hiacc_jax.mercator import web_mercator_meters_per_pixel
 
 #: Latitude used by the benchmark for every tile's metres-per-pixel (degrees).
 KITTI_SAT_LATITUDE_DEG = 49.015
@@ -11,9 +11,10 @@ KITTI_SAT_LATITUDE_DEG = 49.015
 KITTI_SAT_ZOOM = 18
 KITTI_SAT_SCALE = 2
 
-#: Satellite metres per pixel of a 512-px KITTI tile (spec §1): 0.195828508653 m/px.
-KITTI_SAT_METERS_PER_PIXEL = (
-    156543.03392 * math.cos(math.radians(KITTI_SAT_LATITUDE_DEG)) / 2**KITTI_SAT_ZOOM / KITTI_SAT_SCALE
+#: Satellite metres per pixel of a 512-px KITTI tile (spec §1): 0.195828508653 m/px, the Web
+#: Mercator ground resolution of the benchmark's tiles at its latitude.
+KITTI_SAT_METERS_PER_PIXEL = web_mercator_meters_per_pixel(
+    KITTI_SAT_LATITUDE_DEG, KITTI_SAT_ZOOM, KITTI_SAT_SCALE
 )
 #: Side of a satellite tile in pixels (file and processing side).
 KITTI_SAT_SIDE_PX = 512

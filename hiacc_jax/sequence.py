@@ -72,7 +72,8 @@ def local_en_from_latlon(lat_deg, lon_deg, origin_latlon=None) -> np.ndarray:
     """(F, 2) E/N metres of lat/lon (F,) about ``origin_latlon`` (default the first fix):
     Web-Mercator metres scaled by cos(49.015°), the benchmark tiles' metric (see
     ``data.synthetic``)."""
-    from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK, latlon_to_mercator_m
+    from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK
+    from hiacc_jax.mercator import latlon_to_mercator_m
 
     lat, lon = np.asarray(lat_deg, np.float64), np.asarray(lon_deg, np.float64)
     if origin_latlon is None:

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from hiacc_jax import mercator
 from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL as MPP
 from hiacc_jax.data import satellite_tiles as st
 from hiacc_jax.data import synthetic as syn
@@ -47,15 +48,15 @@ def _read_rgb(p: Path) -> np.ndarray:
 
 def test_mercator_round_trip_and_tile_pixel():
     lat, lon = np.array([49.015, -33.9, 60.1]), np.array([8.43, 151.2, -10.0])
-    x, y = st.latlon_to_mercator_m(lat, lon)
-    la, lo = st.mercator_m_to_latlon(x, y)
+    x, y = mercator.latlon_to_mercator_m(lat, lon)
+    la, lo = mercator.mercator_m_to_latlon(x, y)
     np.testing.assert_allclose(la, lat, atol=1e-11)
     np.testing.assert_allclose(lo, lon, atol=1e-11)
     # zoom 18, scale 2 web-map pixel, = 0.1958 ground m at 49.015 deg
     assert math.isclose(st.TILE_PIXEL_MERCATOR_M, 156543.03392 / 2**19, rel_tol=1e-12)
     # a local step of 1 ground metre north at the benchmark latitude is 1/cos(49.015) Mercator m
-    x1, y1 = st.latlon_to_mercator_m(49.015 + 1e-5, 8.43)
-    x0, y0 = st.latlon_to_mercator_m(49.015, 8.43)
+    x1, y1 = mercator.latlon_to_mercator_m(49.015 + 1e-5, 8.43)
+    x0, y0 = mercator.latlon_to_mercator_m(49.015, 8.43)
     ground_m = 1e-5 * math.pi / 180 * 6378137.0
     assert math.isclose((y1 - y0) * st.MERCATOR_TO_GROUND_AT_BENCHMARK, ground_m, rel_tol=1e-4)
 

@@ -12,7 +12,8 @@ from hiacc_jax import constants
 from hiacc_jax import sequence as sq
 from hiacc_jax.data.kitti import align_satellite, rotation_ccw_displayed
 from hiacc_jax.data.kitti_layout import OXTS_FIELDS, make_oxts_values
-from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK, mercator_m_to_latlon
+from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK
+from hiacc_jax.mercator import mercator_m_to_latlon
 
 MPP = constants.KITTI_SAT_METERS_PER_PIXEL
 C = (constants.KITTI_SAT_SIDE_PX - 1) / 2
@@ -115,7 +116,7 @@ def test_prediction_signs():
 
 def _circle_oxts(n=40, radius=20.0, speed=5.0, dt=0.1, origin=(49.015, 8.4)):
     """IMU on a CCW circle: oxts records (F, 30) and timestamps."""
-    from hiacc_jax.data.satellite_tiles import latlon_to_mercator_m
+    from hiacc_jax.mercator import latlon_to_mercator_m
 
     w = speed / radius
     t = np.arange(n) * dt

@@ -85,6 +85,7 @@ from hiacc_jax.constants import (
 from hiacc_jax.data.errors import CorruptFileError, DataError, MissingFileError, SplitFileError
 from hiacc_jax.data.kitti import resize_ground, scale_intrinsics
 from hiacc_jax.data.kitti_layout import read_png_rgb
+from hiacc_jax.mercator import latlon_to_world_pixel, web_mercator_meters_per_pixel
 
 SATMAP_DIR = "SatelliteMaps_18"
 DATA_FILE = "grd_sat_quaternion_latlon.txt"
@@ -381,24 +382,6 @@ def read_camera_calib(root: str, camera: str = "FL") -> FordCameraCalib:
 # Geography
 
 
-def web_mercator_meters_per_pixel(
-    lat_deg: float, zoom: int = FORD_SAT_ZOOM, scale: int = FORD_SAT_SCALE
-) -> float:
-    """Ground resolution of a Web-Mercator tile at ``lat_deg`` (m/px)."""
-    return 156543.03392 * math.cos(math.radians(lat_deg)) / 2**zoom / scale
-
-
-def latlon_to_world_pixel(
-    lat_deg: float, lon_deg: float, zoom: int = FORD_SAT_ZOOM, scale: int = FORD_SAT_SCALE
-) -> tuple[float, float]:
-    """Web-Mercator world pixel coordinates (x east, y south) at the tiles' zoom and scale."""
-    n = 256.0 * 2**zoom * scale
-    phi = math.radians(lat_deg)
-    x = (lon_deg + 180.0) / 360.0 * n
-    y = (1.0 - math.log(math.tan(phi) + 1.0 / math.cos(phi)) / math.pi) / 2.0 * n
-    return x, y
-
-
 def yaw_from_body_quat(q_wxyz: Sequence[float]) -> float:
     """Heading ψ in radians of the body x axis, 0 = north, clockwise positive (NED world)."""
     R = quat_wxyz_to_rotmat(q_wxyz)
@@ -671,10 +654,12 @@ class FordMultiAV:
         fr = self.frames[self._check_index(index)]
         sat_lat = float(fr.sat_lat_token)
         sat_lon = float(fr.sat_lon_token)
-        merc_mpp = web_mercator_meters_per_pixel(sat_lat)
+        merc_mpp = web_mercator_meters_per_pixel(sat_lat, FORD_SAT_ZOOM, FORD_SAT_SCALE)
         tile_mpp = merc_mpp if self.tile_meters_per_pixel is None else self.tile_meters_per_pixel
-        gx, gy = latlon_to_world_pixel(fr.gps_lat_deg, fr.gps_lon_deg)
-        sx, sy = latlon_to_world_pixel(sat_lat, sat_lon)
+        gx, gy = latlon_to_world_pixel(
+            fr.gps_lat_deg, fr.gps_lon_deg, FORD_SAT_ZOOM, FORD_SAT_SCALE
+        )
+        sx, sy = latlon_to_world_pixel(sat_lat, sat_lon, FORD_SAT_ZOOM, FORD_SAT_SCALE)
         # body offset in metres east/north of the tile centre
         east_m, north_m = (gx - sx) * merc_mpp, -(gy - sy) * merc_mpp
         q = _unit_quat(fr.q_body_world_wxyz, self.describe(index))

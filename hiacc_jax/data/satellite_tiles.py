@@ -6,11 +6,11 @@ per frame at the benchmark resolution, centred on the frame's GPS fix, into
 
 Georeferencing (decided here, used by the synthetic world too):
 
-* The orthophoto's coordinates are **Web Mercator (EPSG:3857) metres**: ``x = R·lon``,
-  ``y = R·ln(tan(pi/4 + lat/2))``, ``R = 6378137 m``, lon/lat in radians. This is the CRS of web-map
-  imagery (the authors' tiles are Google zoom-18 tiles) and the one GIS tools export GeoTIFFs of
-  such imagery in. Other CRSs (UTM, lat/lon degrees) are refused with an error: reproject first
-  (e.g. ``gdalwarp -t_srs EPSG:3857``).
+* The orthophoto's coordinates are **Web Mercator (EPSG:3857) metres** (:mod:`hiacc_jax.mercator`):
+  ``x = R·lon``, ``y = R·ln(tan(pi/4 + lat/2))``, ``R = 6378137 m``, lon/lat in radians. This is the
+  CRS of web-map imagery (the authors' tiles are Google zoom-18 tiles) and the one GIS tools export
+  GeoTIFFs of such imagery in. Other CRSs (UTM, lat/lon degrees) are refused with an error:
+  reproject first (e.g. ``gdalwarp -t_srs EPSG:3857``).
 * A benchmark tile pixel is a zoom-18, scale-2 web-map pixel: ``156543.03392 / 2**19`` Mercator
   metres (0.29858 Mercator m/px), which is ``KITTI_SAT_METERS_PER_PIXEL`` = 0.195828508653 ground
   m/px at the benchmark latitude 49.015 deg (Mercator metres times ``cos(49.015 deg)``). As in the
@@ -46,15 +46,16 @@ import numpy as np
 from hiacc_jax.constants import (
     KITTI_SAT_LATITUDE_DEG,
     KITTI_SAT_METERS_PER_PIXEL,
+    KITTI_SAT_SCALE,
     KITTI_SAT_SIDE_PX,
+    KITTI_SAT_ZOOM,
 )
+from hiacc_jax.mercator import ground_per_mercator_m, latlon_to_mercator_m, pixel_mercator_m
 
-#: WGS84 / Web Mercator sphere radius (metres).
-EARTH_RADIUS_M = 6378137.0
 #: Ground metres per Web-Mercator metre at the benchmark latitude.
-MERCATOR_TO_GROUND_AT_BENCHMARK = math.cos(math.radians(KITTI_SAT_LATITUDE_DEG))
+MERCATOR_TO_GROUND_AT_BENCHMARK = ground_per_mercator_m(KITTI_SAT_LATITUDE_DEG)
 #: Size of a benchmark tile pixel in Web-Mercator metres (zoom 18, scale 2): 0.298582 m.
-TILE_PIXEL_MERCATOR_M = KITTI_SAT_METERS_PER_PIXEL / MERCATOR_TO_GROUND_AT_BENCHMARK
+TILE_PIXEL_MERCATOR_M = pixel_mercator_m(KITTI_SAT_ZOOM, KITTI_SAT_SCALE)
 
 _WEB_MERCATOR_EPSG = (3857, 3785, 900913, 102100, 102113)
 _TAG_PIXEL_SCALE = 33550
@@ -65,30 +66,6 @@ _GEOKEY_RASTER_TYPE = 1025
 _GEOKEY_GEOGRAPHIC_TYPE = 2048
 _GEOKEY_PROJECTED_TYPE = 3072
 _RASTER_PIXEL_IS_POINT = 2
-
-
-def latlon_to_mercator_m(lat_deg, lon_deg):
-    """Web-Mercator (EPSG:3857) coordinates of WGS84 lat/lon.
-
-    Args: lat_deg, lon_deg: arrays or floats, degrees.
-    Returns: (x_m, y_m) Mercator metres (x east, y north), same shapes, float64.
-    """
-    lat = np.radians(np.asarray(lat_deg, dtype=np.float64))
-    lon = np.radians(np.asarray(lon_deg, dtype=np.float64))
-    if np.any(np.abs(lat) >= math.radians(85.06)):
-        raise ValueError(f"latitude outside the Web-Mercator range: {lat_deg}")
-    x = EARTH_RADIUS_M * lon
-    y = EARTH_RADIUS_M * np.log(np.tan(math.pi / 4 + lat / 2))
-    return x, y
-
-
-def mercator_m_to_latlon(x_m, y_m):
-    """Inverse of `latlon_to_mercator_m`: Mercator metres -> (lat_deg, lon_deg), float64."""
-    x = np.asarray(x_m, dtype=np.float64)
-    y = np.asarray(y_m, dtype=np.float64)
-    lon = x / EARTH_RADIUS_M
-    lat = 2.0 * np.arctan(np.exp(y / EARTH_RADIUS_M)) - math.pi / 2
-    return np.degrees(lat), np.degrees(lon)
 
 
 def bilinear_sample(image: np.ndarray, rows, cols, fill: float = 0.0):
@@ -414,7 +391,7 @@ def prepare_tiles(
         lat, lon = read_oxts_latlon(oxts)
         x, y = latlon_to_mercator_m(lat, lon)
         pix = (
-            KITTI_SAT_METERS_PER_PIXEL / math.cos(math.radians(lat))
+            KITTI_SAT_METERS_PER_PIXEL / ground_per_mercator_m(lat)
             if ground_scale_at_fix
             else tile_pixel_m
         )

@@ -79,8 +79,6 @@ from hiacc_jax.data.satellite_tiles import (
     MERCATOR_TO_GROUND_AT_BENCHMARK,
     Georef,
     bilinear_sample,
-    latlon_to_mercator_m,
-    mercator_m_to_latlon,
     write_world_file,
 )
 from hiacc_jax.data.synthetic_calib import KITTI_CALIB_CAM_TO_CAM_TXT, left_color_camera
@@ -90,6 +88,7 @@ from hiacc_jax.data.synthetic_render import (
     satellite_photometric,
 )
 from hiacc_jax.data.synthetic_town import TownConfig, generate_town
+from hiacc_jax.mercator import latlon_to_mercator_m, mercator_m_to_latlon
 
 #: Day folders of the two towns (train + test1 town, test2 town).
 DAY_SAME_AREA = "2000_01_01"
