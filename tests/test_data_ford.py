@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from hiacc_jax.data import ford as F
+from hiacc_jax.data import ford_calib as FC
+from hiacc_jax.data import ford_layout as FL
 from hiacc_jax.data.errors import CorruptFileError, MissingFileError, SplitFileError
 
 S_LAT, S_LON = "42.294244", "-83.223321"  # tile-centre tokens, used verbatim in the file name
@@ -203,7 +205,7 @@ def _expected(pose, c, mpp, origin_to_cam=(0.0, 0.0)):
 
 
 def test_yaml_parsing_ros_opencv_and_block_lists(tmp_path):
-    d = F.parse_simple_yaml(INTRINSICS_ROS)
+    d = FC.parse_calib_yaml(INTRINSICS_ROS)
     assert d["height"] == 86 and d["width"] == 166 and d["roi"]["do_rectify"] is False
     assert d["K"] == [94.5, 0.0, 82.75, 0.0, 94.25, 43.5, 0.0, 0.0, 1.0]
     assert d["header"]["stamp"]["nsecs"] == 0 and d["header"]["frame_id"] == "camera_front_left"
@@ -214,19 +216,62 @@ def test_yaml_parsing_ros_opencv_and_block_lists(tmp_path):
     )
     p = tmp_path / "ocv.yaml"
     p.write_text(ocv)
-    K, hw = F.read_intrinsics_yaml(str(p))
+    K, hw = FC.read_intrinsics_yaml(str(p))
     assert hw == (86, 166)
     np.testing.assert_array_equal(K, [[94.5, 0, 82.75], [0, 94.25, 43.5], [0, 0, 1]])
     block = "height: 86\nwidth: 166\nK:\n" + "".join(f"- {v}\n" for v in K.ravel())
     p.write_text(block)
-    K2, _ = F.read_intrinsics_yaml(str(p))
+    K2, _ = FC.read_intrinsics_yaml(str(p))
     np.testing.assert_array_equal(K2, K)
     p.write_text("height: 86\nwidth: 166\nK: [1, 2, 3]\n")
     with pytest.raises(ValueError, match=r"ocv\.yaml: camera matrix must have 9 numbers"):
-        F.read_intrinsics_yaml(str(p))
+        FC.read_intrinsics_yaml(str(p))
     p.write_text("height: 86\n  width: 166\n")
     with pytest.raises(ValueError, match=r"ocv\.yaml.*indentation"):
-        F.read_intrinsics_yaml(str(p))
+        FC.read_intrinsics_yaml(str(p))
+
+
+def test_calibration_yaml_other_layouts_and_errors(tmp_path):
+    p = tmp_path / "c.yaml"
+    K_want = [[94.5, 0, 82.75], [0, 94.25, 43.5], [0, 0, 1]]
+    # ROS camera_calibration: an untagged {rows, cols, data} mapping; lower-case 'k' works too
+    p.write_text(
+        "image_width: 166\nimage_height: 86\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+        "  data: [94.5, 0, 82.75, 0, 94.25, 43.5, 0, 0, 1]\n"
+    )
+    K, hw = FC.read_intrinsics_yaml(str(p))
+    np.testing.assert_array_equal(K, K_want)
+    assert hw == (86, 166)
+    # numbers with an exponent and no point are numbers (YAML 1.1 would make strings of them)
+    p.write_text("height: 86\nwidth: 166\nk: [9.45e1, 0, 8275E-2, 0, 94.25, 43.5, 0, 0, 1e0]\n")
+    np.testing.assert_array_equal(FC.read_intrinsics_yaml(str(p))[0], K_want)
+    d = FC.parse_calib_yaml("a: 1e-05\nb: -2E+3\nc: 1.5e5\nd: '1e-05'\ne: 7\nf: x1e5\n")
+    assert d == {"a": 1e-05, "b": -2000.0, "c": 150000.0, "d": "1e-05", "e": 7, "f": "x1e5"}
+    # an OpenCV matrix whose data does not fill rows x cols
+    p.write_text(
+        "%YAML:1.0\n---\nimage_width: 166\nimage_height: 86\ncamera_matrix: !!opencv-matrix\n"
+        "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 94.5, 0., 82.75 ]\n"
+    )
+    with pytest.raises(CorruptFileError, match=r"c\.yaml:5:\d+: .*opencv-matrix"):
+        FC.read_intrinsics_yaml(str(p))
+    # not YAML at all, an unknown tag, an empty file, a binary file: all name the file
+    for text, msg in (
+        ("K: [1, 2\n", r"c\.yaml:2:1: expected ',' or ']'"),
+        ("K: !!python/object:os.system 1\n", r"c\.yaml:1:4: .*constructor"),
+        ("# only a comment\n", r"c\.yaml: empty YAML document"),
+    ):
+        p.write_text(text)
+        with pytest.raises(CorruptFileError, match=msg):
+            FC.read_intrinsics_yaml(str(p))
+    p.write_bytes(b"\xff\xfe\x00K")
+    with pytest.raises(CorruptFileError, match=r"c\.yaml is not UTF-8 text"):
+        FC.read_intrinsics_yaml(str(p))
+    p.write_text("- 1\n- 2\n")
+    with pytest.raises(CorruptFileError, match=r"c\.yaml: expected a mapping at the top level"):
+        FC.read_intrinsics_yaml(str(p))
+    p.write_text("transform:\n  translation: {x: 1, y: 0, z: 0}\n")
+    with pytest.raises(CorruptFileError, match=r"c\.yaml: missing key 'transform\.rotation'"):
+        FC.read_extrinsics_yaml(str(p))
 
 
 def test_calibration_intrinsics_and_extrinsics(tree):
@@ -272,11 +317,11 @@ def test_heading_from_quaternion():
     for psi in (0.0, 30.0, -100.0, 179.0):
         assert math.degrees(F.yaw_from_body_quat(_quat_yaw(psi))) == pytest.approx(psi)
     # yaw about NED z (down) turns the body x axis from north towards east
-    R = F.quat_wxyz_to_rotmat(_quat_yaw(90.0))
+    R = FC.quat_wxyz_to_rotmat(_quat_yaw(90.0))
     np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-15)
     # with pitch and roll on top, the heading is still that of the projected body x axis
-    rp = F.quat_wxyz_to_rotmat((math.cos(0.1), math.sin(0.1), 0, 0))  # roll 0.2 rad
-    q_yaw = F.quat_wxyz_to_rotmat(_quat_yaw(40.0))
+    rp = FC.quat_wxyz_to_rotmat((math.cos(0.1), math.sin(0.1), 0, 0))  # roll 0.2 rad
+    q_yaw = FC.quat_wxyz_to_rotmat(_quat_yaw(40.0))
     Rw = q_yaw @ rp
     w = math.sqrt(1 + np.trace(Rw)) / 2
     q = (
@@ -399,8 +444,8 @@ def test_training_offsets_are_seeded_per_seed_epoch_index(tree):
 
 
 def test_paper_split_frame_ranges(tmp_path, tree):
-    assert F.paper_frame_indices("2017-10-26/V2/Log2", "train").size == 3150 + 3200 + 4000
-    assert F.paper_frame_indices("2017-08-04/V2/Log2", "test").size == 500 + 2000 + 1227
+    assert FL.paper_frame_indices("2017-10-26/V2/Log2", "train").size == 3150 + 3200 + 4000
+    assert FL.paper_frame_indices("2017-08-04/V2/Log2", "test").size == 500 + 2000 + 1227
     log = "2017-10-26/V2/Log1"  # the paper's first training log: lines 4500..8499
     build_log(str(tmp_path), log=log, n_lines=8500)
     ds = F.FordMultiAV(str(tmp_path), log, "train", **SMALL)
@@ -506,7 +551,7 @@ def test_errors_name_the_bad_file(tmp_path):
     with pytest.raises(
         CorruptFileError, match=r"cameraFrontLeft_body\.yaml.*not a unit quaternion"
     ):
-        F.read_extrinsics_yaml(ext)
+        FC.read_extrinsics_yaml(ext)
     with pytest.raises(ValueError, match="split"):
         F.FordMultiAV(root, log, "val")
 

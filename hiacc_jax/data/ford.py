@@ -1,21 +1,9 @@
 """Ford multi-AV seasonal dataset reader for cross-view localization (numpy + opencv only).
 
-Layout (the authors' README; satellite tiles placed inside each log folder)::
-
-    <root>/Calibration-V2/V2/camera<Camera>_body.yaml         camera -> body extrinsics (ROS yaml)
-    <root>/Calibration-V2/V2/camera<Camera>Intrinsics.yaml    K, height, width (ROS CameraInfo yaml)
-    <root>/<date>/V2/Log<N>/<date>-V2-Log<N>-FL/<stamp>.png   ground images, one folder per camera
-    <root>/<date>/V2/Log<N>/SatelliteMaps_18/<s_lat>_<s_lon>.png   north-up tiles (zoom 18, scale 2)
-    <root>/<date>/V2/Log<N>/grd_sat_quaternion_latlon.txt          all frames of the log
-    <root>/<date>/V2/Log<N>/grd_sat_quaternion_latlon_test.txt     test frames with fixed offsets
-
-A line of ``grd_sat_quaternion_latlon.txt`` is ``name q0 q1 q2 q3 g_lat g_lon s_lat s_lon``:
-``name`` is the ground frame (``<stamp>.txt``; its image is ``<stamp>.png``), ``q = (w, x, y, z)``
-the body-to-world rotation (world = NED: x north, y east, z down), ``g_lat, g_lon`` the body's GPS
-fix and ``s_lat, s_lon`` the centre of its satellite tile, whose file name is made of these two
-tokens exactly as written. The test file adds three fields, the fixed offsets in the Ford
-reference's own convention (see "Labels" below). The frame index of a line is its 0-based line
-number; the paper's per-log train frame ranges (``FORD_TRAIN_LOGS``) index these lines.
+:class:`FordMultiAV` turns the frames of one log into items (aligned satellite tile, ground image,
+intrinsics, labels). Where the files are and what a pose-file line holds is
+:mod:`hiacc_jax.data.ford_layout`; the calibration files are read by
+:mod:`hiacc_jax.data.ford_calib`.
 
 Conventions
 -----------
@@ -68,9 +56,7 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -83,370 +69,33 @@ from hiacc_jax.constants import (
     SHIFT_RANGE_LON_M,
 )
 from hiacc_jax.data.errors import CorruptFileError, DataError, MissingFileError, SplitFileError
+from hiacc_jax.data.ford_calib import quat_wxyz_to_rotmat, read_camera_calib, unit_quat
+from hiacc_jax.data.ford_layout import (
+    FORD_CAMERAS,
+    FORD_SAT_SCALE,
+    FORD_SAT_ZOOM,
+    FORD_TEST_LOGS,
+    FORD_TRAIN_LOGS,
+    ground_image_name,
+    image_dir,
+    paper_frame_indices,
+    pose_file_path,
+    read_pose_file,
+    sat_tile_path,
+)
 from hiacc_jax.data.kitti import resize_ground, scale_intrinsics
 from hiacc_jax.data.kitti_layout import read_png_rgb
 from hiacc_jax.mercator import latlon_to_world_pixel, web_mercator_meters_per_pixel
 
-SATMAP_DIR = "SatelliteMaps_18"
-DATA_FILE = "grd_sat_quaternion_latlon.txt"
-DATA_FILE_TEST = "grd_sat_quaternion_latlon_test.txt"
-CALIB_DIR = os.path.join("Calibration-V2", "V2")
-#: Zoom and scale of the satellite tiles (Google static maps).
-FORD_SAT_ZOOM = 18
-FORD_SAT_SCALE = 2
 #: Output satellite resolution and side of the reference's Ford pipeline.
 FORD_SAT_METERS_PER_PIXEL = 0.22
 FORD_SAT_SIDE_PX = 512
-
-#: Camera short names → calibration file stem and image-folder suffix.
-FORD_CAMERAS = {
-    "FL": "FrontLeft",
-    "FR": "FrontRight",
-    "SL": "SideLeft",
-    "SR": "SideRight",
-    "RL": "RearLeft",
-    "RR": "RearRight",
-}
-
-# The paper's logs and frame ranges (half-open [start, stop) line ranges), index i of the train
-# list pairs with index i of the test list (one model per pair, README `--train_log_start i`).
-# 2017-08-04/V2/Log3 appears in both, with disjoint frames.
-FORD_TRAIN_LOGS: tuple[tuple[str, tuple[tuple[int, int], ...]], ...] = (
-    ("2017-10-26/V2/Log1", ((4500, 8500),)),
-    ("2017-10-26/V2/Log2", ((0, 3150), (6000, 9200), (11000, 15000))),
-    ("2017-08-04/V2/Log3", ((0, 1500),)),
-    ("2017-10-26/V2/Log4", ((0, 7466),)),
-    ("2017-08-04/V2/Log5", ((0, 3200), (5300, 9900), (10500, 11130))),
-    ("2017-08-04/V2/Log6", ((1000, 3500), (4500, 5000), (7000, 7857))),
-)
-# The reference's test loader reads every line of the test file (its use of these ranges is
-# commented out); they are kept here for reference and for `frame_indices=` use.
-FORD_TEST_LOGS: tuple[tuple[str, tuple[tuple[int, int], ...]], ...] = (
-    ("2017-08-04/V2/Log1", ((100, 200), (5000, 5500), (7000, 8500))),
-    ("2017-08-04/V2/Log2", ((2500, 3000), (8500, 10500), (12500, 13727))),
-    ("2017-08-04/V2/Log3", ((3500, 5000),)),
-    ("2017-08-04/V2/Log4", ((1500, 2500), (4000, 4500), (7000, 9011))),
-    ("2017-10-26/V2/Log5", ((0, 3500),)),
-    ("2017-10-26/V2/Log6", ((2000, 2500), (3500, 4000))),
-)
-
-
-def paper_frame_indices(log: str, split: str) -> np.ndarray:
-    """The paper's frame (line) indices of ``log`` for ``split`` ∈ {"train", "test"}, int64."""
-    table = {"train": FORD_TRAIN_LOGS, "test": FORD_TEST_LOGS}.get(split)
-    if table is None:
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-    for name, ranges in table:
-        if name == log:
-            return np.concatenate([np.arange(a, b, dtype=np.int64) for a, b in ranges])
-    raise ValueError(
-        f"{log!r} is not one of the paper's {split} logs {[n for n, _ in table]}; "
-        f"pass frame_indices='all' or a list of line indices"
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# A small YAML reader for the calibration files (ROS message dumps and OpenCV FileStorage yaml):
-# nested block mappings, block and flow sequences (flow ones may span lines), scalars, comments.
-
-
-class YamlError(ValueError):
-    pass
-
-
-def _strip_comment(line: str) -> str:
-    out, quote = [], None
-    for i, ch in enumerate(line):
-        if quote:
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
-            break
-        out.append(ch)
-    return "".join(out).rstrip()
-
-
-def _scalar(tok: str):
-    tok = tok.strip()
-    tok = re.sub(r"^!!?[\w:.-]+\s*", "", tok)  # tags such as !!opencv-matrix, !!float
-    if len(tok) >= 2 and tok[0] == tok[-1] and tok[0] in "'\"":
-        return tok[1:-1]
-    low = tok.lower()
-    if low in ("true", "yes", "on"):
-        return True
-    if low in ("false", "no", "off"):
-        return False
-    if low in ("", "~", "null"):
-        return None
-    try:
-        return int(tok)
-    except ValueError:
-        pass
-    try:
-        return float(tok)
-    except ValueError:
-        return tok
-
-
-def _flow_list(text: str) -> list:
-    inner = text.strip()
-    if not (inner.startswith("[") and inner.endswith("]")):
-        raise YamlError(f"malformed flow sequence {text!r}")
-    inner = inner[1:-1].strip()
-    if "[" in inner or "{" in inner:
-        raise YamlError(f"nested flow collections are not supported: {text!r}")
-    return [] if not inner else [_scalar(t) for t in inner.split(",") if t.strip() != ""]
-
-
-def parse_simple_yaml(text: str, source: str = "<string>"):
-    """Parse the YAML subset of the calibration files into dicts, lists and scalars."""
-    lines: list[tuple[int, str, int]] = []  # (indent, content, line number)
-    raw = text.splitlines()
-    i = 0
-    while i < len(raw):
-        line = _strip_comment(raw[i].replace("\t", "    "))
-        lineno = i + 1
-        i += 1
-        s = line.strip()
-        if not s or s.startswith("%") or s in ("---", "..."):
-            continue
-        # join a flow sequence that spans several lines
-        while s.count("[") > s.count("]"):
-            if i >= len(raw):
-                raise YamlError(f"{source}:{lineno}: unterminated '['")
-            s += " " + _strip_comment(raw[i]).strip()
-            i += 1
-        lines.append((len(line) - len(line.lstrip(" ")), s, lineno))
-
-    def parse_block(pos: int, indent: int):
-        if pos >= len(lines):
-            return None, pos
-        if lines[pos][1].startswith("- ") or lines[pos][1] == "-":
-            out_list = []
-            while pos < len(lines) and lines[pos][0] == indent and lines[pos][1].startswith("-"):
-                item = lines[pos][1][1:].strip()
-                if not item:
-                    raise YamlError(f"{source}:{lines[pos][2]}: nested block sequences unsupported")
-                out_list.append(_flow_list(item) if item.startswith("[") else _scalar(item))
-                pos += 1
-            return out_list, pos
-        out: dict = {}
-        while pos < len(lines) and lines[pos][0] == indent:
-            _, s, lineno = lines[pos]
-            m = re.match(r"^(\"[^\"]*\"|'[^']*'|[^:]+?)\s*:(?:\s+(.*))?$", s)
-            if not m:
-                raise YamlError(f"{source}:{lineno}: expected 'key: value', got {s!r}")
-            key = str(_scalar(m.group(1)))
-            rest = (m.group(2) or "").strip()
-            rest_untagged = re.sub(r"^!!?[\w:.-]+\s*", "", rest)
-            pos += 1
-            if rest_untagged:
-                out[key] = (
-                    _flow_list(rest_untagged) if rest_untagged.startswith("[") else _scalar(rest)
-                )
-            elif pos < len(lines) and (
-                lines[pos][0] > indent
-                or (lines[pos][0] == indent and lines[pos][1].startswith("-"))
-            ):
-                out[key], pos = parse_block(pos, lines[pos][0])
-            else:
-                out[key] = None
-        if pos < len(lines) and lines[pos][0] > indent:
-            raise YamlError(f"{source}:{lines[pos][2]}: unexpected indentation")
-        return out, pos
-
-    if not lines:
-        raise YamlError(f"{source}: empty YAML document")
-    result, pos = parse_block(0, lines[0][0])
-    if pos != len(lines):
-        raise YamlError(f"{source}:{lines[pos][2]}: unexpected indentation")
-    return result
-
-
-def read_yaml_file(path: str):
-    if not os.path.isfile(path):
-        raise MissingFileError(f"calibration file {path} does not exist")
-    with open(path, encoding="utf-8", errors="strict") as f:
-        text = f.read()
-    try:
-        return parse_simple_yaml(text, source=path)
-    except YamlError as e:
-        raise CorruptFileError(f"cannot parse calibration yaml {path}: {e}") from e
-
-
-# ----------------------------------------------------------------------------------------------
-# Calibration
-
-
-def quat_wxyz_to_rotmat(q: Sequence[float]) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) → (3, 3) rotation matrix (float64, active rotation)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _unit_quat(q: Sequence[float], what: str) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    n = float(np.linalg.norm(q))
-    if not np.all(np.isfinite(q)) or abs(n - 1.0) > 1e-2:
-        raise CorruptFileError(
-            f"{what}: quaternion {q.tolist()} is not a unit quaternion (norm {n:.6g})"
-        )
-    return q / n
-
-
-@dataclass(frozen=True)
-class FordCameraCalib:
-    """Calibration of one Ford camera.
-
-    K: (3, 3) pixel intrinsics for an image of ``image_hw`` (height, width) pixels.
-    R_body_cam, t_body_cam_m: camera → body (x fwd, y right, z down), metres.
-    """
-
-    K: np.ndarray
-    image_hw: tuple[int, int]
-    R_body_cam: np.ndarray
-    t_body_cam_m: np.ndarray
-
-
-def _get(d, keys: Sequence[str], path: str):
-    cur = d
-    for k in keys:
-        if not isinstance(cur, dict) or k not in cur:
-            raise CorruptFileError(f"{path}: missing key '{'.'.join(keys)}'")
-        cur = cur[k]
-    return cur
-
-
-def read_intrinsics_yaml(path: str) -> tuple[np.ndarray, tuple[int, int]]:
-    """(K (3, 3) float64, (height, width)) from a ROS CameraInfo / camera_calibration yaml."""
-    d = read_yaml_file(path)
-    if not isinstance(d, dict):
-        raise CorruptFileError(f"{path}: expected a mapping at the top level")
-    k = None
-    for key in ("K", "k", "camera_matrix"):
-        if key in d:
-            k = d[key]
-            break
-    if k is None:
-        raise CorruptFileError(f"{path}: no camera matrix (key 'K', 'k' or 'camera_matrix')")
-    if isinstance(k, dict):
-        k = _get(k, ["data"], path)
-    try:
-        K = np.asarray(k, dtype=np.float64).reshape(3, 3)
-    except (ValueError, TypeError) as e:
-        raise CorruptFileError(f"{path}: camera matrix must have 9 numbers, got {k!r}") from e
-    hw = None
-    for hk, wk in (("height", "width"), ("image_height", "image_width")):
-        if hk in d and wk in d:
-            hw = (d[hk], d[wk])
-            break
-    if hw is None or not all(isinstance(v, int) and v > 0 for v in hw):
-        raise CorruptFileError(f"{path}: needs positive integer 'height' and 'width', got {hw!r}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
-        raise CorruptFileError(f"{path}: not a pinhole camera matrix: {K.tolist()}")
-    return K, (int(hw[0]), int(hw[1]))
-
-
-def read_extrinsics_yaml(path: str) -> tuple[np.ndarray, np.ndarray]:
-    """(R_body_cam (3, 3), t_body_cam_m (3,)) from a ROS TransformStamped yaml (camera → body)."""
-    d = read_yaml_file(path)
-    tr = _get(d, ["transform", "translation"], path)
-    rot = _get(d, ["transform", "rotation"], path)
-    try:
-        t = np.array([float(_get(tr, [a], path)) for a in "xyz"])
-        q = [float(_get(rot, [a], path)) for a in "wxyz"]
-    except (TypeError, ValueError) as e:
-        raise CorruptFileError(f"{path}: translation/rotation must be numbers: {e}") from e
-    return quat_wxyz_to_rotmat(_unit_quat(q, path)), t
-
-
-def read_camera_calib(root: str, camera: str = "FL") -> FordCameraCalib:
-    """Read ``Calibration-V2/V2/camera<Name>{Intrinsics,_body}.yaml`` under ``root``."""
-    if camera not in FORD_CAMERAS:
-        raise ValueError(f"camera must be one of {sorted(FORD_CAMERAS)}, got {camera!r}")
-    stem = FORD_CAMERAS[camera]
-    K, hw = read_intrinsics_yaml(os.path.join(root, CALIB_DIR, f"camera{stem}Intrinsics.yaml"))
-    R, t = read_extrinsics_yaml(os.path.join(root, CALIB_DIR, f"camera{stem}_body.yaml"))
-    return FordCameraCalib(K=K, image_hw=hw, R_body_cam=R, t_body_cam_m=t)
-
-
-# ----------------------------------------------------------------------------------------------
-# Geography
 
 
 def yaw_from_body_quat(q_wxyz: Sequence[float]) -> float:
     """Heading ψ in radians of the body x axis, 0 = north, clockwise positive (NED world)."""
     R = quat_wxyz_to_rotmat(q_wxyz)
     return math.atan2(R[1, 0], R[0, 0])
-
-
-# ----------------------------------------------------------------------------------------------
-# Images
-
-
-@dataclass(frozen=True)
-class FordFrame:
-    """One line of a Ford pose file."""
-
-    line_index: int
-    name: str
-    q_body_world_wxyz: tuple[float, float, float, float]
-    gps_lat_deg: float
-    gps_lon_deg: float
-    sat_lat_token: str
-    sat_lon_token: str
-    ford_offsets: tuple[float, float, float] | None  # (fu, fv, fθ) of the test file
-
-
-def read_pose_file(path: str, with_offsets: bool) -> list[FordFrame]:
-    """Parse a ``grd_sat_quaternion_latlon[_test].txt`` file (9 or 12 fields a line)."""
-    if not os.path.isfile(path):
-        raise MissingFileError(f"Ford pose file {path} does not exist")
-    want = 12 if with_offsets else 9
-    frames = []
-    with open(path, encoding="utf-8") as f:
-        lines = f.read().splitlines()
-    while lines and not lines[-1].strip():  # trailing blank lines shift no frame index
-        lines.pop()
-    for i, line in enumerate(lines):
-        fields = line.split()
-        if not fields:
-            raise SplitFileError(f"{path}:{i + 1}: empty line")
-        if len(fields) != want:
-            raise SplitFileError(
-                f"{path}:{i + 1}: expected {want} fields, got {len(fields)}: {line.strip()!r}"
-            )
-        try:
-            nums = [float(v) for v in fields[1:]]
-        except ValueError as e:
-            raise SplitFileError(f"{path}:{i + 1}: non-numeric field ({e})") from e
-        if not all(math.isfinite(v) for v in nums):
-            raise SplitFileError(f"{path}:{i + 1}: non-finite field")
-        if with_offsets and not all(-1.0 <= v <= 1.0 for v in nums[8:11]):
-            raise SplitFileError(f"{path}:{i + 1}: offsets must be in [-1, 1]: {nums[8:11]}")
-        frames.append(
-            FordFrame(
-                line_index=i,
-                name=fields[0],
-                q_body_world_wxyz=tuple(nums[0:4]),
-                gps_lat_deg=nums[4],
-                gps_lon_deg=nums[5],
-                sat_lat_token=fields[7],
-                sat_lon_token=fields[8],
-                ford_offsets=tuple(nums[8:11]) if with_offsets else None,
-            )
-        )
-    if not frames:
-        raise SplitFileError(f"Ford pose file {path} lists no frames")
-    return frames
 
 
 # ----------------------------------------------------------------------------------------------
@@ -519,6 +168,8 @@ class FordMultiAV:
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
         if preset not in PRESETS:
             raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+        if camera not in FORD_CAMERAS:
+            raise ValueError(f"camera must be one of {sorted(FORD_CAMERAS)}, got {camera!r}")
         reference = preset == "reference"
         pose_origin = pose_origin or ("body" if reference else "camera")
         if pose_origin not in ("camera", "body"):
@@ -566,7 +217,7 @@ class FordMultiAV:
         self.camera_height_m = float(camera_height_m)
 
         self.calib = read_camera_calib(root, camera)
-        self.pose_file = os.path.join(log_dir, DATA_FILE if split == "train" else DATA_FILE_TEST)
+        self.pose_file = pose_file_path(root, log, split)
         all_frames = read_pose_file(self.pose_file, with_offsets=(split == "test"))
         if frame_indices is None:
             if split == "train":
@@ -591,7 +242,7 @@ class FordMultiAV:
             )
         self.frame_indices = idx
         self.frames = [all_frames[i] for i in idx]
-        self.image_dir = os.path.join(log_dir, log.replace("/", "-") + "-" + camera)
+        self.image_dir = image_dir(root, log, camera)
         self.K = scale_intrinsics(
             self.calib.K, self.calib.image_hw, self.grd_hw, pixel_centre=self.pixel_centre_K
         ).astype(np.float32)
@@ -615,13 +266,11 @@ class FordMultiAV:
     # -- paths -----------------------------------------------------------------------------
     def ground_path(self, index: int) -> str:
         name = self.frames[self._check_index(index)].name
-        stem = name[:-4] if name.endswith(".txt") else os.path.splitext(name)[0]
-        return os.path.join(self.image_dir, stem + ".png")
+        return os.path.join(self.image_dir, ground_image_name(name))
 
     def sat_path(self, index: int) -> str:
         fr = self.frames[self._check_index(index)]
-        tile = f"{fr.sat_lat_token}_{fr.sat_lon_token}.png"
-        return os.path.join(self.root, self.log, SATMAP_DIR, tile)
+        return sat_tile_path(self.root, self.log, fr.sat_lat_token, fr.sat_lon_token)
 
     def check_files(self) -> None:
         """Raise MissingFileError naming the first missing ground image or satellite tile."""
@@ -662,7 +311,7 @@ class FordMultiAV:
         sx, sy = latlon_to_world_pixel(sat_lat, sat_lon, FORD_SAT_ZOOM, FORD_SAT_SCALE)
         # body offset in metres east/north of the tile centre
         east_m, north_m = (gx - sx) * merc_mpp, -(gy - sy) * merc_mpp
-        q = _unit_quat(fr.q_body_world_wxyz, self.describe(index))
+        q = unit_quat(fr.q_body_world_wxyz, self.describe(index))
         psi = yaw_from_body_quat(q)
         if self.pose_origin == "camera":
             cam_ned = quat_wxyz_to_rotmat(q) @ self.calib.t_body_cam_m
@@ -726,7 +375,7 @@ class FordMultiAV:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=(0.0, 0.0, 0.0),
         )
-        psi = yaw_from_body_quat(_unit_quat(fr.q_body_world_wxyz, self.describe(index)))
+        psi = yaw_from_body_quat(unit_quat(fr.q_body_world_wxyz, self.describe(index)))
         yaw_kitti = math.atan2(math.cos(psi), math.sin(psi))  # pi/2 - psi, wrapped
         return {
             "sat": np.clip(sat, 0.0, 1.0),
