@@ -275,7 +275,7 @@ def ensure_synthetic_dataset(
     interrupted generation is never mistaken for a finished one.
     """
     from hiacc_jax.data.synthetic import write_dataset
-    from hiacc_jax.data.synthetic_town import TownConfig
+    from hiacc_jax.data.synthetic.town import TownConfig
 
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     root = cache / synthetic_key(spec)

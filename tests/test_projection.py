@@ -72,7 +72,7 @@ def test_reader_labels_and_the_core_projection_agree_on_the_flat_synthetic_world
     the reader's label pose, reproduces the flat-world ground view; swapped or flipped axes do not."""
     from hiacc_jax.data import synthetic as syn
     from hiacc_jax.data.kitti import KittiCrossView
-    from hiacc_jax.data.synthetic_town import TownConfig
+    from hiacc_jax.data.synthetic.town import TownConfig
 
     out = tmp_path / "flat"
     town = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))

@@ -13,7 +13,7 @@ from hiacc_jax import mercator
 from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL as MPP
 from hiacc_jax.data import satellite_tiles as st
 from hiacc_jax.data import synthetic as syn
-from hiacc_jax.data.synthetic_town import TownConfig
+from hiacc_jax.data.synthetic.town import TownConfig
 
 TOWN = TownConfig(side_m=80.0, margin_m=56.0, road_spacing_m=(35.0, 50.0))
 DAY, DRIVE = "2000_01_01", "2000_01_01_drive_0001_sync"

@@ -273,7 +273,7 @@ def test_filter_input_errors():
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory):
     from hiacc_jax.data.synthetic import write_dataset
-    from hiacc_jax.data.synthetic_town import TownConfig
+    from hiacc_jax.data.synthetic.town import TownConfig
 
     root = tmp_path_factory.mktemp("world")
     write_dataset(

@@ -12,9 +12,9 @@ import pytest
 
 from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL as MPP
 from hiacc_jax.data import synthetic as syn
-from hiacc_jax.data.synthetic_calib import KITTI_CALIB_CAM_TO_CAM_TXT, left_color_camera
-from hiacc_jax.data.synthetic_render import CANOPY, GROUND, OBJECT, SKY, render_ground_view
-from hiacc_jax.data.synthetic_town import OBJ_BUILDING, OBJ_NONE, Town, TownConfig
+from hiacc_jax.data.synthetic.calib import KITTI_CALIB_CAM_TO_CAM_TXT, left_color_camera
+from hiacc_jax.data.synthetic.render import CANOPY, GROUND, OBJECT, SKY, render_ground_view
+from hiacc_jax.data.synthetic.town import OBJ_BUILDING, OBJ_NONE, Town, TownConfig
 
 DATA = Path(__file__).parent / "data" / "synthetic"
 TINY = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))

@@ -19,7 +19,7 @@ from hiacc_jax import evaluate as ev
 from hiacc_jax import train as tr
 from hiacc_jax.config import LMConfig
 from hiacc_jax.data import synthetic as syn
-from hiacc_jax.data.synthetic_town import TownConfig
+from hiacc_jax.data.synthetic.town import TownConfig
 from hiacc_jax.models.localizer import ModelConfig
 from hiacc_jax.models.unet import UNetConfig
 

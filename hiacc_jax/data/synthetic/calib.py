@@ -3,7 +3,8 @@
 
 A verbatim copy of a KITTI ``calib_cam_to_cam.txt`` (a 1224x370 rectified day; source:
 ``shared/kitti_format/calib_cam_to_cam.txt``), embedded as text so the package needs no data files.
-The synthetic dataset writes it unchanged as ``raw_data/<day>/calib_cam_to_cam.txt``.
+The synthetic dataset writes it unchanged as ``raw_data/<day>/calib_cam_to_cam.txt``, or, for
+resized ground images, with the left colour camera's lines rewritten (`calibration_text`).
 """
 
 import numpy as np
@@ -67,3 +68,44 @@ def left_color_camera(text: str = KITTI_CALIB_CAM_TO_CAM_TXT) -> tuple[np.ndarra
     k = c["P_rect_02"].reshape(3, 4)[:, :3].copy()
     w, h = c["S_rect_02"]
     return k, (int(round(h)), int(round(w)))
+
+
+def kitti_camera(scale: float = 1.0) -> tuple[np.ndarray, tuple[int, int]]:
+    """K (3, 3) and (H, W) of the real calibration's left colour camera, optionally resized.
+
+    For scale != 1 the image is (round(H·scale), round(W·scale)) and K is rescaled pixel-centre
+    consistently: ``f' = f·s``, ``c' = (c + 0.5)·s - 0.5`` per axis, with s = W'/W (resp. H'/H)."""
+    K, (h, w) = left_color_camera()
+    if scale == 1.0:
+        return K, (h, w)
+    if not 0 < scale <= 4:
+        raise ValueError(f"ground scale {scale} must be in (0, 4]")
+    h2, w2 = max(int(round(h * scale)), 8), max(int(round(w * scale)), 8)
+    K = K.copy()
+    for axis, s in ((0, w2 / w), (1, h2 / h)):
+        K[axis, axis] *= s
+        K[axis, 2] = (K[axis, 2] + 0.5) * s - 0.5
+    return K, (h2, w2)
+
+
+def calibration_text(scale: float = 1.0) -> str:
+    """The ``calib_cam_to_cam.txt`` written per day: the real file for scale 1; otherwise the real
+    file with P_rect_02 and S_rect_02 rewritten for the resized ground image (`kitti_camera`)."""
+    if scale == 1.0:
+        return KITTI_CALIB_CAM_TO_CAM_TXT
+    K, (h, w) = kitti_camera(scale)
+    lines = []
+    for line in KITTI_CALIB_CAM_TO_CAM_TXT.splitlines():
+        key = line.split(":")[0]
+        if key == "S_rect_02":
+            line = f"S_rect_02: {float(w):e} {float(h):e}"
+        elif key == "P_rect_02":
+            p = np.array([float(t) for t in line.split(":")[1].split()]).reshape(3, 4)
+            t = p[:, 3].copy()
+            for axis, s in ((0, K[0, 0] / p[0, 0]), (1, K[1, 1] / p[1, 1])):
+                t[axis] = t[axis] * s + (K[axis, 2] - p[axis, 2] * s) * t[2]
+            p[:, :3] = K
+            p[:, 3] = t
+            line = "P_rect_02: " + " ".join(f"{v:e}" for v in p.ravel())
+        lines.append(line)
+    return "\n".join(lines) + "\n"

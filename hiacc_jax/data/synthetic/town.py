@@ -1,7 +1,7 @@
 """Procedural 2.5-D town for the synthetic world: layout and rasters (numpy + opencv).
 
 Frames and units: a local east/north frame in metres (E east, N north, origin at the town centre;
-see `hiacc_jax.data.synthetic` for its mapping to lat/lon). The town is laid out in a rotated
+see `hiacc_jax.data.synthetic.world` for its mapping to lat/lon). The town is laid out in a rotated
 "street frame" (a, b): ``E = a cos(phi) - b sin(phi)``, ``N = a sin(phi) + b cos(phi)``.
 
 Rasters are north-up with square cells of ``mpp`` metres; the centre of cell (row i, col j) is at
@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL
+from hiacc_jax.data.synthetic.noise import fbm
 
 OBJ_NONE, OBJ_BUILDING, OBJ_CAR, OBJ_TRUNK, OBJ_KERB = 0, 1, 2, 3, 4
 SIDEWALK_WIDTH_M = 2.5
@@ -86,53 +87,6 @@ class Town:
         e = np.asarray(e)
         n = np.asarray(n)
         return e * c + n * s, -e * s + n * c
-
-
-# ----------------------------------------------------------------------------------------------
-# Noise
-
-
-def fbm(shape, rng: np.random.Generator, scales_px, weights) -> np.ndarray:
-    """Multi-scale value noise (float32, roughly zero mean, unit-ish std) on a (h, w) grid."""
-    h, w = shape
-    out = np.zeros((h, w), np.float32)
-    for sc, wt in zip(scales_px, weights, strict=True):
-        gh, gw = max(int(h / sc) + 3, 2), max(int(w / sc) + 3, 2)
-        g = rng.standard_normal((gh, gw)).astype(np.float32)
-        up = cv2.resize(g, (int(gw * sc), int(gh * sc)), interpolation=cv2.INTER_CUBIC)
-        out += wt * up[:h, :w]
-    return out
-
-
-def hash_noise(i, j, seed: int) -> np.ndarray:
-    """Deterministic uniform [0, 1) values for integer lattice points (i, j) (int64 arrays)."""
-    x = (np.asarray(i, np.int64) * np.int64(73856093)) ^ (
-        np.asarray(j, np.int64) * np.int64(19349663)
-    )
-    x = (x ^ np.int64((int(seed) * 83492791 + 12345) % (1 << 62))).astype(np.uint64)
-    x ^= x >> np.uint64(33)
-    x *= np.uint64(0xFF51AFD7ED558CCD)
-    x ^= x >> np.uint64(33)
-    x *= np.uint64(0xC4CEB9FE1A85EC53)
-    x ^= x >> np.uint64(33)
-    return (x >> np.uint64(11)).astype(np.float64) / float(1 << 53)
-
-
-def value_noise(x, y, cell: float, seed: int) -> np.ndarray:
-    """Smooth value noise in [0, 1) at continuous points (x, y) (same units as `cell`)."""
-    gx = np.asarray(x, np.float64) / cell
-    gy = np.asarray(y, np.float64) / cell
-    ix = np.floor(gx).astype(np.int64)
-    iy = np.floor(gy).astype(np.int64)
-    fx = gx - ix
-    fy = gy - iy
-    fx = fx * fx * (3 - 2 * fx)
-    fy = fy * fy * (3 - 2 * fy)
-    v00 = hash_noise(ix, iy, seed)
-    v10 = hash_noise(ix + 1, iy, seed)
-    v01 = hash_noise(ix, iy + 1, seed)
-    v11 = hash_noise(ix + 1, iy + 1, seed)
-    return (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
 
 
 # ----------------------------------------------------------------------------------------------

@@ -22,13 +22,13 @@ import cv2
 import numpy as np
 
 from hiacc_jax.data.satellite_tiles import bilinear_sample
-from hiacc_jax.data.synthetic_town import (
+from hiacc_jax.data.synthetic.noise import value_noise
+from hiacc_jax.data.synthetic.town import (
     OBJ_BUILDING,
     OBJ_CAR,
     OBJ_KERB,
     OBJ_TRUNK,
     Town,
-    value_noise,
 )
 
 SKY = 0

@@ -1,0 +1,54 @@
+"""The command line of the synthetic dataset writer: ``python -m hiacc_jax.data.synthetic``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from hiacc_jax.data.synthetic.dataset import write_dataset
+from hiacc_jax.data.synthetic.town import TownConfig
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m hiacc_jax.data.synthetic",
+        description="The synthetic world: a procedural 2.5-D town rendered as satellite tiles and "
+        "KITTI-like views.",
+    )
+    ap.add_argument("out", help="output root (KITTI layout is written under it)")
+    ap.add_argument("--frames", type=int, default=300, help="total frames over train/test1/test2")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--frames-per-drive", type=int, default=20)
+    ap.add_argument(
+        "--town-side", type=float, default=TownConfig.side_m, help="built square side (m)"
+    )
+    ap.add_argument(
+        "--ground-scale", type=float, default=1.0, help="ground image scale vs 1224x370"
+    )
+    ap.add_argument("--workers", type=int, default=1, help="rendering processes")
+    ap.add_argument(
+        "--orthophotos", action="store_true", help="also write orthophoto/<day>.png + .pgw"
+    )
+    ap.add_argument(
+        "--no-objects", action="store_true", help="flat world: nothing above the ground"
+    )
+    ap.add_argument("--no-photometric", action="store_true", help="no domain gap (raw albedo)")
+    ap.add_argument("--overwrite", action="store_true", help="replace a dataset already in OUT")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    summary = write_dataset(
+        args.out,
+        frames=args.frames,
+        seed=args.seed,
+        frames_per_drive=args.frames_per_drive,
+        town=TownConfig(side_m=args.town_side),
+        ground_scale=args.ground_scale,
+        workers=args.workers,
+        orthophotos=args.orthophotos,
+        progress=not args.quiet,
+        objects=not args.no_objects,
+        photometric=not args.no_photometric,
+        overwrite=args.overwrite,
+    )
+    print(json.dumps({k: summary[k] for k in ("frames", "ground_hw", "seconds")}))
+    return 0
