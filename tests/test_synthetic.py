@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -14,7 +15,7 @@ from hiacc_jax.constants import KITTI_SAT_METERS_PER_PIXEL as MPP
 from hiacc_jax.data import synthetic as syn
 from hiacc_jax.data.synthetic.calib import KITTI_CALIB_CAM_TO_CAM_TXT, left_color_camera
 from hiacc_jax.data.synthetic.render import CANOPY, GROUND, OBJECT, SKY, render_ground_view
-from hiacc_jax.data.synthetic.town import OBJ_BUILDING, OBJ_NONE, Town, TownConfig
+from hiacc_jax.data.synthetic.town import OBJ_BUILDING, OBJ_NONE, Town, TownConfig, generate_town
 
 DATA = Path(__file__).parent / "data" / "synthetic"
 TINY = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
@@ -152,6 +153,45 @@ def test_seeds_give_different_towns():
     assert np.mean(a.town.layers["obj_height"] != b.town.layers["obj_height"]) > 0.1
     assert np.abs(a.town.layers["top_albedo"] - b.town.layers["top_albedo"]).mean() > 0.03
     assert a.origin_latlon != b.origin_latlon
+
+
+def _town_digest(town: Town) -> str:
+    """sha256 of all a town holds: frame, roads, every raster (name, dtype, shape, bytes)."""
+    h = hashlib.sha256()
+    for v in (town.angle_rad, town.e0, town.n0, town.mpp, town.size_px):
+        h.update(repr(v).encode())
+
+    def add(a):
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+
+    for road in town.roads:
+        add(road.centre_en)
+        h.update(repr((road.lanes_per_dir, road.parking, road.straight)).encode())
+    for name in sorted(town.layers):
+        h.update(name.encode())
+        add(town.layers[name])
+    return h.hexdigest()
+
+
+# Digests of the towns made by generate_town before it was cut into one function per layer
+# (commit b95082c): the refactor, and any later one, must keep every byte.
+TOWN_DIGESTS = [
+    (TINY, 0, "a730ee7cc5c4d15b2ed58fa69f655c68accfbcf7b9114e374ca43524f4ef6b16"),
+    (TINY, 21, "fd4e661a0f8471d4ee1a0715062531261b076d7da1c74876027be8ac9a2f7310"),
+    (syn.SMALL_TOWN, 4, "454e1628cbaec6b24fe46f66113ab01b157e61da82830c9a7febb949b8f16f51"),
+    (
+        TownConfig(side_m=160.0, curved_road=False, tree_density=2.0, car_density=0.5),
+        1,
+        "585a441d7b72b45bc9765d2a2effb17f11c8d57dea764592fba6c33371a8be99",
+    ),
+]
+
+
+@pytest.mark.parametrize(("config", "seed", "digest"), TOWN_DIGESTS)
+def test_town_of_a_seed_is_byte_identical(config, seed, digest):
+    assert _town_digest(generate_town(seed, config)) == digest
 
 
 def test_test2_town_differs_from_train_town(dataset):
