@@ -161,7 +161,12 @@ def _positions(lo: float, hi: float, spacing, rng) -> list[float]:
 
 
 def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
-    """Generate a town deterministically from `seed`. See the module docstring for the layers."""
+    """Generate a town deterministically from `seed`. See the module docstring for the layers.
+
+    One generator drives every layer, in this order (each layer's draws follow the previous
+    layer's, so reordering them changes the town): the street frame, the road grid, the ground
+    texture, the blocks' contents, the markings, the street trees and parked cars, the canopies.
+    """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7001]))
     cfg = config
     extent = cfg.side_m / 2 + cfg.margin_m
@@ -169,12 +174,98 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     half = (n - 1) / 2 * cfg.mpp
     angle = float(rng.uniform(-math.pi / 2, math.pi / 2))
     town = Town(config=cfg, angle_rad=angle, e0=-half, n0=half, mpp=cfg.mpp, roads=[], size_px=n)
+    ab_to_en = _street_to_en(angle)
+    grid = _lay_out_roads(rng, cfg, extent, ab_to_en)
+    town.roads = grid.roads
+    canvas = _Canvas(town)
+    r = _ground_texture(rng, n, cfg.mpp)
+    blocks = _fill_blocks(rng, cfg, grid, ab_to_en)
+    _paint_open_areas(r, canvas, blocks.areas, cfg.mpp)
+    walk, road_mask = _paint_roads(r, canvas, grid.roads)
+    _paint_markings(rng, r, canvas, grid, road_mask, ab_to_en)
+    _raise_kerbs(r, walk & ~road_mask)
+    street_trees, parked_cars = _line_streets(rng, cfg, grid, ab_to_en)
+    r.sat_height = r.obj_height.copy()
+    r.top = r.ground.copy()
+    _raster_buildings(r, canvas, town, blocks.buildings, ~(walk | road_mask), ab_to_en)
+    _raster_cars(r, canvas, blocks.cars + parked_cars)
+    _raster_trees(rng, r, canvas, blocks.trees + street_trees, ab_to_en)
+
+    np.clip(r.ground, 0, 1, out=r.ground)
+    np.clip(r.top, 0, 1, out=r.top)
+    town.layers = dict(
+        ground_albedo=r.ground,
+        top_albedo=r.top,
+        obj_height=r.obj_height,
+        obj_type=r.obj_type,
+        obj_color=np.clip(r.obj_color, 0, 1),
+        sat_height=np.maximum(r.sat_height, r.canopy_top),
+        canopy_top=r.canopy_top,
+        canopy_bottom=r.canopy_bottom,
+    )
+    return town
+
+
+def _street_to_en(angle: float):
+    """The map (N, 2) street-frame (a, b) metres -> E/N metres of a town turned by `angle`."""
     ca, sa = math.cos(angle), math.sin(angle)
 
     def ab_to_en(pts):
         pts = np.asarray(pts, np.float64)
         return np.stack([pts[:, 0] * ca - pts[:, 1] * sa, pts[:, 0] * sa + pts[:, 1] * ca], 1)
 
+    return ab_to_en
+
+
+@dataclass
+class _Grid:
+    """The road network: ``roads`` = the roads at constant a (positions ``a_roads``, half-widths
+    ``hw_a``), then those at constant b (``b_roads``, ``hw_b``), then the curved road if any
+    (``curve_b`` = (mid b, amplitude, wavelength, phase) of its sine, else None). Street metres."""
+
+    roads: list[Road]
+    a_roads: list[float]
+    b_roads: list[float]
+    hw_a: list[float]
+    hw_b: list[float]
+    curve_b: tuple[float, float, float, float] | None
+    lo: float  # the built square is [lo, hi]^2 in (a, b)
+    hi: float
+
+
+@dataclass
+class _Blocks:
+    """What fills the blocks between the roads (street-frame buildings and trees, E/N cars and
+    areas). buildings: (poly_ab, height, roof rgb, facade rgb, pitched); trees: (a, b, radius,
+    top, bottom); cars: (poly_en, colour, in_satellite, cabin poly_en); areas: (kind, poly_en, ...)
+    with kind "park", "path", "field" (+ furrow angle), "lot" or "stall", painted in order."""
+
+    buildings: list = field(default_factory=list)
+    trees: list = field(default_factory=list)
+    cars: list = field(default_factory=list)
+    areas: list = field(default_factory=list)
+
+
+@dataclass
+class _Rasters:
+    """The layers being painted (see the module docstring; top and sat_height are copies of the
+    ground and of the solids made once the ground and kerbs are done)."""
+
+    ground: np.ndarray
+    meso: np.ndarray  # texture noise at 2-6 m, reused by later layers
+    micro: np.ndarray  # per-cell noise
+    obj_height: np.ndarray
+    obj_type: np.ndarray
+    obj_color: np.ndarray
+    top: np.ndarray | None = None
+    sat_height: np.ndarray | None = None
+    canopy_top: np.ndarray | None = None
+    canopy_bottom: np.ndarray | None = None
+
+
+def _lay_out_roads(rng, cfg: TownConfig, extent: float, ab_to_en) -> _Grid:
+    """Straight roads at random spacings along a and b, each with 1-2 lanes a way and maybe
+    parking, plus a sine-shaped road between two b roads (``cfg.curved_road``)."""
     lo, hi = -cfg.side_m / 2, cfg.side_m / 2
     far = extent * 1.5
     a_roads = _positions(lo, hi, cfg.road_spacing_m, rng)  # roads at constant a (along b)
@@ -183,10 +274,11 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
         raise ValueError(
             f"town side {cfg.side_m} m too small for road spacing {cfg.road_spacing_m}"
         )
+    roads = []
     s = np.arange(-far, far + 1e-9, 2.0)
     for a in a_roads:
         lanes = int(rng.choice([1, 1, 2]))
-        town.roads.append(
+        roads.append(
             Road(
                 ab_to_en(np.stack([np.full_like(s, a), s], 1)),
                 lanes,
@@ -196,7 +288,7 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
         )
     for b in b_roads:
         lanes = int(rng.choice([1, 1, 2]))
-        town.roads.append(
+        roads.append(
             Road(
                 ab_to_en(np.stack([s, np.full_like(s, b)], 1)),
                 lanes,
@@ -215,12 +307,15 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
             mid = 0.5 * (b_roads[k] + b_roads[k + 1])
             ss = np.arange(-far, far + 1e-9, 1.0)
             bb = mid + amp * np.sin(2 * math.pi * ss / wl + ph)
-            town.roads.append(Road(ab_to_en(np.stack([ss, bb], 1)), 1, False, False))
+            roads.append(Road(ab_to_en(np.stack([ss, bb], 1)), 1, False, False))
             curve_b = (mid, amp, wl, ph)
+    hw_a = [roads[i].half_width_m for i in range(len(a_roads))]
+    hw_b = [roads[len(a_roads) + i].half_width_m for i in range(len(b_roads))]
+    return _Grid(roads, a_roads, b_roads, hw_a, hw_b, curve_b, lo, hi)
 
-    L = {}
-    # ---- open ground: grass / soil mixture with texture at several scales
-    mpp = cfg.mpp
+
+def _ground_texture(rng, n: int, mpp: float) -> _Rasters:
+    """Open ground: a grass / soil mixture with texture at several scales; empty solids."""
     macro = fbm((n, n), rng, [120 / mpp, 30 / mpp], [1.0, 0.5])
     meso = fbm((n, n), rng, [6 / mpp, 2 / mpp], [0.6, 0.4])
     micro = rng.standard_normal((n, n)).astype(np.float32)
@@ -229,24 +324,26 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     mix = np.clip(0.5 + 0.35 * macro + 0.15 * meso, 0, 1)[..., None]
     ground = grass * (1 - mix) + soil * mix
     ground = ground * (1 + 0.12 * meso[..., None] + 0.05 * micro[..., None])
-    ground = ground.astype(np.float32)
+    return _Rasters(
+        ground=ground.astype(np.float32),
+        meso=meso,
+        micro=micro,
+        obj_height=np.zeros((n, n), np.float32),
+        obj_type=np.zeros((n, n), np.uint8),
+        obj_color=np.zeros((n, n, 3), np.float32),
+    )
 
-    canvas = _Canvas(town)
-    obj_h = np.zeros((n, n), np.float32)
-    obj_t = np.zeros((n, n), np.uint8)
-    obj_c = np.zeros((n, n, 3), np.float32)
 
-    # ---- blocks between grid roads
-    a_edges = [lo - 40.0, *a_roads, hi + 40.0]
-    b_edges = [lo - 40.0, *b_roads, hi + 40.0]
-    hw_a = [town.roads[i].half_width_m for i in range(len(a_roads))]
-    hw_b = [town.roads[len(a_roads) + i].half_width_m for i in range(len(b_roads))]
-    hw_a_e = [0.0, *hw_a, 0.0]
-    hw_b_e = [0.0, *hw_b, 0.0]
-    buildings = []  # (poly_en, height, roof rgb, facade rgb, pitched)
-    trees = []  # (e, n, radius, top, bottom)
-    cars = []  # (poly_en, heading-ab-axis, colour, in_satellite)
-    lots = []
+def _fill_blocks(rng, cfg: TownConfig, grid: _Grid, ab_to_en) -> _Blocks:
+    """Each block between the grid roads (inside their sidewalks) becomes buildings (with
+    courtyard trees), a park (trees, a sand path), a ploughed field or a parking lot (stalls,
+    parked cars)."""
+    lo, hi = grid.lo, grid.hi
+    a_edges = [lo - 40.0, *grid.a_roads, hi + 40.0]
+    b_edges = [lo - 40.0, *grid.b_roads, hi + 40.0]
+    hw_a_e = [0.0, *grid.hw_a, 0.0]
+    hw_b_e = [0.0, *grid.hw_b, 0.0]
+    out = _Blocks()
     for i in range(len(a_edges) - 1):
         for j in range(len(b_edges) - 1):
             sw = SIDEWALK_WIDTH_M
@@ -258,97 +355,100 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
                 continue
             kind = rng.choice(["buildings", "park", "field", "lot"], p=[0.62, 0.16, 0.1, 0.12])
             if kind == "buildings":
-                _block_buildings(rng, a0, a1, b0, b1, buildings, trees, cfg)
+                _block_buildings(rng, a0, a1, b0, b1, out.buildings, out.trees, cfg)
             elif kind == "park":
-                poly = ab_to_en(_rect_ab(a0, a1, b0, b1))
-                sl = canvas.bbox_mask(poly)
-                if sl is not None:
-                    rs, cs, m = sl
-                    ground[rs, cs][m] = ground[rs, cs][m] * 0.6 + np.array([0.2, 0.42, 0.12]) * 0.4
+                out.areas.append(("park", ab_to_en(_rect_ab(a0, a1, b0, b1))))
                 area = (a1 - a0) * (b1 - b0)
                 for _ in range(int(area / 90 * cfg.tree_density)):
-                    trees.append((rng.uniform(a0, a1), rng.uniform(b0, b1), *_tree_dims(rng)))
+                    out.trees.append((rng.uniform(a0, a1), rng.uniform(b0, b1), *_tree_dims(rng)))
                 # a sand path across the park
                 pa = rng.uniform(a0, a1)
-                lots.append(("path", ab_to_en(_rect_ab(pa - 1.2, pa + 1.2, b0, b1))))
+                out.areas.append(("path", ab_to_en(_rect_ab(pa - 1.2, pa + 1.2, b0, b1))))
             elif kind == "field":
-                lots.append(("field", ab_to_en(_rect_ab(a0, a1, b0, b1)), rng.uniform(0, math.pi)))
-            else:
-                lots.append(("lot", ab_to_en(_rect_ab(a0, a1, b0, b1))))
-                stall_w = 2.6
-                for row_b in np.arange(b0 + 3.0, b1 - 2.5, 12.0):
-                    for a in np.arange(a0 + 1.5, a1 - 1.5, stall_w):
-                        lots.append(
-                            (
-                                "stall",
-                                ab_to_en(_rect_ab(a - 0.06, a + 0.06, row_b - 2.5, row_b + 2.5)),
-                            )
-                        )
-                        if rng.random() < 0.55 * cfg.car_density and a + stall_w < a1 - 1.5:
-                            cars.append(
-                                _car(
-                                    rng,
-                                    a + stall_w / 2,
-                                    row_b,
-                                    False,
-                                    ab_to_en,
-                                    rng.random() < 0.75,
-                                )
-                            )
-
-    # ---- paint lots, parks' paths, fields
-    for item in lots:
-        if item[0] == "lot":
-            sl = canvas.bbox_mask(item[1])
-            if sl:
-                rs, cs, m = sl
-                ground[rs, cs][m] = 0.3 + 0.02 * micro[rs, cs][m][:, None]
-        elif item[0] == "stall":
-            sl = canvas.bbox_mask(item[1])
-            if sl:
-                rs, cs, m = sl
-                ground[rs, cs][m] = 0.8
-        elif item[0] == "path":
-            sl = canvas.bbox_mask(item[1])
-            if sl:
-                rs, cs, m = sl
-                ground[rs, cs][m] = np.array([0.62, 0.55, 0.42], np.float32)
-        elif item[0] == "field":
-            sl = canvas.bbox_mask(item[1])
-            if sl:
-                rs, cs, m = sl
-                rr, cc = np.nonzero(m)
-                rr = (rr + rs.start) * mpp
-                cc = (cc + cs.start) * mpp
-                fur = 0.5 + 0.5 * np.sin(
-                    2 * math.pi * (cc * math.cos(item[2]) + rr * math.sin(item[2])) / 1.6
+                out.areas.append(
+                    ("field", ab_to_en(_rect_ab(a0, a1, b0, b1)), rng.uniform(0, math.pi))
                 )
-                col = np.array([0.45, 0.37, 0.26], np.float32) * (0.8 + 0.3 * fur[:, None])
-                ground[rs, cs][m] = col.astype(np.float32)
+            else:
+                _parking_lot(rng, cfg, a0, a1, b0, b1, ab_to_en, out)
+    return out
 
-    # ---- roads: sidewalks, carriageways, markings, crossings
-    road_mask = np.zeros((n, n), bool)
+
+def _parking_lot(rng, cfg: TownConfig, a0, a1, b0, b1, ab_to_en, out: _Blocks) -> None:
+    """A paved lot with rows of stall lines and cars in some stalls."""
+    out.areas.append(("lot", ab_to_en(_rect_ab(a0, a1, b0, b1))))
+    stall_w = 2.6
+    for row_b in np.arange(b0 + 3.0, b1 - 2.5, 12.0):
+        for a in np.arange(a0 + 1.5, a1 - 1.5, stall_w):
+            out.areas.append(
+                ("stall", ab_to_en(_rect_ab(a - 0.06, a + 0.06, row_b - 2.5, row_b + 2.5)))
+            )
+            if rng.random() < 0.55 * cfg.car_density and a + stall_w < a1 - 1.5:
+                out.cars.append(
+                    _car(rng, a + stall_w / 2, row_b, False, ab_to_en, rng.random() < 0.75)
+                )
+
+
+def _paint_open_areas(r: _Rasters, canvas: _Canvas, areas: list, mpp: float) -> None:
+    """Parks' grass, their paths, ploughed fields, parking lots and their stall lines."""
+    ground, micro = r.ground, r.micro
+    for item in areas:
+        sl = canvas.bbox_mask(item[1])
+        if not sl:
+            continue
+        rs, cs, m = sl
+        if item[0] == "park":
+            ground[rs, cs][m] = ground[rs, cs][m] * 0.6 + np.array([0.2, 0.42, 0.12]) * 0.4
+        elif item[0] == "lot":
+            ground[rs, cs][m] = 0.3 + 0.02 * micro[rs, cs][m][:, None]
+        elif item[0] == "stall":
+            ground[rs, cs][m] = 0.8
+        elif item[0] == "path":
+            ground[rs, cs][m] = np.array([0.62, 0.55, 0.42], np.float32)
+        elif item[0] == "field":
+            rr, cc = np.nonzero(m)
+            rr = (rr + rs.start) * mpp
+            cc = (cc + cs.start) * mpp
+            fur = 0.5 + 0.5 * np.sin(
+                2 * math.pi * (cc * math.cos(item[2]) + rr * math.sin(item[2])) / 1.6
+            )
+            col = np.array([0.45, 0.37, 0.26], np.float32) * (0.8 + 0.3 * fur[:, None])
+            ground[rs, cs][m] = col.astype(np.float32)
+
+
+def _paint_roads(r: _Rasters, canvas: _Canvas, roads: list[Road]) -> tuple[np.ndarray, np.ndarray]:
+    """Sidewalks along every road, then the carriageways' asphalt over them.
+
+    Returns (sidewalk band incl. the carriageway, carriageway) bool (n, n) masks."""
+    ground, meso, micro = r.ground, r.meso, r.micro
     walk_polys = []
-    for rd in town.roads:
+    for rd in roads:
         hw = rd.half_width_m
         walk_polys.append(_strip(rd.centre_en, hw + SIDEWALK_WIDTH_M, -hw - SIDEWALK_WIDTH_M))
     walk = canvas.mask(walk_polys)
     sidewalk_col = np.array([0.56, 0.55, 0.52], np.float32)
     ground[walk] = sidewalk_col * (1 + 0.04 * micro[walk][:, None]) + 0.03 * meso[walk][:, None]
-    for rd in town.roads:
+    road_mask = np.zeros(walk.shape, bool)
+    for rd in roads:
         hw = rd.half_width_m
         road_mask |= canvas.mask([_strip(rd.centre_en, hw, -hw)])
     asphalt = (0.27 + 0.025 * meso + 0.015 * micro)[..., None] * np.array(
         [1.0, 1.0, 1.04], np.float32
     )
     ground[road_mask] = asphalt[road_mask]
+    return walk, road_mask
+
+
+def _paint_markings(
+    rng, r: _Rasters, canvas: _Canvas, grid: _Grid, road_mask: np.ndarray, ab_to_en
+) -> None:
+    """Centre, lane and edge lines, cleared inside intersections, and zebra crossings on the arms
+    of some intersections; only on the carriageway."""
     marks = []
-    for rd in town.roads:
+    for rd in grid.roads:
         marks += _road_markings(rd, rng)
     mark_mask = canvas.mask(marks)
-    # intersections: clear markings, then zebra crossings on some approaches
-    crossings = _intersections(town.roads, a_roads, b_roads, curve_b, ab_to_en)
-    inter_mask = np.zeros((n, n), bool)
+    crossings = _intersections(grid.roads, grid.a_roads, grid.b_roads, grid.curve_b, ab_to_en)
+    inter_mask = np.zeros(road_mask.shape, bool)
     zebras = []
     for (ce, cn), r_clear, arms in crossings:
         sl = canvas.disk(ce, cn, r_clear)
@@ -361,22 +461,31 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     mark_mask &= ~inter_mask
     mark_mask |= canvas.mask(zebras)
     mark_mask &= road_mask
-    ground[mark_mask] = np.array([0.86, 0.86, 0.84], np.float32) * (
-        1 + 0.03 * micro[mark_mask][:, None]
+    r.ground[mark_mask] = np.array([0.86, 0.86, 0.84], np.float32) * (
+        1 + 0.03 * r.micro[mark_mask][:, None]
     )
-    # raised sidewalks (kerb objects)
-    kerb = walk & ~road_mask
-    obj_h[kerb] = SIDEWALK_HEIGHT_M
-    obj_t[kerb] = OBJ_KERB
-    obj_c[kerb] = np.array([0.62, 0.61, 0.58], np.float32)
-    # street trees along sidewalks (outer edge), parked cars in the parking strip
-    for idx, rd in enumerate(town.roads):
+
+
+def _raise_kerbs(r: _Rasters, kerb: np.ndarray) -> None:
+    """Sidewalks outside the carriageway are raised (kerb objects)."""
+    r.obj_height[kerb] = SIDEWALK_HEIGHT_M
+    r.obj_type[kerb] = OBJ_KERB
+    r.obj_color[kerb] = np.array([0.62, 0.61, 0.58], np.float32)
+
+
+def _line_streets(rng, cfg: TownConfig, grid: _Grid, ab_to_en) -> tuple[list, list]:
+    """Street trees along the sidewalks' outer edge of some straight roads and cars in the
+    parking strips, both kept away from the crossings. Returns (trees, cars) as in `_Blocks`."""
+    trees, cars = [], []
+    lo, hi = grid.lo, grid.hi
+    a_roads, b_roads = grid.a_roads, grid.b_roads
+    for idx, rd in enumerate(grid.roads):
         if not rd.straight:
             continue
         const_a = idx < len(a_roads)
         pos = a_roads[idx] if const_a else b_roads[idx - len(a_roads)]
         cross = b_roads if const_a else a_roads
-        cross_hw = hw_b if const_a else hw_a
+        cross_hw = grid.hw_b if const_a else grid.hw_a
         hw = rd.half_width_m
         if rng.random() < 0.6:
             spacing = rng.uniform(8, 13) / max(cfg.tree_density, 1e-3)
@@ -399,22 +508,26 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
                     off = side * (hw - PARKING_WIDTH_M / 2)
                     ab = (pos + off, t) if const_a else (t, pos + off)
                     cars.append(_car(rng, ab[0], ab[1], not const_a, ab_to_en, rng.random() < 0.75))
+    return trees, cars
 
-    sat_h = obj_h.copy()
-    top = ground.copy()
-    # ---- buildings
-    not_road = ~(walk | road_mask)
+
+def _raster_buildings(
+    r: _Rasters, canvas: _Canvas, town: Town, buildings: list, buildable: np.ndarray, ab_to_en
+) -> None:
+    """Footprints (off the sidewalks and roads) as solids with facade colours; roofs on top,
+    pitched ones as two halves lit differently."""
+    mpp = town.mpp
     for poly_ab, height, roof, facade, pitched in buildings:
         poly = ab_to_en(poly_ab)
         sl = canvas.bbox_mask(poly)
         if sl is None:
             continue
         rs, cs, m = sl
-        m = m & not_road[rs, cs]
-        obj_h[rs, cs][m] = height
-        sat_h[rs, cs][m] = height
-        obj_t[rs, cs][m] = OBJ_BUILDING
-        obj_c[rs, cs][m] = facade
+        m = m & buildable[rs, cs]
+        r.obj_height[rs, cs][m] = height
+        r.sat_height[rs, cs][m] = height
+        r.obj_type[rs, cs][m] = OBJ_BUILDING
+        r.obj_color[rs, cs][m] = facade
         rr, cc = np.nonzero(m)
         roof_px = np.broadcast_to(roof, (rr.size, 3)).copy()
         if pitched:
@@ -424,30 +537,37 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
             (a0, b0), (a1, b1) = poly_ab.min(0), poly_ab.max(0)
             side = (pa > (a0 + a1) / 2) if (a1 - a0) < (b1 - b0) else (pb > (b0 + b1) / 2)
             roof_px *= np.where(side, 1.15, 0.8)[:, None]
-        roof_px *= 1 + 0.05 * micro[rs, cs][m][:, None]
-        top[rs, cs][m] = roof_px
-    # ---- cars
+        roof_px *= 1 + 0.05 * r.micro[rs, cs][m][:, None]
+        r.top[rs, cs][m] = roof_px
+
+
+def _raster_cars(r: _Rasters, canvas: _Canvas, cars: list) -> None:
+    """Car bodies (1 m) with a cabin (1.45 m) on top; on the satellite's day only some."""
     for poly, col, in_sat, poly_cabin in cars:
         sl = canvas.bbox_mask(poly)
         if sl is None:
             continue
         rs, cs, m = sl
-        obj_h[rs, cs][m] = 1.0
-        obj_t[rs, cs][m] = OBJ_CAR
-        obj_c[rs, cs][m] = col
+        r.obj_height[rs, cs][m] = 1.0
+        r.obj_type[rs, cs][m] = OBJ_CAR
+        r.obj_color[rs, cs][m] = col
         if in_sat:
-            sat_h[rs, cs][m] = 1.0
-            top[rs, cs][m] = col
+            r.sat_height[rs, cs][m] = 1.0
+            r.top[rs, cs][m] = col
         sl2 = canvas.bbox_mask(poly_cabin)
         if sl2 is None:
             continue
         rs, cs, m = sl2
-        m = m & (obj_t[rs, cs] == OBJ_CAR)
-        obj_h[rs, cs][m] = 1.45
+        m = m & (r.obj_type[rs, cs] == OBJ_CAR)
+        r.obj_height[rs, cs][m] = 1.45
         if in_sat:
-            sat_h[rs, cs][m] = 1.45
-            top[rs, cs][m] = top[rs, cs][m] * 0.55 + 0.05
-    # ---- trees: trunk (solid) + canopy band
+            r.sat_height[rs, cs][m] = 1.45
+            r.top[rs, cs][m] = r.top[rs, cs][m] * 0.55 + 0.05
+
+
+def _raster_trees(rng, r: _Rasters, canvas: _Canvas, trees: list, ab_to_en) -> None:
+    """Each tree: a lumpy canopy band (seen from above, shaded to its rim) and a solid trunk."""
+    n = r.obj_height.shape[0]
     can_t = np.zeros((n, n), np.float32)
     can_b = np.zeros((n, n), np.float32)
     for a, b, radius, t_top, t_bot in trees:
@@ -463,36 +583,22 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
         green = np.array([0.16, 0.3, 0.1], np.float32) * rng.uniform(0.75, 1.3, 3).astype(
             np.float32
         )
-        shade = (1.15 - 0.45 * d[m] + 0.12 * micro[rs, cs][m])[:, None]
-        top[rs, cs][m] = green * shade
+        shade = (1.15 - 0.45 * d[m] + 0.12 * r.micro[rs, cs][m])[:, None]
+        r.top[rs, cs][m] = green * shade
         sl = canvas.disk(e, nn, 0.28)
         if sl is not None:
             rs, cs, d = sl
-            m = (d <= 1.0) & (obj_t[rs, cs] != OBJ_BUILDING)
+            m = (d <= 1.0) & (r.obj_type[rs, cs] != OBJ_BUILDING)
             if not m.any():
                 m = d == d.min()
-            obj_h[rs, cs][m] = t_bot + 0.5 * (t_top - t_bot)
-            obj_t[rs, cs][m] = OBJ_TRUNK
-            obj_c[rs, cs][m] = np.array([0.3, 0.22, 0.15], np.float32)
+            r.obj_height[rs, cs][m] = t_bot + 0.5 * (t_top - t_bot)
+            r.obj_type[rs, cs][m] = OBJ_TRUNK
+            r.obj_color[rs, cs][m] = np.array([0.3, 0.22, 0.15], np.float32)
     # canopies never reach into buildings' interiors from above: keep the higher of the two
-    inside = (obj_t == OBJ_BUILDING) & (can_t > 0) & (can_t <= obj_h)
+    inside = (r.obj_type == OBJ_BUILDING) & (can_t > 0) & (can_t <= r.obj_height)
     can_t[inside] = 0
     can_b[inside] = 0
-
-    np.clip(ground, 0, 1, out=ground)
-    np.clip(top, 0, 1, out=top)
-    L.update(
-        ground_albedo=ground,
-        top_albedo=top,
-        obj_height=obj_h,
-        obj_type=obj_t,
-        obj_color=np.clip(obj_c, 0, 1),
-        sat_height=np.maximum(sat_h, can_t),
-        canopy_top=can_t,
-        canopy_bottom=can_b,
-    )
-    town.layers = L
-    return town
+    r.canopy_top, r.canopy_bottom = can_t, can_b
 
 
 def _tree_dims(rng):
