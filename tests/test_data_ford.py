@@ -564,3 +564,20 @@ def test_batched_loader_stacks_ford_items(tree):
     assert [b["sat"].shape for b in batches] == [(2, 128, 128, 3), (1, 128, 128, 3)]
     assert batches[0]["K"].shape == (2, 3, 3) and batches[0]["path"][1].endswith("0001.png")
     np.testing.assert_allclose(batches[0]["pose"][1], ds.pose_labels(1, epoch=3), rtol=1e-6)
+
+
+def test_utf8_bom_at_the_start_of_the_pose_file_is_not_part_of_the_frame_name(tmp_path):
+    root, logdir = _tree(tmp_path)
+    test_file = Path(logdir) / "grd_sat_quaternion_latlon_test.txt"
+    test_file.write_bytes(b"\xef\xbb\xbf" + test_file.read_bytes())
+    ds = F.FordMultiAV(root, "2017-08-04/V2/Log1", "test", **SMALL)
+    assert ds.frames[0].name == "1501000000000000.txt"
+    assert ds[0]["path"].endswith("1501000000000000.png")
+
+
+def test_empty_ground_image_names_the_file(tmp_path):
+    root, _ = _tree(tmp_path)
+    ds = F.FordMultiAV(root, "2017-08-04/V2/Log1", "test", **SMALL)
+    Path(ds.ground_path(0)).write_bytes(b"")
+    with pytest.raises(CorruptFileError, match=r"1501000000000000\.png cannot be decoded"):
+        ds[0]

@@ -518,3 +518,83 @@ def test_loader_batches_reader_items(tree):
     assert first["path"] == [TRAIN_LINES[i] for i in order[:3]]
     for j, i in enumerate(order[:3]):  # the batch holds exactly the epoch-4 items
         np.testing.assert_array_equal(first["pose"][j], ds.pose_labels(int(i), epoch=4))
+
+
+# ------------------------------------------------------------------------------------------------
+# values that parse but cannot be right (issue 16)
+
+
+@pytest.mark.parametrize(
+    "index,value",
+    [(0, float("nan")), (0, 0.0), (5, -707.0493), (5, 0.0), (3, float("inf")), (11, float("nan"))],
+)
+def test_p_rect_02_with_bad_focal_lengths_or_non_finite_entries_is_rejected(tmp_path, index, value):
+    p = layout.calib_p_rect_02(layout.parse_calib_text(CALIB_TEXT, "real"), "real").ravel()
+    p[index] = value
+    root, split = single_frame_tree(tmp_path)
+    ds = KittiCrossView(root, split, split="test", grd_hw=GRD_HW)
+    calib = ds.paths(0).calib_txt
+    calib.write_text(layout.calib_text_with(CALIB_TEXT, P_rect_02=p))  # the writer would refuse
+    with pytest.raises(CorruptFileError) as info:
+        ds[0]
+    assert f"{calib}" in str(info.value) and "P_rect_02" in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("what", ["grd", "sat"])
+@pytest.mark.parametrize("content", [b"", b"not an image at all"])
+def test_empty_or_undecodable_png_names_the_file(tmp_path, what, content):
+    root, split = single_frame_tree(tmp_path)
+    ds = KittiCrossView(root, split, split="test", grd_hw=GRD_HW)
+    bad = ds.paths(0).grd_png if what == "grd" else ds.paths(0).sat_png
+    bad.write_bytes(content)
+    with pytest.raises(CorruptFileError, match="cannot be decoded") as info:
+        ds[0]
+    assert str(bad) in str(info.value)
+    with pytest.raises(CorruptFileError, match=r"empty|cannot be decoded"):
+        layout.read_png_rgb(bad)
+
+
+def test_utf8_bom_at_the_start_of_a_split_list_is_not_part_of_the_path(tmp_path):
+    root, split = single_frame_tree(tmp_path)
+    rel = TEST_LINES[0].split()[0]
+    split.write_bytes(b"\xef\xbb\xbf" + (TEST_LINES[0] + "\n").encode())
+    assert layout.read_split_file(split, with_offsets=True)[0].rel_path == rel
+    assert KittiCrossView(root, split, split="test", grd_hw=GRD_HW)[0]["path"] == rel
+    train = tmp_path / "train_bom.txt"
+    train.write_text("\ufeff" + rel + "\n", encoding="utf-8")
+    assert layout.read_split_file(train, with_offsets=False)[0].rel_path == rel
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("yaw", 1e30),
+        ("yaw", float("nan")),
+        ("yaw", float("-inf")),
+        ("yaw", 7.0),
+        ("lat", float("nan")),
+        ("lat", 91.0),
+        ("lon", 1e3),
+        ("vf", float("inf")),
+        ("vl", 1e30),
+        ("wu", float("nan")),
+        ("wu", 50.0),
+    ],
+)
+def test_impossible_oxts_values_are_rejected_naming_file_and_field(tmp_path, field, value):
+    values = layout.make_oxts_values(lat=49.0, lon=8.4, yaw=0.5, vf=10.0, wu=0.1)
+    values[layout.OXTS_FIELDS.index(field)] = value
+    path = tmp_path / "0000000000.txt"
+    path.write_text(layout.format_oxts(values))
+    with pytest.raises(CorruptFileError) as info:
+        layout.read_oxts(path)
+    assert str(path) in str(info.value) and f"'{field}'" in str(info.value), str(info.value)
+
+
+def test_plausible_oxts_values_are_kept(tmp_path):
+    values = layout.make_oxts_values(
+        lat=-89.9, lon=-179.9, yaw=-math.pi, vf=-3.0, vl=0.4, wu=-1.5, vn=1e9, ax=float("nan")
+    )  # fields nobody reads (vn, ax) are not judged
+    path = tmp_path / "0000000000.txt"
+    path.write_text(layout.format_oxts(values))
+    np.testing.assert_array_equal(layout.read_oxts(path), values)

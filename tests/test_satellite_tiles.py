@@ -230,3 +230,14 @@ def test_ground_scale_at_fix(world, frames, tmp_path):
         np.abs(c - far.render_satellite(frames[0]).astype(int)).mean()
         > 3 * np.abs(c - direct).mean()
     )
+
+
+def test_oxts_latlon_are_checked_as_the_reader_checks_them(tmp_path):
+    p = tmp_path / "0000000000.txt"
+    p.write_text(syn.oxts_line(float("nan"), 8.4, 0.3, 8.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"0000000000\.txt: field 'lat' is not finite"):
+        st.read_oxts_latlon(p)
+    p.write_text(syn.oxts_line(49.0, 8.4, 0.3, 8.0, 0.0, 0.0, 0.0))
+    assert st.read_oxts_latlon(p) == (49.0, 8.4)
+    with pytest.raises(FileNotFoundError, match="oxts file not found"):
+        st.read_oxts_latlon(tmp_path / "missing.txt")

@@ -146,7 +146,7 @@ def read_pose_file(path: str, with_offsets: bool) -> list[FordFrame]:
         raise MissingFileError(f"Ford pose file {path} does not exist")
     want = 12 if with_offsets else 9
     frames = []
-    with open(path, encoding="utf-8") as f:
+    with open(path, encoding="utf-8-sig") as f:  # a BOM is not part of the first frame name
         lines = f.read().splitlines()
     while lines and not lines[-1].strip():  # trailing blank lines shift no frame index
         lines.pop()

@@ -38,6 +38,19 @@ OXTS_FIELDS = (
 )  # fmt: skip
 #: Index of the heading (rad, 0 = east, counter-clockwise positive) in an oxts line.
 OXTS_YAW_INDEX = OXTS_FIELDS.index("yaw")
+#: Closed ranges of the oxts fields the project reads (the readers, satellite_tiles, sequence): a
+#: value outside, or not finite, is refused naming the file and field. lat/lon: degrees on the
+#: globe; yaw: KITTI writes [-π, π] rad, up to ±2π is let through for writers that do not wrap;
+#: vf, vl (forward, leftward velocity): 100 m/s (360 km/h); wu (yaw rate): 10 rad/s (a car turns
+#: at under 1 rad/s). The other fields are kept as read, unjudged.
+OXTS_VALID_RANGES: dict[str, tuple[float, float]] = {
+    "lat": (-90.0, 90.0),
+    "lon": (-180.0, 180.0),
+    "yaw": (-2 * math.pi, 2 * math.pi),
+    "vf": (-100.0, 100.0),
+    "vl": (-100.0, 100.0),
+    "wu": (-10.0, 10.0),
+}
 
 CALIB_FILE_NAME = "calib_cam_to_cam.txt"
 
@@ -104,12 +117,13 @@ def read_split_file(path: str | os.PathLike, *, with_offsets: bool) -> list[Spli
     Train lists (`with_offsets=False`): one relative path a line. Test lists (`with_offsets=True`):
     `path ŝu ŝv θ̂` separated by whitespace, the normalised labels in [-1, 1] (spec §3.1). Lines
     are stripped (no reliance on a trailing newline, unlike the reference, spec §14.15); blank lines
-    are skipped. A wrong field count, a malformed path, a non-number or an offset outside [-1, 1]
-    raises :class:`SplitFileError` naming the file and line.
+    are skipped, and so is a UTF-8 byte-order mark at the start (an editor's, not a character of
+    the first path). A wrong field count, a malformed path, a non-number or an offset outside
+    [-1, 1] raises :class:`SplitFileError` naming the file and line.
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a BOM is not part of the first path
     except FileNotFoundError:
         raise MissingFileError(f"split file {path} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -207,8 +221,15 @@ def parse_oxts_text(text: str, source: str | os.PathLike) -> np.ndarray:
         values = np.array([float(f) for f in fields], np.float64)
     except ValueError:
         raise CorruptFileError(f"oxts file {source}: not all fields are numbers") from None
-    if not np.isfinite(values[OXTS_YAW_INDEX]):
-        raise CorruptFileError(f"oxts file {source}: yaw is not finite")
+    for name, (lo, hi) in OXTS_VALID_RANGES.items():
+        v = float(values[OXTS_FIELDS.index(name)])
+        if not math.isfinite(v):
+            raise CorruptFileError(f"oxts file {source}: field '{name}' is not finite ({v})")
+        if not lo <= v <= hi:
+            raise CorruptFileError(
+                f"oxts file {source}: field '{name}' = {v!r} is outside its plausible range "
+                f"[{lo:.6g}, {hi:.6g}] (OXTS_VALID_RANGES)"
+            )
     return values
 
 
@@ -250,7 +271,17 @@ def calib_p_rect_02(calib: Mapping[str, np.ndarray], source: str | os.PathLike) 
     p = calib.get("P_rect_02")
     if p is None or p.shape != (12,):
         raise CorruptFileError(f"calibration file {source}: no 12-number P_rect_02 line")
-    return p.reshape(3, 4)
+    if not np.all(np.isfinite(p)):
+        raise CorruptFileError(
+            f"calibration file {source}: P_rect_02 has non-finite entries: {p.tolist()}"
+        )
+    p = p.reshape(3, 4)
+    if not (p[0, 0] > 0 and p[1, 1] > 0):
+        raise CorruptFileError(
+            f"calibration file {source}: P_rect_02 focal lengths must be positive, "
+            f"got fx={float(p[0, 0])!r}, fy={float(p[1, 1])!r}"
+        )
+    return p
 
 
 def calib_s_rect_02(calib: Mapping[str, np.ndarray], source: str | os.PathLike) -> tuple[int, int]:
@@ -289,7 +320,12 @@ def read_png_rgb(path: str | os.PathLike, what: str = "image") -> np.ndarray:
         raise MissingFileError(f"{what} {path} does not exist") from None
     except OSError as exc:
         raise CorruptFileError(f"{what} {path} cannot be read: {exc}") from exc
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if not data:
+        raise CorruptFileError(f"{what} {path} cannot be decoded: the file is empty (0 bytes)")
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error as exc:
+        raise CorruptFileError(f"{what} {path} cannot be decoded: {exc.err}") from exc
     if bgr is None:
         raise CorruptFileError(f"{what} {path} cannot be decoded (truncated or not an image)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -360,7 +396,7 @@ def write_frame(
 def _read_text(path: str | os.PathLike, what: str) -> str:
     path = Path(path)
     try:
-        return path.read_text()
+        return path.read_text(encoding="utf-8-sig")  # UTF-8; a leading BOM is dropped
     except FileNotFoundError:
         raise MissingFileError(f"{what} {path} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -50,6 +50,7 @@ from hiacc_jax.constants import (
     KITTI_SAT_SIDE_PX,
     KITTI_SAT_ZOOM,
 )
+from hiacc_jax.data.kitti_layout import OXTS_FIELDS, read_oxts
 from hiacc_jax.mercator import ground_per_mercator_m, latlon_to_mercator_m, pixel_mercator_m
 
 #: Ground metres per Web-Mercator metre at the benchmark latitude.
@@ -323,17 +324,13 @@ def cut_tile(
 
 
 def read_oxts_latlon(path: str | os.PathLike) -> tuple[float, float]:
-    """(lat_deg, lon_deg) of a KITTI oxts file (30 numbers, lat first)."""
+    """(lat_deg, lon_deg) of a KITTI oxts file, read and checked as the KITTI reader reads it
+    (:func:`~hiacc_jax.data.kitti_layout.read_oxts`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"oxts file not found: {path}")
-    fields = path.read_text().split()
-    if len(fields) != 30:
-        raise ValueError(f"oxts file {path}: expected 30 fields, found {len(fields)}")
-    try:
-        return float(fields[0]), float(fields[1])
-    except ValueError:
-        raise ValueError(f"oxts file {path}: lat/lon are not numbers: {fields[:2]}") from None
+    values = read_oxts(path)
+    return float(values[OXTS_FIELDS.index("lat")]), float(values[OXTS_FIELDS.index("lon")])
 
 
 def _frames_from_split(split_file: Path) -> list[str]:
