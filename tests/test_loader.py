@@ -141,3 +141,35 @@ def test_item_fn_and_plain_getitem_datasets():
     np.testing.assert_array_equal(batch["v"], [[0, 0], [1, 1], [2, 2]])
     loader = BatchLoader(Plain(), batch_size=3, item_fn=lambda i, e: {"v": np.array(10 * i + e)})
     np.testing.assert_array_equal(next(iter(loader.epoch(2)))["v"], [2, 12, 22])
+
+
+class RaggedDataset(ToyDataset):
+    """Item `odd` has a wider "x" than the others."""
+
+    def __init__(self, n: int, odd: int):
+        super().__init__(n, sleep_s=0.0)
+        self.odd = odd
+
+    def item(self, index: int, *, epoch: int = 0) -> dict:
+        out = super().item(index, epoch=epoch)
+        if index == self.odd:
+            out["x"] = np.zeros((2, 4), np.float32)
+        return out
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_ragged_batch_names_the_items_and_the_key(workers):
+    loader = BatchLoader(RaggedDataset(6, odd=4), batch_size=3, num_workers=workers)
+    with pytest.raises(LoaderError) as info:
+        list(loader.epoch(0))
+    message = str(info.value)
+    assert "'x'" in message and "(2, 4)" in message and "(2, 3)" in message, message
+    # the odd item by its dataset index and description, and the others it disagrees with
+    assert "item 4, toy_list.txt:5 (frame_0004.png)" in message, message
+    assert "item 3, toy_list.txt:4 (frame_0003.png)" in message, message
+    # without a loader: positions in the batch and each item's path
+    with pytest.raises(LoaderError) as info:
+        stack_items([{"x": np.zeros(2), "path": "a.png"}, {"x": np.zeros(3), "path": "b.png"}])
+    message = str(info.value)
+    assert "batch item 0 (a.png)" in message and "batch item 1 (b.png)" in message, message
+    assert "'x'" in message and "(3,)" in message

@@ -22,31 +22,49 @@ import numpy as np
 from hiacc_jax.data.errors import LoaderError
 
 
-def stack_items(items: Sequence[dict]) -> dict:
+def stack_items(items: Sequence[dict], label: Callable[[int], str] | None = None) -> dict:
     """Stack item dicts into a batch dict: arrays/numbers -> `np.stack` (new leading axis),
-    strings -> list. All items must have the same keys and, per key, the same shape and dtype."""
+    strings -> list. All items must have the same keys and, per key, the same shape and dtype;
+    otherwise LoaderError names the key and which items have which shape, each by ``label(n)``
+    (n = position in the batch; default "batch item n" and the item's "path" if it has one)."""
     if not items:
         raise ValueError("cannot stack an empty list of items")
+    if label is None:
+
+        def label(n: int) -> str:
+            path = items[n].get("path")
+            return f"batch item {n}" + (f" ({path})" if isinstance(path, str) else "")
+
     keys = list(items[0])
     batch = {}
     for n, item in enumerate(items):
         if list(item) != keys:
-            raise LoaderError(
-                f"item {n} of the batch has keys {sorted(item)}, the first has {sorted(keys)}"
-            )
+            raise LoaderError(f"{label(n)} has keys {sorted(item)}, {label(0)} has {sorted(keys)}")
     for key in keys:
         values = [item[key] for item in items]
         if all(isinstance(v, str) for v in values):
             batch[key] = values
             continue
         arrays = [np.asarray(v) for v in values]
-        shapes = {(a.shape, a.dtype.str) for a in arrays}
-        if len(shapes) != 1:
+        groups: dict[tuple, list[int]] = {}
+        for n, a in enumerate(arrays):
+            groups.setdefault((a.shape, a.dtype.name), []).append(n)
+        if len(groups) != 1:
             raise LoaderError(
-                f"key {key!r}: items of the batch differ in shape/dtype: {sorted(shapes)}"
+                f"key {key!r}: the items of the batch differ in shape/dtype: "
+                + "; ".join(
+                    f"{shape} {dtype} for {_some(members, label)}"
+                    for (shape, dtype), members in groups.items()
+                )
             )
         batch[key] = np.stack(arrays)
     return batch
+
+
+def _some(members: list[int], label: Callable[[int], str], limit: int = 4) -> str:
+    """The labels of the first `limit` members, and how many more there are."""
+    text = ", ".join(f"[{label(n)}]" for n in members[:limit])
+    return text + (f" and {len(members) - limit} more" if len(members) > limit else "")
 
 
 def _default_item_fn(dataset: Any) -> Callable[[int, int], dict]:
@@ -160,6 +178,9 @@ class BatchLoader:
                 pass
         return f"item {index}"
 
+    def _labeller(self, indices: np.ndarray) -> Callable[[int], str]:
+        return lambda n: self._describe(int(indices[n]))
+
     def _load(self, index: int, epoch: int) -> dict:
         try:
             return self.item_fn(int(index), epoch)
@@ -172,7 +193,7 @@ class BatchLoader:
     def _batches(self, batches: list[np.ndarray], epoch: int) -> Iterator[dict]:
         if self.num_workers == 0:
             for indices in batches:
-                yield stack_items([self._load(i, epoch) for i in indices])
+                yield stack_items([self._load(i, epoch) for i in indices], self._labeller(indices))
             return
         flat = [int(i) for indices in batches for i in indices]
         lookahead = self.prefetch_batches * self.batch_size
@@ -187,7 +208,7 @@ class BatchLoader:
                     pending.append(pool.submit(self._load, flat[next_submit], epoch))
                     next_submit += 1
                 items = [pending.popleft().result() for _ in indices]
-                yield stack_items(items)
+                yield stack_items(items, self._labeller(indices))
         finally:
             for future in pending:
                 future.cancel()
