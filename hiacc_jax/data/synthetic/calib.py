@@ -9,6 +9,8 @@ resized ground images, with the left colour camera's lines rewritten (`calibrati
 
 import numpy as np
 
+from hiacc_jax.data.kitti_layout import calib_p_rect_02, calib_s_rect_02, parse_calib_text
+
 KITTI_CALIB_CAM_TO_CAM_TXT = """calib_time: 09-Jan-2012 13:58:50
 corner_dist: 9.950000e-02
 S_00: 1.392000e+03 5.120000e+02
@@ -46,28 +48,15 @@ P_rect_03: 7.070493e+02 0.000000e+00 6.040814e+02 -3.341081e+02 0.000000e+00 7.0
 """
 
 
-def parse_calib_cam_to_cam(text: str) -> dict[str, np.ndarray]:
-    """Parse ``key: v v v ...`` lines; numeric values as float64 arrays (calib_time kept out)."""
-    out = {}
-    for line in text.splitlines():
-        key, sep, rest = line.partition(":")
-        if not sep or key == "calib_time":
-            continue
-        out[key.strip()] = np.array([float(t) for t in rest.split()], dtype=np.float64)
-    return out
-
-
 def left_color_camera(text: str = KITTI_CALIB_CAM_TO_CAM_TXT) -> tuple[np.ndarray, tuple[int, int]]:
-    """Intrinsics of the left colour camera (image_02) at the calibration's rectified size.
+    """Intrinsics of the left colour camera (image_02) at the calibration's rectified size, read
+    as the KITTI reader reads the file (:mod:`hiacc_jax.data.kitti_layout`).
 
     Returns: (K (3, 3) float64 = P_rect_02[:, :3], (H, W) = S_rect_02 reversed, pixels).
     """
-    c = parse_calib_cam_to_cam(text)
-    if "P_rect_02" not in c or "S_rect_02" not in c:
-        raise ValueError("calibration text lacks P_rect_02 or S_rect_02")
-    k = c["P_rect_02"].reshape(3, 4)[:, :3].copy()
-    w, h = c["S_rect_02"]
-    return k, (int(round(h)), int(round(w)))
+    calib = parse_calib_text(text, "<calibration text>")
+    k = calib_p_rect_02(calib, "<calibration text>")[:, :3].copy()
+    return k, calib_s_rect_02(calib, "<calibration text>")
 
 
 def kitti_camera(scale: float = 1.0) -> tuple[np.ndarray, tuple[int, int]]:
