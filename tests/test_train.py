@@ -20,7 +20,7 @@ from hiacc_jax import evaluate as ev
 from hiacc_jax import train as tr
 from hiacc_jax.config import DataConfig, LMConfig, ModelConfig, TrainConfig, UNetConfig
 from hiacc_jax.data import synthetic as syn
-from hiacc_jax.data.synthetic_town import TownConfig
+from hiacc_jax.data.synthetic.town import TownConfig
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_TOWN = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
