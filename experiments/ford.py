@@ -28,15 +28,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import configs
-from experiments.kitti import (
-    _check_args_and_read_run,
-    _evaluate_and_print,
-    _evaluation_options,
-    _params_after_training,
-    _params_to_evaluate,
-    run_cli,
-)
+from experiments import cli, configs
 from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, from_dict
 from hiacc_jax.data import ford as F
 from hiacc_jax.eval.ford import FORD_SAT_EXTENT_M, FordConfig
@@ -115,9 +107,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--out", default=None, help="eval: output directory")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.epilog = "key=value overrides: e.g. ford.max_test_samples=200 train.epochs=1"
-    argv = list(sys.argv[1:] if argv is None else argv)
-    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
-    rest = [a for a in argv if not ("=" in a and not a.startswith("-"))]
+    rest, overrides = cli.split_overrides(list(sys.argv[1:] if argv is None else argv))
     args = ap.parse_args(rest)
     args.overrides = overrides
     return args
@@ -172,16 +162,104 @@ def experiment_from_record(record: dict) -> FordExperiment:
     )
 
 
-def run(argv: list[str] | None = None) -> dict:
-    """The CLI as a function; returns ``{"summaries", "run_dir", "out_dir"}``."""
+def _prepare(exp: FordExperiment, progress: bool, command: list[str] | None):
+    """``exp`` on its checked data root, the mesh, the test logs and the results record."""
     from hiacc_jax import evaluate as ev
     from hiacc_jax.eval import ford as fe
 
-    args = parse_args(argv)
+    root = Path(exp.data.root)
+    if not root.is_dir():
+        raise SystemExit(f"Ford data root {root} is not a directory")
+    root = root.absolute()
+    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=str(root)))
+    mesh = ev.make_mesh()
+    splits = fe.ford_test_splits(root, exp.model, exp.data, exp.ford)
+    record = {"experiment": configs.describe(exp), "command": command}
+    return exp, mesh, splits, record
+
+
+def _notice(exp: FordExperiment) -> str:
+    return (
+        f"Ford multi-AV, camera {exp.ford.camera} rectified to a level camera "
+        f"{exp.model.lm.camera_height_m:g} m above the road (assumed, not calibrated)"
+    )
+
+
+def train_and_evaluate(
+    exp: FordExperiment,
+    *,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    command: list[str] | None = None,
+) -> dict:
+    """Train ``exp`` on its training logs (``exp.ford``, root ``exp.data.root``) into
+    ``run_dir`` (default ``runs/<name>-<time>``; ``resume`` continues it), then evaluate the best
+    (validation) checkpoint on its test logs. Returns ``{"summaries", "run_dir", "out_dir"}``
+    (rows ``<log> trained``)."""
+    from hiacc_jax.eval import ford as fe
+
     t0 = time.perf_counter()
-    record_in = _check_args_and_read_run(args)
-    if record_in is not None and not args.config:
-        exp = experiment_from_record(record_in)
+    exp, mesh, splits, record = _prepare(exp, progress, command)
+    common = cli.evaluation_options(exp, mesh, record, progress)
+    rows: dict[str, dict] = {}
+    run_dir = Path(run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    result = fe.train_ford(
+        exp.model,
+        exp.data,
+        exp.ford,
+        exp.train,
+        run_dir,
+        resume=resume,
+        mesh=mesh,
+        progress=progress,
+        extra_record={
+            "experiment": exp.name,
+            "eval": configs.describe(exp)["eval"],
+            "command": command,
+        },
+    )
+    params, title, out_dir = cli.params_after_training(
+        result, exp, run_dir, splits, mesh, common, rows
+    )
+    record["train_seconds"] = result.train_seconds
+    cli.evaluate_and_print(
+        params, exp, splits, out_dir, title, "trained", mesh, common, rows, _notice(exp), t0
+    )
+    return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir}
+
+
+def evaluate(
+    exp: FordExperiment,
+    *,
+    weights: str | None = None,
+    run_dir: str | Path | None = None,
+    untrained: bool = False,
+    out: str | Path | None = None,
+    progress: bool = True,
+    command: list[str] | None = None,
+) -> dict:
+    """Evaluate exactly one of ``weights``, ``run_dir`` (its best checkpoint) and ``untrained``
+    on the test logs of ``exp`` into ``out`` (new or empty; default a fresh folder). Returns
+    ``{"summaries", "run_dir": None, "out_dir"}`` (rows ``<log> model``)."""
+    t0 = time.perf_counter()
+    exp, mesh, splits, record = _prepare(exp, progress, command)
+    common = cli.evaluation_options(exp, mesh, record, progress)
+    rows: dict[str, dict] = {}
+    params, title, out_dir = cli.params_to_evaluate(
+        exp, weights=weights, run_dir=run_dir, untrained=untrained, out=out
+    )
+    cli.evaluate_and_print(
+        params, exp, splits, out_dir, title, "model", mesh, common, rows, _notice(exp), t0
+    )
+    return {"summaries": rows, "run_dir": None, "out_dir": out_dir}
+
+
+def experiment_from_args(args, run_record: dict | None) -> FordExperiment:
+    """The experiment a command line names: ``--config`` or the run's own, the overrides,
+    ``--camera-height-m``, ``--vgg16``, the logs and the data root."""
+    if run_record is not None and not args.config:
+        exp = experiment_from_record(run_record)
     else:
         exp = get_config(args.config or "cpu")
     exp = configs.apply_overrides(exp, args.overrides)
@@ -196,58 +274,35 @@ def run(argv: list[str] | None = None) -> dict:
     exp = dataclasses.replace(exp, ford=select_logs(exp.ford, args.mode, args.logs, args.test_logs))
     if args.data_root:
         root = Path(args.data_root)
-    elif record_in is not None and record_in.get("data", {}).get("root"):
-        root = Path(record_in["data"]["root"])
+    elif run_record is not None and run_record.get("data", {}).get("root"):
+        root = Path(run_record["data"]["root"])
     else:
         raise SystemExit("--data-root is required: the Ford multi-AV root (Calibration-V2, logs)")
-    if not root.is_dir():
-        raise SystemExit(f"Ford data root {root} is not a directory")
-    root = root.absolute()
-    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=str(root)))
+    return dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=str(root)))
 
-    mesh = ev.make_mesh()
-    splits = fe.ford_test_splits(root, exp.model, exp.data, exp.ford)
-    command = ["python", "-m", "experiments.ford", *(argv if argv is not None else sys.argv[1:])]
-    record = {"experiment": configs.describe(exp), "command": command}
-    common = _evaluation_options(exp, args, mesh, record)
-    rows: dict[str, dict] = {}
+
+def run(argv: list[str] | None = None) -> dict:
+    """The CLI as a function: parse, then :func:`train_and_evaluate` or :func:`evaluate`;
+    returns ``{"summaries", "run_dir", "out_dir"}``."""
+    args = parse_args(argv)
+    run_record = cli.check_args_and_read_run(args)
+    exp = experiment_from_args(args, run_record)
+    common = dict(progress=not args.quiet, command=cli.command_line("experiments.ford", argv))
     if args.mode == "train":
-        run_dir = Path(args.run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        result = fe.train_ford(
-            exp.model,
-            exp.data,
-            exp.ford,
-            exp.train,
-            run_dir,
-            resume=args.resume,
-            mesh=mesh,
-            progress=not args.quiet,
-            extra_record={
-                "experiment": exp.name,
-                "eval": configs.describe(exp)["eval"],
-                "command": command,
-            },
-        )
-        params, title, out_dir = _params_after_training(
-            result, exp, run_dir, splits, mesh, common, rows
-        )
-        record["train_seconds"] = result.train_seconds
-    else:
-        params, title, out_dir = _params_to_evaluate(args, exp)
-        run_dir = None
-    notice = (
-        f"Ford multi-AV, camera {exp.ford.camera} rectified to a level camera "
-        f"{exp.model.lm.camera_height_m:g} m above the road (assumed, not calibrated)"
+        return train_and_evaluate(exp, run_dir=args.run_dir, resume=args.resume, **common)
+    return evaluate(
+        exp,
+        weights=args.weights,
+        run_dir=args.run_dir,
+        untrained=args.untrained,
+        out=args.out,
+        **common,
     )
-    _evaluate_and_print(
-        params, exp, splits, out_dir, title, args.mode, mesh, common, rows, notice, t0
-    )
-    return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir}
 
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: bad input ends with one ``error:`` line and exit status 2."""
-    return run_cli(run, argv)
+    return cli.run_cli(run, argv)
 
 
 if __name__ == "__main__":

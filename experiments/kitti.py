@@ -15,8 +15,10 @@ to runtime keys), an evaluation goes to a fresh folder (``<run>/eval``, else ``e
 an explicit ``--out`` that already holds files is refused. Bad input ends with one ``error:`` line
 (exit status 2) from :func:`main`.
 
-Everything is importable: :func:`run` returns the summaries; the logic lives in
-:mod:`hiacc_jax.train`, :mod:`hiacc_jax.evaluate` and :mod:`experiments.configs`.
+Everything is importable: :func:`train_and_evaluate` and :func:`evaluate` take an
+:class:`~experiments.configs.ExperimentConfig` and return the summaries; :func:`run` parses a
+command line and calls them. The logic lives in :mod:`hiacc_jax.train`, :mod:`hiacc_jax.evaluate`
+and :mod:`experiments.configs`.
 """
 
 from __future__ import annotations
@@ -27,12 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import configs
-
-SYNTHETIC_NOTICE = (
-    "NOTE: this ran on the SYNTHETIC world ({root}), not on KITTI; these numbers describe the "
-    "synthetic benchmark only. Pass --data-root for the real data."
-)
+from experiments import cli, configs
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -77,208 +74,181 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="multi-host: call jax.distributed.initialize() first (cluster from the environment)",
     )
     ap.epilog = "key=value overrides (anywhere on the line): e.g. train.epochs=3 model.lm.n_iters=2"
-    argv = list(sys.argv[1:] if argv is None else argv)
-    # key=value tokens are overrides wherever they stand (argparse cannot mix an optional
-    # positional with a variable-length one).
-    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
-    rest = [a for a in argv if not ("=" in a and not a.startswith("-"))]
+    rest, overrides = cli.split_overrides(list(sys.argv[1:] if argv is None else argv))
     args = ap.parse_args(rest)
     args.overrides = overrides
     return args
 
 
-def _data_root(exp, args, record: dict | None = None) -> tuple[str, bool]:
+def resolve_data_root(
+    exp: configs.ExperimentConfig,
+    data_root: str | None = None,
+    *,
+    cache_dir: str | None = None,
+    run_record: dict | None = None,
+    progress: bool = True,
+) -> tuple[str, bool]:
     """The dataset root and whether it is the synthetic world.
 
-    ``--data-root`` wins. Otherwise, for an existing run (``record``, its ``config.json``): the
-    synthetic world it was trained on (regenerated from its recorded spec into the cache if it
-    is gone) or the real root it was trained on. Otherwise the synthetic world of ``exp``.
+    ``data_root`` (``--data-root``) wins. Otherwise, for an existing run (``run_record``, its
+    ``config.json``): the synthetic world it was trained on (regenerated from its recorded spec
+    into the cache if it is gone) or the real root it was trained on. Otherwise the synthetic
+    world of ``exp`` (generated once into ``cache_dir``).
     """
-    if args.data_root:
-        root = Path(args.data_root)
+    if data_root:
+        root = Path(data_root)
         if not root.is_dir():
             raise SystemExit(f"--data-root {root} is not a directory")
         return str(root.absolute()), False
-    if record is not None and not record.get("synthetic", False):
-        root = Path(record.get("data", {}).get("root", ""))
+    if run_record is not None and not run_record.get("synthetic", False):
+        root = Path(run_record.get("data", {}).get("root", ""))
         if not root.is_dir():
             raise SystemExit(
                 f"the run was trained on {str(root)!r}, which is not a directory now; "
                 "pass --data-root"
             )
         return str(root.absolute()), False
-    if record is not None:
-        root = Path(record.get("data", {}).get("root", ""))
+    if run_record is not None:
+        root = Path(run_record.get("data", {}).get("root", ""))
         if (root / "synthetic_world.json").is_file():
             return str(root.absolute()), True
-        if not isinstance(record.get("synthetic_world"), dict):
+        if not isinstance(run_record.get("synthetic_world"), dict):
             raise SystemExit(
                 f"the run's synthetic world {str(root)!r} is gone and the run does not record "
                 "how it was generated; pass --data-root"
             )
         # Gone (a cleared cache): regenerated below from the recorded spec (``exp.synthetic``).
-    root, generated = configs.ensure_synthetic_dataset(
-        exp.synthetic, args.cache_dir, progress=not args.quiet
-    )
+    root, generated = configs.ensure_synthetic_dataset(exp.synthetic, cache_dir, progress=progress)
     print(
         ("generated" if generated else "using cached") + f" synthetic world at {root}", flush=True
     )
     return str(root.absolute()), True
 
 
-def _fresh_dir(path: Path, explicit: bool) -> Path:
-    """``path`` if it is absent or empty; otherwise an error (``explicit``, the user named it) or
-    the first free ``<path>-2``, ``<path>-3``, ... (results already written are never replaced).
+def _prepare(exp, data_root, cache_dir, run_record, progress, command):
+    """``exp`` on its data root, the notice, the mesh, the test splits and the results record."""
+    from hiacc_jax import evaluate as ev
+
+    root, synthetic = resolve_data_root(
+        exp, data_root, cache_dir=cache_dir, run_record=run_record, progress=progress
+    )
+    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=root))
+    notice = cli.SYNTHETIC_NOTICE.format(root=root) if synthetic else None
+    mesh = ev.make_mesh()
+    splits = ev.kitti_test_splits(
+        root,
+        exp.model,
+        sat_side_px=exp.data.sat_side_px,
+        grd_hw=exp.data.grd_hw,
+        preset=exp.data.preset,
+        names=exp.eval.splits,
+    )
+    record = {"experiment": configs.describe(exp), "synthetic": synthetic, "command": command}
+    return exp, synthetic, notice, mesh, splits, record
+
+
+def train_and_evaluate(
+    exp: configs.ExperimentConfig,
+    *,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    data_root: str | None = None,
+    cache_dir: str | None = None,
+    run_record: dict | None = None,
+    progress: bool = True,
+    command: list[str] | None = None,
+) -> dict:
+    """Train ``exp`` into ``run_dir`` (default ``runs/<name>-<time>``; ``resume`` continues it),
+    then evaluate its best (validation) checkpoint on ``exp.eval.splits`` (and, with
+    ``exp.eval.untrained_baseline``, its starting point).
+
+    Data: ``data_root``, else the data of ``run_record`` (a run's ``config.json``), else the
+    synthetic world of ``exp`` (see :func:`resolve_data_root`). ``command``: the command line
+    recorded in the run's ``config.json`` and ``results.json``.
+
+    Returns ``{"summaries": {row: summary}, "run_dir", "out_dir", "synthetic",
+    "train_seconds"}`` (rows ``<split> trained`` and ``<split> untrained``).
     """
-    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
-        return path
-    if explicit:
-        raise SystemExit(
-            f"--out {path} already holds files; results are never overwritten: choose another --out"
-        )
-    for k in range(2, 10_000):
-        cand = path.with_name(f"{path.name}-{k}")
-        if not cand.exists() or (cand.is_dir() and not any(cand.iterdir())):
-            return cand
-    raise SystemExit(f"no free output directory next to {path}")
-
-
-def _print_tables(title: str, summaries: dict, notice: str | None) -> str:
-    from hiacc_jax.evaluate import format_tables
-
-    text = format_tables(summaries, title)
-    if notice:
-        text += "\n" + notice + "\n"
-    print(text, flush=True)
-    return text
-
-
-def _evaluation_options(exp, args, mesh, record: dict) -> dict:
-    """The keyword arguments of every ``evaluate_splits`` call of one command."""
-    return dict(
-        batch_size=exp.eval.batch_size,
-        mesh=mesh,
-        seed=exp.train.seed,
-        num_workers=exp.data.num_workers,
-        progress=not args.quiet,
-        figure_samples=exp.eval.figure_samples,
-        config_record=record,
-    )
-
-
-def _params_to_evaluate(args, exp):
-    """Eval mode: ``(params, title, out_dir)`` for exactly one of ``--weights``, ``--run-dir``,
-    ``--untrained``; the output folder is ``--out`` (must be new or empty) or a fresh default."""
     from hiacc_jax import train as tr
 
-    if sum(bool(x) for x in (args.weights, args.run_dir, args.untrained)) != 1:
-        raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
-    if args.weights:
-        from hiacc_jax.models.localizer import params_from_reference_checkpoint
-
-        if not Path(args.weights).is_file():
-            raise FileNotFoundError(f"--weights {args.weights} does not exist")
-        params = params_from_reference_checkpoint(args.weights, exp.model)["params"]
-        title = f"weights {Path(args.weights).name} ({exp.name})"
-    elif args.run_dir:
-        params, _ = tr.load_run_params(args.run_dir, "best")
-        title = f"run {args.run_dir} (best)"
-    else:
-        params = tr.init_train_state(
-            exp.model, dataclasses.replace(exp.train, vgg16_weights="")
-        ).params
-        title = f"untrained ({exp.name})"
-    default_out = (
-        Path(args.run_dir) / "eval"
-        if args.run_dir
-        else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    )
-    out_dir = _fresh_dir(Path(args.out) if args.out else default_out, bool(args.out))
-    return params, title, out_dir
-
-
-def _params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows: dict):
-    """Train mode: evaluate the run's starting point (``eval.untrained_baseline``, rows
-    ``<split> untrained``) and return ``(best params, title, out_dir)`` for the trained rows."""
-    import jax
-
-    from hiacc_jax import evaluate as ev
-    from hiacc_jax import train as tr
-
-    print(
-        f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
-        f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
-        f"at step {result.best_step}",
-        flush=True,
-    )
-    if exp.eval.untrained_baseline:
-        # The run's starting point (seeded init, plus VGG16 encoders when given).
-        params0 = jax.device_put(
-            tr.init_train_state(exp.model, exp.train).params, ev.replicated(mesh)
-        )
-        base = ev.evaluate_splits(
-            params0,
-            exp.model,
-            splits,
-            _fresh_dir(run_dir / "eval_untrained", False),
-            title="untrained",
-            **common,
-        )
-        rows.update({f"{k} untrained": v for k, v in base.items()})
-    params, _ = tr.load_run_params(run_dir, "best")
-    title = f"trained ({exp.name}, step {result.best_step})"
-    return params, title, _fresh_dir(run_dir / "eval", False)
-
-
-def _evaluate_and_print(params, exp, splits, out_dir, title, mode, mesh, common, rows, notice, t0):
-    """Evaluate ``params`` on ``splits`` into ``out_dir`` (rows ``<split> trained`` or
-    ``<split> model``), print every row's tables and the wall time since ``t0``."""
-    import jax
-
-    from hiacc_jax import evaluate as ev
-
-    params = jax.device_put(params, ev.replicated(mesh))
-    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
-    rows.update(
-        {f"{k} {'trained' if mode == 'train' else 'model'}": v for k, v in summaries.items()}
-    )
-    _print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
-    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
-
-
-def _check_args_and_read_run(args) -> dict | None:
-    """The option checks both commands share, and the ``config.json`` of ``--run-dir`` when the
-    run is evaluated or resumed (None otherwise)."""
-    from hiacc_jax import train as tr
-
-    if args.resume and not args.run_dir:
-        raise SystemExit("--resume needs the --run-dir to continue")
-    if args.mode == "train" and (args.weights or args.untrained or args.out):
-        raise SystemExit(
-            "--weights, --untrained and --out are eval options (train writes <run>/eval)"
-        )
-    if not (args.run_dir and (args.mode == "eval" or args.resume)):
-        return None
-    record = tr.read_run_config(Path(args.run_dir))
-    if record is None:
-        raise SystemExit(
-            f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
-        )
-    return record
-
-
-def run(argv: list[str] | None = None) -> dict:
-    """The CLI as a function; returns ``{"summaries": {row name: summary}, "run_dir": ...}``."""
-    import jax
-
-    from hiacc_jax import evaluate as ev
-    from hiacc_jax import train as tr
-
-    args = parse_args(argv)
     t0 = time.perf_counter()
-    run_record = _check_args_and_read_run(args)
-    if args.distributed:
-        jax.distributed.initialize()
+    exp, synthetic, notice, mesh, splits, record = _prepare(
+        exp, data_root, cache_dir, run_record, progress, command
+    )
+    common = cli.evaluation_options(exp, mesh, record, progress)
+    rows: dict[str, dict] = {}
+    run_dir = Path(run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    described = configs.describe(exp)
+    result = tr.train(
+        exp.model,
+        exp.data,
+        exp.train,
+        run_dir,
+        resume=resume,
+        mesh=mesh,
+        progress=progress,
+        extra_record={
+            "experiment": exp.name,
+            "eval": described["eval"],
+            "synthetic": synthetic,
+            "synthetic_world": described["synthetic"] if synthetic else None,
+            "command": command,
+        },
+    )
+    params, title, out_dir = cli.params_after_training(
+        result, exp, run_dir, splits, mesh, common, rows
+    )
+    record["train_seconds"] = result.train_seconds
+    cli.evaluate_and_print(
+        params, exp, splits, out_dir, title, "trained", mesh, common, rows, notice, t0
+    )
+    return {
+        "summaries": rows,
+        "run_dir": run_dir,
+        "out_dir": out_dir,
+        "synthetic": synthetic,
+        "train_seconds": result.train_seconds,
+    }
+
+
+def evaluate(
+    exp: configs.ExperimentConfig,
+    *,
+    weights: str | None = None,
+    run_dir: str | Path | None = None,
+    untrained: bool = False,
+    out: str | Path | None = None,
+    data_root: str | None = None,
+    cache_dir: str | None = None,
+    run_record: dict | None = None,
+    progress: bool = True,
+    command: list[str] | None = None,
+) -> dict:
+    """Evaluate exactly one of ``weights`` (the authors' ``.pth``/``.npz``), ``run_dir`` (its
+    best checkpoint) and ``untrained`` on ``exp.eval.splits`` into ``out`` (new or empty; default
+    ``<run_dir>/eval`` or ``runs/eval-<name>-<time>``, else the next free ``-2``, ``-3``, ...).
+
+    Data as in :func:`train_and_evaluate`. Returns ``{"summaries": {row: summary}, "run_dir":
+    None, "out_dir", "synthetic"}`` (rows ``<split> model``).
+    """
+    t0 = time.perf_counter()
+    exp, synthetic, notice, mesh, splits, record = _prepare(
+        exp, data_root, cache_dir, run_record, progress, command
+    )
+    common = cli.evaluation_options(exp, mesh, record, progress)
+    rows: dict[str, dict] = {}
+    params, title, out_dir = cli.params_to_evaluate(
+        exp, weights=weights, run_dir=run_dir, untrained=untrained, out=out
+    )
+    cli.evaluate_and_print(
+        params, exp, splits, out_dir, title, "model", mesh, common, rows, notice, t0
+    )
+    return {"summaries": rows, "run_dir": None, "out_dir": out_dir, "synthetic": synthetic}
+
+
+def experiment_from_args(args, run_record: dict | None) -> configs.ExperimentConfig:
+    """The config a command line names: ``--config`` (default ``cpu``), or the run's own when a
+    run is evaluated or resumed without ``--config``; then the overrides and ``--vgg16``."""
     if run_record is not None and not args.config:
         # The run's own configuration (every section it recorded), then the overrides.
         exp = configs.experiment_from_record(run_record)
@@ -289,78 +259,41 @@ def run(argv: list[str] | None = None) -> dict:
         exp = dataclasses.replace(
             exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)
         )
-    root, synthetic = _data_root(exp, args, run_record if not args.config else None)
-    exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=root))
-    notice = SYNTHETIC_NOTICE.format(root=root) if synthetic else None
+    return exp
 
-    mesh = ev.make_mesh()
-    splits = ev.kitti_test_splits(
-        root,
-        exp.model,
-        sat_side_px=exp.data.sat_side_px,
-        grd_hw=exp.data.grd_hw,
-        preset=exp.data.preset,
-        names=exp.eval.splits,
+
+def run(argv: list[str] | None = None) -> dict:
+    """The CLI as a function: parse, then :func:`train_and_evaluate` or :func:`evaluate`;
+    returns their result."""
+    args = parse_args(argv)
+    run_record = cli.check_args_and_read_run(args)
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize()
+    exp = experiment_from_args(args, run_record)
+    common = dict(
+        data_root=args.data_root,
+        cache_dir=args.cache_dir,
+        run_record=run_record if not args.config else None,
+        progress=not args.quiet,
+        command=cli.command_line("experiments.kitti", argv),
     )
-    record = {
-        "experiment": configs.describe(exp),
-        "synthetic": synthetic,
-        "command": [
-            "python",
-            "-m",
-            "experiments.kitti",
-            *(argv if argv is not None else sys.argv[1:]),
-        ],
-    }
-    common = _evaluation_options(exp, args, mesh, record)
-    rows: dict[str, dict] = {}
-
     if args.mode == "train":
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        run_dir = Path(args.run_dir or f"runs/{exp.name}-{stamp}")
-        result = tr.train(
-            exp.model,
-            exp.data,
-            exp.train,
-            run_dir,
-            resume=args.resume,
-            mesh=mesh,
-            progress=not args.quiet,
-            extra_record={
-                "experiment": exp.name,
-                "eval": configs.describe(exp)["eval"],
-                "synthetic": synthetic,
-                "synthetic_world": configs.describe(exp)["synthetic"] if synthetic else None,
-                "command": record["command"],
-            },
-        )
-        params, title, out_dir = _params_after_training(
-            result, exp, run_dir, splits, mesh, common, rows
-        )
-        record["train_seconds"] = result.train_seconds
-    else:
-        params, title, out_dir = _params_to_evaluate(args, exp)
-        run_dir = None
-    _evaluate_and_print(
-        params, exp, splits, out_dir, title, args.mode, mesh, common, rows, notice, t0
+        return train_and_evaluate(exp, run_dir=args.run_dir, resume=args.resume, **common)
+    return evaluate(
+        exp,
+        weights=args.weights,
+        run_dir=args.run_dir,
+        untrained=args.untrained,
+        out=args.out,
+        **common,
     )
-    return {"summaries": rows, "run_dir": run_dir, "out_dir": out_dir, "synthetic": synthetic}
-
-
-def run_cli(run_fn, argv: list[str] | None = None) -> int:
-    """``run_fn(argv)`` as a command: errors in the input (a bad override, a missing or corrupt
-    file, a folder that would be overwritten) end with one ``error:`` line and exit status 2."""
-    try:
-        run_fn(argv)
-    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The command line (:func:`run_cli` of :func:`run`)."""
-    return run_cli(run, argv)
+    """The command line (:func:`experiments.cli.run_cli` of :func:`run`)."""
+    return cli.run_cli(run, argv)
 
 
 if __name__ == "__main__":

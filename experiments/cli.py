@@ -1,0 +1,205 @@
+"""What the command lines of ``experiments`` share: splitting ``key=value`` overrides from the
+options, the option checks, reading a run's record, choosing the parameters to evaluate, fresh
+output folders, the evaluation and its printed tables, and :func:`run_cli`, the error wrapper
+that turns bad input into one ``error:`` line and exit status 2.
+
+Used by :mod:`experiments.kitti`, :mod:`experiments.ford` and :mod:`experiments.sequence`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+SYNTHETIC_NOTICE = (
+    "NOTE: this ran on the SYNTHETIC world ({root}), not on KITTI; these numbers describe the "
+    "synthetic benchmark only. Pass --data-root for the real data."
+)
+
+
+def command_line(module: str, argv: list[str] | None) -> list[str]:
+    """The command that reproduces a run: ``python -m <module> <argv>`` (``sys.argv`` by
+    default)."""
+    return ["python", "-m", module, *(argv if argv is not None else sys.argv[1:])]
+
+
+def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``(options, overrides)`` of a command line: ``key=value`` tokens are overrides wherever
+    they stand (argparse cannot mix an optional positional with a variable-length one)."""
+    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
+    rest = [a for a in argv if not ("=" in a and not a.startswith("-"))]
+    return rest, overrides
+
+
+def check_args_and_read_run(args) -> dict | None:
+    """The option checks ``train`` and ``eval`` share, and the ``config.json`` of ``--run-dir``
+    when the run is evaluated or resumed (None otherwise)."""
+    from hiacc_jax import train as tr
+
+    if args.resume and not args.run_dir:
+        raise SystemExit("--resume needs the --run-dir to continue")
+    if args.mode == "train" and (args.weights or args.untrained or args.out):
+        raise SystemExit(
+            "--weights, --untrained and --out are eval options (train writes <run>/eval)"
+        )
+    if not (args.run_dir and (args.mode == "eval" or args.resume)):
+        return None
+    record = tr.read_run_config(Path(args.run_dir))
+    if record is None:
+        raise SystemExit(
+            f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
+        )
+    return record
+
+
+def fresh_dir(path: Path, explicit: bool) -> Path:
+    """``path`` if it is absent or empty; otherwise an error (``explicit``, the user named it) or
+    the first free ``<path>-2``, ``<path>-3``, ... (results already written are never replaced).
+    """
+    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+        return path
+    if explicit:
+        raise SystemExit(
+            f"--out {path} already holds files; results are never overwritten: choose another --out"
+        )
+    for k in range(2, 10_000):
+        cand = path.with_name(f"{path.name}-{k}")
+        if not cand.exists() or (cand.is_dir() and not any(cand.iterdir())):
+            return cand
+    raise SystemExit(f"no free output directory next to {path}")
+
+
+def print_tables(title: str, summaries: dict, notice: str | None) -> str:
+    """Print (and return) the paper-style tables of ``summaries`` and the ``notice`` below."""
+    from hiacc_jax.evaluate import format_tables
+
+    text = format_tables(summaries, title)
+    if notice:
+        text += "\n" + notice + "\n"
+    print(text, flush=True)
+    return text
+
+
+def evaluation_options(exp, mesh, record: dict, progress: bool) -> dict:
+    """The keyword arguments of every ``evaluate_splits`` call of one run."""
+    return dict(
+        batch_size=exp.eval.batch_size,
+        mesh=mesh,
+        seed=exp.train.seed,
+        num_workers=exp.data.num_workers,
+        progress=progress,
+        figure_samples=exp.eval.figure_samples,
+        config_record=record,
+    )
+
+
+def check_model_source(weights, run_dir, untrained) -> None:
+    if sum(bool(x) for x in (weights, run_dir, untrained)) != 1:
+        raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
+
+
+def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=None):
+    """``(params, title, out_dir)`` for exactly one of ``weights`` (the authors' ``.pth`` or an
+    ``.npz``), ``run_dir`` (its best checkpoint) and ``untrained`` (the seeded initialisation);
+    the output folder is ``out`` (must be new or empty) or a fresh default."""
+    from hiacc_jax import train as tr
+
+    check_model_source(weights, run_dir, untrained)
+    if weights:
+        from hiacc_jax.models.localizer import params_from_reference_checkpoint
+
+        if not Path(weights).is_file():
+            raise FileNotFoundError(f"--weights {weights} does not exist")
+        params = params_from_reference_checkpoint(weights, exp.model)["params"]
+        title = f"weights {Path(weights).name} ({exp.name})"
+    elif run_dir:
+        params, _ = tr.load_run_params(run_dir, "best")
+        title = f"run {run_dir} (best)"
+    else:
+        params = tr.init_train_state(
+            exp.model, dataclasses.replace(exp.train, vgg16_weights="")
+        ).params
+        title = f"untrained ({exp.name})"
+    default_out = (
+        Path(run_dir) / "eval"
+        if run_dir
+        else Path(f"runs/eval-{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    )
+    out_dir = fresh_dir(Path(out) if out else default_out, bool(out))
+    return params, title, out_dir
+
+
+def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows: dict):
+    """After training: evaluate the run's starting point (``eval.untrained_baseline``, rows
+    ``<split> untrained``) and return ``(best params, title, out_dir)`` for the trained rows."""
+    import jax
+
+    from hiacc_jax import evaluate as ev
+    from hiacc_jax import train as tr
+
+    print(
+        f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
+        f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
+        f"at step {result.best_step}",
+        flush=True,
+    )
+    if exp.eval.untrained_baseline:
+        # The run's starting point (seeded init, plus VGG16 encoders when given).
+        params0 = jax.device_put(
+            tr.init_train_state(exp.model, exp.train).params, ev.replicated(mesh)
+        )
+        base = ev.evaluate_splits(
+            params0,
+            exp.model,
+            splits,
+            fresh_dir(run_dir / "eval_untrained", False),
+            title="untrained",
+            **common,
+        )
+        rows.update({f"{k} untrained": v for k, v in base.items()})
+    params, _ = tr.load_run_params(run_dir, "best")
+    title = f"trained ({exp.name}, step {result.best_step})"
+    return params, title, fresh_dir(run_dir / "eval", False)
+
+
+def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, rows, notice, t0):
+    """Evaluate ``params`` on ``splits`` into ``out_dir`` (rows ``<split> <row>``: ``trained``
+    or ``model``), print every row's tables and the wall time since ``t0``."""
+    import jax
+
+    from hiacc_jax import evaluate as ev
+
+    params = jax.device_put(params, ev.replicated(mesh))
+    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
+    rows.update({f"{k} {row}": v for k, v in summaries.items()})
+    print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
+    print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def run_cli(run_fn, argv: list[str] | None = None) -> int:
+    """``run_fn(argv)`` as a command: errors in the input (a bad override, a missing or corrupt
+    file, a folder that would be overwritten) end with one ``error:`` line and exit status 2."""
+    try:
+        run_fn(argv)
+    except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+__all__ = [
+    "SYNTHETIC_NOTICE",
+    "check_args_and_read_run",
+    "check_model_source",
+    "command_line",
+    "evaluate_and_print",
+    "evaluation_options",
+    "fresh_dir",
+    "params_after_training",
+    "params_to_evaluate",
+    "print_tables",
+    "run_cli",
+    "split_overrides",
+]
