@@ -13,6 +13,8 @@
                batch 4, a time budget of 12 minutes of training on the 2-core machine; with no
                ``--data-root`` it trains on the synthetic world (300 frames, generated once).
                Command: ``python -m experiments.kitti`` (the no-argument default).
+``<scale>-<family>-<variant>``  every ablation variant of :mod:`experiments.variants` (scale
+               ``cpu`` or ``paper``), built by :func:`ablation_config`.
 
 Overrides are dotted paths into :class:`ExperimentConfig`, values parsed as JSON when they parse
 (``train.epochs=3``, ``model.lm.n_iters=2``, ``data.grd_hw=[64,256]``, ``train.remat=true``) and as
@@ -31,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from experiments import variants
 from hiacc_jax.config import (
     DataConfig,
     LMConfig,
@@ -140,13 +143,41 @@ def cpu() -> ExperimentConfig:
     )
 
 
-CONFIGS = {"paper": paper, "reference": reference, "cpu": cpu}
+BASE_CONFIGS = {"paper": paper, "reference": reference, "cpu": cpu}
 
 
 def get_config(name: str) -> ExperimentConfig:
     if name not in CONFIGS:
         raise ValueError(f"unknown config {name!r}; choose one of {sorted(CONFIGS)}")
     return CONFIGS[name]()
+
+
+def ablation_config(scale: str, family: str, variant: str, overrides=()) -> ExperimentConfig:
+    """The config of one ablation variant (:mod:`experiments.variants`), plus ``overrides``: the
+    ``scale`` base config with the variant's overrides, named ``<scale>-<family>-<variant>``."""
+    variants.check(scale, family, variant)
+    base = BASE_CONFIGS[scale]()
+    exp = apply_overrides(base, variants.variant_overrides(scale, family, variant))
+    exp = dataclasses.replace(
+        exp,
+        name=variants.config_name(scale, family, variant),
+        description=variants.description(
+            base.description, scale, family, variant, exp.train.max_steps
+        ),
+    )
+    return apply_overrides(exp, list(overrides))
+
+
+def ablation_configs() -> dict:
+    """``{name: builder}`` of every ablation variant (all are in :data:`CONFIGS`)."""
+    out = {}
+    for scale in variants.SCALES:
+        for family, members in variants.FAMILIES.items():
+            for variant in members:
+                out[variants.config_name(scale, family, variant)] = (
+                    lambda s=scale, f=family, v=variant: ablation_config(s, f, v)
+                )
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -314,11 +345,18 @@ def ensure_synthetic_dataset(
     return root, True
 
 
+#: Every named config: the base ones and every ablation variant.
+CONFIGS = {**BASE_CONFIGS, **ablation_configs()}
+
+
 __all__ = [
+    "BASE_CONFIGS",
     "CONFIGS",
     "EvalConfig",
     "ExperimentConfig",
     "SyntheticConfig",
+    "ablation_config",
+    "ablation_configs",
     "apply_overrides",
     "default_cache_dir",
     "describe",
@@ -327,13 +365,3 @@ __all__ = [
     "get_config",
     "synthetic_key",
 ]
-
-
-def _register_ablations() -> None:
-    # The ablation variants (experiments/ablations.py) are named configs too.
-    from experiments.ablations import named_configs
-
-    CONFIGS.update(named_configs())
-
-
-_register_ablations()

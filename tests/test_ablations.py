@@ -14,6 +14,7 @@ from lm_scenes import textured_plane_scene
 
 from experiments import ablations, configs
 from experiments import kitti as cli
+from experiments.variants import FAMILIES, SCALES, config_name
 from hiacc_jax import geometry, lm, warp
 from hiacc_jax.ablations import optimizers as opt
 from hiacc_jax.ablations import projections as prj
@@ -338,7 +339,7 @@ def test_loss_without_longitudinal_term():
 
 
 def test_every_ablation_name_resolves_and_differs_only_as_intended():
-    base = {s: configs.describe(configs.get_config(s)) for s in ablations.SCALES}
+    base = {s: configs.describe(configs.get_config(s)) for s in SCALES}
 
     def flat(d, prefix=""):
         out = {}
@@ -363,11 +364,11 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
         ("projection", "g2sp_learned"): {"model.projection"},
     }
     n = 0
-    for scale in ablations.SCALES:
+    for scale in SCALES:
         b = flat(base[scale])
-        for family, variants in ablations.FAMILIES.items():
-            for variant in variants:
-                name = ablations.config_name(scale, family, variant)
+        for family, members in FAMILIES.items():
+            for variant in members:
+                name = config_name(scale, family, variant)
                 exp = configs.get_config(name)
                 assert exp.name == name
                 d = flat(configs.describe(exp))
@@ -378,14 +379,14 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
                 if scale == "cpu":
                     assert (exp.train.max_steps, exp.train.max_train_seconds) == (500, 0.0)
                 n += 1
-    assert n == len(ablations.named_configs()) == 2 * sum(map(len, ablations.FAMILIES.values()))
+    assert n == len(configs.ablation_configs()) == 2 * sum(map(len, FAMILIES.values()))
     assert configs.get_config("cpu-search-10m").model.lm.shift_range_lat_m == 5.0
     assert configs.get_config("paper-optimizer-net").data.grd_hw == (256, 1024)
     with pytest.raises(ValueError, match="cpu-optimizer-adam"):
         configs.get_config("cpu-optimizer-rmsprop")
     for bad in (("gpu", "schedule", "level_first"), ("cpu", "dropout", "x"), ("cpu", "loss", "l2")):
         with pytest.raises(ValueError, match="unknown"):
-            ablations.ablation_config(*bad)
+            configs.ablation_config(*bad)
 
 
 def test_cli_accepts_ablation_names():
@@ -393,7 +394,7 @@ def test_cli_accepts_ablation_names():
     assert args.config == "cpu-schedule-level_first" and args.overrides == ["train.max_steps=1"]
     with pytest.raises(SystemExit):
         cli.parse_args(["train", "--config", "cpu-schedule-spiral"])
-    exp = ablations.ablation_config("cpu", "optimizer", "net", ["train.max_steps=3"])
+    exp = configs.ablation_config("cpu", "optimizer", "net", ["train.max_steps=3"])
     assert exp.train.max_steps == 3 and exp.model.optimizer == "net"
     assert dataclasses.replace(exp, name="x").model == exp.model
 
@@ -814,7 +815,7 @@ def test_learned_batched_jit_and_gradients():
 def test_learned_model_wiring_and_named_config_train_step(tiny_batch):
     from hiacc_jax import train as tr
 
-    for scale in ablations.SCALES:
+    for scale in SCALES:
         exp = configs.get_config(f"{scale}-projection-g2sp_learned")
         assert exp.model.projection == "g2sp_learned" and not exp.model.unet.overhead_reshape
         assert exp.model.grd_unet.overhead_reshape and not exp.model.unet.overhead_reshape

@@ -17,7 +17,7 @@ import pytest
 from conftest import TINY_WORLD_AND_MODEL
 from nbclient import NotebookClient
 
-from experiments import ablations
+from experiments import variants
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((REPO / "notebooks").glob("ablation_*.ipynb"))
@@ -36,7 +36,7 @@ TINY = [
 
 
 def test_every_family_has_a_notebook():
-    expected = [f"ablation_{f}" for f in [*ablations.FAMILIES, "retrieval"]]
+    expected = [f"ablation_{f}" for f in [*variants.FAMILIES, "retrieval"]]
     assert [p.stem for p in NOTEBOOKS] == sorted(expected)
 
 
@@ -79,8 +79,8 @@ def _check(nb, family: str):
     text = "".join(_outputs(nb, "text"))
     assert f"ABLATION TABLE {family}" in text
     table = text.split(f"ABLATION TABLE {family}", 1)[1]
-    variants = ["lm", "retrieval_4x4"] if family == "retrieval" else ablations.FAMILIES[family]
-    for variant in variants:
+    names = ["lm", "retrieval_4x4"] if family == "retrieval" else variants.FAMILIES[family]
+    for variant in names:
         assert f"\n{variant}" in table or f" {variant} " in table, (family, variant, table)
     markdown = "".join(_outputs(nb, "text/markdown"))
     assert "| variant |" in markdown and "lat<1m" in markdown
@@ -106,5 +106,5 @@ def test_notebook_runs_trained_tiny(path, shared, monkeypatch):
     if family == "retrieval":
         expected = ["cpu-retrieval-4x4"]
     else:
-        expected = [ablations.config_name("cpu", family, v) for v in ablations.FAMILIES[family]]
+        expected = [variants.config_name("cpu", family, v) for v in variants.FAMILIES[family]]
     assert set(expected[1:] if family != "retrieval" else expected) <= names

@@ -1,0 +1,114 @@
+"""The paper's ablations as data: families, their variants and the ``key=value`` overrides each
+variant applies on top of a scale's base config (``cpu`` or ``paper`` of
+:mod:`experiments.configs`, which builds the named configs ``<scale>-<family>-<variant>`` from
+this table). Nothing here imports the rest of ``experiments``.
+
+The families (paper table in brackets; the first variant of each is the method itself):
+
+``schedule``     iteration_first (the method) / level_first ("C2F Global", supp. Table "abla")
+``loss``         full / no_longitudinal ("Ours w/o Long": w_lon = 0, supp. Table "abla")
+``orientation``  unknown (±10° heading noise, 3-DoF) / known (no heading noise, 2-DoF; Fig. 5)
+``search``       40m / 20m / 10m (search region side; shift ranges ±20/±10/±5 m, supp. Table
+                 "search_region")
+``optimizer``    lm / sgd / adam / net (Table 4; spec §9, :mod:`hiacc_jax.ablations.optimizers`)
+``projection``   s2gp_homography / s2gp_polar / g2sp_homography / g2sp_learned (Table 3; the
+                 last is its learned "G2SP NN" row: the ground U-Net reshapes its maps into an
+                 overhead grid, the pose moves it in-plane; :mod:`hiacc_jax.ablations.projections`.
+                 It needs ground images W = 4H and satellite side 2H, as both scales have)
+"""
+
+from __future__ import annotations
+
+#: family -> variant -> overrides on top of the scale's base config.
+FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
+    "schedule": {
+        "iteration_first": (),
+        "level_first": ("model.lm.schedule=level_first",),
+    },
+    "loss": {
+        "full": (),
+        "no_longitudinal": ("train.loss_form=no_longitudinal",),
+    },
+    "orientation": {
+        "unknown": (),
+        "known": ("model.lm.rotation_range_deg=0",),
+    },
+    "search": {
+        "40m": (),
+        "20m": ("model.lm.shift_range_lon_m=10", "model.lm.shift_range_lat_m=10"),
+        "10m": ("model.lm.shift_range_lon_m=5", "model.lm.shift_range_lat_m=5"),
+    },
+    "optimizer": {
+        "lm": (),
+        "sgd": ("model.optimizer=sgd",),
+        "adam": ("model.optimizer=adam",),
+        "net": ("model.optimizer=net",),
+    },
+    "projection": {
+        "s2gp_homography": (),
+        "s2gp_polar": ("model.projection=s2gp_polar",),
+        "g2sp_homography": ("model.projection=g2sp_homography",),
+        "g2sp_learned": ("model.projection=g2sp_learned",),
+    },
+}
+
+SCALES = ("cpu", "paper")
+
+#: Training length of every ``cpu``-scale variant: a fixed number of steps, not the ``cpu``
+#: config's 12-minute budget. Variants differ in step cost (on 2 CPU cores: the method ~1.0 s per
+#: step, G2SP-H ~1.8 s, the learned "Net" optimizer ~3.1 s), so a time budget would give them
+#: different amounts of training and make their rows depend on the machine's load; a fixed count
+#: gives each the same number of updates on the same batches (the ``paper`` scale is epoch-based
+#: already). 500 steps is about 45% of what the plain ``cpu`` config reaches in 12 minutes here.
+CPU_ABLATION_TRAINING: tuple[str, ...] = ("train.max_steps=500", "train.max_train_seconds=0")
+
+#: Base overrides of each scale, applied before the family's.
+SCALE_OVERRIDES: dict[str, tuple[str, ...]] = {"cpu": CPU_ABLATION_TRAINING, "paper": ()}
+
+#: The method's own variant of every family (its first).
+BASELINE = {family: next(iter(variants)) for family, variants in FAMILIES.items()}
+
+
+def config_name(scale: str, family: str, variant: str) -> str:
+    return f"{scale}-{family}-{variant}"
+
+
+def check(scale: str, family: str, variant: str | None = None) -> None:
+    """A ValueError naming the valid choices unless ``scale``, ``family`` (and ``variant``)
+    exist."""
+    if scale not in SCALES:
+        raise ValueError(f"unknown ablation scale {scale!r}; choose one of {SCALES}")
+    if family not in FAMILIES:
+        raise ValueError(f"unknown ablation family {family!r}; choose one of {sorted(FAMILIES)}")
+    if variant is not None and variant not in FAMILIES[family]:
+        raise ValueError(
+            f"unknown variant {variant!r} of ablation family {family!r}; choose one of "
+            f"{list(FAMILIES[family])}"
+        )
+
+
+def variant_overrides(scale: str, family: str, variant: str) -> list[str]:
+    """The overrides of one variant on its scale's base config: the scale's, then the family's."""
+    check(scale, family, variant)
+    return list(SCALE_OVERRIDES[scale]) + list(FAMILIES[family][variant])
+
+
+def description(base: str, scale: str, family: str, variant: str, max_steps: int) -> str:
+    """The config description of one variant, from its base config's ``base`` description."""
+    length = (
+        f", {max_steps} training steps instead of the time budget" if SCALE_OVERRIDES[scale] else ""
+    )
+    return f"{base}; ablation {family}={variant}{length}"
+
+
+__all__ = [
+    "BASELINE",
+    "CPU_ABLATION_TRAINING",
+    "FAMILIES",
+    "SCALES",
+    "SCALE_OVERRIDES",
+    "check",
+    "config_name",
+    "description",
+    "variant_overrides",
+]
