@@ -28,7 +28,7 @@ def make_inputs(args, loc, sizes):
     if args.data_root:
         from pathlib import Path
 
-        from experiments.sequence import open_split
+        from hiacc_jax.sequence import open_split
 
         root = Path(args.data_root)
         _, inputs = open_split(root, root / f"{args.split}_files.txt", loc, sizes)

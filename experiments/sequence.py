@@ -22,7 +22,8 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
 
 Errors are camera-position errors in the true camera's heading frame (lateral positive left),
 for the prior (the tile centre, "init"), the single frames and the fused track alike.
-Importable: :func:`run` returns the numbers.
+Importable: :func:`run` returns the numbers; the maths is in :mod:`hiacc_jax.sequence` and the
+figure in :mod:`hiacc_jax.sequence.figures`.
 """
 
 from __future__ import annotations
@@ -33,18 +34,9 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from experiments import configs
-
-SYNTHETIC_NOTICE = (
-    "NOTE: this ran on the SYNTHETIC world ({root}), not on KITTI; these numbers describe the "
-    "synthetic benchmark only. Pass --data-root for the real data."
-)
-POSE_NAMES = ("lateral_m", "longitudinal_m", "heading_deg")
+from experiments import cli, configs
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -164,68 +156,6 @@ def _data_root(args, run_root: str | None = None) -> tuple[Path, bool]:
     return root, True
 
 
-def open_split(root: Path, split_list: Path, loc, sizes):
-    from hiacc_jax.data.kitti import KittiCrossView
-    from hiacc_jax.evaluate import ModelInputs
-
-    lm = loc.config.lm
-    ds = KittiCrossView(
-        root,
-        split_list,
-        split="test",
-        grd_hw=sizes["grd_hw"],
-        shift_range_lat_m=lm.shift_range_lat_m,
-        shift_range_lon_m=lm.shift_range_lon_m,
-        rotation_range_deg=lm.rotation_range_deg,
-        preset=sizes["preset"],
-    )
-    return ds, ModelInputs(ds, sizes["sat_side_px"])
-
-
-def localize_items(loc, inputs, indices, batch_size: int, options, progress: bool):
-    """Run the localizer over dataset items; returns (pose (N, 3), cov (N, 3, 3), flags dict,
-    labels (N, 3) in (lat m, lon m, deg)). Batches are padded to ``batch_size`` (one compile)."""
-    lm = loc.config.lm
-    out = {k: [] for k in ("pose", "covariance", "converged", "left_map", "degenerate", "label")}
-    chunks = [indices[i : i + batch_size] for i in range(0, len(indices), batch_size)]
-    it = chunks
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(chunks, desc="localize", unit="batch")
-    for chunk in it:
-        items = [inputs.item(int(i)) for i in chunk]
-        n = len(items)
-        items += [items[-1]] * (batch_size - n)
-        stack = {k: np.stack([it_[k] for it_ in items]) for k in ("sat", "grd", "K", "pose")}
-        r = loc.localize(stack["sat"], stack["grd"], stack["K"], options=options)
-        lab = stack["pose"].astype(np.float64)
-        lab = np.stack(
-            [
-                lab[:, 1] * lm.shift_range_lat_m,
-                lab[:, 0] * lm.shift_range_lon_m,
-                lab[:, 2] * lm.rotation_range_deg,
-            ],
-            1,
-        )
-        for k, v in (
-            ("pose", r.pose),
-            ("covariance", r.covariance),
-            ("converged", r.converged),
-            ("left_map", r.left_map),
-            ("degenerate", r.degenerate),
-            ("label", lab),
-        ):
-            out[k].append(np.asarray(v)[:n])
-    return {k: np.concatenate(v) for k, v in out.items()}
-
-
-def _active(loc) -> tuple[bool, bool, bool]:
-    """Estimated DoF in :data:`hiacc_jax.inference.POSE_ORDER` (lateral, longitudinal, heading)."""
-    lon, lat, head = loc.config.lm.active_dofs
-    return (lat, lon, head)
-
-
 def calibration_split(arg: str, run_dir: Path | None) -> Path:
     if arg == "val":
         if run_dir is None:
@@ -241,189 +171,6 @@ def calibration_split(arg: str, run_dir: Path | None) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
-# One drive
-
-
-@dataclass
-class DriveResult:
-    drive: str
-    day: str
-    frames: list[str]  # the listed (measured) frames
-    truth: np.ndarray  # (N, 3) world camera poses (E, N, ψ) at the listed frames
-    prior: np.ndarray  # (N, 3) tile priors
-    z: np.ndarray  # (N, 3) single-frame estimates, world
-    R: np.ndarray  # (N, 3, 3) their covariances, world
-    fused: np.ndarray  # (N, 3) filtered poses at the listed frames
-    fused_P: np.ndarray  # (N, 3, 3)
-    fused_priors: np.ndarray  # (N, 3) the same filter fed the tile priors only (no model)
-    accepted: np.ndarray  # (N,) measurement passed the gate
-    usable: np.ndarray  # (N,) measurement given to the filter (not degenerate / off the map)
-    reinit: np.ndarray  # (N,) the filter was re-initialised at this frame
-    gps_en: np.ndarray  # (N, 2) GPS fixes (tile centres), world
-    sat_paths: list[str]
-
-
-def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, kcfg, loc):
-    """Map one drive's estimates to the world frame and run the filter over every oxts frame
-    from the first listed frame to the last (measurements only at the listed ones)."""
-    from hiacc_jax import sequence as sq
-
-    names, oxts, t_s = sq.read_drive(root, day, drive)
-    pos = {f: i for i, f in enumerate(names)}
-    missing = [f for f in frames if f not in pos]
-    if missing:
-        raise SystemExit(f"{root}/raw_data/{day}/{drive}/oxts: no oxts for frames {missing[:3]}")
-    idx = np.array([pos[f] for f in frames])
-    lo, hi = int(idx.min()), int(idx.max())
-    span = slice(lo, hi + 1)
-    lat_i, lon_i = sq._I_LAT, sq._I_LON
-    origin = (float(oxts[lo, lat_i]), float(oxts[lo, lon_i]))
-    truth_all = sq.camera_pose_from_oxts(oxts[span], origin)
-    gps_all = sq.local_en_from_latlon(oxts[span, lat_i], oxts[span, lon_i], origin)
-    odo = sq.odometry_from_oxts(oxts[span], t_s[span])
-    k = idx - lo
-    truth = truth_all[k]
-    lm = loc.config.lm
-    lab = est["label"]  # (lat m, lon m, deg)
-    label_metric = np.stack([lab[:, 1], lab[:, 0], np.radians(lab[:, 2])], 1)
-    prior = sq.tile_prior_from_truth(truth, label_metric)
-    cov = est["covariance"]
-    usable = ~(est["degenerate"] | est["left_map"]) & np.all(np.isfinite(cov), axis=(1, 2))
-    z, R = sq.estimate_to_world(prior, est["pose"], np.where(usable[:, None, None], cov, 0.0))
-    R = np.where(usable[:, None, None], R, np.nan)
-    F_ = hi - lo + 1
-    z_all, R_all = np.full((F_, 3), np.nan), np.full((F_, 3, 3), np.nan)
-    valid = np.zeros(F_, bool)
-    z_all[k], R_all[k], valid[k] = z, R, usable
-    # the initial state: the first frame's prior (the coarse position a system starts from),
-    # uncertain over the search ranges (uniform: variance range²/3)
-    s_lon, s_lat = lm.shift_range_lon_m, lm.shift_range_lat_m
-    s_rot = math.radians(lm.rotation_range_deg)
-    c, s = math.cos(prior[0, 2]), math.sin(prior[0, 2])
-    rot = np.array([[c, -s], [s, c]])
-    P0 = np.zeros((3, 3))
-    P0[:2, :2] = rot @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rot.T
-    P0[2, 2] = max(s_rot**2 / 3, 1e-8)
-    P0[:2, :2] += np.eye(2) * 1e-6
-    res = sq.run_filter(z_all, R_all, odo, prior[0], P0, kcfg, valid=valid)
-    # Baseline: the benchmark's priors are independent per frame, so fusing them alone (each with
-    # its uniform search-range covariance, heading-rotated) already averages their noise down.
-    zp_all = np.full((F_, 3), np.nan)
-    Rp_all = np.full((F_, 3, 3), np.nan)
-    zp_all[k] = prior
-    for j, kk in enumerate(k):
-        c_, s_ = math.cos(prior[j, 2]), math.sin(prior[j, 2])
-        rj = np.array([[c_, -s_], [s_, c_]])
-        Rp = np.zeros((3, 3))
-        Rp[:2, :2] = rj @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rj.T + np.eye(2) * 1e-6
-        Rp[2, 2] = P0[2, 2]
-        Rp_all[kk] = Rp
-    base = sq.run_filter(zp_all, Rp_all, odo, prior[0], P0, kcfg, valid=np.isfinite(zp_all[:, 0]))
-    sat_paths = [str(root / "satmap" / day / drive / f"{f}.png") for f in frames]
-    return DriveResult(
-        drive,
-        day,
-        list(frames),
-        truth,
-        prior,
-        z,
-        R,
-        res.x[k],
-        res.P[k],
-        base.x[k],
-        res.accepted[k],
-        usable,
-        res.reinit[k],
-        gps_all[k],
-        sat_paths,
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# Numbers and the figure
-
-
-def error_summary(err: np.ndarray) -> dict:
-    a = np.abs(np.asarray(err, np.float64))
-    a = a[np.all(np.isfinite(a), axis=1)]
-    out = {"n": int(len(a))}
-    for j, name in enumerate(POSE_NAMES):
-        out[f"median_{name}"] = float(np.median(a[:, j])) if len(a) else math.nan
-        out[f"mean_{name}"] = float(np.mean(a[:, j])) if len(a) else math.nan
-    return out
-
-
-def format_table(rows: dict) -> str:
-    head = f"{'':24s} {'n':>5s} | {'lat med':>8s} {'lon med':>8s} {'head med':>8s} | "
-    head += f"{'lat mean':>8s} {'lon mean':>8s} {'head mean':>9s}"
-    lines = [head, "-" * len(head)]
-    for name, r in rows.items():
-        lines.append(
-            f"{name:24s} {r['n']:5d} | {r['median_lateral_m']:8.3f} "
-            f"{r['median_longitudinal_m']:8.3f} {r['median_heading_deg']:8.3f} | "
-            f"{r['mean_lateral_m']:8.3f} "
-            f"{r['mean_longitudinal_m']:8.3f} {r['mean_heading_deg']:9.3f}"
-        )
-    lines.append("(metres / degrees; camera-position errors in the true camera's heading frame)")
-    return "\n".join(lines)
-
-
-def plot_drive(d: DriveResult, path: Path, mpp: float) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from hiacc_jax.data.kitti_layout import read_png_rgb
-
-    fig, ax = plt.subplots(figsize=(7, 7))
-    drawn: list[np.ndarray] = []
-    for i, p in enumerate(d.sat_paths):  # tiles along the drive, a new one every ~40 m
-        if drawn and min(np.linalg.norm(d.gps_en[i] - q) for q in drawn) < 40.0:
-            continue
-        img = read_png_rgb(p, "satellite tile")
-        h = img.shape[0] / 2 * mpp
-        e0, n0 = d.gps_en[i]
-        ax.imshow(img, extent=(e0 - h, e0 + h, n0 - h, n0 + h), origin="upper", zorder=0)
-        drawn.append(d.gps_en[i])
-    ax.plot(d.truth[:, 0], d.truth[:, 1], "-", color="lime", lw=2, label="ground truth", zorder=2)
-    ax.plot(d.prior[:, 0], d.prior[:, 1], ".", color="white", ms=4, label="prior", zorder=2)
-    ok = d.usable
-    ax.plot(d.z[ok, 0], d.z[ok, 1], "x", color="red", ms=6, label="single frame", zorder=3)
-    ax.plot(
-        d.fused[:, 0],
-        d.fused[:, 1],
-        "-o",
-        color="deepskyblue",
-        ms=3,
-        lw=1.5,
-        label="fused (Kalman)",
-        zorder=4,
-    )
-    t = np.linspace(0, 2 * np.pi, 60)
-    circle = np.stack([np.cos(t), np.sin(t)])
-    r95 = math.sqrt(5.991464547107979)
-    for x, P in zip(d.fused, d.fused_P, strict=True):  # 95 % position ellipses
-        w, V = np.linalg.eigh(P[:2, :2])
-        e = V @ (np.sqrt(np.maximum(w, 0))[:, None] * circle) * r95
-        ax.plot(x[0] + e[0], x[1] + e[1], "-", color="deepskyblue", lw=0.5, alpha=0.6, zorder=4)
-    pts = np.concatenate([d.truth[:, :2], d.fused[:, :2], d.prior[:, :2]])
-    c, half = pts.mean(0), max(np.ptp(pts, 0).max() / 2 + 10, 20)
-    ax.set_xlim(c[0] - half, c[0] + half)
-    ax.set_ylim(c[1] - half, c[1] + half)
-    ax.set_xlabel("east (m)")
-    ax.set_ylabel("north (m)")
-    ax.set_title(f"{d.drive}: fused vs single-frame estimates")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_aspect("equal")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-# ----------------------------------------------------------------------------------------------
 # The CLI
 
 
@@ -432,6 +179,7 @@ def run(argv: list[str] | None = None) -> dict:
     from hiacc_jax import constants
     from hiacc_jax import inference as inf
     from hiacc_jax import sequence as sq
+    from hiacc_jax.sequence.figures import plot_drive
 
     args = parse_args(argv)
     t0 = time.perf_counter()
@@ -453,31 +201,17 @@ def run(argv: list[str] | None = None) -> dict:
         kappa = float(args.covariance_scale)
     elif args.calibrate_on:
         cal_list = calibration_split(args.calibrate_on, run_dir)
-        _, cal_inputs = open_split(root, cal_list, loc, sizes)
-        e = localize_items(
-            loc, cal_inputs, list(range(len(cal_inputs))), args.batch_size, options, progress
-        )
-        ok = ~e["degenerate"] & ~e["left_map"]
-        err = e["pose"][ok] - e["label"][ok]
-        err[:, 2] = (err[:, 2] + 180) % 360 - 180
-        kappa = inf.calibrate_covariance_scale(err, e["covariance"][ok], _active(loc))
-        calib = {
-            "split": str(cal_list),
-            "n": int(ok.sum()),
-            "kappa": kappa,
-            "coverage_before": inf.coverage_95(err, e["covariance"][ok], _active(loc)),
-        }
+        _, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
+        kappa, fit = sq.calibrate_covariance(loc, cal_inputs, args.batch_size, options, progress)
+        calib = {"split": str(cal_list), **fit}
         print(
-            f"calibrated covariance scale κ = {kappa:.4g} on {cal_list} ({int(ok.sum())} frames; "
+            f"calibrated covariance scale κ = {kappa:.4g} on {cal_list} ({fit['n']} frames; "
             f"coverage before {calib['coverage_before']:.3f})",
             flush=True,
         )
 
-    ds, inputs = open_split(root, split_list, loc, sizes)
-    by_drive: dict[tuple[str, str], list[int]] = {}
-    for i, entry in enumerate(ds.entries):
-        day, drive, _ = entry.rel_path.split("/")
-        by_drive.setdefault((day, drive), []).append(i)
+    ds, inputs = sq.open_split(root, split_list, loc, sizes)
+    by_drive = sq.items_by_drive(ds)
     if args.drive:
         unknown = sorted(set(args.drive) - {d for _, d in by_drive})
         if unknown:
@@ -492,63 +226,27 @@ def run(argv: list[str] | None = None) -> dict:
         sigma_velocity_mps=args.sigma_velocity,
         sigma_yaw_rate_radps=math.radians(args.sigma_yaw_rate_deg),
     )
-    all_idx = [i for v in by_drive.values() for i in v]
-    est = localize_items(loc, inputs, all_idx, args.batch_size, options, progress)
-    est["covariance"] = est["covariance"] * kappa
-    pos = {i: j for j, i in enumerate(all_idx)}
-
-    drives, figures = [], []
-    for (day, drive), idx in by_drive.items():
-        sel = [pos[i] for i in idx]
-        frames = [ds.entries[i].rel_path.split("/")[2][:-4] for i in idx]
-        sub = {k: v[sel] for k, v in est.items()}
-        d = fuse_drive(root, day, drive, frames, sub, kcfg, loc)
-        drives.append(d)
-        figures.append(
-            str(plot_drive(d, out / f"sequence_{drive}.png", constants.KITTI_SAT_METERS_PER_PIXEL))
-        )
-
-    cat = lambda f: np.concatenate([f(d) for d in drives])  # noqa: E731
-    truth = cat(lambda d: d.truth)
-    usable = cat(lambda d: d.usable)
-    rows = {
-        "init (tile centre)": error_summary(
-            sq.errors_in_camera_frame(cat(lambda d: d.prior), truth)
-        ),
-        "single frame": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.z), truth)[usable]),
-        "sequence-fused": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.fused), truth)),
-        "fused priors (no model)": error_summary(
-            sq.errors_in_camera_frame(cat(lambda d: d.fused_priors), truth)
-        ),
-    }
-    err = est["pose"] - est["label"]
-    err[:, 2] = (err[:, 2] + 180) % 360 - 180
-    ok = ~est["degenerate"] & ~est["left_map"]
-    active = _active(loc)
-    coverage = {
-        "single_frame_95": inf.coverage_95(err[ok], est["covariance"][ok], active),
-        "single_frame_95_position": inf.coverage_95(
-            err[ok][:, :2], est["covariance"][ok][:, :2, :2], (True, True)
-        ),
-        "single_frame_95_uncalibrated": inf.coverage_95(
-            err[ok], est["covariance"][ok] / kappa, active
-        ),
-        "kappa": kappa,
-        "n": int(ok.sum()),
-        "degenerate_or_off_map": int((~ok).sum()),
-        "rejected_by_gate": int(cat(lambda d: d.usable & ~d.accepted).sum()),
-        "reinitialised": int(cat(lambda d: d.reinit).sum()),
-    }
-    fe = cat(lambda d: d.fused) - truth
-    fe[:, 2] = sq.wrap_angle(fe[:, 2])
-    Pf = cat(lambda d: d.fused_P)
-    d2 = np.einsum("ni,ni->n", fe, np.linalg.solve(Pf, fe[..., None])[..., 0])
-    coverage["fused_95"] = float(np.mean(d2 <= inf.CHI2_95[3]))
+    drives, est = sq.localize_and_fuse(
+        root,
+        ds,
+        inputs,
+        by_drive,
+        loc,
+        kcfg,
+        options,
+        batch_size=args.batch_size,
+        kappa=kappa,
+        progress=progress,
+    )
+    mpp = constants.KITTI_SAT_METERS_PER_PIXEL
+    figures = [str(plot_drive(d, out / f"sequence_{d.drive}.png", mpp)) for d in drives]
+    rows, coverage = sq.summarize(drives, est, kappa, sq.active_dofs(loc))
 
     text = [
         f"model: {what}; data: {root} split {args.split}, {len(drives)} drive(s), "
-        f"{len(truth)} frames; starts: {args.starts}; covariance scale κ = {kappa:.4g}",
-        format_table(rows),
+        f"{sum(len(d.frames) for d in drives)} frames; starts: {args.starts}; "
+        f"covariance scale κ = {kappa:.4g}",
+        sq.format_table(rows),
         f"fraction of single-frame errors inside their 95 % ellipse: "
         f"{coverage['single_frame_95']:.3f} (3-DoF; κ = 1: "
         f"{coverage['single_frame_95_uncalibrated']:.3f}), "
@@ -560,29 +258,11 @@ def run(argv: list[str] | None = None) -> dict:
         f"figures: {', '.join(figures)}",
     ]
     if synthetic:
-        text.append(SYNTHETIC_NOTICE.format(root=root))
+        text.append(cli.SYNTHETIC_NOTICE.format(root=root))
     report = "\n".join(text)
     print(report, flush=True)
-    per_drive = {
-        d.drive: {
-            "frames": d.frames,
-            "single": error_summary(sq.errors_in_camera_frame(d.z, d.truth)[d.usable]),
-            "fused": error_summary(sq.errors_in_camera_frame(d.fused, d.truth)),
-            "single_errors": sq.errors_in_camera_frame(d.z, d.truth).tolist(),
-            "fused_errors": sq.errors_in_camera_frame(d.fused, d.truth).tolist(),
-            "usable": d.usable.tolist(),
-            "accepted": d.accepted.tolist(),
-            "reinit": d.reinit.tolist(),
-        }
-        for d in drives
-    }
     record = {
-        "command": [
-            "python",
-            "-m",
-            "experiments.sequence",
-            *(argv if argv is not None else sys.argv[1:]),
-        ],
+        "command": cli.command_line("experiments.sequence", argv),
         "model": what,
         "data_root": str(root),
         "synthetic": synthetic,
@@ -590,7 +270,7 @@ def run(argv: list[str] | None = None) -> dict:
         "summaries": rows,
         "coverage": coverage,
         "calibration": calib,
-        "per_drive": per_drive,
+        "per_drive": sq.per_drive_record(drives),
         "kalman": kcfg.__dict__,
         "figures": figures,
         "wall_s": round(time.perf_counter() - t0, 1),

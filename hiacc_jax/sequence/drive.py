@@ -1,0 +1,347 @@
+"""Sequence localization over whole drives: the localizer over a test list, its estimates mapped
+into one world frame and fused with the drive's oxts odometry by the filter of
+:mod:`hiacc_jax.sequence.kalman`, the covariance scale fitted on a validation list, and the error
+and coverage summaries.
+
+Errors are camera-position errors in the TRUE camera's heading frame (lateral positive left), for
+the prior (the tile centre, "init"), the single frames and the fused track alike.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hiacc_jax.data.kitti_layout import OXTS_FIELDS
+from hiacc_jax.sequence import kalman as sq
+
+#: Columns of an error summary, in the order of the error arrays.
+POSE_NAMES = ("lateral_m", "longitudinal_m", "heading_deg")
+
+
+# ----------------------------------------------------------------------------------------------
+# Localizing the frames of a test list
+
+
+def open_split(root: Path, split_list: Path, loc, sizes: dict):
+    """``(dataset, model inputs)`` of a test-format list for the localizer ``loc``: its search
+    ranges, and ``sizes`` ``{"sat_side_px", "grd_hw", "preset"}``."""
+    from hiacc_jax.data.kitti import KittiCrossView
+    from hiacc_jax.evaluate import ModelInputs
+
+    lm = loc.config.lm
+    ds = KittiCrossView(
+        root,
+        split_list,
+        split="test",
+        grd_hw=sizes["grd_hw"],
+        shift_range_lat_m=lm.shift_range_lat_m,
+        shift_range_lon_m=lm.shift_range_lon_m,
+        rotation_range_deg=lm.rotation_range_deg,
+        preset=sizes["preset"],
+    )
+    return ds, ModelInputs(ds, sizes["sat_side_px"])
+
+
+def localize_items(loc, inputs, indices, batch_size: int, options, progress: bool):
+    """Run the localizer over dataset items; returns (pose (N, 3), cov (N, 3, 3), flags dict,
+    labels (N, 3) in (lat m, lon m, deg)). Batches are padded to ``batch_size`` (one compile)."""
+    lm = loc.config.lm
+    out = {k: [] for k in ("pose", "covariance", "converged", "left_map", "degenerate", "label")}
+    chunks = [indices[i : i + batch_size] for i in range(0, len(indices), batch_size)]
+    it = chunks
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(chunks, desc="localize", unit="batch")
+    for chunk in it:
+        items = [inputs.item(int(i)) for i in chunk]
+        n = len(items)
+        items += [items[-1]] * (batch_size - n)
+        stack = {k: np.stack([it_[k] for it_ in items]) for k in ("sat", "grd", "K", "pose")}
+        r = loc.localize(stack["sat"], stack["grd"], stack["K"], options=options)
+        lab = stack["pose"].astype(np.float64)
+        lab = np.stack(
+            [
+                lab[:, 1] * lm.shift_range_lat_m,
+                lab[:, 0] * lm.shift_range_lon_m,
+                lab[:, 2] * lm.rotation_range_deg,
+            ],
+            1,
+        )
+        for k, v in (
+            ("pose", r.pose),
+            ("covariance", r.covariance),
+            ("converged", r.converged),
+            ("left_map", r.left_map),
+            ("degenerate", r.degenerate),
+            ("label", lab),
+        ):
+            out[k].append(np.asarray(v)[:n])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def active_dofs(loc) -> tuple[bool, bool, bool]:
+    """Estimated DoF in :data:`hiacc_jax.inference.POSE_ORDER` (lateral, longitudinal, heading)."""
+    lon, lat, head = loc.config.lm.active_dofs
+    return (lat, lon, head)
+
+
+def frame_errors(est: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(errors (N, 3), ok (N,))`` of :func:`localize_items` estimates: pose − label in (lat m,
+    lon m, deg, wrapped to [−180, 180)), and the frames neither degenerate nor off the map."""
+    err = est["pose"] - est["label"]
+    err[:, 2] = (err[:, 2] + 180) % 360 - 180
+    return err, ~est["degenerate"] & ~est["left_map"]
+
+
+def calibrate_covariance(loc, inputs, batch_size: int, options, progress: bool):
+    """``(κ, {"n", "kappa", "coverage_before"})``: the covariance scale that puts 95 % of the
+    errors of every item of ``inputs`` (a validation list, never the test set) inside their 95 %
+    ellipse (:func:`hiacc_jax.inference.calibrate_covariance_scale`)."""
+    from hiacc_jax import inference as inf
+
+    e = localize_items(loc, inputs, list(range(len(inputs))), batch_size, options, progress)
+    err, ok = frame_errors(e)
+    err = err[ok]
+    kappa = inf.calibrate_covariance_scale(err, e["covariance"][ok], active_dofs(loc))
+    info = {
+        "n": int(ok.sum()),
+        "kappa": kappa,
+        "coverage_before": inf.coverage_95(err, e["covariance"][ok], active_dofs(loc)),
+    }
+    return kappa, info
+
+
+def items_by_drive(ds) -> dict[tuple[str, str], list[int]]:
+    """``{(day, drive): item indices}`` of a dataset's entries, in list order."""
+    by_drive: dict[tuple[str, str], list[int]] = {}
+    for i, entry in enumerate(ds.entries):
+        day, drive, _ = entry.rel_path.split("/")
+        by_drive.setdefault((day, drive), []).append(i)
+    return by_drive
+
+
+# ----------------------------------------------------------------------------------------------
+# One drive
+
+
+@dataclass
+class DriveResult:
+    drive: str
+    day: str
+    frames: list[str]  # the listed (measured) frames
+    truth: np.ndarray  # (N, 3) world camera poses (E, N, ψ) at the listed frames
+    prior: np.ndarray  # (N, 3) tile priors
+    z: np.ndarray  # (N, 3) single-frame estimates, world
+    R: np.ndarray  # (N, 3, 3) their covariances, world
+    fused: np.ndarray  # (N, 3) filtered poses at the listed frames
+    fused_P: np.ndarray  # (N, 3, 3)
+    fused_priors: np.ndarray  # (N, 3) the same filter fed the tile priors only (no model)
+    accepted: np.ndarray  # (N,) measurement passed the gate
+    usable: np.ndarray  # (N,) measurement given to the filter (not degenerate / off the map)
+    reinit: np.ndarray  # (N,) the filter was re-initialised at this frame
+    gps_en: np.ndarray  # (N, 2) GPS fixes (tile centres), world
+    sat_paths: list[str]
+
+
+def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, kcfg, loc):
+    """Map one drive's estimates to the world frame and run the filter over every oxts frame
+    from the first listed frame to the last (measurements only at the listed ones)."""
+    names, oxts, t_s = sq.read_drive(root, day, drive)
+    pos = {f: i for i, f in enumerate(names)}
+    missing = [f for f in frames if f not in pos]
+    if missing:
+        raise ValueError(f"{root}/raw_data/{day}/{drive}/oxts: no oxts for frames {missing[:3]}")
+    idx = np.array([pos[f] for f in frames])
+    lo, hi = int(idx.min()), int(idx.max())
+    span = slice(lo, hi + 1)
+    lat_i, lon_i = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
+    origin = (float(oxts[lo, lat_i]), float(oxts[lo, lon_i]))
+    truth_all = sq.camera_pose_from_oxts(oxts[span], origin)
+    gps_all = sq.local_en_from_latlon(oxts[span, lat_i], oxts[span, lon_i], origin)
+    odo = sq.odometry_from_oxts(oxts[span], t_s[span])
+    k = idx - lo
+    truth = truth_all[k]
+    lm = loc.config.lm
+    lab = est["label"]  # (lat m, lon m, deg)
+    label_metric = np.stack([lab[:, 1], lab[:, 0], np.radians(lab[:, 2])], 1)
+    prior = sq.tile_prior_from_truth(truth, label_metric)
+    cov = est["covariance"]
+    usable = ~(est["degenerate"] | est["left_map"]) & np.all(np.isfinite(cov), axis=(1, 2))
+    z, R = sq.estimate_to_world(prior, est["pose"], np.where(usable[:, None, None], cov, 0.0))
+    R = np.where(usable[:, None, None], R, np.nan)
+    F_ = hi - lo + 1
+    z_all, R_all = np.full((F_, 3), np.nan), np.full((F_, 3, 3), np.nan)
+    valid = np.zeros(F_, bool)
+    z_all[k], R_all[k], valid[k] = z, R, usable
+    # the initial state: the first frame's prior (the coarse position a system starts from),
+    # uncertain over the search ranges (uniform: variance range²/3)
+    s_lon, s_lat = lm.shift_range_lon_m, lm.shift_range_lat_m
+    s_rot = math.radians(lm.rotation_range_deg)
+    c, s = math.cos(prior[0, 2]), math.sin(prior[0, 2])
+    rot = np.array([[c, -s], [s, c]])
+    P0 = np.zeros((3, 3))
+    P0[:2, :2] = rot @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rot.T
+    P0[2, 2] = max(s_rot**2 / 3, 1e-8)
+    P0[:2, :2] += np.eye(2) * 1e-6
+    res = sq.run_filter(z_all, R_all, odo, prior[0], P0, kcfg, valid=valid)
+    # Baseline: the benchmark's priors are independent per frame, so fusing them alone (each with
+    # its uniform search-range covariance, heading-rotated) already averages their noise down.
+    zp_all = np.full((F_, 3), np.nan)
+    Rp_all = np.full((F_, 3, 3), np.nan)
+    zp_all[k] = prior
+    for j, kk in enumerate(k):
+        c_, s_ = math.cos(prior[j, 2]), math.sin(prior[j, 2])
+        rj = np.array([[c_, -s_], [s_, c_]])
+        Rp = np.zeros((3, 3))
+        Rp[:2, :2] = rj @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rj.T + np.eye(2) * 1e-6
+        Rp[2, 2] = P0[2, 2]
+        Rp_all[kk] = Rp
+    base = sq.run_filter(zp_all, Rp_all, odo, prior[0], P0, kcfg, valid=np.isfinite(zp_all[:, 0]))
+    sat_paths = [str(root / "satmap" / day / drive / f"{f}.png") for f in frames]
+    return DriveResult(
+        drive,
+        day,
+        list(frames),
+        truth,
+        prior,
+        z,
+        R,
+        res.x[k],
+        res.P[k],
+        base.x[k],
+        res.accepted[k],
+        usable,
+        res.reinit[k],
+        gps_all[k],
+        sat_paths,
+    )
+
+
+def localize_and_fuse(
+    root: Path,
+    ds,
+    inputs,
+    by_drive: dict,
+    loc,
+    kcfg,
+    options,
+    *,
+    batch_size: int,
+    kappa: float = 1.0,
+    progress: bool = True,
+):
+    """Localize every item of ``by_drive`` (:func:`items_by_drive`, possibly a subset), scale the
+    covariances by ``kappa`` and fuse each drive (:func:`fuse_drive`).
+
+    Returns ``(drives, est)``: a :class:`DriveResult` per drive and the :func:`localize_items`
+    estimates of every item, drive after drive (covariances scaled)."""
+    all_idx = [i for v in by_drive.values() for i in v]
+    est = localize_items(loc, inputs, all_idx, batch_size, options, progress)
+    est["covariance"] = est["covariance"] * kappa
+    pos = {i: j for j, i in enumerate(all_idx)}
+    drives = []
+    for (day, drive), idx in by_drive.items():
+        sel = [pos[i] for i in idx]
+        frames = [ds.entries[i].rel_path.split("/")[2][:-4] for i in idx]
+        sub = {k: v[sel] for k, v in est.items()}
+        drives.append(fuse_drive(root, day, drive, frames, sub, kcfg, loc))
+    return drives, est
+
+
+# ----------------------------------------------------------------------------------------------
+# Numbers
+
+
+def error_summary(err: np.ndarray) -> dict:
+    """``{"n", "median_<name>", "mean_<name>"}`` of the absolute finite errors (N, 3) in the
+    order of :data:`POSE_NAMES`."""
+    a = np.abs(np.asarray(err, np.float64))
+    a = a[np.all(np.isfinite(a), axis=1)]
+    out = {"n": int(len(a))}
+    for j, name in enumerate(POSE_NAMES):
+        out[f"median_{name}"] = float(np.median(a[:, j])) if len(a) else math.nan
+        out[f"mean_{name}"] = float(np.mean(a[:, j])) if len(a) else math.nan
+    return out
+
+
+def format_table(rows: dict) -> str:
+    """The text table of ``{row name: error_summary}``."""
+    head = f"{'':24s} {'n':>5s} | {'lat med':>8s} {'lon med':>8s} {'head med':>8s} | "
+    head += f"{'lat mean':>8s} {'lon mean':>8s} {'head mean':>9s}"
+    lines = [head, "-" * len(head)]
+    for name, r in rows.items():
+        lines.append(
+            f"{name:24s} {r['n']:5d} | {r['median_lateral_m']:8.3f} "
+            f"{r['median_longitudinal_m']:8.3f} {r['median_heading_deg']:8.3f} | "
+            f"{r['mean_lateral_m']:8.3f} "
+            f"{r['mean_longitudinal_m']:8.3f} {r['mean_heading_deg']:9.3f}"
+        )
+    lines.append("(metres / degrees; camera-position errors in the true camera's heading frame)")
+    return "\n".join(lines)
+
+
+def summarize(drives: list[DriveResult], est: dict, kappa: float, active) -> tuple[dict, dict]:
+    """``(rows, coverage)`` over every drive: the error summaries of the prior, the single
+    frames, the fused track and the fused priors; the 95 % coverages of the single-frame
+    estimates (``est``, covariances scaled by ``kappa``; ``active``: :func:`active_dofs`) and of
+    the fused track, and the counts of skipped, gated-out and re-initialised frames."""
+    from hiacc_jax import inference as inf
+
+    def cat(f):
+        return np.concatenate([f(d) for d in drives])
+
+    truth = cat(lambda d: d.truth)
+    usable = cat(lambda d: d.usable)
+    rows = {
+        "init (tile centre)": error_summary(
+            sq.errors_in_camera_frame(cat(lambda d: d.prior), truth)
+        ),
+        "single frame": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.z), truth)[usable]),
+        "sequence-fused": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.fused), truth)),
+        "fused priors (no model)": error_summary(
+            sq.errors_in_camera_frame(cat(lambda d: d.fused_priors), truth)
+        ),
+    }
+    err, ok = frame_errors(est)
+    coverage = {
+        "single_frame_95": inf.coverage_95(err[ok], est["covariance"][ok], active),
+        "single_frame_95_position": inf.coverage_95(
+            err[ok][:, :2], est["covariance"][ok][:, :2, :2], (True, True)
+        ),
+        "single_frame_95_uncalibrated": inf.coverage_95(
+            err[ok], est["covariance"][ok] / kappa, active
+        ),
+        "kappa": kappa,
+        "n": int(ok.sum()),
+        "degenerate_or_off_map": int((~ok).sum()),
+        "rejected_by_gate": int(cat(lambda d: d.usable & ~d.accepted).sum()),
+        "reinitialised": int(cat(lambda d: d.reinit).sum()),
+    }
+    fe = cat(lambda d: d.fused) - truth
+    fe[:, 2] = sq.wrap_angle(fe[:, 2])
+    Pf = cat(lambda d: d.fused_P)
+    d2 = np.einsum("ni,ni->n", fe, np.linalg.solve(Pf, fe[..., None])[..., 0])
+    coverage["fused_95"] = float(np.mean(d2 <= inf.CHI2_95[3]))
+    return rows, coverage
+
+
+def per_drive_record(drives: list[DriveResult]) -> dict:
+    """``{drive: {frames, single/fused summaries and errors, flags}}`` (JSON-ready)."""
+    return {
+        d.drive: {
+            "frames": d.frames,
+            "single": error_summary(sq.errors_in_camera_frame(d.z, d.truth)[d.usable]),
+            "fused": error_summary(sq.errors_in_camera_frame(d.fused, d.truth)),
+            "single_errors": sq.errors_in_camera_frame(d.z, d.truth).tolist(),
+            "fused_errors": sq.errors_in_camera_frame(d.fused, d.truth).tolist(),
+            "usable": d.usable.tolist(),
+            "accepted": d.accepted.tolist(),
+            "reinit": d.reinit.tolist(),
+        }
+        for d in drives
+    }
