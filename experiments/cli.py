@@ -8,6 +8,7 @@ Used by :mod:`experiments.kitti`, :mod:`experiments.ford` and :mod:`experiments.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import sys
 import time
@@ -25,12 +26,68 @@ def command_line(module: str, argv: list[str] | None) -> list[str]:
     return ["python", "-m", module, *(argv if argv is not None else sys.argv[1:])]
 
 
-def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
-    """``(options, overrides)`` of a command line: ``key=value`` tokens are overrides wherever
-    they stand (argparse cannot mix an optional positional with a variable-length one)."""
-    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
-    rest = [a for a in argv if not ("=" in a and not a.startswith("-"))]
+def split_overrides(
+    parser: argparse.ArgumentParser, argv: list[str]
+) -> tuple[list[str], list[str]]:
+    """``(options, overrides)`` of a command line: the bare ``key=value`` tokens are overrides
+    wherever they stand (argparse cannot mix an optional positional with a variable-length one);
+    a token that is the value of one of ``parser``'s options stays that option's value
+    (``--run-dir runs/lr=1e-4``). An option of a variable number of values (``--logs 0 1``)
+    takes the following tokens up to the next option or ``key=value`` token."""
+    nargs = {}
+    for action in parser._actions:  # argparse has no public view of its options' arities
+        for name in action.option_strings:
+            nargs[name] = action.nargs
+    rest, overrides = [], []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        i += 1
+        if token == "--":
+            rest += argv[i - 1 :]
+            break
+        if not _is_option(token):
+            (overrides if "=" in token else rest).append(token)
+            continue
+        rest.append(token)
+        if "=" in token:  # --option=value
+            continue
+        n = nargs.get(_option_name(token, nargs), 0)  # unknown: argparse reports it
+        if n is None:
+            n = 1
+        elif n == "?":
+            n = int(i < len(argv) and _is_value(argv[i]))
+        if isinstance(n, int):
+            rest += argv[i : i + n]
+            i += n
+            continue
+        while i < len(argv) and _is_value(argv[i]):  # "*", "+"
+            rest.append(argv[i])
+            i += 1
     return rest, overrides
+
+
+def _option_name(token: str, nargs: dict) -> str | None:
+    """The option ``token`` names, exactly or as argparse's unique abbreviation of a long one."""
+    if token in nargs:
+        return token
+    matches = [n for n in nargs if token.startswith("--") and n.startswith(token)]
+    return matches[0] if len(matches) == 1 else None
+
+
+def _is_option(token: str) -> bool:
+    if not token.startswith("-") or token == "-":
+        return False
+    try:
+        float(token)  # a negative number is a value
+        return False
+    except ValueError:
+        return True
+
+
+def _is_value(token: str) -> bool:
+    """Whether ``token`` continues a variable-length option's values."""
+    return not _is_option(token) and "=" not in token
 
 
 def check_args_and_read_run(args) -> dict | None:

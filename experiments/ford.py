@@ -107,7 +107,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--out", default=None, help="eval: output directory")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.epilog = "key=value overrides: e.g. ford.max_test_samples=200 train.epochs=1"
-    rest, overrides = cli.split_overrides(list(sys.argv[1:] if argv is None else argv))
+    rest, overrides = cli.split_overrides(ap, list(sys.argv[1:] if argv is None else argv))
     args = ap.parse_args(rest)
     args.overrides = overrides
     return args

@@ -74,7 +74,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="multi-host: call jax.distributed.initialize() first (cluster from the environment)",
     )
     ap.epilog = "key=value overrides (anywhere on the line): e.g. train.epochs=3 model.lm.n_iters=2"
-    rest, overrides = cli.split_overrides(list(sys.argv[1:] if argv is None else argv))
+    rest, overrides = cli.split_overrides(ap, list(sys.argv[1:] if argv is None else argv))
     args = ap.parse_args(rest)
     args.overrides = overrides
     return args

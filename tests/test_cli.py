@@ -293,3 +293,27 @@ def test_experiments_import_without_a_circle_and_the_library_never_imports_them(
         visit(m, [])
     for p in (REPO / "hiacc_jax").rglob("*.py"):
         assert not {m for m in _imports(p) if m.split(".")[0] == "experiments"}, p
+
+
+# ----------------------------------------------------------------------------------------------
+# Robustness of the command lines
+
+
+def test_option_values_containing_equals_are_not_overrides():
+    from experiments import ford
+
+    args = cli.parse_args(["train", "--run-dir", "runs/lr=1e-4", "train.epochs=3", "--quiet"])
+    assert args.run_dir == "runs/lr=1e-4" and args.overrides == ["train.epochs=3"]
+    args = cli.parse_args(["eval", "--out=o/a=b", "--weights", "w=1.npz", "model.lm.n_iters=2"])
+    assert (args.out, args.weights) == ("o/a=b", "w=1.npz")
+    assert args.overrides == ["model.lm.n_iters=2"] and args.mode == "eval"
+    args = cli.parse_args(["train.epochs=2", "--run", "r=1"])  # argparse's abbreviation
+    assert args.run_dir == "r=1" and args.overrides == ["train.epochs=2"] and args.mode == "train"
+    # a variable-length option takes its values up to the next option or override
+    args = ford.parse_args(
+        ["eval", "--logs", "0", "1", "ford.max_test_samples=2", "--run-dir", "a=b", "x.y=1"]
+    )
+    assert args.logs == ["0", "1"] and args.run_dir == "a=b"
+    assert args.overrides == ["ford.max_test_samples=2", "x.y=1"]
+    args = ford.parse_args(["eval", "--camera-height-m", "-1", "train.epochs=1"])
+    assert args.camera_height_m == -1.0 and args.overrides == ["train.epochs=1"]
