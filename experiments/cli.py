@@ -101,6 +101,8 @@ def check_args_and_read_run(args) -> dict | None:
         raise SystemExit(
             "--weights, --untrained and --out are eval options (train writes <run>/eval)"
         )
+    if args.mode == "eval":  # before any data is read or generated
+        check_model_source(args.weights, args.run_dir, args.untrained)
     if not (args.run_dir and (args.mode == "eval" or args.resume)):
         return None
     record = tr.read_run_config(Path(args.run_dir))
@@ -236,10 +238,17 @@ def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, r
 
 
 def run_cli(run_fn, argv: list[str] | None = None) -> int:
-    """``run_fn(argv)`` as a command: errors in the input (a bad override, a missing or corrupt
-    file, a folder that would be overwritten) end with one ``error:`` line and exit status 2."""
+    """``run_fn(argv)`` as a command: errors in the input (a bad override or option, a missing
+    or corrupt file, a folder that would be overwritten) end with one ``error:`` line and exit
+    status 2. A ``SystemExit`` with a message is such an error; argparse's own exits (``--help``,
+    its usage errors: an integer status) pass through."""
     try:
         run_fn(argv)
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):
+            raise
+        print(f"error: {exc.code}", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError, NotADirectoryError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

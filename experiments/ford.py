@@ -243,6 +243,7 @@ def evaluate(
     on the test logs of ``exp`` into ``out`` (new or empty; default a fresh folder). Returns
     ``{"summaries", "run_dir": None, "out_dir"}`` (rows ``<log> model``)."""
     t0 = time.perf_counter()
+    cli.check_model_source(weights, run_dir, untrained)  # before any data is read
     exp, mesh, splits, record = _prepare(exp, progress, command)
     common = cli.evaluation_options(exp, mesh, record, progress)
     rows: dict[str, dict] = {}

@@ -232,6 +232,7 @@ def evaluate(
     None, "out_dir", "synthetic"}`` (rows ``<split> model``).
     """
     t0 = time.perf_counter()
+    cli.check_model_source(weights, run_dir, untrained)  # before any data is read
     exp, synthetic, notice, mesh, splits, record = _prepare(
         exp, data_root, cache_dir, run_record, progress, command
     )

@@ -290,8 +290,8 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    run(argv)
-    return 0
+    """The command line: bad input ends with one ``error:`` line and exit status 2."""
+    return cli.run_cli(run, argv)
 
 
 if __name__ == "__main__":

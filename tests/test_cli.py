@@ -317,3 +317,35 @@ def test_option_values_containing_equals_are_not_overrides():
     assert args.overrides == ["ford.max_test_samples=2", "x.y=1"]
     args = ford.parse_args(["eval", "--camera-height-m", "-1", "train.epochs=1"])
     assert args.camera_height_m == -1.0 and args.overrides == ["train.epochs=1"]
+
+
+def test_every_bad_input_ends_with_one_error_line(capsys, tmp_path):
+    from experiments import ford
+    from experiments import sequence as seq
+
+    absent = str(tmp_path / "absent")
+    cases = [
+        (cli, ["eval", "--untrained", "--data-root", absent, "--quiet"], "not a directory"),
+        (cli, ["eval", "--run-dir", str(tmp_path), "--quiet"], "not a training run directory"),
+        (cli, ["eval", "--quiet", "--cache-dir", absent, *TINY], "exactly one of"),
+        (cli, ["train", "--resume", "--quiet"], "--resume needs"),
+        (cli, ["train", "--out", absent, "--quiet"], "eval options"),
+        (ford, ["eval", "--untrained", "--quiet"], "--data-root is required"),
+        (ford, ["eval", "--untrained", "--data-root", absent, "--quiet"], "not a directory"),
+        (seq, ["--raw-rgb", "--data-root", absent, "--quiet"], "not a directory"),
+    ]
+    for module, argv, msg in cases:
+        assert module.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and msg in err and err.count("\n") == 1, (argv, err)
+    assert list(tmp_path.iterdir()) == []
+    # argparse's own exits are left alone
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--config", "gpu"])
+    assert exc.value.code == 2
+
+
+def test_eval_without_a_model_checks_before_generating_anything(tmp_path):
+    with pytest.raises(SystemExit, match="exactly one of"):
+        cli.run(["eval", "--quiet", "--cache-dir", str(tmp_path / "cache"), *TINY])
+    assert not (tmp_path / "cache").exists()
