@@ -178,6 +178,11 @@ def train_and_evaluate(
     common = cli.evaluation_options(exp, mesh, record, progress)
     rows: dict[str, dict] = {}
     run_dir = Path(run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    train_list = Path(exp.data.root) / exp.data.train_list
+    if not train_list.is_file():  # before the run directory is written
+        from hiacc_jax.data.errors import MissingFileError
+
+        raise MissingFileError(f"the training list {train_list} does not exist")
     described = configs.describe(exp)
     result = tr.train(
         exp.model,

@@ -349,3 +349,17 @@ def test_eval_without_a_model_checks_before_generating_anything(tmp_path):
     with pytest.raises(SystemExit, match="exactly one of"):
         cli.run(["eval", "--quiet", "--cache-dir", str(tmp_path / "cache"), *TINY])
     assert not (tmp_path / "cache").exists()
+
+
+def test_a_failed_first_start_can_be_retried_in_the_same_run_dir(cache, tmp_path):
+    run_dir = tmp_path / "run"
+    argv = ["train", "--cache-dir", str(cache[0]), "--run-dir", str(run_dir), "--quiet", *TINY]
+    argv += ["train.max_steps=1", "eval.untrained_baseline=false", 'eval.splits=["test1"]']
+    with pytest.raises(ValueError, match="missing.txt"):
+        cli.run([*argv, "data.train_list=missing.txt"])
+    assert not (run_dir / "config.json").exists()
+    out = cli.run(argv)  # the corrected retry
+    assert set(out["summaries"]) == {"Test1 trained"}
+    assert json.loads((run_dir / "config.json").read_text())["data"]["train_list"] == (
+        "train_files.txt"
+    )
