@@ -257,3 +257,109 @@ def test_cli_help_runs():
         timeout=120,
     )
     assert proc.returncode == 0 and "--data-root" in proc.stdout and "key=value" in proc.stdout
+
+
+def _imports(path: Path) -> set[str]:
+    """Every module an ``import`` or ``from ... import`` anywhere in ``path`` names (function
+    bodies included), with ``from pkg import mod`` also giving ``pkg.mod``."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
+    return out
+
+
+def test_experiments_import_without_a_circle_and_the_library_never_imports_them():
+    modules = {f"experiments.{p.stem}": p for p in (REPO / "experiments").glob("*.py")}
+    graph = {m: sorted(_imports(p) & set(modules) - {m}) for m, p in modules.items()}
+    assert graph["experiments.variants"] == []  # pure data
+    state: dict[str, str] = {}
+
+    def visit(m, path):
+        if state.get(m) == "open":
+            raise AssertionError(f"import circle: {' -> '.join([*path, m])}")
+        if state.get(m) != "done":
+            state[m] = "open"
+            for dep in graph[m]:
+                visit(dep, [*path, m])
+            state[m] = "done"
+
+    for m in graph:
+        visit(m, [])
+    for p in (REPO / "hiacc_jax").rglob("*.py"):
+        assert not {m for m in _imports(p) if m.split(".")[0] == "experiments"}, p
+
+
+# ----------------------------------------------------------------------------------------------
+# Robustness of the command lines
+
+
+def test_option_values_containing_equals_are_not_overrides():
+    from experiments import ford
+
+    args = cli.parse_args(["train", "--run-dir", "runs/lr=1e-4", "train.epochs=3", "--quiet"])
+    assert args.run_dir == "runs/lr=1e-4" and args.overrides == ["train.epochs=3"]
+    args = cli.parse_args(["eval", "--out=o/a=b", "--weights", "w=1.npz", "model.lm.n_iters=2"])
+    assert (args.out, args.weights) == ("o/a=b", "w=1.npz")
+    assert args.overrides == ["model.lm.n_iters=2"] and args.mode == "eval"
+    args = cli.parse_args(["train.epochs=2", "--run", "r=1"])  # argparse's abbreviation
+    assert args.run_dir == "r=1" and args.overrides == ["train.epochs=2"] and args.mode == "train"
+    # a variable-length option takes its values up to the next option or override
+    args = ford.parse_args(
+        ["eval", "--logs", "0", "1", "ford.max_test_samples=2", "--run-dir", "a=b", "x.y=1"]
+    )
+    assert args.logs == ["0", "1"] and args.run_dir == "a=b"
+    assert args.overrides == ["ford.max_test_samples=2", "x.y=1"]
+    args = ford.parse_args(["eval", "--camera-height-m", "-1", "train.epochs=1"])
+    assert args.camera_height_m == -1.0 and args.overrides == ["train.epochs=1"]
+
+
+def test_every_bad_input_ends_with_one_error_line(capsys, tmp_path):
+    from experiments import ford
+    from experiments import sequence as seq
+
+    absent = str(tmp_path / "absent")
+    cases = [
+        (cli, ["eval", "--untrained", "--data-root", absent, "--quiet"], "not a directory"),
+        (cli, ["eval", "--run-dir", str(tmp_path), "--quiet"], "not a training run directory"),
+        (cli, ["eval", "--quiet", "--cache-dir", absent, *TINY], "exactly one of"),
+        (cli, ["train", "--resume", "--quiet"], "--resume needs"),
+        (cli, ["train", "--out", absent, "--quiet"], "eval options"),
+        (ford, ["eval", "--untrained", "--quiet"], "--data-root is required"),
+        (ford, ["eval", "--untrained", "--data-root", absent, "--quiet"], "not a directory"),
+        (seq, ["--raw-rgb", "--data-root", absent, "--quiet"], "not a directory"),
+    ]
+    for module, argv, msg in cases:
+        assert module.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and msg in err and err.count("\n") == 1, (argv, err)
+    assert list(tmp_path.iterdir()) == []
+    # argparse's own exits are left alone
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--config", "gpu"])
+    assert exc.value.code == 2
+
+
+def test_eval_without_a_model_checks_before_generating_anything(tmp_path):
+    with pytest.raises(SystemExit, match="exactly one of"):
+        cli.run(["eval", "--quiet", "--cache-dir", str(tmp_path / "cache"), *TINY])
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_failed_first_start_can_be_retried_in_the_same_run_dir(cache, tmp_path):
+    run_dir = tmp_path / "run"
+    argv = ["train", "--cache-dir", str(cache[0]), "--run-dir", str(run_dir), "--quiet", *TINY]
+    argv += ["train.max_steps=1", "eval.untrained_baseline=false", 'eval.splits=["test1"]']
+    with pytest.raises(ValueError, match="missing.txt"):
+        cli.run([*argv, "data.train_list=missing.txt"])
+    assert not (run_dir / "config.json").exists()
+    out = cli.run(argv)  # the corrected retry
+    assert set(out["summaries"]) == {"Test1 trained"}
+    assert json.loads((run_dir / "config.json").read_text())["data"]["train_list"] == (
+        "train_files.txt"
+    )
