@@ -10,13 +10,16 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "LMConfig": "hiacc_jax.config",
+    "ModelConfig": "hiacc_jax.config",
+    "Pose": "hiacc_jax.pose",
+    "PoseScale": "hiacc_jax.pose",
+    "POSE_ORDER": "hiacc_jax.pose",
     "LMResult": "hiacc_jax.lm",
     "describe_status": "hiacc_jax.lm",
     "optimize_pose": "hiacc_jax.lm",
     "optimize_pose_batched": "hiacc_jax.lm",
     "project_sat_to_grd": "hiacc_jax.projection",
     "project_grd_to_sat": "hiacc_jax.projection",
-    "ModelConfig": "hiacc_jax.models.localizer",
     "CrossViewLocalizer": "hiacc_jax.models.localizer",
     "Localizer": "hiacc_jax.inference",
     "LocalizationResult": "hiacc_jax.inference",

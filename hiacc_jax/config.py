@@ -168,12 +168,6 @@ class LMConfig:
             self.rotation_range_deg > 0 and self.estimate_heading,
         )
 
-    def pose_scale(self):
-        """Metric units of one normalised unit: (m, m, rad)."""
-        import math
-
-        return (self.shift_range_lon_m, self.shift_range_lat_m, math.radians(self.rotation_range_deg))
-
 
 #: The fixes the default preset applies on top of the reference, by field.
 DEFAULT_FIXES = {
@@ -313,9 +307,9 @@ class ModelConfig:
       lm: the pose optimizer; its levels must be among ``unet.levels``.
       sat_extent_m: default side of the satellite map in metres (per call overridable).
       optimizer: the pose update inside the coarse-to-fine schedule: ``"lm"`` (the method) or
-        the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.ablations.optimizers`).
+        the ablation's ``"sgd"``, ``"adam"``, ``"net"`` (:mod:`hiacc_jax.solvers.first_order`).
       projection: ``"s2gp_homography"`` (the method) or the ablation's ``"s2gp_polar"``,
-        ``"g2sp_homography"``, ``"g2sp_learned"`` (:mod:`hiacc_jax.ablations.projections`; LM
+        ``"g2sp_homography"``, ``"g2sp_learned"`` (:mod:`hiacc_jax.solvers.projections`; LM
         only). ``"g2sp_learned"`` ("G2SP NN") gives the ground branch
         ``UNetConfig.overhead_reshape=True`` (set here, not in ``unet``, which stays the
         satellite branch's config): ground images must then be ``W = 4H`` with ``H % 8 == 0``

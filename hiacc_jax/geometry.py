@@ -19,7 +19,9 @@ Frames and units
   ``P_world = R(h) (P_cam - T0)`` with ``T0 = (sv, camera_height, -su)`` (Eq. 2 with t = -T0).
 
 The LM works on the *normalised* pose ``xi = (su / range_lon, sv / range_lat, h / range_rot)``;
-:func:`denormalize_pose` converts.
+every conversion (normalised, degrees, the camera centre in the map's pixels) is in
+:mod:`hiacc_jax.pose` (``xi * PoseScale.of(cfg).as_array(heading_unit="rad")`` is this module's
+form).
 """
 
 from __future__ import annotations
@@ -39,29 +41,7 @@ def _as_float(x):
 
 
 # ----------------------------------------------------------------------------------------------
-# Pose parametrisation
-
-
-def denormalize_pose(pose_norm, shift_range_lon_m, shift_range_lat_m, rotation_range_deg):
-    """Normalised ``(ŝu, ŝv, θ̂)`` -> metric ``(su_m, sv_m, heading_rad)`` (spec §2.4). Shape (..., 3)."""
-    pose_norm = jnp.asarray(pose_norm)
-    scale = jnp.asarray(
-        [shift_range_lon_m, shift_range_lat_m, rotation_range_deg * jnp.pi / 180.0],
-        dtype=pose_norm.dtype,
-    )
-    return pose_norm * scale
-
-
-def normalize_pose(pose_metric, shift_range_lon_m, shift_range_lat_m, rotation_range_deg):
-    """Metric ``(su_m, sv_m, heading_rad)`` -> normalised ``(ŝu, ŝv, θ̂)``; inverse of
-    :func:`denormalize_pose`. Zero ranges map to zero (a fixed degree of freedom)."""
-    pose_metric = jnp.asarray(pose_metric)
-    scale = jnp.asarray(
-        [shift_range_lon_m, shift_range_lat_m, rotation_range_deg * jnp.pi / 180.0],
-        dtype=pose_metric.dtype,
-    )
-    safe = jnp.where(scale == 0, 1.0, scale)
-    return jnp.where(scale == 0, 0.0, pose_metric / safe)
+# Pose rotation
 
 
 def rotation_world_from_cam(heading_rad):
@@ -71,18 +51,6 @@ def rotation_world_from_cam(heading_rad):
     return jnp.stack(
         [jnp.stack([c, zero, -s]), jnp.stack([zero, one, zero]), jnp.stack([s, zero, c])]
     )
-
-
-def camera_position_px(pose_metric, meters_per_pixel, origin_px):
-    """Camera centre in satellite-map pixels ``(u, v)`` for a metric pose (spec §2.4).
-
-    ``Δu = (su cos h − sv sin h) / α``, ``Δv = −(sv cos h + su sin h) / α``; shape (..., 2).
-    """
-    su, sv, h = pose_metric[..., 0], pose_metric[..., 1], pose_metric[..., 2]
-    c, s = jnp.cos(h), jnp.sin(h)
-    du = (su * c - sv * s) / meters_per_pixel
-    dv = -(sv * c + su * s) / meters_per_pixel
-    return jnp.stack([du + origin_px, dv + origin_px], axis=-1)
 
 
 def camera_forward_px(heading_rad):

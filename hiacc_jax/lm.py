@@ -33,6 +33,7 @@ import numpy as np
 
 from hiacc_jax import constants, geometry, warp
 from hiacc_jax.config import LMConfig
+from hiacc_jax.pose import Pose, PoseScale
 
 # Status bits (OR-ed over steps in LMResult.status).
 STATUS_OK = 0
@@ -101,9 +102,7 @@ class LMResult(NamedTuple):
 
 
 def _uv_fn(pose_norm, xyz_cam, mpp, origin_px, cfg: LMConfig):
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
+    pose_m = pose_norm * PoseScale.of(cfg).as_array(pose_norm.dtype, heading_unit="rad", xp=jnp)
     return geometry.sat_uv_from_ground_points(xyz_cam, pose_m, mpp, origin_px, cfg.camera_height_m)
 
 
@@ -487,11 +486,8 @@ def run_schedule(step: Callable, carry, pose_of: Callable, cfg: LMConfig, xs=Non
 
 def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
     """Whether the camera at ``pose_norm`` lies outside the satellite map (or is not finite)."""
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
     # Camera offset from the centre in metres, map axes.
-    offset = geometry.camera_position_px(pose_m, 1.0, 0.0)
+    offset = Pose.from_normalized(pose_norm, PoseScale.of(cfg)).camera_px(1.0, 0.0)
     half = jnp.asarray(sat_extent_m, pose_norm.dtype) / 2
     return jnp.any(jnp.abs(offset) > half) | ~jnp.all(jnp.isfinite(pose_norm))
 

@@ -16,15 +16,18 @@
   resolution, batch 1): the LM part of the step's temporaries falls from 1.04 GiB to 0.27 GiB.
   The U-Nets are not checkpointed: wrapping them in ``jax.checkpoint`` (whole, or each branch on
   its own) did not lower the compiled step's peak there (1.68 -> 1.82 GiB), so it is not done.
-* :func:`train`: the loop. Orbax checkpoints every ``checkpoint_every_steps`` and at each epoch end
+* :func:`train`: the loop (:func:`train_ford`: the same on Ford logs). Orbax checkpoints every
+  ``checkpoint_every_steps`` and at each epoch end
   (the last ``keep_checkpoints`` kept, in ``<run>/checkpoints``), validation at each epoch end on a
   split carved deterministically from the training list by drive (never from a test split; the
   reference selects on test1, spec §14.13), the best by validation loss kept in ``<run>/best``.
   The resolved config is written to ``<run>/config.json`` before anything else; a run directory
   holding a different config is never overwritten, and an existing one is only continued with
-  ``resume=True``.
+  ``resume=True`` (the run directory and orbax: :mod:`hiacc_jax.checkpoints`; the training and
+  validation inputs and the epoch order: :mod:`hiacc_jax.train_data`).
 
-Multi-host: call ``jax.distributed.initialize()`` first in every process; :func:`make_mesh` over
+Multi-host: call ``jax.distributed.initialize()`` first in every process;
+:func:`hiacc_jax.parallel.make_mesh` over
 ``jax.devices()`` then spans all hosts (see the README section written from this module's report).
 """
 
@@ -32,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
 import time
@@ -44,36 +46,32 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
-from hiacc_jax import evaluate as ev
-from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, from_dict, to_dict
-from hiacc_jax.data.kitti import KittiCrossView
-from hiacc_jax.data.kitti_layout import read_split_file
-from hiacc_jax.data.loader import BatchLoader
-from hiacc_jax.models.localizer import CrossViewLocalizer, init_model, pose_loss
-
-CONFIG_FILE = "config.json"
-#: Config keys that may change when a run is resumed (they do not change what a step computes).
-RUNTIME_KEYS = frozenset(
-    {
-        "epochs",
-        "max_steps",
-        "max_train_seconds",
-        "checkpoint_every_steps",
-        "keep_checkpoints",
-        "num_workers",
-        "log_every_steps",
-        "eval_batch_size",
-    }
+from hiacc_jax.checkpoints import (
+    LOG_FILE,
+    append_log,
+    managers,
+    prepare_run_dir,
+    read_run_config,
+    restore_checkpoint,
+    save_checkpoint,
 )
-
-
-# ----------------------------------------------------------------------------------------------
-# Configuration
-
+from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, to_dict
+from hiacc_jax.eval.ford import FordConfig
+from hiacc_jax.eval.prediction import (
+    ModelInputs,
+    evaluate_predictions,
+    make_forward,
+    predict,
+    reset_draws_for,
+)
+from hiacc_jax.losses import pose_loss
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
+from hiacc_jax.parallel import make_mesh, replicated, shard_batch
+from hiacc_jax.pose import PoseScale
+from hiacc_jax.train_data import epoch_batches, ford_training_datasets, training_datasets
 
 # ----------------------------------------------------------------------------------------------
 # State, optimizer, step
@@ -167,11 +165,11 @@ def _cached_train_step(model_config, remat, loss_form, beta1, beta2, eps, mesh):
 def _build_train_step(model_config: ModelConfig, remat: bool, loss_form: str, tx, mesh):
     model = build_model(model_config, remat)
     lm = model_config.lm
-    scale = jnp.asarray([lm.shift_range_lon_m, lm.shift_range_lat_m, lm.rotation_range_deg])
+    scale = PoseScale.of(lm).as_array(jnp.float32, xp=jnp)  # normalised -> m, m, deg
 
     def loss_fn(params, batch, rng):
         B = batch["sat"].shape[0]
-        draws = ev.reset_draws_for(rng, B, model_config)
+        draws = reset_draws_for(rng, B, model_config)
         res = model.apply(
             {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws
         )
@@ -196,265 +194,14 @@ def _build_train_step(model_config: ModelConfig, remat: bool, loss_form: str, tx
 
     if mesh is None:
         return jax.jit(step, donate_argnums=(0,))
-    rep = ev.replicated(mesh)
+    rep = replicated(mesh)
     return jax.jit(step, donate_argnums=(0,), out_shardings=(rep, rep))
 
 
 def replicate_state(state: TrainState, mesh: jax.sharding.Mesh | None) -> TrainState:
     if mesh is None:
         return state
-    return jax.device_put(state, ev.replicated(mesh))
-
-
-# ----------------------------------------------------------------------------------------------
-# Splits
-
-
-def carve_validation(
-    train_list: str | os.PathLike, out_dir: str | os.PathLike, *, fraction: float, seed: int
-) -> tuple[Path, Path]:
-    """Hold out whole drives of the training list for validation (deterministic in ``seed``).
-
-    Writes ``<out_dir>/train.txt`` (the remaining paths) and ``<out_dir>/val.txt`` (the held-out
-    paths with fixed offsets U(−1, 1), seeded, in the test-list format) and returns both paths.
-    Frames of one drive are near-duplicates, so the split is by drive: ``ceil(fraction · drives)``
-    drives (at least one) are held out. Fewer than two drives is an error.
-    """
-    entries = read_split_file(train_list, with_offsets=False)
-    drives = sorted({e.rel_path.split("/")[1] for e in entries})
-    if len(drives) < 2:
-        raise ValueError(
-            f"{train_list}: {len(drives)} drive(s); a validation split needs at least two drives "
-            "(whole drives are held out so that validation frames are not neighbours of training "
-            "frames)"
-        )
-    n_val = min(max(int(math.ceil(fraction * len(drives))), 1), len(drives) - 1)
-    rng = np.random.default_rng([int(seed), 20220614])
-    val_drives = {drives[i] for i in rng.permutation(len(drives))[:n_val]}
-    train_lines, val_paths = [], []
-    for e in entries:
-        (val_paths if e.rel_path.split("/")[1] in val_drives else train_lines).append(e.rel_path)
-    offsets = rng.uniform(-1.0, 1.0, (len(val_paths), 3))
-    out = Path(out_dir)
-    train_txt, val_txt = out / "train.txt", out / "val.txt"
-    ev.atomic_write_text(train_txt, "".join(p + "\n" for p in train_lines))
-    ev.atomic_write_text(
-        val_txt,
-        "".join(
-            f"{p} {o[0]:.8f} {o[1]:.8f} {o[2]:.8f}\n"
-            for p, o in zip(val_paths, offsets, strict=True)
-        ),
-    )
-    return train_txt, val_txt
-
-
-def training_datasets(
-    model_config: ModelConfig, data: DataConfig, cfg: TrainConfig, split_dir: str | os.PathLike
-) -> tuple[ev.ModelInputs, ev.ModelInputs]:
-    """(train, validation) :class:`~hiacc_jax.evaluate.ModelInputs` over the carved lists."""
-    root = Path(data.root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"data root {root} is not a directory")
-    train_txt, val_txt = carve_validation(
-        root / data.train_list, split_dir, fraction=cfg.val_fraction, seed=cfg.seed
-    )
-    lm = model_config.lm
-    common = dict(
-        grd_hw=tuple(data.grd_hw),
-        shift_range_lat_m=lm.shift_range_lat_m,
-        shift_range_lon_m=lm.shift_range_lon_m,
-        rotation_range_deg=lm.rotation_range_deg,
-        preset=data.preset,
-    )
-    train_ds = KittiCrossView(root, train_txt, split="train", seed=cfg.seed, **common)
-    val_ds = KittiCrossView(root, val_txt, split="test", **common)
-    if cfg.val_max_samples:
-        val_ds.entries = val_ds.entries[: cfg.val_max_samples]
-    return ev.ModelInputs(train_ds, data.sat_side_px), ev.ModelInputs(val_ds, data.sat_side_px)
-
-
-class _Remaining:
-    """The items of one epoch from batch position ``start`` on, in the epoch's order."""
-
-    def __init__(self, dataset, indices: np.ndarray):
-        self.dataset = dataset
-        self.indices = indices
-
-    def __len__(self):
-        return len(self.indices)
-
-    def describe(self, i):
-        return self.dataset.describe(int(self.indices[i]))
-
-    def item(self, i, *, epoch=0):
-        return self.dataset.item(int(self.indices[i]), epoch=epoch)
-
-
-def epoch_batches(
-    dataset, cfg: TrainConfig, epoch: int, start_batch: int = 0, num_workers: int = 2
-):
-    """Batches ``start_batch..`` of ``epoch`` (order ``default_rng([seed, epoch])``, drop-last)."""
-    order_loader = BatchLoader(
-        dataset, cfg.batch_size, shuffle=True, seed=cfg.seed, drop_last=True, num_workers=0
-    )
-    batches = order_loader.batch_indices(epoch)[start_batch:]
-    flat = np.concatenate(batches) if batches else np.zeros(0, np.int64)
-    rest = _Remaining(dataset, flat)
-    loader = BatchLoader(
-        rest,
-        cfg.batch_size,
-        shuffle=False,
-        drop_last=True,
-        num_workers=num_workers,
-        item_fn=lambda i, _e: rest.item(i, epoch=epoch),
-    )
-    return loader.epoch(epoch)
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints
-
-
-def _managers(run_dir: Path, keep: int):
-    import orbax.checkpoint as ocp
-
-    def manager(sub, k):
-        # Synchronous saves: the next (donating) step must not overwrite buffers being written.
-        opts = ocp.CheckpointManagerOptions(
-            max_to_keep=k, create=True, enable_async_checkpointing=False
-        )
-        return ocp.CheckpointManager(
-            (run_dir / sub).absolute(), options=opts, item_names=("state", "meta")
-        )
-
-    return manager("checkpoints", keep), manager("best", 1)
-
-
-def _save(mngr, state: TrainState, meta: dict) -> None:
-    import orbax.checkpoint as ocp
-
-    step = int(state.step)
-    if step in mngr.all_steps():
-        return
-    mngr.save(
-        step,
-        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
-        force=True,
-    )
-    mngr.wait_until_finished()
-
-
-def restore_checkpoint(mngr, template: TrainState, step: int | None = None):
-    """(state, meta) of ``step`` (default the latest) restored into ``template``'s structure and
-    shardings, or None when the manager holds no checkpoint."""
-    import orbax.checkpoint as ocp
-
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        return None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    got = mngr.restore(
-        step,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-        ),
-    )
-    return got["state"], dict(got["meta"])
-
-
-def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[Any, dict]:
-    """Parameters of a run's ``"best"`` or ``"latest"`` checkpoint and the run's config dict."""
-    run = Path(run_dir)
-    record = read_run_config(run)
-    if record is None:
-        raise FileNotFoundError(f"{run / CONFIG_FILE} does not exist: not a training run directory")
-    model_config = from_dict(ModelConfig, record["model"])
-    train_cfg = from_dict(TrainConfig, record["train"])
-    template = init_train_state(model_config, dataclasses.replace(train_cfg, vgg16_weights=""))
-    latest, best = _managers(run, train_cfg.keep_checkpoints)
-    order = {"best": (best, latest), "latest": (latest,)}
-    if which not in order:
-        raise ValueError(f"which must be 'best' or 'latest', got {which!r}")
-    for mngr in order[which]:
-        got = restore_checkpoint(mngr, template)
-        if got is not None:
-            return got[0].params, record
-    raise FileNotFoundError(f"{run}: no checkpoint under checkpoints/ or best/")
-
-
-# ----------------------------------------------------------------------------------------------
-# Run directory
-
-
-def read_run_config(run_dir: Path) -> dict | None:
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
-
-
-def _identity(record: Mapping) -> dict:
-    out = {}
-    for section, values in record.items():
-        if section in ("model", "data", "train") and isinstance(values, Mapping):
-            out[section] = {k: v for k, v in values.items() if k not in RUNTIME_KEYS}
-    return out
-
-
-def _diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
-    keys = sorted(set(a) | set(b))
-    out = []
-    for k in keys:
-        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
-        if isinstance(va, Mapping) and isinstance(vb, Mapping):
-            out += _diff(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: {va!r} (run) vs {vb!r} (now)")
-    return out
-
-
-def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -> bool:
-    """Create or check the run directory; returns True when an existing run is continued.
-
-    A new directory gets ``config.json`` (atomically). An existing run is continued only with
-    ``resume=True`` and only if its config equals ``record`` up to :data:`RUNTIME_KEYS`; otherwise
-    a ValueError names the differing keys. Nothing already written is ever replaced.
-    """
-    run = Path(run_dir)
-    old = read_run_config(run)
-    if old is None:
-        if run.exists() and any(run.iterdir()):
-            raise ValueError(
-                f"run directory {run} exists, is not empty and has no {CONFIG_FILE}; "
-                "choose another --run-dir"
-            )
-        run.mkdir(parents=True, exist_ok=True)
-        ev.atomic_write_text(run / CONFIG_FILE, json.dumps(record, indent=2) + "\n")
-        return False
-    diff = _diff(_identity(old), _identity(record))
-    if diff:
-        raise ValueError(
-            f"run directory {run} holds a run with a different config "
-            f"({'; '.join(diff)}); choose another --run-dir"
-        )
-    if not resume:
-        raise ValueError(
-            f"run directory {run} already holds a run; pass --resume (resume=True) "
-            "to continue it or choose another --run-dir"
-        )
-    merged = dict(record)
-    merged["resumed"] = int(old.get("resumed", 0)) + 1
-    ev.atomic_write_text(run / CONFIG_FILE, json.dumps(merged, indent=2) + "\n")
-    return True
-
-
-def _append_log(path: Path, entry: dict) -> None:
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(entry) + "\n")
-        f.flush()
+    return jax.device_put(state, replicated(mesh))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -476,13 +223,13 @@ class TrainResult:
 def validate(
     params,
     model_config: ModelConfig,
-    val_ds: ev.ModelInputs,
+    val_ds: ModelInputs,
     cfg: TrainConfig,
     mesh,
     forward,
     progress: bool,
 ) -> dict:
-    pred = ev.predict(
+    pred = predict(
         forward,
         params,
         val_ds,
@@ -494,7 +241,7 @@ def validate(
         progress=progress,
         desc="val",
     )
-    summary, _ = ev.evaluate_predictions(pred, model_config, cfg.loss_form)
+    summary, _ = evaluate_predictions(pred, model_config, cfg.loss_form)
     return summary
 
 
@@ -519,14 +266,15 @@ def train(
         checkpoint, if any); an exception from it stops training (tests use it to simulate a kill).
       extra_record: more entries for ``config.json`` (e.g. the command line).
       datasets: ``datasets(model_config, data, cfg, split_dir) -> (train, validation)``, the
-        builder of the training and validation inputs (default :func:`training_datasets`, the
-        KITTI lists of ``data``; the Ford logs use
-        :func:`hiacc_jax.eval.ford.ford_training_datasets`). It must be deterministic: a resumed
+        builder of the training and validation inputs (default
+        :func:`hiacc_jax.train_data.training_datasets`, the KITTI lists of ``data``; the Ford
+        logs use
+        :func:`hiacc_jax.train_data.ford_training_datasets`). It must be deterministic: a resumed
         run rebuilds them.
     Returns a :class:`TrainResult`; the final state is also checkpointed.
     """
     run = Path(run_dir)
-    mesh = ev.make_mesh() if mesh is None else mesh
+    mesh = make_mesh() if mesh is None else mesh
     n_dev = mesh.devices.size
     for name, b in (("batch_size", cfg.batch_size), ("eval_batch_size", cfg.eval_batch_size)):
         if b % n_dev:
@@ -549,7 +297,7 @@ def train(
         total = min(total, cfg.max_steps)
 
     tx = make_optimizer(cfg)
-    latest, best = _managers(run, cfg.keep_checkpoints)
+    latest, best = managers(run, cfg.keep_checkpoints)
     state = replicate_state(init_train_state(model_config, cfg, tx), mesh)
     best_val, best_step = math.inf, -1
     if continuing:
@@ -568,8 +316,8 @@ def train(
             best_step = int(got_best[1]["step"])
 
     step_fn = make_train_step(model_config, cfg, mesh=mesh)
-    forward = ev.make_forward(model_config, mesh)
-    log_path = run / "train_log.jsonl"
+    forward = make_forward(model_config, mesh)
+    log_path = run / LOG_FILE
     history: list[dict] = []
     t_start = time.perf_counter()
     step = int(state.step)
@@ -590,11 +338,11 @@ def train(
         nonlocal best_val, best_step
         summary = validate(state.params, model_config, val_ds, cfg, mesh, forward, progress)
         entry = {"step": int(state.step), "val": summary}
-        _append_log(log_path, entry)
+        append_log(log_path, entry)
         history.append(entry)
         if summary["loss"] < best_val:
             best_val, best_step = summary["loss"], int(state.step)
-            _save(best, state, meta_for(summary["loss"]))
+            save_checkpoint(best, state, meta_for(summary["loss"]))
         return summary
 
     bar = None
@@ -623,7 +371,7 @@ def train(
             for k, host in enumerate(batches):
                 if k >= n_batches:
                     break
-                batch = ev.shard_batch(host, mesh)
+                batch = shard_batch(host, mesh)
                 state, m = step_fn(state, batch)
                 step += 1
                 if step % cfg.log_every_steps == 0 or step == total:
@@ -640,7 +388,7 @@ def train(
                         "samples_per_s": rate,
                         "elapsed_s": time.perf_counter() - t_start,
                     }
-                    _append_log(log_path, entry)
+                    append_log(log_path, entry)
                     history.append(entry)
                     if bar is not None:
                         bar.set_postfix(
@@ -651,7 +399,7 @@ def train(
                 if bar is not None:
                     bar.update(1)
                 if step % cfg.checkpoint_every_steps == 0:
-                    _save(latest, state, meta_for())
+                    save_checkpoint(latest, state, meta_for())
                 if on_step is not None:
                     on_step(step, m)
                 if cfg.max_train_seconds and time.perf_counter() - t_start > cfg.max_train_seconds:
@@ -660,7 +408,7 @@ def train(
             if stopped == "time":
                 break
             if step % steps_per_epoch == 0:
-                _save(latest, state, meta_for())
+                save_checkpoint(latest, state, meta_for())
                 run_validation()
         if (
             stopped == "finished"
@@ -669,7 +417,7 @@ def train(
         ):
             stopped = "max_steps"
         if step % steps_per_epoch != 0 or stopped == "time":
-            _save(latest, state, meta_for())
+            save_checkpoint(latest, state, meta_for())
             if best_step != step:
                 run_validation()
     finally:
@@ -684,4 +432,47 @@ def train(
         history=history,
         stopped=stopped,
         train_seconds=time.perf_counter() - t_start,
+    )
+
+
+def train_ford(
+    model_config: ModelConfig,
+    data: DataConfig,
+    ford: FordConfig,
+    cfg: TrainConfig,
+    run_dir: str | os.PathLike,
+    **kwargs,
+) -> TrainResult:
+    """:func:`train` on the Ford logs of ``ford`` (``data.root`` the Ford root).
+
+    ``kwargs`` go to :func:`train` (``resume``, ``mesh``, ``progress``, ``extra_record``, ...);
+    ``extra_record`` gains the ``ford`` section. A resumed run must have the same ``ford``
+    section (up to ``max_test_samples`` and ``test_logs``, which do not change training)."""
+    root = Path(data.root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"Ford data root {root} is not a directory")
+    ford_record = to_dict(ford)
+    old = read_run_config(Path(run_dir))
+    if old is not None and isinstance(old.get("ford"), dict):
+        keep = ("test_logs", "max_test_samples")
+        a = {k: v for k, v in old["ford"].items() if k not in keep}
+        b = {k: v for k, v in ford_record.items() if k not in keep}
+        if a != b:
+            diff = [
+                f"ford.{k}: {a.get(k)!r} (run) vs {b.get(k)!r} (now)"
+                for k in sorted(set(a) | set(b))
+                if a.get(k) != b.get(k)
+            ]
+            raise ValueError(
+                f"run directory {run_dir} holds a run with a different Ford config "
+                f"({'; '.join(diff)}); choose another --run-dir"
+            )
+    extra = dict(kwargs.pop("extra_record", None) or {})
+    extra["ford"] = ford_record
+
+    def ford_datasets(model_config, data, cfg, split_dir):
+        return ford_training_datasets(str(root), model_config, data, ford, cfg, split_dir)
+
+    return train(
+        model_config, data, cfg, run_dir, extra_record=extra, datasets=ford_datasets, **kwargs
     )

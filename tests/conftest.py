@@ -35,7 +35,8 @@ TINY_WORLD_AND_MODEL = [
 
 
 def parity_dir() -> Path:
-    return Path(os.environ.get("HIACC_PARITY_DIR", REPO_ROOT / ".." / "shared" / "parity")).resolve()
+    default = REPO_ROOT / ".." / "shared" / "parity"
+    return Path(os.environ.get("HIACC_PARITY_DIR", default)).resolve()
 
 
 def load_full_dump():
@@ -64,3 +65,18 @@ def core_dump(request):
     if request.param == "subset":
         return dict(np.load(SUBSET_PATH))
     return load_full_dump()
+
+
+@pytest.fixture(scope="module")
+def tiny_batch():
+    """A batch of 2 random 32² satellite tiles and 16×64 ground images with intrinsics (the
+    solver, baseline and ablation tests run the model on it)."""
+    import jax.numpy as jnp  # not at import: the data tests run without JAX
+    from lm_scenes import textured_plane_scene
+
+    _, _, K, _ = textured_plane_scene(64, (32, 128), (-3.0, 1.5, 2.0), seed=2)
+    rng = np.random.default_rng(0)
+    sat = jnp.asarray(rng.uniform(0, 1, (2, 32, 32, 3)).astype(np.float32))
+    grd = jnp.asarray(rng.uniform(0, 1, (2, 16, 64, 3)).astype(np.float32))
+    K = jnp.asarray(np.asarray(K) * np.array([[0.5], [0.5], [1.0]], np.float32))
+    return sat, grd, jnp.stack([K, K])

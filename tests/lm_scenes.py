@@ -49,6 +49,6 @@ def textured_plane_scene(sat_side=256, grd_hw=(128, 512), pose_lon_lat_deg=(-4.0
 
 def random_features(rng, sat_sides=(8, 16, 32), grd_hws=((4, 16), (8, 32), (16, 64)), channels=(4, 3, 2),
                     dtype=np.float32):
-    sats = [jnp.asarray(rng.standard_normal((a, a, c)).astype(dtype)) for a, c in zip(sat_sides, channels)]
-    grds = [jnp.asarray(rng.standard_normal((*hw, c)).astype(dtype)) for hw, c in zip(grd_hws, channels)]
+    sats = [jnp.asarray(rng.standard_normal((a, a, c)).astype(dtype)) for a, c in zip(sat_sides, channels, strict=True)]
+    grds = [jnp.asarray(rng.standard_normal((*hw, c)).astype(dtype)) for hw, c in zip(grd_hws, channels, strict=True)]
     return sats, grds

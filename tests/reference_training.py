@@ -19,12 +19,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from conftest import load_full_dump, parity_dir  # noqa: E402
 
-from hiacc_jax.config import ModelConfig
+from hiacc_jax.config import ModelConfig  # noqa: E402
+from hiacc_jax.losses import pose_loss  # noqa: E402
 from hiacc_jax.models import weights as W  # noqa: E402
-from hiacc_jax.models.localizer import (
+from hiacc_jax.models.localizer import (  # noqa: E402
     CrossViewLocalizer,
     params_from_reference_checkpoint,
-    pose_loss,
 )
 
 

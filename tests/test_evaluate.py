@@ -11,11 +11,12 @@ import jax
 import numpy as np
 import pytest
 
-from hiacc_jax import evaluate as ev
-from hiacc_jax import viz
+from hiacc_jax import parallel
 from hiacc_jax.config import LMConfig, ModelConfig
-from hiacc_jax.eval import metrics
+from hiacc_jax.eval import figures, metrics, prediction, reports
+from hiacc_jax.io import atomic_write_text
 from hiacc_jax.models.localizer import init_model
+from hiacc_jax.pose import PoseScale
 
 TINY_MODEL = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
 
@@ -51,7 +52,7 @@ class FakeReader:
 
 def _predictions(gt, pred):
     n = len(gt)
-    return ev.Predictions(
+    return prediction.Predictions(
         np.asarray(pred, float),
         np.asarray(gt, float),
         np.zeros((n, 3)),
@@ -71,16 +72,16 @@ def _predictions(gt, pred):
 def test_model_inputs_resize_and_keys():
     reader = FakeReader(2, side=128)
     reader.sat[0] = 0.25
-    item = ev.ModelInputs(reader, 64).item(0)
+    item = prediction.ModelInputs(reader, 64).item(0)
     assert item["sat"].shape == (64, 64, 3) and item["sat"].dtype == np.float32
     np.testing.assert_allclose(item["sat"], 0.25, atol=1e-6)  # area resize keeps a flat image
-    assert set(ev.MODEL_KEYS) <= set(item) and item["path"] == "fake/0000.png"
-    assert ev.ModelInputs(reader, None).item(1)["sat"].shape == (128, 128, 3)
+    assert set(parallel.MODEL_KEYS) <= set(item) and item["path"] == "fake/0000.png"
+    assert prediction.ModelInputs(reader, None).item(1)["sat"].shape == (128, 128, 3)
     reader.sat = reader.sat[:, :, :100]
     with pytest.raises(ValueError, match="fake:0.*square"):
-        ev.ModelInputs(reader, 64).item(0)
+        prediction.ModelInputs(reader, 64).item(0)
     with pytest.raises(ValueError, match="sat_side_px"):
-        ev.ModelInputs(reader, 3)
+        prediction.ModelInputs(reader, 3)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -92,12 +93,12 @@ def test_evaluate_predictions_axes_are_not_swapped():
     and a 2° heading error (θ̂ += 0.2 at 10°) as azimuth."""
     gt = np.array([[0.1, -0.3, 0.2], [-0.5, 0.4, -0.1]])
     pred = gt + [0.05, 0.0, 0.0]
-    s, _ = ev.evaluate_predictions(_predictions(gt, pred), TINY_MODEL)
+    s, _ = prediction.evaluate_predictions(_predictions(gt, pred), TINY_MODEL)
     assert s["mean_longitudinal_m"] == pytest.approx(1.0)
     assert s["mean_lateral_m"] == pytest.approx(0.0, abs=1e-9)
     assert s["lateral_within_1m_pct"] == 100 and s["longitudinal_within_1m_pct"] == 0
     pred = gt + [0.0, 0.0, 0.2]
-    s, _ = ev.evaluate_predictions(_predictions(gt, pred), TINY_MODEL)
+    s, _ = prediction.evaluate_predictions(_predictions(gt, pred), TINY_MODEL)
     assert s["mean_angle_deg"] == pytest.approx(2.0)
     assert s["angle_within_1deg_pct"] == 0 and s["angle_within_3deg_pct"] == 100
     # the init (zero-motion) errors are those of the labels themselves
@@ -106,9 +107,9 @@ def test_evaluate_predictions_axes_are_not_swapped():
 
 
 def test_zero_motion_predictions_equal_init_rows():
-    ds = ev.ModelInputs(FakeReader(5), None)
-    pred = ev.zero_motion_predictions(ds, TINY_MODEL)
-    s, _ = ev.evaluate_predictions(pred, TINY_MODEL)
+    ds = prediction.ModelInputs(FakeReader(5), None)
+    pred = prediction.zero_motion_predictions(ds, TINY_MODEL)
+    s, _ = prediction.evaluate_predictions(pred, TINY_MODEL)
     for k in ("mean_lateral_m", "lateral_within_3m_pct", "angle_within_5deg_pct"):
         assert s[k] == s["init_" + k]
     np.testing.assert_allclose(pred.gt_pose, FakeReader(5).pose, rtol=1e-6)
@@ -124,12 +125,12 @@ def params():
 
 
 def test_predict_pads_the_last_batch_and_keeps_order(params):
-    ds = ev.ModelInputs(FakeReader(3), None)
-    mesh = ev.make_mesh()
-    fwd = ev.make_forward(TINY_MODEL, mesh)
-    assert ev.make_forward(TINY_MODEL, mesh) is fwd  # one compilation per (model, mesh)
-    rep = jax.device_put(params, ev.replicated(mesh))
-    pred = ev.predict(fwd, rep, ds, TINY_MODEL, batch_size=2, mesh=mesh)
+    ds = prediction.ModelInputs(FakeReader(3), None)
+    mesh = parallel.make_mesh()
+    fwd = prediction.make_forward(TINY_MODEL, mesh)
+    assert prediction.make_forward(TINY_MODEL, mesh) is fwd  # one compilation per (model, mesh)
+    rep = jax.device_put(params, parallel.replicated(mesh))
+    pred = prediction.predict(fwd, rep, ds, TINY_MODEL, batch_size=2, mesh=mesh)
     assert (
         len(pred) == 3
         and pred.batches == 2
@@ -139,10 +140,10 @@ def test_predict_pads_the_last_batch_and_keeps_order(params):
     np.testing.assert_array_equal(pred.poses[:, -1], pred.pred_pose)
     np.testing.assert_allclose(pred.gt_pose, FakeReader(3).pose, rtol=1e-6)
     # sample 2 alone (a padded batch) gives the same pose as in a full batch with sample 1
-    solo = ev.predict(
+    solo = prediction.predict(
         fwd,
         rep,
-        ev.ModelInputs(_Subset(ds.dataset, [1, 2]), None),
+        prediction.ModelInputs(_Subset(ds.dataset, [1, 2]), None),
         TINY_MODEL,
         batch_size=2,
         mesh=mesh,
@@ -164,13 +165,13 @@ class _Subset:
 
 def test_evaluate_splits_writes_every_file(params, tmp_path):
     splits = {
-        "Test1": ev.ModelInputs(FakeReader(3, seed=1), None),
-        "Test2": ev.ModelInputs(FakeReader(2, seed=2), None),
+        "Test1": prediction.ModelInputs(FakeReader(3, seed=1), None),
+        "Test2": prediction.ModelInputs(FakeReader(2, seed=2), None),
     }
-    mesh = ev.make_mesh()
+    mesh = parallel.make_mesh()
     out = tmp_path / "eval"
-    summaries = ev.evaluate_splits(
-        jax.device_put(params, ev.replicated(mesh)),
+    summaries = reports.evaluate_splits(
+        jax.device_put(params, parallel.replicated(mesh)),
         TINY_MODEL,
         splits,
         out,
@@ -195,16 +196,16 @@ def test_evaluate_splits_writes_every_file(params, tmp_path):
     table = (out / "table.txt").read_text()
     assert "Test1" in table and "lat<1m" in table and "median" in table
     # the zero-motion evaluation needs no parameters and reproduces the init rows
-    zm = ev.evaluate_splits(
+    zm = reports.evaluate_splits(
         None, TINY_MODEL, splits, tmp_path / "zm", zero_motion=True, progress=False
     )
     assert zm["Test1"]["mean_lateral_m"] == summaries["Test1"]["init_mean_lateral_m"]
     # a second evaluation into the same folder is refused: the first one's files stay
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     with pytest.raises(ValueError, match="already holds results.json"):
-        ev.evaluate_splits(None, TINY_MODEL, splits, out, zero_motion=True, progress=False)
+        reports.evaluate_splits(None, TINY_MODEL, splits, out, zero_motion=True, progress=False)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-    ev.evaluate_splits(
+    reports.evaluate_splits(
         None, TINY_MODEL, splits, out, zero_motion=True, progress=False, overwrite=True
     )
     assert (
@@ -215,14 +216,14 @@ def test_evaluate_splits_writes_every_file(params, tmp_path):
 
 def test_atomic_write_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
     path = tmp_path / "r.txt"
-    ev.atomic_write_text(path, "old")
+    atomic_write_text(path, "old")
 
     def boom(*a, **k):
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(OSError, match="disk full"):
-        ev.atomic_write_text(path, "new")
+        atomic_write_text(path, "new")
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["r.txt"]  # no temporary left behind
 
@@ -237,7 +238,7 @@ def test_pose_arrows_follow_the_pose_convention():
     side = 256
     mpp = TINY_MODEL.sat_extent_m / side
     c = (side - 1) / 2
-    tails, dirs = viz.pose_arrows_px(
+    tails, dirs = figures.pose_arrows_px(
         np.array([[0.5, 0.0, 0.0], [0.0, 0.25, 0.0], [0, 0, 1.0]]), side, TINY_MODEL
     )
     np.testing.assert_allclose(tails[0], [c + 10 / mpp, c], atol=1e-3)
@@ -259,7 +260,7 @@ def test_warp_at_the_true_pose_reproduces_a_rendered_ground_view():
     grd_hw = (32, 128)
     K = np.array([[60.0, 0, 63.5], [0, 60.0, 15.5], [0, 0, 1]], np.float32)
     pose = np.array([0.2, -0.1, 0.5])
-    s = viz.LocalizationSample(
+    s = figures.LocalizationSample(
         sat=sat,
         grd=np.zeros((*grd_hw, 3), np.float32),
         K=K,
@@ -267,10 +268,10 @@ def test_warp_at_the_true_pose_reproduces_a_rendered_ground_view():
         init_pose=np.zeros(3),
         poses=pose[None],
     )
-    warped, valid = viz.warp_satellite_to_ground(s, pose, TINY_MODEL)
+    warped, valid = figures.warp_satellite_to_ground(s, pose, TINY_MODEL)
     assert valid[-1].all() and not valid[0].any()  # ground below, sky above the horizon
     # ground truth by explicit ray casting of the bottom row's pixel centres
-    pm = viz.metric_pose(pose, TINY_MODEL)
+    pm = figures.metric_pose(pose, TINY_MODEL)
     h = float(pm[2])
     v_row = grd_hw[0] - 1
     cols = np.arange(grd_hw[1])
@@ -279,7 +280,7 @@ def test_warp_at_the_true_pose_reproduces_a_rendered_ground_view():
     depth = TINY_MODEL.lm.camera_height_m / y
     xc, zc = x * depth, depth  # camera frame: x right, z forward
     # camera -> satellite: forward along (cos h, -sin h), right along (sin h, cos h) in (u, v)
-    cu, cv = viz.pose_arrows_px(pose[None], side, TINY_MODEL)[0][0]
+    cu, cv = figures.pose_arrows_px(pose[None], side, TINY_MODEL)[0][0]
     uu = cu + (zc * math.cos(h) + xc * math.sin(h)) / mpp
     vv = cv + (-zc * math.sin(h) + xc * math.cos(h)) / mpp
     expect = board[
@@ -290,14 +291,14 @@ def test_warp_at_the_true_pose_reproduces_a_rendered_ground_view():
     inner = np.abs(got - 0.5) > 0.45  # away from the board's edges (bilinear blends there)
     assert inner.sum() > 40
     assert np.mean(np.abs(got[inner] - expect[inner]) < 0.5) > 0.97
-    other, _ = viz.warp_satellite_to_ground(s, pose + [0.1, 0.1, 0.0], TINY_MODEL)
+    other, _ = figures.warp_satellite_to_ground(s, pose + [0.1, 0.1, 0.0], TINY_MODEL)
     assert np.mean(np.abs(other[v_row, :, 0][inner] - expect[inner]) < 0.5) < 0.8
 
 
 def test_plot_localization_png_and_errors():
     reader = FakeReader(2)
     samples = [
-        viz.LocalizationSample(
+        figures.LocalizationSample(
             sat=reader.sat[i],
             grd=reader.grd[i],
             K=reader.K,
@@ -308,12 +309,12 @@ def test_plot_localization_png_and_errors():
         )
         for i in range(2)
     ]
-    png = viz.plot_localization(samples, TINY_MODEL, title="t")
+    png = figures.plot_localization(samples, TINY_MODEL, title="t")
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     assert img is not None and img.shape[0] > img.shape[1] * 0.5
     with pytest.raises(ValueError, match="at least one"):
-        viz.plot_localization([], TINY_MODEL)
-    bad = viz.LocalizationSample(
+        figures.plot_localization([], TINY_MODEL)
+    bad = figures.LocalizationSample(
         sat=reader.sat[0][:, :10],
         grd=reader.grd[0],
         K=reader.K,
@@ -322,14 +323,14 @@ def test_plot_localization_png_and_errors():
         poses=np.zeros((1, 3)),
     )
     with pytest.raises(ValueError, match=r"\(A, A, 3\)"):
-        viz.plot_localization([bad], TINY_MODEL)
+        figures.plot_localization([bad], TINY_MODEL)
 
 
 def test_metrics_module_is_the_one_used():
     # evaluate_predictions must be the spec §11 metrics, not a re-implementation
     gt = np.array([[0.3, 0.2, 0.1]])
     pred = np.array([[0.1, 0.25, -0.2]])
-    s, _ = ev.evaluate_predictions(_predictions(gt, pred), TINY_MODEL)
-    ref, _ = metrics.evaluate(pred, gt, ev.pose_ranges(TINY_MODEL))
+    s, _ = prediction.evaluate_predictions(_predictions(gt, pred), TINY_MODEL)
+    ref, _ = metrics.evaluate(pred, gt, PoseScale.of(TINY_MODEL.lm))
     for k, v in ref.items():
         assert s[k] == v

@@ -341,8 +341,8 @@ def test_cli_train_then_eval(tree, tmp_path, capsys):
     assert s2["mean_angle_deg"] == pytest.approx(s["mean_angle_deg"], abs=1e-5)
 
     # the same parameters as a weights file (the authors' state_dict names)
+    from hiacc_jax.checkpoints import load_run_params
     from hiacc_jax.models.weights import export_reference_state_dict
-    from hiacc_jax.train import load_run_params
 
     params, _ = load_run_params(run_dir, "best")
     npz = tmp_path / "w.npz"
@@ -402,13 +402,15 @@ def test_cli_errors(tree, tmp_path, capsys):
 
 
 def test_validation_carve_and_a_resumed_run_with_other_logs(tree, tmp_path):
+    from hiacc_jax import train as tr
     from hiacc_jax.eval import ford as fe
+    from hiacc_jax.train_data import carve_validation_frames
 
-    train, val = fe.carve_validation_frames(np.arange(100), 0.1, 5, "log")
+    train, val = carve_validation_frames(np.arange(100), 0.1, 5, "log")
     np.testing.assert_array_equal(train, np.arange(85))
     np.testing.assert_array_equal(val, np.arange(90, 100))
     with pytest.raises(ValueError, match="log: 3 frames.*val_gap_frames"):
-        fe.carve_validation_frames(np.arange(3), 0.3, 2, "log")
+        carve_validation_frames(np.arange(3), 0.3, 2, "log")
     assert fe.split_name("2017-08-04/V2/Log1/") == "2017-08-04-V2-Log1"
 
     from experiments import ford as cli
@@ -434,7 +436,7 @@ def test_validation_carve_and_a_resumed_run_with_other_logs(tree, tmp_path):
     old = fe.FordConfig(train_logs=("2017-10-26/V2/Log2",))
     (run_dir / "config.json").write_text(json.dumps({"ford": {**vars(old)}}))
     with pytest.raises(ValueError, match="different Ford config.*train_logs"):
-        fe.train_ford(exp.model, exp.data, exp.ford, TrainConfig(), run_dir, resume=True)
+        tr.train_ford(exp.model, exp.data, exp.ford, TrainConfig(), run_dir, resume=True)
 
 
 def configs_for_test(cli, tree):

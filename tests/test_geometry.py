@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hiacc_jax import constants, geometry
+from hiacc_jax.pose import Pose, PoseScale
 
 ALPHA = 0.2  # m/px
 ORIGIN = 100.0
@@ -44,16 +45,18 @@ def test_camera_position_matches_the_projection_of_the_point_below_the_camera():
     for _ in range(10):
         pose = rng.uniform([-20, -20, -0.3], [20, 20, 0.3]).astype(np.float32)
         below_camera = uv_of([[0.0, 1.65, 0.0]], pose)[0]
-        pos = geometry.camera_position_px(jnp.asarray(pose), ALPHA, ORIGIN)
+        pos = Pose.from_geometry(jnp.asarray(pose)).camera_px(ALPHA, ORIGIN)
         np.testing.assert_allclose(np.asarray(pos), np.asarray(below_camera), atol=1e-3)
 
 
 def test_normalise_round_trip_and_fixed_dof():
-    pose = jnp.asarray([3.0, -4.0, 0.1])
-    norm = geometry.normalize_pose(pose, 20.0, 20.0, 10.0)
+    pose = jnp.asarray([3.0, -4.0, 0.1])  # the geometry's form: metres, metres, radians
+    scale = PoseScale(20.0, 20.0, 10.0)
+    norm = Pose.from_geometry(pose).to_normalized(scale)
     np.testing.assert_allclose(np.asarray(norm), [0.15, -0.2, 0.1 / np.radians(10)], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(geometry.denormalize_pose(norm, 20.0, 20.0, 10.0)), pose, rtol=1e-6)
-    assert float(geometry.normalize_pose(pose, 20.0, 20.0, 0.0)[2]) == 0.0
+    back = Pose.from_normalized(norm, scale).as_geometry()
+    np.testing.assert_allclose(np.asarray(back), pose, rtol=1e-6)
+    assert float(Pose.from_geometry(pose).to_normalized(scale._replace(heading_deg=0.0))[2]) == 0.0
 
 
 def test_ground_plane_points_lie_on_the_plane_and_reproject():
@@ -98,12 +101,14 @@ def test_jacfwd_equals_analytic_equals_finite_differences():
         scale = (20.0, 20.0, np.radians(10.0))
         pose_n = jnp.asarray([0.3, -0.2, 0.5])
 
+        rad_scale = PoseScale(20.0, 20.0, 10.0).as_array(jnp.float64, heading_unit="rad", xp=jnp)
+
         def f(p):
-            pm = geometry.denormalize_pose(p, 20.0, 20.0, 10.0)
+            pm = p * rad_scale
             return geometry.sat_uv_from_ground_points(xyz, pm, 0.39, 128.0)
 
         jac = np.asarray(jax.jacfwd(f)(pose_n))  # (50, 2, 3)
-        pm = geometry.denormalize_pose(pose_n, 20.0, 20.0, 10.0)
+        pm = pose_n * rad_scale
         analytic = np.asarray(geometry.sat_uv_jacobian_analytic(xyz, pm, 0.39, scale))
         eps = 1e-6
         fd = np.stack([(np.asarray(f(pose_n + eps * e)) - np.asarray(f(pose_n - eps * e))) / (2 * eps)

@@ -16,7 +16,8 @@ from conftest import REPO_ROOT, load_full_dump, parity_dir
 from reference_training import run_reference_training
 
 from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig
-from hiacc_jax.models.localizer import CrossViewLocalizer, init_model, pose_loss
+from hiacc_jax.losses import pose_loss
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
 
 # The shallow satellite-encoder layers whose gradients XLA:CPU's default build computes off the
 # dump by 1e-4..4.3e-3 relative (conv10 and everything before it). Cause, measured: one
@@ -172,21 +173,3 @@ def test_trainable_damping_gradient_through_the_whole_model():
 def test_model_config_rejects_levels_the_unet_does_not_compute():
     with pytest.raises(ValueError, match="does not compute"):
         ModelConfig(unet=UNetConfig.compact(16, levels=(0, 1)), lm=LMConfig(levels=(0, 1, 2)))
-
-
-def test_pose_loss_reference_form_by_hand():
-    poses = jnp.asarray([[[0.1, 0.2, 0.3], [0.0, 0.0, 0.0]]])  # B=1, S=2
-    gt = jnp.zeros((1, 3))
-    # step 0: 100·(0.2 + 0.1 + 0.3) = 60; step 1: 0 -> mean 30
-    assert float(pose_loss(poses, gt, LMConfig())) == pytest.approx(30.0, rel=1e-6)
-    # heading not estimated: its term drops out
-    assert float(pose_loss(poses, gt, LMConfig(estimate_heading=False))) == pytest.approx(15.0, rel=1e-6)
-    # no longitudinal term (ablation): 100·(0.2 + 0.3) / 2
-    assert float(pose_loss(poses, gt, LMConfig(), weights=(100, 0, 100))) == pytest.approx(25.0, rel=1e-6)
-    # the sum form in metres and rotation-matrix entries
-    t = 0.2 * 20 + 0.1 * 20
-    h = np.radians(3.0)
-    r = 2 * abs(np.cos(h) - 1) + 2 * abs(np.sin(h))
-    assert float(pose_loss(poses, gt, LMConfig(), form="sum")) == pytest.approx(t + r, rel=1e-5)
-    with pytest.raises(ValueError):
-        pose_loss(poses, gt, LMConfig(), form="bogus")

@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 
 from hiacc_jax.eval import metrics as M
+from hiacc_jax.pose import PoseScale
 
 # Power-of-two ranges make normalised → metric conversions exact, so strict-< boundaries are exact.
-EXACT = M.PoseRanges(shift_range_lon_m=16.0, shift_range_lat_m=32.0, rotation_range_deg=8.0)
+EXACT = PoseScale(lon_m=16.0, lat_m=32.0, heading_deg=8.0)
 
 
 def _pose(lon_m, lat_m, deg, r=EXACT):
     return np.array(
-        [lon_m / r.shift_range_lon_m, lat_m / r.shift_range_lat_m, deg / r.rotation_range_deg]
+        [lon_m / r.lon_m, lat_m / r.lat_m, deg / r.heading_deg]
     )
 
 
@@ -46,7 +47,7 @@ def test_lateral_longitudinal_swapped_on_purpose_come_out_different():
     s2 = M.summarize(M.per_sample_errors(pred2, gt))
     assert s2["lateral_within_1m_pct"] == 0.0 and s2["longitudinal_within_1m_pct"] == 100.0
     # Ranges are applied per axis: a lat range of 40 m doubles the lateral error only.
-    r = M.PoseRanges(shift_range_lon_m=20.0, shift_range_lat_m=40.0)
+    r = M.DEFAULT_SCALE._replace(lon_m=20.0, lat_m=40.0)
     e3 = M.per_sample_errors(pred2, gt, r)
     np.testing.assert_allclose(e3["lateral_m"], 20.0)
     np.testing.assert_allclose(M.per_sample_errors(pred, gt, r)["longitudinal_m"], 10.0)
@@ -119,7 +120,7 @@ def test_init_counterparts_are_errors_of_the_zero_prediction():
     ):
         assert s0[k] == s0["init_" + k]
     # the init heading error wraps like the prediction's: q* = -170 deg of a 360 range
-    r = M.PoseRanges(rotation_range_deg=360.0)
+    r = M.DEFAULT_SCALE._replace(heading_deg=360.0)
     e2 = M.per_sample_errors(np.zeros((1, 3)), np.array([[0.0, 0.0, 200.0 / 360.0]]), r)
     np.testing.assert_allclose(e2["init_angle_deg"], 160.0)
 
@@ -141,7 +142,7 @@ def test_camera_position_error_of_a_pure_heading_error():
 def test_camera_position_error_vanishes_for_same_centre_other_heading():
     rng = np.random.default_rng(3)
     gt = rng.uniform(-1, 1, size=(16, 3))
-    r = M.PoseRanges()
+    r = M.DEFAULT_SCALE
     gm = gt * [20, 20, 10]
     h_gt = np.deg2rad(gm[:, 2])
     # camera centre of gt (u right, v down), written out independently of the module

@@ -16,6 +16,7 @@ import pytest
 
 from hiacc_jax import geometry, lm, warp
 from hiacc_jax.config import LMConfig
+from hiacc_jax.pose import PoseScale
 
 POSE_ATOL = 1e-5
 REL = 1e-4
@@ -89,7 +90,7 @@ def test_level_intrinsics_and_ground_points(setup):
 
 def test_satellite_uv_and_jacobian(setup):
     cfg = setup.cfg
-    scale = cfg.pose_scale()
+    scale = tuple(PoseScale.of(cfg).as_array(np.float64, heading_unit="rad"))  # m, m, rad
     for level in setup.levels_with("fixed/sat_uv_level"):
         A = _sat_side(setup, level)
         mpp = setup.extent_m / A
@@ -100,9 +101,11 @@ def test_satellite_uv_and_jacobian(setup):
         # uv are pixel coordinates of magnitude ~A: compare absolutely at float32 resolution.
         np.testing.assert_allclose(np.asarray(uv), ref_uv, atol=1e-4 * max(A, np.abs(ref_uv).max()))
         ref_jac = setup.d[f"fixed/duv_dpose_level{level}"][:, 0]  # (3, H, W, 2)
-        jac = jax.jacfwd(lambda p: lm._uv_fn(p, xyz, mpp, origin, cfg))(setup.pose)  # (H, W, 2, 3)
+        jac = jax.jacfwd(lambda p, xyz=xyz, mpp=mpp, origin=origin: lm._uv_fn(p, xyz, mpp, origin, cfg))(
+            setup.pose
+        )  # (H, W, 2, 3)
         assert_rel(jnp.moveaxis(jac, -1, 0), ref_jac, REL, f"duv/dpose level {level} (jacfwd)")
-        pose_m = geometry.denormalize_pose(setup.pose, *scale[:2], cfg.rotation_range_deg)
+        pose_m = setup.pose * PoseScale.of(cfg).as_array(setup.pose.dtype, heading_unit="rad", xp=jnp)
         analytic = geometry.sat_uv_jacobian_analytic(xyz, pose_m, mpp, scale)
         assert_rel(jnp.moveaxis(analytic, -1, 0), ref_jac, REL, f"duv/dpose level {level} (analytic)")
 
@@ -120,7 +123,7 @@ def test_projected_features_and_jacobians(setup):
         m = jnp.asarray(setup.d[f"geometry/grd_mask_level{level}"])
         origin = geometry.satellite_origin_px(A, cfg.satellite_origin)
 
-        def projected(p):
+        def projected(p, xyz=xyz, A=A, origin=origin, sat=sat, m=m):
             uv = lm._uv_fn(p, xyz, setup.extent_m / A, origin, cfg)
             values, _ = warp.bilinear_sample(sat, uv, cfg.border)
             return values * m[..., None]
@@ -132,7 +135,9 @@ def test_projected_features_and_jacobians(setup):
         # The fused path's spatial derivatives give the same Jacobian by the chain rule.
         uv = lm._uv_fn(setup.pose, xyz, setup.extent_m / A, origin, cfg)
         _, dfu, dfv, _ = warp.bilinear_sample_with_gradient(sat, uv, cfg.border)
-        duv = jax.jacfwd(lambda p: lm._uv_fn(p, xyz, setup.extent_m / A, origin, cfg))(setup.pose)
+        duv = jax.jacfwd(
+            lambda p, xyz=xyz, A=A, origin=origin: lm._uv_fn(p, xyz, setup.extent_m / A, origin, cfg)
+        )(setup.pose)
         J_chain = (dfu[..., None] * duv[..., None, 0, :] + dfv[..., None] * duv[..., None, 1, :]) * m[..., None, None]
         assert_rel(jnp.transpose(J_chain, (3, 2, 0, 1)), ref_J, REL, f"chain-rule Jacobian level {level}")
 

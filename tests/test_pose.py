@@ -30,15 +30,12 @@ def test_order_and_fields():
     assert isinstance(p.as_array(), np.ndarray)
 
 
-def test_normalisation_matches_geometry_and_lm_config():
+def test_normalisation_matches_the_ranges_and_lm_config():
     cfg = LMConfig(shift_range_lon_m=15.0, shift_range_lat_m=5.0, rotation_range_deg=8.0)
     scale = PoseScale.of(cfg)
     assert scale == (15.0, 5.0, 8.0)
     xi = Pose.from_array(METRIC).to_normalized(scale)
-    expected = geometry.normalize_pose(
-        Pose.from_array(METRIC).as_geometry(), 15.0, 5.0, 8.0
-    )
-    np.testing.assert_allclose(xi, np.asarray(expected), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(xi, METRIC / [15.0, 5.0, 8.0], rtol=1e-12)
     back = Pose.from_normalized(xi, scale)
     np.testing.assert_allclose(back.as_array(), METRIC, rtol=1e-12)
 
@@ -58,7 +55,12 @@ def test_camera_px_matches_geometry_and_inverts():
     mpp, origin = 0.39, 127.5
     p = Pose.from_array(METRIC)
     uv = p.camera_px(mpp, origin)
-    ref = geometry.camera_position_px(jnp.asarray(p.as_geometry()), mpp, origin)
+    # the geometry's projection of the ground point right below the camera
+    below = jnp.asarray([[0.0, 1.65, 0.0]])
+    ref = [
+        geometry.sat_uv_from_ground_points(below, jnp.asarray(g, jnp.float32), mpp, origin, 1.65)[0]
+        for g in p.as_geometry()
+    ]
     np.testing.assert_allclose(uv, np.asarray(ref), rtol=1e-5, atol=1e-4)
     back = Pose.from_camera_px(uv, p.heading_deg, mpp, origin)
     np.testing.assert_allclose(back.as_array(), METRIC, atol=1e-9)

@@ -8,6 +8,7 @@ import pytest
 from lm_scenes import texture
 
 from hiacc_jax import constants, geometry, project_grd_to_sat, project_sat_to_grd
+from hiacc_jax.pose import Pose
 
 K_64x256 = np.asarray(
     geometry.scale_intrinsics(jnp.asarray(constants.REFERENCE_K_256x1024), constants.GRD_IMAGE_HW, (64, 256), True)
@@ -49,7 +50,7 @@ def test_ground_to_satellite_undoes_satellite_to_ground():
                                               meters_per_pixel=MPP)[0])[..., 0]
     seen, _ = project_grd_to_sat(grd_valid[..., None], K_64x256, 128, pose, meters_per_pixel=MPP)
     # Near the camera the ground view samples the map finely enough for the round trip.
-    cam = np.asarray(geometry.camera_position_px(jnp.asarray([2.0, -1.5, np.radians(4.0)]), MPP, 63.5))
+    cam = np.asarray(Pose(2.0, -1.5, 4.0).camera_px(MPP, 63.5))
     v, u = np.mgrid[:128, :128]
     near = np.hypot(u - cam[0], v - cam[1]) * MPP < 15.0
     good = valid & near & (np.asarray(seen)[..., 0] > 0.999)

@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hiacc_jax import config
-from hiacc_jax import evaluate as ev
+from hiacc_jax import checkpoints, config, parallel, train_data
 from hiacc_jax import train as tr
 from hiacc_jax.config import DataConfig, LMConfig, ModelConfig, TrainConfig, UNetConfig
 from hiacc_jax.data import synthetic as syn
 from hiacc_jax.data.synthetic_town import TownConfig
+from hiacc_jax.eval import prediction
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_TOWN = TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0))
@@ -59,11 +59,11 @@ def data_cfg(world) -> DataConfig:
 
 
 def _batch(data_cfg, n=1, epoch=0):
-    ds = tr.training_datasets(
+    ds = train_data.training_datasets(
         TINY_MODEL, data_cfg, tiny_train_config(), Path(data_cfg.root) / "_s"
     )[0]
     items = [ds.item(i, epoch=epoch) for i in range(n)]
-    return {k: np.stack([it[k] for it in items]) for k in ev.MODEL_KEYS}
+    return {k: np.stack([it[k] for it in items]) for k in parallel.MODEL_KEYS}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -74,13 +74,13 @@ def test_one_step_smoke(data_cfg):
     """One step of the real configuration shrunk (the default model at compact width, tiny
     images, one LM round): finite loss, every parameter of both branches moves, step counted."""
     cfg = tiny_train_config()
-    mesh = ev.make_mesh()
+    mesh = parallel.make_mesh()
     state = tr.replicate_state(tr.init_train_state(TINY_MODEL, cfg), mesh)
     # (a separate copy: a numpy view of the state's own buffers would pin them against donation)
     before = jax.tree.map(np.asarray, tr.init_train_state(TINY_MODEL, cfg).params)
     step = tr.make_train_step(TINY_MODEL, cfg, mesh=mesh)
     old = state
-    state, m = step(state, ev.shard_batch(_batch(data_cfg), mesh))
+    state, m = step(state, parallel.shard_batch(_batch(data_cfg), mesh))
     m = jax.device_get(m)
     assert int(state.step) == 1
     # the step donates its input state: the old buffers are reused for the new state
@@ -102,10 +102,10 @@ def test_loss_decreases_on_a_fixed_batch(data_cfg):
     """A few dozen steps on one synthetic batch: the loss of spec §10 must go down (it cannot if
     the gradient through the unrolled LM has the wrong sign or does not reach the networks)."""
     cfg = tiny_train_config()
-    mesh = ev.make_mesh()
+    mesh = parallel.make_mesh()
     state = tr.replicate_state(tr.init_train_state(TINY_MODEL, cfg), mesh)
     step = tr.make_train_step(TINY_MODEL, cfg, mesh=mesh)
-    batch = ev.shard_batch(_batch(data_cfg), mesh)
+    batch = parallel.shard_batch(_batch(data_cfg), mesh)
     losses = []
     for _ in range(30):
         state, m = step(state, batch)
@@ -118,18 +118,18 @@ def test_loss_forms_and_remat_in_the_step(data_cfg):
     """The step's loss is pose_loss of the forward's iterates in the configured form (the sum
     form is the paper's Eq. 8, not the reference mean); remat changes nothing but memory: same
     loss, same gradient (hence the same Adam moments), same new parameters."""
-    from hiacc_jax.models.localizer import pose_loss
+    from hiacc_jax.losses import pose_loss
 
     batch = _batch(data_cfg, n=1)
     params0 = tr.init_train_state(TINY_MODEL, tiny_train_config()).params
-    fwd = ev.make_forward(TINY_MODEL)
-    draws = ev.reset_draws_for(jax.random.PRNGKey(0), 1, TINY_MODEL)
+    fwd = prediction.make_forward(TINY_MODEL)
+    draws = prediction.reset_draws_for(jax.random.PRNGKey(0), 1, TINY_MODEL)
     poses = fwd(params0, batch["sat"], batch["grd"], batch["K"], draws)["poses"]
     out = {}
     for form, remat in (("reference", False), ("sum", False), ("sum", True)):
         cfg = tiny_train_config(loss_form=form, remat=remat)
         state = tr.init_train_state(TINY_MODEL, cfg)
-        state, m = tr.make_train_step(TINY_MODEL, cfg)(state, ev.shard_batch(batch, None))
+        state, m = tr.make_train_step(TINY_MODEL, cfg)(state, parallel.shard_batch(batch, None))
         expect = float(pose_loss(poses, jnp.asarray(batch["pose"]), TINY_MODEL.lm, form=form))
         assert float(m["loss"]) == pytest.approx(expect, rel=1e-4), (form, remat)
         out[form, remat] = (float(m["loss"]), jax.device_get(state))
@@ -229,7 +229,7 @@ def test_kill_and_resume_gives_the_same_parameters(data_cfg, tmp_path):
     """Killed after step 5 (checkpoints every 2 steps, 3 steps per epoch: the resume starts
     mid-epoch at step 4 and redoes step 5), resumed: bit-identical to an uninterrupted run."""
     cfg = tiny_train_config()
-    mesh = ev.make_mesh()
+    mesh = parallel.make_mesh()
     full = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "full", mesh=mesh, progress=False)
     assert full.steps_per_epoch == 3 and int(full.state.step) == 6
 
@@ -257,7 +257,7 @@ def test_kill_and_resume_gives_the_same_parameters(data_cfg, tmp_path):
     assert int(json.loads((tmp_path / "cut" / "config.json").read_text())["resumed"]) == 1
     assert sorted(int(p.name) for p in (tmp_path / "cut" / "checkpoints").iterdir()) == [4, 6]
     # a resume from the step-4 checkpoint really restored step 4 (not a fresh start)
-    params6, _ = tr.load_run_params(tmp_path / "cut", "latest")
+    params6, _ = checkpoints.load_run_params(tmp_path / "cut", "latest")
     fresh = tr.init_train_state(TINY_MODEL, cfg).params
     assert any(
         np.any(np.asarray(a) != np.asarray(b))
@@ -267,7 +267,7 @@ def test_kill_and_resume_gives_the_same_parameters(data_cfg, tmp_path):
 
 def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path, capsys):
     cfg = tiny_train_config(epochs=3)
-    res = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=ev.make_mesh(), progress=True)
+    res = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=parallel.make_mesh(), progress=True)
     bars = capsys.readouterr().err  # the progress bars, with loss and throughput
     assert "train:" in bars and "loss=" in bars and "samples_per_s=" in bars and "val:" in bars
     vals = [(h["step"], h["val"]["loss"]) for h in res.history if "val" in h]
@@ -289,21 +289,21 @@ def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path, capsy
 def test_run_dir_config_is_written_and_protected(tmp_path):
     rec = {"model": {"a": 1}, "data": {"root": "x"}, "train": {"seed": 0, "epochs": 2}}
     run = tmp_path / "run"
-    assert tr.prepare_run_dir(run, rec, resume=False) is False
+    assert checkpoints.prepare_run_dir(run, rec, resume=False) is False
     assert json.loads((run / "config.json").read_text()) == rec
     with pytest.raises(ValueError, match="--resume"):
-        tr.prepare_run_dir(run, rec, resume=False)
+        checkpoints.prepare_run_dir(run, rec, resume=False)
     other = {**rec, "train": {"seed": 1, "epochs": 2}}
     with pytest.raises(ValueError, match=r"train\.seed: 0 \(run\) vs 1 \(now\)"):
-        tr.prepare_run_dir(run, other, resume=True)
+        checkpoints.prepare_run_dir(run, other, resume=True)
     assert json.loads((run / "config.json").read_text()) == rec  # untouched
     longer = {**rec, "train": {"seed": 0, "epochs": 5}}  # a runtime key may change on resume
-    assert tr.prepare_run_dir(run, longer, resume=True) is True
+    assert checkpoints.prepare_run_dir(run, longer, resume=True) is True
     stray = tmp_path / "stray"
     stray.mkdir()
     (stray / "precious.txt").write_text("keep")
     with pytest.raises(ValueError, match="not empty"):
-        tr.prepare_run_dir(stray, rec, resume=False)
+        checkpoints.prepare_run_dir(stray, rec, resume=False)
     assert (stray / "precious.txt").read_text() == "keep"
 
 
@@ -328,8 +328,8 @@ def _split_file(tmp_path, drives: int, per: int) -> Path:
 
 def test_carve_validation_by_drive(tmp_path):
     src = _split_file(tmp_path, drives=10, per=4)
-    a = tr.carve_validation(src, tmp_path / "a", fraction=0.2, seed=3)
-    b = tr.carve_validation(src, tmp_path / "b", fraction=0.2, seed=3)
+    a = train_data.carve_validation(src, tmp_path / "a", fraction=0.2, seed=3)
+    b = train_data.carve_validation(src, tmp_path / "b", fraction=0.2, seed=3)
     assert a[0].read_text() == b[0].read_text() and a[1].read_text() == b[1].read_text()
     train = a[0].read_text().split()
     val = [line.split() for line in a[1].read_text().splitlines()]
@@ -339,10 +339,10 @@ def test_carve_validation_by_drive(tmp_path):
     assert len({p.split("/")[1] for p in val_paths} & {p.split("/")[1] for p in train}) == 0
     offs = np.array([[float(x) for x in v[1:]] for v in val])
     assert offs.shape == (8, 3) and np.all(np.abs(offs) <= 1) and np.std(offs) > 0.2
-    c = tr.carve_validation(src, tmp_path / "c", fraction=0.2, seed=4)
+    c = train_data.carve_validation(src, tmp_path / "c", fraction=0.2, seed=4)
     assert c[1].read_text() != a[1].read_text()
     with pytest.raises(ValueError, match="at least two drives"):
-        tr.carve_validation(
+        train_data.carve_validation(
             _split_file(tmp_path, drives=1, per=5), tmp_path / "d", fraction=0.2, seed=0
         )
 
@@ -355,7 +355,8 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
     import jax, numpy as np
     assert jax.device_count() == 2, jax.devices()
-    from hiacc_jax import evaluate as ev, train as tr
+    from hiacc_jax import parallel
+    from hiacc_jax import train as tr
     from hiacc_jax.config import LMConfig, ModelConfig
     model = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
     cfg = TrainConfig(batch_size=2, learning_rate=1e-3)
@@ -367,10 +368,10 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent(
              "K": np.stack([K, K]), "pose": rng.uniform(-1, 1, (2, 3)).astype(np.float32)}
     out = {}
     for n in (1, 2):
-        mesh = ev.make_mesh(jax.devices()[:n])
+        mesh = parallel.make_mesh(jax.devices()[:n])
         state = tr.replicate_state(tr.init_train_state(model, cfg), mesh)
         step = tr.make_train_step(model, cfg, mesh=mesh)
-        sharded = ev.shard_batch(batch, mesh)
+        sharded = parallel.shard_batch(batch, mesh)
         if n == 2:
             assert len(sharded["sat"].sharding.device_set) == 2
         state, m = step(state, sharded)
@@ -397,7 +398,7 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent(
     assert worst_g < 1e-4, worst_g
     assert worst_p < 1e-6, worst_p
     try:
-        ev.shard_batch({k: v[:1].repeat(3, 0) for k, v in batch.items()}, ev.make_mesh())
+        parallel.shard_batch({k: v[:1].repeat(3, 0) for k, v in batch.items()}, parallel.make_mesh())
         raise AssertionError("3 samples over 2 devices must be refused")
     except ValueError as e:
         assert "divisible" in str(e)

@@ -52,7 +52,7 @@ def test_outside_and_nan_positions_are_zero_and_invalid(image):
         assert not np.asarray(valid).any()
         assert np.all(np.asarray(vals) == 0)
         # No NaN gradient either, with respect to the map or the positions.
-        g_img, g_uv = jax.grad(lambda f, p: jnp.sum(warp.bilinear_sample(f, p, border)[0]), argnums=(0, 1))(
+        g_img, g_uv = jax.grad(lambda f, p, border=border: jnp.sum(warp.bilinear_sample(f, p, border)[0]), argnums=(0, 1))(
             jnp.asarray(image), uv)
         assert np.all(np.isfinite(np.asarray(g_img))) and np.all(np.isfinite(np.asarray(g_uv)))
 
@@ -64,7 +64,7 @@ def test_spatial_derivatives_match_autodiff_and_finite_differences(image):
         vals, dfu, dfv, valid = warp.bilinear_sample_with_gradient(jnp.asarray(image), uv, border)
         plain, _ = warp.bilinear_sample(jnp.asarray(image), uv, border)
         np.testing.assert_allclose(np.asarray(vals), np.asarray(plain), rtol=1e-6)
-        jac = jax.jacfwd(lambda p: warp.bilinear_sample(jnp.asarray(image), p, border)[0])(uv)  # (N,C,N,2)
+        jac = jax.jacfwd(lambda p, border=border: warp.bilinear_sample(jnp.asarray(image), p, border)[0])(uv)  # (N,C,N,2)
         diag = np.stack([np.asarray(jac[i, :, i, :]) for i in range(uv.shape[0])])  # (N, C, 2)
         np.testing.assert_allclose(np.asarray(dfu), diag[..., 0], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(np.asarray(dfv), diag[..., 1], rtol=1e-4, atol=1e-5)

@@ -30,26 +30,21 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from hiacc_jax.constants import ROTATION_RANGE_DEG, SHIFT_RANGE_LAT_M, SHIFT_RANGE_LON_M
+from hiacc_jax.io import atomic_write_text
+from hiacc_jax.pose import Pose, PoseScale
 
 #: Thresholds of the paper's tables (metres and degrees); the joint metric pairs them in order.
 DISTANCE_THRESHOLDS_M = (1.0, 3.0, 5.0)
 ANGLE_THRESHOLDS_DEG = (1.0, 3.0, 5.0)
 
 
-@dataclass(frozen=True)
-class PoseRanges:
-    """Search ranges that turn normalised poses into metres and degrees (spec §2.4)."""
-
-    shift_range_lon_m: float = SHIFT_RANGE_LON_M
-    shift_range_lat_m: float = SHIFT_RANGE_LAT_M
-    rotation_range_deg: float = ROTATION_RANGE_DEG
+#: The benchmark's search ranges (20 m, 20 m, 10°): metres / degrees per normalised unit.
+DEFAULT_SCALE = PoseScale(SHIFT_RANGE_LON_M, SHIFT_RANGE_LAT_M, ROTATION_RANGE_DEG)
 
 
 def _as_poses(name: str, pose: np.ndarray) -> np.ndarray:
@@ -85,13 +80,9 @@ def pose_from_reference_order(out: np.ndarray) -> np.ndarray:
     return arr[..., [1, 0, 2]]
 
 
-def pose_to_metric(pose: np.ndarray, ranges: PoseRanges = PoseRanges()) -> np.ndarray:
+def pose_to_metric(pose: np.ndarray, scale: PoseScale = DEFAULT_SCALE) -> np.ndarray:
     """Normalised poses (N, 3) → (N, 3) = (su m, sv m, heading deg), float64."""
-    p = _as_poses("pose", pose)
-    scale = np.array(
-        [ranges.shift_range_lon_m, ranges.shift_range_lat_m, ranges.rotation_range_deg]
-    )
-    return p * scale
+    return Pose.from_normalized(_as_poses("pose", pose), scale).as_array()
 
 
 def camera_position_sat_m(pose_metric: np.ndarray) -> np.ndarray:
@@ -100,20 +91,18 @@ def camera_position_sat_m(pose_metric: np.ndarray) -> np.ndarray:
     Returns (N, 2) = (u, v) offsets from the satellite centre, metres (u right, v down), spec §2.4:
     ``u = su cos h − sv sin h``, ``v = −(sv cos h + su sin h)`` with ``h`` in radians.
     """
-    su, sv, h = pose_metric[:, 0], pose_metric[:, 1], np.deg2rad(pose_metric[:, 2])
-    c, s = np.cos(h), np.sin(h)
-    return np.stack([su * c - sv * s, -(sv * c + su * s)], axis=1)
+    return Pose.from_array(pose_metric).camera_px(1.0, 0.0)
 
 
 def per_sample_errors(
-    pred_pose: np.ndarray, gt_pose: np.ndarray, ranges: PoseRanges = PoseRanges()
+    pred_pose: np.ndarray, gt_pose: np.ndarray, scale: PoseScale = DEFAULT_SCALE
 ) -> dict[str, np.ndarray]:
     """Per-sample errors, each (N,) float64.
 
     Args:
       pred_pose: (N, 3) predicted (ŝu, ŝv, θ̂), normalised units.
       gt_pose: (N, 3) ground truth, same units.
-      ranges: metres / degrees per normalised unit.
+      scale: metres / degrees per normalised unit.
 
     Returns a dict with (metres or degrees):
       ``lateral_m, longitudinal_m, distance_m, angle_deg`` — parameter errors (spec §11);
@@ -124,8 +113,8 @@ def per_sample_errors(
       left of the ground-truth heading, and ``camera_distance_m``; ``init_camera_*`` likewise for
       the zero prediction.
     """
-    pred = pose_to_metric(pred_pose, ranges)
-    gt = pose_to_metric(gt_pose, ranges)
+    pred = pose_to_metric(pred_pose, scale)
+    gt = pose_to_metric(gt_pose, scale)
     if pred.shape != gt.shape:
         raise ValueError(f"pred_pose {pred.shape} and gt_pose {gt.shape} differ in shape")
     zero = np.zeros_like(gt)
@@ -217,10 +206,10 @@ def summarize(
 
 
 def evaluate(
-    pred_pose: np.ndarray, gt_pose: np.ndarray, ranges: PoseRanges = PoseRanges()
+    pred_pose: np.ndarray, gt_pose: np.ndarray, scale: PoseScale = DEFAULT_SCALE
 ) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     """:func:`per_sample_errors` then :func:`summarize`; returns (summary, per-sample errors)."""
-    errors = per_sample_errors(pred_pose, gt_pose, ranges)
+    errors = per_sample_errors(pred_pose, gt_pose, scale)
     return summarize(errors), errors
 
 
@@ -319,26 +308,6 @@ def _render(header: list[str], rows: list[list[str]], style: str) -> str:
 # Writers (atomic: a crash mid-write leaves any earlier file intact)
 
 
-def _atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory
-    )
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _json_safe(obj):
     if isinstance(obj, Mapping):
         return {str(k): _json_safe(v) for k, v in obj.items()}
@@ -356,7 +325,7 @@ def _json_safe(obj):
 def write_results_json(path: str | os.PathLike, results: Mapping) -> None:
     """Write ``results`` (e.g. {"Test1": summary, "config": {...}}) as strict JSON, atomically."""
     text = json.dumps(_json_safe(results), indent=2, sort_keys=False, allow_nan=False)
-    _atomic_write_text(path, text + "\n")
+    atomic_write_text(path, text + "\n")
 
 
 def write_results_csv(
@@ -373,7 +342,7 @@ def write_results_csv(
     w.writerow(["split"] + keys)
     for name, s in summaries.items():
         w.writerow([name] + [repr(float(s[k])) if k in s else "" for k in keys])
-    _atomic_write_text(path, buf.getvalue())
+    atomic_write_text(path, buf.getvalue())
 
 
 def write_per_sample_csv(
@@ -408,4 +377,4 @@ def write_per_sample_csv(
         row += [repr(float(v[i])) for v in extra.values()]
         row += [repr(float(v[i])) for v in cols.values()]
         w.writerow(row)
-    _atomic_write_text(path, buf.getvalue())
+    atomic_write_text(path, buf.getvalue())

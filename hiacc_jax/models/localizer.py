@@ -7,18 +7,16 @@ uses the pose after every step (the loss of spec §10) and inference the last on
 
 from __future__ import annotations
 
-import math
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from hiacc_jax import constants
-from hiacc_jax.ablations.optimizers import init_net_params, optimize_pose_first_order_batched
-from hiacc_jax.ablations.projections import optimize_pose_projected_batched
-from hiacc_jax.config import LOSS_FORMS, PROJECTIONS, LMConfig, ModelConfig
+from hiacc_jax.config import PROJECTIONS, ModelConfig
 from hiacc_jax.lm import LMResult, optimize_pose_batched
 from hiacc_jax.models.unet import FeatureExtractor, init_feature_extractor
+from hiacc_jax.solvers.first_order import init_net_params, optimize_pose_first_order_batched
+from hiacc_jax.solvers.projections import optimize_pose_projected_batched
 
 
 class CrossViewLocalizer(nn.Module):
@@ -42,9 +40,9 @@ class CrossViewLocalizer(nn.Module):
         """Feature pyramids as ``({level: (B, A_l, A_l, C_l)}, {level: ...}, {level: conf})``."""
         sat_pyr, grd_pyr = self.features(sat, grd)
         levels = self.config.unet.levels
-        sat_feats = dict(zip(levels, sat_pyr.feats))
-        grd_feats = dict(zip(levels, grd_pyr.feats))
-        grd_confs = dict(zip(levels, grd_pyr.confs))
+        sat_feats = dict(zip(levels, sat_pyr.feats, strict=True))
+        grd_feats = dict(zip(levels, grd_pyr.feats, strict=True))
+        grd_confs = dict(zip(levels, grd_pyr.confs, strict=True))
         return sat_feats, grd_feats, grd_confs
 
     def __call__(self, sat, grd, K, *, init_pose=None, reset_draws=None, sat_extent_m=None) -> LMResult:
@@ -111,7 +109,7 @@ def _init_refiners(config: ModelConfig, rng) -> dict:
     keys = jax.random.split(rng, len(config.lm.levels))
     return {
         f"level{level}": init_net_params(key, config.unet.level_channels(level))
-        for level, key in zip(config.lm.levels, keys)
+        for level, key in zip(config.lm.levels, keys, strict=True)
     }
 
 
@@ -145,52 +143,3 @@ def params_from_reference_checkpoint(source, config: ModelConfig) -> dict:
             raise ValueError(f"{source}: the checkpoint has no 'damping' tensor, but lm.damping='trainable'")
         params["damping"] = jnp.asarray(imported.damping, jnp.float32).reshape(3)
     return {"params": params}
-
-
-# ----------------------------------------------------------------------------------------------
-# Loss (spec §10)
-
-def pose_loss(poses, gt_pose, lm_cfg: LMConfig, *, form: str = "reference",
-              weights=(100.0, 100.0, 100.0)):
-    """Training loss over every iterate of the LM.
-
-    ``form="reference"`` (the authors' code, spec §10): for every step ``k``
-    ``L_k = w_lat·mean_B|ŝv_k − ŝv*| + w_lon·mean_B|ŝu_k − ŝu*| + w_θ·mean_B|θ̂_k − θ̂*|``, and the
-    loss is the mean of ``L_k`` over the steps (normalised units; ``w_θ = 0`` when the heading is
-    not estimated). ``form="sum"`` (the paper's Eq. 8): ``Σ_k mean_B (‖R̂_k − R*‖₁ + ‖t̂_k − t*‖₁)``
-    with ``R`` the 3×3 rotation (spec §2.4) and ``t = (sv, 0, −su)`` in metres; ``weights`` is not
-    used there. ``form="no_longitudinal"`` is ``"reference"`` with ``w_lon = 0`` (the
-    supplementary's "Ours w/o Long" ablation).
-
-    Args:
-      poses: (B, S, 3) normalised pose after each step; gt_pose: (B, 3).
-      weights: (w_lat, w_lon, w_θ); ``w_lon = 0`` is the paper's "without longitudinal" ablation.
-    """
-    if form not in LOSS_FORMS:
-        raise ValueError(f"unknown loss form {form!r}; use one of {LOSS_FORMS}")
-    err = poses - gt_pose[:, None, :]
-    if form in ("reference", "no_longitudinal"):
-        w_lat, w_lon, w_rot = weights
-        if form == "no_longitudinal":
-            w_lon = 0.0
-        if not lm_cfg.active_dofs[2]:
-            w_rot = 0.0
-        per_step = (
-            w_lat * jnp.mean(jnp.abs(err[..., 1]), axis=0)
-            + w_lon * jnp.mean(jnp.abs(err[..., 0]), axis=0)
-            + w_rot * jnp.mean(jnp.abs(err[..., 2]), axis=0)
-        )
-        return jnp.mean(per_step)
-    scale = jnp.asarray(
-        [lm_cfg.shift_range_lon_m, lm_cfg.shift_range_lat_m, math.radians(lm_cfg.rotation_range_deg)],
-        poses.dtype,
-    )
-    p, g = poses * scale, gt_pose[:, None, :] * scale
-    t_err = jnp.abs(p[..., 1] - g[..., 1]) + jnp.abs(p[..., 0] - g[..., 0])  # (sv, −su) components
-
-    def rot(h):
-        c, s = jnp.cos(h), jnp.sin(h)
-        return jnp.stack([c, -s, s, c, jnp.ones_like(c)], axis=-1)  # the non-constant entries
-
-    r_err = jnp.sum(jnp.abs(rot(p[..., 2]) - rot(g[..., 2])), axis=-1)
-    return jnp.sum(jnp.mean(t_err + r_err, axis=0))

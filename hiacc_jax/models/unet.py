@@ -51,7 +51,7 @@ projection of the paper's Table 3; the reference's `VGGUnet_G2S`): every encoder
 the decoder or the output (x2, x3, x8, x15) is *reshaped*, not resampled, from (C, H, W) to
 (C, 2H, W/2) with NCHW row-major semantics, `new[c, i, j] = old[c, i // 2, (i % 2) * (W/2) + j]`,
 before the skip concatenations: the decoder then works on a square grid that the network has to
-learn to fill with an overhead ("bird's-eye") view (:mod:`hiacc_jax.ablations.projections`). The
+learn to fill with an overhead ("bird's-eye") view (:mod:`hiacc_jax.solvers.projections`). The
 encoder itself still runs on the perspective image. The rule for image sizes: the input must
 have `W == 4 * H` with `H` a multiple of 8 (a `ValueError` otherwise), so that every level is a
 square of side `2 * H_l` (`H / 4`, `H / 2`, `H`, `2 * H` at levels 0..3; 64/128/256 for a 256x1024

@@ -8,14 +8,13 @@ A well-localized sample shows the road markings and kerbs of the warped view whe
 has them.
 
 Poses are normalised ``(ŝu, ŝv, θ̂)`` (spec §2.4); the arrows use
-:func:`hiacc_jax.geometry.camera_position_px` and :func:`~hiacc_jax.geometry.camera_forward_px`
+:meth:`hiacc_jax.pose.Pose.camera_px` and :func:`hiacc_jax.geometry.camera_forward_px`
 (satellite pixels, ``u`` right, ``v`` down, heading counter-clockwise as displayed).
 """
 
 from __future__ import annotations
 
 import io
-import math
 from dataclasses import dataclass
 
 import matplotlib
@@ -26,7 +25,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import geometry  # noqa: E402
-from hiacc_jax.config import ModelConfig
+from hiacc_jax.config import ModelConfig  # noqa: E402
+from hiacc_jax.pose import Pose, PoseScale  # noqa: E402
 from hiacc_jax.projection import project_sat_to_grd  # noqa: E402
 
 #: Arrow colours: prior, iterates, final, truth.
@@ -53,37 +53,32 @@ class LocalizationSample:
 
 
 def metric_pose(pose_norm, model_config: ModelConfig) -> np.ndarray:
-    """Normalised (..., 3) -> (..., 3) = (su m, sv m, heading rad)."""
-    lm = model_config.lm
-    return np.asarray(
-        geometry.denormalize_pose(
-            np.asarray(pose_norm, np.float32),
-            lm.shift_range_lon_m,
-            lm.shift_range_lat_m,
-            lm.rotation_range_deg,
-        )
-    )
+    """Normalised (..., 3) -> (..., 3) = (lon m, lat m, heading rad), the geometry's form."""
+    pose = Pose.from_normalized(np.asarray(pose_norm, np.float32), PoseScale.of(model_config.lm))
+    return np.asarray(pose.as_geometry())
 
 
 def pose_arrows_px(poses_norm, sat_side_px: int, model_config: ModelConfig):
     """Arrow tails (N, 2) and unit directions (N, 2) in satellite pixels (u, v) for poses (N, 3)."""
     mpp = model_config.sat_extent_m / sat_side_px
     origin = geometry.satellite_origin_px(sat_side_px, model_config.lm.satellite_origin)
-    pm = metric_pose(np.atleast_2d(poses_norm), model_config)
-    tails = np.asarray(geometry.camera_position_px(pm, mpp, origin))
-    dirs = np.asarray(geometry.camera_forward_px(pm[:, 2]))
+    pose = Pose.from_normalized(
+        np.atleast_2d(np.asarray(poses_norm, np.float32)), PoseScale.of(model_config.lm)
+    )
+    tails = np.asarray(pose.camera_px(mpp, origin))
+    dirs = np.asarray(geometry.camera_forward_px(pose.heading_rad))
     return tails, dirs
 
 
 def warp_satellite_to_ground(sample: LocalizationSample, pose_norm, model_config: ModelConfig):
     """The satellite tile seen from ``pose_norm`` in the ground camera: (H, W, 3), valid (H, W)."""
     side = sample.sat.shape[0]
-    pm = metric_pose(pose_norm, model_config)
+    pose = Pose.from_normalized(np.asarray(pose_norm, np.float32), PoseScale.of(model_config.lm))
     values, valid = project_sat_to_grd(
         np.asarray(sample.sat, np.float32),
         np.asarray(sample.K, np.float32),
         tuple(sample.grd.shape[:2]),
-        np.array([pm[0], pm[1], math.degrees(pm[2])], np.float32),
+        np.asarray(pose.as_array(), np.float32),
         meters_per_pixel=model_config.sat_extent_m / side,
         camera_height_m=model_config.lm.camera_height_m,
         origin=model_config.lm.satellite_origin,

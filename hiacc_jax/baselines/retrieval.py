@@ -26,6 +26,12 @@ import optax
 
 from hiacc_jax import geometry, lm, warp
 from hiacc_jax.config import LMConfig
+from hiacc_jax.eval.kitti import kitti_test_splits
+from hiacc_jax.eval.reports import evaluate_splits
+from hiacc_jax.models.localizer import CrossViewLocalizer
+from hiacc_jax.pose import Pose, PoseScale
+from hiacc_jax.train import init_train_state
+from hiacc_jax.train_data import epoch_batches, training_datasets
 
 
 @dataclass(frozen=True)
@@ -67,10 +73,11 @@ def satellite_descriptors(
     sat_feats, candidates, sat_extent_m, lm_cfg: LMConfig, rcfg: RetrievalConfig
 ):
     """(K, D) unit descriptors of the candidates' patches (one sample; ``sat_feats`` by level)."""
-    pose = jnp.concatenate([jnp.asarray(candidates), jnp.zeros((len(candidates), 1))], axis=-1)
-    pose_m = geometry.denormalize_pose(
-        pose, lm_cfg.shift_range_lon_m, lm_cfg.shift_range_lat_m, lm_cfg.rotation_range_deg
-    )
+    cands = jnp.asarray(candidates)
+    pose = Pose.from_normalized(
+        jnp.concatenate([cands, jnp.zeros((len(candidates), 1), cands.dtype)], axis=-1),
+        PoseScale.of(lm_cfg),
+    )  # the candidates at the prior heading
     t = (jnp.arange(rcfg.patch_samples) + 0.5) / rcfg.patch_samples - 0.5  # (G,) in (−½, ½)
     parts = []
     for level in rcfg.levels:
@@ -78,7 +85,7 @@ def satellite_descriptors(
         A = f.shape[0]
         mpp = jnp.asarray(sat_extent_m, f.dtype) / A
         origin = geometry.satellite_origin_px(A, lm_cfg.satellite_origin)
-        centre = geometry.camera_position_px(pose_m, mpp, origin)  # (K, 2) map (u, v)
+        centre = pose.camera_px(mpp, origin)  # (K, 2) map (u, v)
         off = t * rcfg.patch_m / mpp
         du, dv = jnp.meshgrid(off, off, indexing="ij")
         uv = centre[:, None, :] + jnp.stack([du.ravel(), dv.ravel()], -1)[None]
@@ -112,8 +119,6 @@ def soft_margin_triplet(sims, positive, alpha: float = 10.0):
 
 def similarities(model, params, sat, grd, K, lm_cfg, rcfg, sat_extent_m):
     """(B, K) cosine similarities of every query to every candidate."""
-    from hiacc_jax.models.localizer import CrossViewLocalizer
-
     sat_feats, grd_feats, _ = model.apply(
         {"params": params}, sat, grd, method=CrossViewLocalizer.extract
     )
@@ -130,9 +135,8 @@ def similarities(model, params, sat, grd, K, lm_cfg, rcfg, sat_extent_m):
 
 def make_steps(model_config, rcfg: RetrievalConfig, learning_rate: float):
     """Jitted ``(train_step(params, opt_state, batch) -> (params, opt_state, loss), forward)``;
-    ``forward`` has :func:`hiacc_jax.evaluate.make_forward`'s signature (pose = best candidate)."""
-    from hiacc_jax.models.localizer import CrossViewLocalizer
-
+    ``forward`` has :func:`hiacc_jax.eval.prediction.make_forward`'s signature (pose = the best
+    candidate)."""
     model = CrossViewLocalizer(model_config)
     lm_cfg = model_config.lm
     extent = model_config.sat_extent_m
@@ -182,18 +186,15 @@ def train_and_evaluate(
     with ``data.root`` set) for ``max_steps`` (default: ``exp.train`` epochs) with the same
     U-Nets, data, batch size, learning rate and seed (at most ``exp.train.max_steps``;
     ``train=False``: no step), then evaluate its test splits with
-    :func:`hiacc_jax.evaluate.evaluate_splits`. Returns ``{"summaries", "train_seconds",
+    :func:`hiacc_jax.eval.reports.evaluate_splits`. Returns ``{"summaries", "train_seconds",
     "steps", "losses"}``."""
-    from hiacc_jax import evaluate as ev
-    from hiacc_jax import train as tr
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     mc, tc = exp.model, exp.train
     if mc.optimizer != "lm" or mc.projection != "s2gp_homography":
         raise ValueError("the retrieval baseline uses the method's model config (LM, S2GP-H)")
-    train_ds, _ = tr.training_datasets(mc, exp.data, tc, out / "splits")
-    params = tr.init_train_state(mc, tc).params
+    train_ds, _ = training_datasets(mc, exp.data, tc, out / "splits")
+    params = init_train_state(mc, tc).params
     train_step, forward, tx = make_steps(mc, rcfg, tc.learning_rate)
     opt_state = tx.init(params)
     steps_per_epoch = len(train_ds) // tc.batch_size
@@ -207,7 +208,7 @@ def train_and_evaluate(
     losses, step, t0 = [], 0, time.perf_counter()
     epoch = 0
     while step < total:
-        for host in tr.epoch_batches(train_ds, tc, epoch, num_workers=exp.data.num_workers):
+        for host in epoch_batches(train_ds, tc, epoch, num_workers=exp.data.num_workers):
             batch = {k: jnp.asarray(host[k]) for k in ("sat", "grd", "K", "pose")}
             params, opt_state, loss = train_step(params, opt_state, batch)
             losses.append(float(loss))
@@ -218,7 +219,7 @@ def train_and_evaluate(
                 break
         epoch += 1
     seconds = time.perf_counter() - t0
-    splits = ev.kitti_test_splits(
+    splits = kitti_test_splits(
         exp.data.root,
         mc,
         sat_side_px=exp.data.sat_side_px,
@@ -226,7 +227,7 @@ def train_and_evaluate(
         preset=exp.data.preset,
         names=exp.eval.splits,
     )
-    summaries = ev.evaluate_splits(
+    summaries = evaluate_splits(
         params,
         mc,
         splits,

@@ -42,7 +42,7 @@ coarse-to-fine Levenberg-Marquardt schedule.
   library's frames (README "Frames and signs"): inverting, ``p = R(h)ᵀ(q − o − T) + o``, so the
   ground map's centre ``q = o`` lands on the satellite pixel
   ``o + ((su cos h − sv sin h)/α, −(sv cos h + su sin h)/α)`` =
-  :func:`hiacc_jax.geometry.camera_position_px`, and its ``+u`` axis on ``(cos h, −sin h)`` =
+  :meth:`hiacc_jax.pose.Pose.camera_px`, and its ``+u`` axis on ``(cos h, −sin h)`` =
   :func:`hiacc_jax.geometry.camera_forward_px`: the ground map is meant to be the overhead view in
   the camera's own frame, camera at its centre, forward along ``+u``, the vehicle's left along
   ``−v`` (a positive ``ŝu`` moves the camera forward, a positive ``ŝv`` to its left, a positive
@@ -67,12 +67,15 @@ Everything is one sample; the ``_batched`` function is its ``vmap``.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
 from hiacc_jax.config import PROJECTIONS, LMConfig
+from hiacc_jax.pose import PoseScale
 
 # ----------------------------------------------------------------------------------------------
 # S2GP with the polar transform
@@ -126,9 +129,8 @@ def g2sp_residual(pose_norm, sat_feat, grd_feat, K_level, sat_extent_m, cfg: LMC
     H = grd_feat.shape[0]
     mpp = jnp.asarray(sat_extent_m, sat_feat.dtype) / A
     origin = geometry.satellite_origin_px(A, cfg.satellite_origin)
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
+    pose_norm = jnp.asarray(pose_norm)
+    pose_m = pose_norm * PoseScale.of(cfg).as_array(pose_norm.dtype, heading_unit="rad", xp=jnp)
     uv, in_front = geometry.ground_uv_from_sat_grid(
         (A, A), K_level, pose_m, mpp, origin, cfg.camera_height_m
     )
@@ -167,9 +169,8 @@ def g2sp_step(
 
 
 def _inplane_scales(pose_norm, meters_per_pixel, cfg: LMConfig):
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
+    pose_norm = jnp.asarray(pose_norm)
+    pose_m = pose_norm * PoseScale.of(cfg).as_array(pose_norm.dtype, heading_unit="rad", xp=jnp)
     return pose_m, jnp.asarray(meters_per_pixel, pose_m.dtype)
 
 
@@ -193,12 +194,13 @@ def inplane_uv_jacobian(side_px: int, pose_norm, meters_per_pixel, origin_px, cf
     pose_m, mpp = _inplane_scales(pose_norm, meters_per_pixel, cfg)
     h = pose_m[2]
     c, s = jnp.cos(h), jnp.sin(h)
-    kappa = cfg.rotation_range_deg * np.pi / 180.0
+    scale = PoseScale.of(cfg)
+    kappa = math.radians(scale.heading_deg)  # rad per normalised heading unit
     rng = jnp.arange(side_px, dtype=pose_m.dtype) - origin_px
     du, dv = jnp.broadcast_arrays(rng[None, :], rng[:, None])
     zero = jnp.zeros_like(du)
-    dq_du = jnp.stack([zero - cfg.shift_range_lon_m / mpp, zero, kappa * (-s * du - c * dv)], -1)
-    dq_dv = jnp.stack([zero, zero + cfg.shift_range_lat_m / mpp, kappa * (c * du - s * dv)], -1)
+    dq_du = jnp.stack([zero - scale.lon_m / mpp, zero, kappa * (-s * du - c * dv)], -1)
+    dq_dv = jnp.stack([zero, zero + scale.lat_m / mpp, kappa * (c * du - s * dv)], -1)
     return jnp.stack([dq_du, dq_dv], axis=-2)
 
 

@@ -42,6 +42,7 @@ import numpy as np
 
 from hiacc_jax import constants, geometry, lm, warp
 from hiacc_jax.config import OPTIMIZERS, LMConfig
+from hiacc_jax.pose import PoseScale
 
 #: Hidden widths of the "Net" refiner (reference ``NNrefine``).
 NET_CONV_OUT = 64
@@ -144,9 +145,8 @@ def net_update(params: dict, residual):
 def projected_residual(pose_norm, inp: lm.LevelInputs, cfg: LMConfig):
     """``F_s2g(ξ)·m − F_g`` over the used rows, (Hc, W, C) (no re-normalisation)."""
     Hc, W = inp.xyz_cam.shape[:2]
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
+    pose_norm = jnp.asarray(pose_norm)
+    pose_m = pose_norm * PoseScale.of(cfg).as_array(pose_norm.dtype, heading_unit="rad", xp=jnp)
     uv = geometry.sat_uv_from_ground_points(
         inp.xyz_cam.reshape(-1, 3), pose_m, inp.meters_per_pixel, inp.origin_px, cfg.camera_height_m
     )

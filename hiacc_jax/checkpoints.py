@@ -1,0 +1,216 @@
+"""The run directory and its orbax checkpoints.
+
+A run directory holds ``config.json`` (the resolved config, written first and atomically),
+``checkpoints/<step>`` (the last ``keep`` training states) and ``best/<step>`` (the state with the
+lowest validation loss), each an orbax composite of ``state`` (the train state pytree) and
+``meta`` (JSON: step, epoch, position, steps_per_epoch, val_loss), and ``train_log.jsonl``. A run
+holding a different config is never overwritten; an existing one is continued only on request.
+This module knows nothing of the optimizer: a resume restores into the caller's state template,
+and :func:`load_run_params` restores the parameters alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from hiacc_jax.config import ModelConfig, TrainConfig, from_dict
+from hiacc_jax.io import atomic_write_text
+from hiacc_jax.models.localizer import init_model
+
+CONFIG_FILE = "config.json"
+LOG_FILE = "train_log.jsonl"
+#: Config keys that may change when a run is resumed (they do not change what a step computes).
+RUNTIME_KEYS = frozenset(
+    {
+        "epochs",
+        "max_steps",
+        "max_train_seconds",
+        "checkpoint_every_steps",
+        "keep_checkpoints",
+        "num_workers",
+        "log_every_steps",
+        "eval_batch_size",
+    }
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def managers(run_dir: Path, keep: int):
+    """``(latest, best)`` orbax managers of ``<run_dir>/checkpoints`` (the last ``keep``) and
+    ``<run_dir>/best`` (one)."""
+    import orbax.checkpoint as ocp
+
+    def manager(sub, k):
+        # Synchronous saves: the next (donating) step must not overwrite buffers being written.
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=k, create=True, enable_async_checkpointing=False
+        )
+        return ocp.CheckpointManager(
+            (run_dir / sub).absolute(), options=opts, item_names=("state", "meta")
+        )
+
+    return manager("checkpoints", keep), manager("best", 1)
+
+
+def save_checkpoint(mngr, state: Any, meta: dict) -> None:
+    """Save ``state`` and ``meta`` at ``state.step`` (a step already saved is kept as it is)."""
+    import orbax.checkpoint as ocp
+
+    step = int(state.step)
+    if step in mngr.all_steps():
+        return
+    mngr.save(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+        force=True,
+    )
+    mngr.wait_until_finished()
+
+
+def restore_checkpoint(mngr, template: Any, step: int | None = None):
+    """(state, meta) of ``step`` (default the latest) restored into ``template``'s structure and
+    shardings, or None when the manager holds no checkpoint."""
+    import orbax.checkpoint as ocp
+
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        return None
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+    got = mngr.restore(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+        ),
+    )
+    return got["state"], dict(got["meta"])
+
+
+def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[Any, dict]:
+    """Parameters of a run's ``"best"`` or ``"latest"`` checkpoint and the run's config dict.
+
+    Only the ``params`` of the saved state are read (into the structure, dtypes and placement of
+    a freshly initialised model of the run's config); the optimizer state is not needed."""
+    import orbax.checkpoint as ocp
+
+    run = Path(run_dir)
+    record = read_run_config(run)
+    if record is None:
+        raise FileNotFoundError(f"{run / CONFIG_FILE} does not exist: not a training run directory")
+    model_config = from_dict(ModelConfig, record["model"])
+    train_cfg = from_dict(TrainConfig, record["train"])
+    if which not in ("best", "latest"):
+        raise ValueError(f"which must be 'best' or 'latest', got {which!r}")
+    order = ("best", "latest") if which == "best" else ("latest",)
+    latest, best = managers(run, train_cfg.keep_checkpoints)
+    params = init_model(model_config, jax.random.PRNGKey(train_cfg.seed))["params"]
+    abstract = {"params": jax.tree.map(ocp.utils.to_shape_dtype_struct, params)}
+    restore = ocp.args.PyTreeRestore(
+        abstract,
+        restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
+        partial_restore=True,
+    )
+    for mngr in [{"best": best, "latest": latest}[name] for name in order]:
+        step = mngr.latest_step()
+        if step is not None:
+            got = mngr.restore(step, args=ocp.args.Composite(state=restore))
+            return got["state"]["params"], record
+    raise FileNotFoundError(f"{run}: no checkpoint under checkpoints/ or best/")
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directory
+
+
+def read_run_config(run_dir: Path) -> dict | None:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+
+
+def _identity(record: Mapping) -> dict:
+    out = {}
+    for section, values in record.items():
+        if section in ("model", "data", "train") and isinstance(values, Mapping):
+            out[section] = {k: v for k, v in values.items() if k not in RUNTIME_KEYS}
+    return out
+
+
+def _diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
+    keys = sorted(set(a) | set(b))
+    out = []
+    for k in keys:
+        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out += _diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: {va!r} (run) vs {vb!r} (now)")
+    return out
+
+
+def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -> bool:
+    """Create or check the run directory; returns True when an existing run is continued.
+
+    A new directory gets ``config.json`` (atomically). An existing run is continued only with
+    ``resume=True`` and only if its config equals ``record`` up to :data:`RUNTIME_KEYS`; otherwise
+    a ValueError names the differing keys. Nothing already written is ever replaced.
+    """
+    run = Path(run_dir)
+    old = read_run_config(run)
+    if old is None:
+        if run.exists() and any(run.iterdir()):
+            raise ValueError(
+                f"run directory {run} exists, is not empty and has no {CONFIG_FILE}; "
+                "choose another --run-dir"
+            )
+        run.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run / CONFIG_FILE, json.dumps(record, indent=2) + "\n")
+        return False
+    diff = _diff(_identity(old), _identity(record))
+    if diff:
+        raise ValueError(
+            f"run directory {run} holds a run with a different config "
+            f"({'; '.join(diff)}); choose another --run-dir"
+        )
+    if not resume:
+        raise ValueError(
+            f"run directory {run} already holds a run; pass --resume (resume=True) "
+            "to continue it or choose another --run-dir"
+        )
+    merged = dict(record)
+    merged["resumed"] = int(old.get("resumed", 0)) + 1
+    atomic_write_text(run / CONFIG_FILE, json.dumps(merged, indent=2) + "\n")
+    return True
+
+
+def append_log(path: Path, entry: dict) -> None:
+    """One JSON line appended to the run's log (``train_log.jsonl``)."""
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(entry) + "\n")
+        f.flush()
+
+
+__all__ = [
+    "CONFIG_FILE",
+    "LOG_FILE",
+    "RUNTIME_KEYS",
+    "append_log",
+    "load_run_params",
+    "managers",
+    "prepare_run_dir",
+    "read_run_config",
+    "restore_checkpoint",
+    "save_checkpoint",
+]

@@ -1,0 +1,41 @@
+"""The KITTI benchmark's test splits as model inputs (``test1`` same area, ``test2`` another)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from hiacc_jax.config import ModelConfig
+from hiacc_jax.data.kitti import KittiCrossView
+from hiacc_jax.eval.prediction import ModelInputs
+
+
+def kitti_test_splits(
+    root: str | os.PathLike,
+    model_config: ModelConfig,
+    *,
+    sat_side_px: int | None,
+    grd_hw: tuple[int, int],
+    preset: str = "default",
+    names: Sequence[str] = ("test1", "test2"),
+) -> dict[str, ModelInputs]:
+    """``{"Test1": ..., "Test2": ...}`` over ``<root>/<name>_files.txt`` (KITTI layout)."""
+    lm = model_config.lm
+    out = {}
+    for name in names:
+        ds = KittiCrossView(
+            root,
+            Path(root) / f"{name}_files.txt",
+            split="test",
+            grd_hw=tuple(grd_hw),
+            shift_range_lat_m=lm.shift_range_lat_m,
+            shift_range_lon_m=lm.shift_range_lon_m,
+            rotation_range_deg=lm.rotation_range_deg,
+            preset=preset,
+        )
+        out[name.capitalize()] = ModelInputs(ds, sat_side_px)
+    return out
+
+
+__all__ = ["kitti_test_splits"]
