@@ -42,7 +42,7 @@ def _model(name: str) -> ModelConfig:
     if name == "reference":
         return ModelConfig.reference()
     if name.startswith("compact"):
-        return ModelConfig.compact(int(name[len("compact"):] or 8))
+        return ModelConfig.compact(int(name[len("compact") :] or 8))
     raise SystemExit(f"--model must be default, reference or compact<divisor>, got {name!r}")
 
 
@@ -72,8 +72,13 @@ def analyse(model: str, batch: int, remat: bool, sat_side: int, grd_hw) -> dict:
     if mem is None:
         out["memory_analysis"] = "not reported by this backend"
         return out
-    for field in ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes",
-                  "alias_size_in_bytes", "generated_code_size_in_bytes"):
+    for field in (
+        "temp_size_in_bytes",
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "alias_size_in_bytes",
+        "generated_code_size_in_bytes",
+    ):
         value = getattr(mem, field, None)
         if value is not None:
             out[field.replace("_size_in_bytes", "_GiB")] = round(value / GIB, 3)
@@ -121,21 +126,40 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     grd_hw = tuple(int(x) for x in args.grd_hw.split(","))
     if args.worker:
-        res = run_steps(args.model, args.batch, args.worker == "on", args.steps, args.sat_side,
-                        grd_hw)
+        res = run_steps(
+            args.model, args.batch, args.worker == "on", args.steps, args.sat_side, grd_hw
+        )
         print(json.dumps(res))
         return
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
-          f"model {args.model}, batch {args.batch}, sat {args.sat_side}², ground {grd_hw}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    print(
+        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
+        f"model {args.model}, batch {args.batch}, sat {args.sat_side}², ground {grd_hw}, "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+    )
     for remat in (False, True):
-        print("compiled:", json.dumps(analyse(args.model, args.batch, remat, args.sat_side,
-                                               grd_hw)), flush=True)
+        print(
+            "compiled:",
+            json.dumps(analyse(args.model, args.batch, remat, args.sat_side, grd_hw)),
+            flush=True,
+        )
     if args.run:
         for remat in ("off", "on"):
-            cmd = [sys.executable, __file__, "--worker", remat, "--batch", str(args.batch),
-                   "--model", args.model, "--sat-side", str(args.sat_side),
-                   "--grd-hw", args.grd_hw, "--steps", str(args.steps)]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--worker",
+                remat,
+                "--batch",
+                str(args.batch),
+                "--model",
+                args.model,
+                "--sat-side",
+                str(args.sat_side),
+                "--grd-hw",
+                args.grd_hw,
+                "--steps",
+                str(args.steps),
+            ]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 print(f"run remat={remat}: failed (exit {proc.returncode}):\n{proc.stderr[-2000:]}")

@@ -122,7 +122,9 @@ class LMConfig:
         if self.n_iters < 1:
             raise ValueError(f"LMConfig.n_iters must be >= 1, got {self.n_iters}")
         if not 0.0 <= self.residual_row_start < 1.0:
-            raise ValueError(f"LMConfig.residual_row_start must be in [0, 1), got {self.residual_row_start}")
+            raise ValueError(
+                f"LMConfig.residual_row_start must be in [0, 1), got {self.residual_row_start}"
+            )
         if self.damping_value < 0:
             raise ValueError(f"LMConfig.damping_value must be >= 0, got {self.damping_value}")
         if min(self.shift_range_lon_m, self.shift_range_lat_m, self.rotation_range_deg) < 0:
@@ -221,9 +223,13 @@ class UNetConfig:
                 f"UNetConfig.overhead_reshape must be a bool, got {self.overhead_reshape!r}"
             )
         if self.variant not in UNET_VARIANTS:
-            raise ValueError(f"UNetConfig.variant must be one of {UNET_VARIANTS}, got {self.variant!r}")
+            raise ValueError(
+                f"UNetConfig.variant must be one of {UNET_VARIANTS}, got {self.variant!r}"
+            )
         if self.layout not in UNET_LAYOUTS:
-            raise ValueError(f"UNetConfig.layout must be one of {UNET_LAYOUTS}, got {self.layout!r}")
+            raise ValueError(
+                f"UNetConfig.layout must be one of {UNET_LAYOUTS}, got {self.layout!r}"
+            )
         if self.precision not in UNET_PRECISIONS:
             raise ValueError(
                 f"UNetConfig.precision must be one of {UNET_PRECISIONS}, got {self.precision!r}"
@@ -348,7 +354,7 @@ class ModelConfig:
 
     @classmethod
     def reference(cls, **overrides) -> ModelConfig:
-        """The authors' model and optimizer exactly (VGG16 U-Nets with their quirks, spec §4, §7)."""
+        """The authors' model and optimizer exactly (VGG16 U-Nets, quirks included; spec §4, §7)."""
         return cls(unet=UNetConfig.reference(), lm=LMConfig.reference(), **overrides)
 
     @classmethod

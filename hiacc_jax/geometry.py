@@ -79,11 +79,13 @@ def satellite_origin_px(side_px: int, convention: str = "center") -> float:
         return (side_px - 1) / 2.0
     if convention == "reference":
         return side_px / 2.0
-    raise ValueError(f"unknown satellite origin convention {convention!r}; use 'center' or 'reference'")
+    raise ValueError(
+        f"unknown satellite origin convention {convention!r}; use 'center' or 'reference'"
+    )
 
 
 def scale_intrinsics(K, src_hw, dst_hw, cell_centers: bool = True):
-    """Intrinsics of an image (or feature map) of size ``dst_hw`` sampling the same view as ``src_hw``.
+    """Intrinsics of an image (or feature map) of size ``dst_hw`` seeing the view of ``src_hw``.
 
     ``cell_centers=True`` keeps pixel centres consistent under resizing and pooling:
     ``f' = f·s``, ``c' = (c + 0.5)·s − 0.5`` (a cell of a stride-``k`` map is centred at image pixel
@@ -156,9 +158,7 @@ def sat_uv_from_ground_points(
     return jnp.stack([u, v], axis=-1)
 
 
-def sat_uv_jacobian_analytic(
-    xyz_cam, pose_metric, meters_per_pixel, pose_scale=(1.0, 1.0, 1.0)
-):
+def sat_uv_jacobian_analytic(xyz_cam, pose_metric, meters_per_pixel, pose_scale=(1.0, 1.0, 1.0)):
     """Closed-form ``∂(u, v)/∂pose`` of :func:`sat_uv_from_ground_points` (spec §6.1).
 
     ``pose_scale`` multiplies the columns (e.g. ``(20, 20, 10·π/180)`` for the normalised pose).

@@ -161,13 +161,20 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
         # Per-pixel channel sums; the (P, C) Jacobian is never formed:
         # J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 9 sums per pixel.
         val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
-        sums = channel_sums((
-            dfu * dfu, dfu * dfv, dfv * dfv, dfu * val, dfv * val,
-            dfu * g_n, dfv * g_n, val * val, val * g_n,
-        ))
-        s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_g, s_v_g, s_val_val, s_val_g = (
-            x * m for x in sums
+        sums = channel_sums(
+            (
+                dfu * dfu,
+                dfu * dfv,
+                dfv * dfv,
+                dfu * val,
+                dfv * val,
+                dfu * g_n,
+                dfv * g_n,
+                val * val,
+                val * g_n,
+            )
         )
+        s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_g, s_v_g, s_val_val, s_val_g = (x * m for x in sums)
         n_s = _safe_norm_from_sq(jnp.sum(s_val_val)) if cfg.renormalize else 1.0
         inv = 1.0 / n_s
         duv = jax.jacfwd(uv_of)(pose_norm)  # (P, 2, 3)
@@ -285,8 +292,9 @@ def first_used_row(H: int, cfg: LMConfig) -> int:
     return int(H * cfg.residual_row_start)
 
 
-def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: LMConfig,
-                  grd_conf=None) -> LevelInputs:
+def prepare_level(
+    sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: LMConfig, grd_conf=None
+) -> LevelInputs:
     """Ground-plane points, masks, row crop and satellite scale of one level (one sample)."""
     A = sat_feat.shape[0]
     if sat_feat.shape[1] != A:
@@ -504,8 +512,19 @@ def batch_defaults(sat_feats_by_level, cfg: LMConfig, sat_extent_m=None, init_po
     return B, sat_extent_m, init_pose
 
 
-def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, sat_extent_m=None,
-                          init_pose=None, grd_confs=None, damping_param=None, reset_draws=None):
+def optimize_pose_batched(
+    sat_feats,
+    grd_feats,
+    K_image,
+    *,
+    grd_image_hw,
+    cfg,
+    sat_extent_m=None,
+    init_pose=None,
+    grd_confs=None,
+    damping_param=None,
+    reset_draws=None,
+):
     """:func:`optimize_pose` ``vmap``-ped over a leading batch axis of every array argument.
 
     ``damping_param`` (3,) is shared across the batch; ``sat_extent_m`` may be a scalar or (B,).
@@ -520,8 +539,16 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
 
     def one(sf, gf, K, ext, init, gc, draws):
         return optimize_pose(
-            sf, gf, K, grd_image_hw=grd_image_hw, cfg=cfg, sat_extent_m=ext, init_pose=init,
-            grd_confs=gc, damping_param=damping_param, reset_draws=draws,
+            sf,
+            gf,
+            K,
+            grd_image_hw=grd_image_hw,
+            cfg=cfg,
+            sat_extent_m=ext,
+            init_pose=init,
+            grd_confs=gc,
+            damping_param=damping_param,
+            reset_draws=draws,
         )
 
     return jax.vmap(one)(

@@ -74,8 +74,14 @@ def _corners(feat, uv, border: str) -> Corners:
     f01 = flat[yi1 * Wm + xi0]
     f11 = flat[yi1 * Wm + xi1]
     return Corners(
-        f00, f10, f01, f11,
-        wx1=(x1c - ix) * b, wx0=(ix - x0c) * b, wy1=(y1c - iy), wy0=(iy - y0c),
+        f00,
+        f10,
+        f01,
+        f11,
+        wx1=(x1c - ix) * b,
+        wx0=(ix - x0c) * b,
+        wy1=(y1c - iy),
+        wy0=(iy - y0c),
         inside=inside,
     )
 
@@ -133,4 +139,3 @@ def bilinear_sample_with_gradient(feat, uv, border: str = "clean"):
         dfv.reshape(*lead, C),  # wx* already carry the inside mask
         c.inside.reshape(lead),
     )
-

@@ -152,9 +152,8 @@ def test_learned_model_wiring_and_named_config_train_step(tiny_batch):
 def test_every_ablation_variant_has_the_papers_row():
     """The paper's KITTI Test1 numbers exist for every variant the paper tabulates (the
     known-orientation result is only a figure) and each row has the nine percentage columns."""
-    from hiacc_jax.eval.ablation_tables import PAPER_KITTI_TEST1, PCT_COLUMNS
-
     from experiments.ablations import FAMILIES
+    from hiacc_jax.eval.ablation_tables import PAPER_KITTI_TEST1, PCT_COLUMNS
 
     for family, variants in FAMILIES.items():
         if family == "orientation":

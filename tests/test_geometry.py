@@ -1,4 +1,5 @@
-"""Geometry: golden cases, frames and signs, Jacobians (jacfwd vs analytic vs finite differences)."""
+"""Geometry: golden cases, frames and signs, Jacobians (jacfwd vs analytic vs finite
+differences)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,9 @@ ORIGIN = 100.0
 
 
 def uv_of(xyz, pose_m):
-    return geometry.sat_uv_from_ground_points(jnp.asarray(xyz, jnp.float32), jnp.asarray(pose_m, jnp.float32), ALPHA, ORIGIN)
+    return geometry.sat_uv_from_ground_points(
+        jnp.asarray(xyz, jnp.float32), jnp.asarray(pose_m, jnp.float32), ALPHA, ORIGIN
+    )
 
 
 def test_signs_of_the_satellite_projection_at_the_prior():
@@ -23,7 +26,9 @@ def test_signs_of_the_satellite_projection_at_the_prior():
     ahead = uv_of([[0.0, 1.65, 10.0]], [0, 0, 0])[0]
     right = uv_of([[3.0, 1.65, 5.0]], [0, 0, 0])[0]
     np.testing.assert_allclose(np.asarray(ahead), [ORIGIN + 10 / ALPHA, ORIGIN], atol=1e-4)
-    np.testing.assert_allclose(np.asarray(right), [ORIGIN + 5 / ALPHA, ORIGIN + 3 / ALPHA], atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(right), [ORIGIN + 5 / ALPHA, ORIGIN + 3 / ALPHA], atol=1e-4
+    )
 
 
 def test_longitudinal_lateral_and_heading_signs():
@@ -37,7 +42,9 @@ def test_longitudinal_lateral_and_heading_signs():
     h = np.radians(90.0)
     ahead = uv_of([[0.0, 1.65, 10.0]], [0, 0, h])[0]
     np.testing.assert_allclose(np.asarray(ahead), [ORIGIN, ORIGIN - 10 / ALPHA], atol=1e-3)
-    np.testing.assert_allclose(np.asarray(geometry.camera_forward_px(jnp.float32(h))), [0, -1], atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(geometry.camera_forward_px(jnp.float32(h))), [0, -1], atol=1e-6
+    )
 
 
 def test_camera_position_matches_the_projection_of_the_point_below_the_camera():
@@ -97,7 +104,9 @@ def test_satellite_origin_conventions():
 def test_jacfwd_equals_analytic_equals_finite_differences():
     with jax.enable_x64(True):
         rng = np.random.default_rng(1)
-        xyz = jnp.asarray(np.c_[rng.uniform(-10, 10, 50), np.full(50, 1.65), rng.uniform(2, 40, 50)])
+        xyz = jnp.asarray(
+            np.c_[rng.uniform(-10, 10, 50), np.full(50, 1.65), rng.uniform(2, 40, 50)]
+        )
         scale = (20.0, 20.0, np.radians(10.0))
         pose_n = jnp.asarray([0.3, -0.2, 0.5])
 
@@ -111,8 +120,13 @@ def test_jacfwd_equals_analytic_equals_finite_differences():
         pm = pose_n * rad_scale
         analytic = np.asarray(geometry.sat_uv_jacobian_analytic(xyz, pm, 0.39, scale))
         eps = 1e-6
-        fd = np.stack([(np.asarray(f(pose_n + eps * e)) - np.asarray(f(pose_n - eps * e))) / (2 * eps)
-                       for e in np.eye(3)], axis=-1)
+        fd = np.stack(
+            [
+                (np.asarray(f(pose_n + eps * e)) - np.asarray(f(pose_n - eps * e))) / (2 * eps)
+                for e in np.eye(3)
+            ],
+            axis=-1,
+        )
         np.testing.assert_allclose(jac, analytic, rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-6)
 
@@ -127,7 +141,9 @@ def test_ground_to_satellite_inverts_satellite_to_ground():
     pts = uv_grd[in_front]
     ray = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(K).T
     xyz = ray * (1.65 / ray[:, 1:2])
-    back = np.asarray(geometry.sat_uv_from_ground_points(jnp.asarray(xyz, jnp.float32), pose, alpha, origin))
+    back = np.asarray(
+        geometry.sat_uv_from_ground_points(jnp.asarray(xyz, jnp.float32), pose, alpha, origin)
+    )
     v, u = np.meshgrid(np.arange(A), np.arange(A), indexing="ij")
     np.testing.assert_allclose(back, np.c_[u[in_front], v[in_front]], atol=2e-2)
     # Points behind the camera are flagged, not projected.

@@ -13,7 +13,10 @@ from hiacc_jax.config import LMConfig
 
 SMALL_IMAGE_HW = (32, 128)
 K_SMALL = geometry.scale_intrinsics(
-    jnp.asarray(constants.REFERENCE_K_256x1024, jnp.float32), constants.GRD_IMAGE_HW, SMALL_IMAGE_HW, True
+    jnp.asarray(constants.REFERENCE_K_256x1024, jnp.float32),
+    constants.GRD_IMAGE_HW,
+    SMALL_IMAGE_HW,
+    True,
 )
 
 
@@ -33,13 +36,21 @@ def test_converges_on_a_textured_ground_plane_from_3m_3deg():
     sats, grds, K, truth = textured_plane_scene(sat_side=128, grd_hw=(64, 256))
     cfg = LMConfig()
     # Starts 3 m and 3 degrees away, in four directions, solved as one batch.
-    offsets = np.array([[2.12, 2.12, 3.0], [-2.12, 2.12, -3.0], [3.0, 0.0, 3.0], [0.0, -3.0, -3.0]], np.float32)
+    offsets = np.array(
+        [[2.12, 2.12, 3.0], [-2.12, 2.12, -3.0], [3.0, 0.0, 3.0], [0.0, -3.0, -3.0]], np.float32
+    )
     init = truth + offsets / np.array([20.0, 20.0, 10.0], np.float32)
     B = len(init)
     result = jax.jit(
         lambda s, g, K, i: lm.optimize_pose_batched(
-            [jnp.broadcast_to(x, (B, *x.shape)) for x in s], [jnp.broadcast_to(x, (B, *x.shape)) for x in g],
-            jnp.broadcast_to(K, (B, 3, 3)), grd_image_hw=(64, 256), cfg=cfg, sat_extent_m=EXTENT_M, init_pose=i)
+            [jnp.broadcast_to(x, (B, *x.shape)) for x in s],
+            [jnp.broadcast_to(x, (B, *x.shape)) for x in g],
+            jnp.broadcast_to(K, (B, 3, 3)),
+            grd_image_hw=(64, 256),
+            cfg=cfg,
+            sat_extent_m=EXTENT_M,
+            init_pose=i,
+        )
     )(sats, grds, K, jnp.asarray(init))
     dist, ang = metric_error(result.pose, truth)
     start_dist, _ = metric_error(init, truth)
@@ -57,12 +68,17 @@ def test_vmap_over_a_batch_equals_a_loop():
     batched = lm.optimize_pose_batched(
         [jnp.stack([s[0][i] for s in samples]) for i in range(3)],
         [jnp.stack([s[1][i] for s in samples]) for i in range(3)],
-        jnp.stack([K_SMALL] * 3), grd_image_hw=SMALL_IMAGE_HW, cfg=cfg, sat_extent_m=EXTENT_M,
+        jnp.stack([K_SMALL] * 3),
+        grd_image_hw=SMALL_IMAGE_HW,
+        cfg=cfg,
+        sat_extent_m=EXTENT_M,
         init_pose=jnp.asarray(inits),
     )
     for b, (sats, grds) in enumerate(samples):
         single = run(sats, grds, cfg, init_pose=inits[b])
-        np.testing.assert_allclose(np.asarray(batched.poses[b]), np.asarray(single.poses), atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(batched.poses[b]), np.asarray(single.poses), atol=1e-5
+        )
         assert int(batched.status[b]) == int(single.status)
 
 
@@ -132,7 +148,9 @@ def test_fused_and_jacfwd_jacobians_agree(border):
     fused = run(sats, grds, base, init_pose=init)
     res = run(sats, grds, base.replace(jacobian="jacfwd"), init_pose=init)
     np.testing.assert_allclose(np.asarray(fused.poses), np.asarray(res.poses), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(fused.hessian), np.asarray(res.hessian), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(fused.hessian), np.asarray(res.hessian), rtol=1e-4, atol=1e-7
+    )
     g_f, g_j = np.asarray(fused.gradient), np.asarray(res.gradient)
     # Elementwise 1e-4 relative fails only where a component nearly cancels: bound by the norm.
     assert np.max(np.abs(g_f - g_j)) <= 1e-4 * np.max(np.abs(g_j)), (g_f, g_j)
@@ -155,7 +173,10 @@ def test_channel_sums_value_and_gradients_equal_separate_sums():
     np.testing.assert_allclose(float(fused(a, b)), float(plain(a, b)), rtol=1e-5)
     for argnum in (0, 1):
         np.testing.assert_allclose(
-            np.asarray(jax.grad(fused, argnum)(a, b)), np.asarray(jax.grad(plain, argnum)(a, b)), rtol=1e-5, atol=1e-6
+            np.asarray(jax.grad(fused, argnum)(a, b)),
+            np.asarray(jax.grad(plain, argnum)(a, b)),
+            rtol=1e-5,
+            atol=1e-6,
         )
     ja = jax.jacfwd(lambda a: jnp.stack(channel_sums((a * b,))))(a)
     jb = jax.jacfwd(lambda a: jnp.sum(a * b, -1)[None])(a)
@@ -217,14 +238,18 @@ def test_singular_marquardt_system_is_flagged_not_nan():
     assert int(res.status) & lm.STATUS_DEGENERATE
 
 
-@pytest.mark.parametrize("rule,expected_u", [("reference", 0.7), ("prior", 0.1), ("clip", 2.5), ("none", None)])
+@pytest.mark.parametrize(
+    "rule,expected_u", [("reference", 0.7), ("prior", 0.1), ("clip", 2.5), ("none", None)]
+)
 def test_reset_rules(rule, expected_u):
     rng = np.random.default_rng(11)
     sats, grds = random_features(rng)
     cfg = LMConfig(n_iters=1, levels=(0,), reset=rule)
     inp = lm.prepare_level(sats[0], grds[0], K_SMALL, SMALL_IMAGE_HW, EXTENT_M, cfg)
     pose = jnp.asarray([3.0, 0.2, 0.0])  # already outside ±2.5: the step cannot bring it back
-    new, info = lm.lm_step(pose, inp, cfg, jnp.zeros(3), jnp.asarray([0.7, -0.3]), jnp.asarray([0.1, 0.0, 0.0]))
+    new, info = lm.lm_step(
+        pose, inp, cfg, jnp.zeros(3), jnp.asarray([0.7, -0.3]), jnp.asarray([0.1, 0.0, 0.0])
+    )
     if expected_u is None:
         assert float(new[0]) > 2.5 and not int(info.status) & lm.STATUS_RESET
     else:
@@ -240,8 +265,15 @@ def test_fixed_heading_and_fixed_shifts():
     known = run(sats, grds, LMConfig(n_iters=2, estimate_heading=False), init_pose=init)
     np.testing.assert_allclose(np.asarray(known.poses[:, 2]), 0.2)
     assert np.any(np.abs(np.asarray(known.poses[:, :2]) - np.asarray(init[:2])) > 1e-6)
-    heading_only = run(sats, grds, LMConfig(n_iters=2, shift_range_lat_m=0.0, shift_range_lon_m=0.0), init_pose=init)
-    np.testing.assert_allclose(np.asarray(heading_only.poses[:, :2]), np.broadcast_to(init[:2], (6, 2)))
+    heading_only = run(
+        sats,
+        grds,
+        LMConfig(n_iters=2, shift_range_lat_m=0.0, shift_range_lon_m=0.0),
+        init_pose=init,
+    )
+    np.testing.assert_allclose(
+        np.asarray(heading_only.poses[:, :2]), np.broadcast_to(init[:2], (6, 2))
+    )
 
 
 def test_confidence_weights_of_one_equal_the_unweighted_solution():

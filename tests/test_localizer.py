@@ -51,7 +51,7 @@ def test_training_forward_loss_and_trajectory(reference_training_run):
 
 def test_full_parameter_gradients(reference_training_run):
     d, _, _, grads = reference_training_run
-    keys = [k[len("train/grad/"):] for k in d if k.startswith("train/grad/")]
+    keys = [k[len("train/grad/") :] for k in d if k.startswith("train/grad/")]
     assert keys, "the dump holds no full gradients"
     for key in keys:
         g = grads[key]
@@ -70,7 +70,7 @@ def test_gradient_norms(reference_training_run):
     for k in d:
         if not k.startswith("train/grad_norm/"):
             continue
-        key = k[len("train/grad_norm/"):]
+        key = k[len("train/grad_norm/") :]
         ref = float(d[k])
         err = abs(np.linalg.norm(grads[key]) - ref) / ref
         bound = 1e-2 if key.startswith(SAT_ENCODER_KNIFE_EDGE) else 1e-3
@@ -86,12 +86,14 @@ def test_gradient_norms_match_without_ynnpack_convolutions(reference_training_ru
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + NO_YNN_FLAG).strip()
     env["HIACC_PARITY_DIR"] = str(parity_dir())
-    env["PYTHONPATH"] = os.pathsep.join(
-        p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p
-    )
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
     proc = subprocess.run(
         [sys.executable, str(Path(__file__).with_name("reference_training.py"))],
-        env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
     )
     if proc.returncode != 0 and "xla_cpu_experimental_ynn_fusion_type" in proc.stderr:
         pytest.skip(f"this jaxlib does not know {NO_YNN_FLAG}: {proc.stderr[-300:]}")
@@ -101,7 +103,7 @@ def test_gradient_norms_match_without_ynnpack_convolutions(reference_training_ru
     checked = 0
     for k in d:
         if k.startswith("train/grad_norm/"):
-            key = k[len("train/grad_norm/"):]
+            key = k[len("train/grad_norm/") :]
             ref = float(d[k])
             err = abs(out["grad_norms"][key] - ref) / ref
             assert err <= 1e-3, f"{key}: gradient norm relative error {err:.3g}"

@@ -15,9 +15,7 @@ EXACT = PoseScale(lon_m=16.0, lat_m=32.0, heading_deg=8.0)
 
 
 def _pose(lon_m, lat_m, deg, r=EXACT):
-    return np.array(
-        [lon_m / r.lon_m, lat_m / r.lat_m, deg / r.heading_deg]
-    )
+    return np.array([lon_m / r.lon_m, lat_m / r.lat_m, deg / r.heading_deg])
 
 
 def test_angle_error_wraps_at_180():

@@ -53,7 +53,11 @@ class Setup:
         self.pose = jnp.asarray(d["fixed/pose"][0])
 
     def levels_with(self, prefix):
-        return sorted(int(k[len(prefix):]) for k in self.d if k.startswith(prefix) and k[len(prefix):].isdigit())
+        return sorted(
+            int(k[len(prefix) :])
+            for k in self.d
+            if k.startswith(prefix) and k[len(prefix) :].isdigit()
+        )
 
     def sat(self, level):
         return jnp.asarray(self.d[f"features/sat_feat_level{level}"][0].transpose(1, 2, 0))
@@ -85,7 +89,9 @@ def test_level_intrinsics_and_ground_points(setup):
         assert_rel(K_l, setup.d[f"geometry/K_level{level}"], 1e-6, f"K level {level}")
         xyz, below = geometry.ground_plane_points(K_l, hw, setup.cfg.camera_height_m)
         assert_rel(xyz, setup.d[f"geometry/xyz_grd_level{level}"], REL, f"xyz level {level}")
-        np.testing.assert_array_equal(np.asarray(below), setup.d[f"geometry/grd_mask_level{level}"] > 0)
+        np.testing.assert_array_equal(
+            np.asarray(below), setup.d[f"geometry/grd_mask_level{level}"] > 0
+        )
 
 
 def test_satellite_uv_and_jacobian(setup):
@@ -101,13 +107,17 @@ def test_satellite_uv_and_jacobian(setup):
         # uv are pixel coordinates of magnitude ~A: compare absolutely at float32 resolution.
         np.testing.assert_allclose(np.asarray(uv), ref_uv, atol=1e-4 * max(A, np.abs(ref_uv).max()))
         ref_jac = setup.d[f"fixed/duv_dpose_level{level}"][:, 0]  # (3, H, W, 2)
-        jac = jax.jacfwd(lambda p, xyz=xyz, mpp=mpp, origin=origin: lm._uv_fn(p, xyz, mpp, origin, cfg))(
-            setup.pose
-        )  # (H, W, 2, 3)
+        jac = jax.jacfwd(
+            lambda p, xyz=xyz, mpp=mpp, origin=origin: lm._uv_fn(p, xyz, mpp, origin, cfg)
+        )(setup.pose)  # (H, W, 2, 3)
         assert_rel(jnp.moveaxis(jac, -1, 0), ref_jac, REL, f"duv/dpose level {level} (jacfwd)")
-        pose_m = setup.pose * PoseScale.of(cfg).as_array(setup.pose.dtype, heading_unit="rad", xp=jnp)
+        pose_m = setup.pose * PoseScale.of(cfg).as_array(
+            setup.pose.dtype, heading_unit="rad", xp=jnp
+        )
         analytic = geometry.sat_uv_jacobian_analytic(xyz, pose_m, mpp, scale)
-        assert_rel(jnp.moveaxis(analytic, -1, 0), ref_jac, REL, f"duv/dpose level {level} (analytic)")
+        assert_rel(
+            jnp.moveaxis(analytic, -1, 0), ref_jac, REL, f"duv/dpose level {level} (analytic)"
+        )
 
 
 def test_projected_features_and_jacobians(setup):
@@ -136,10 +146,16 @@ def test_projected_features_and_jacobians(setup):
         uv = lm._uv_fn(setup.pose, xyz, setup.extent_m / A, origin, cfg)
         _, dfu, dfv, _ = warp.bilinear_sample_with_gradient(sat, uv, cfg.border)
         duv = jax.jacfwd(
-            lambda p, xyz=xyz, A=A, origin=origin: lm._uv_fn(p, xyz, setup.extent_m / A, origin, cfg)
+            lambda p, xyz=xyz, A=A, origin=origin: lm._uv_fn(
+                p, xyz, setup.extent_m / A, origin, cfg
+            )
         )(setup.pose)
-        J_chain = (dfu[..., None] * duv[..., None, 0, :] + dfv[..., None] * duv[..., None, 1, :]) * m[..., None, None]
-        assert_rel(jnp.transpose(J_chain, (3, 2, 0, 1)), ref_J, REL, f"chain-rule Jacobian level {level}")
+        J_chain = (
+            dfu[..., None] * duv[..., None, 0, :] + dfv[..., None] * duv[..., None, 1, :]
+        ) * m[..., None, None]
+        assert_rel(
+            jnp.transpose(J_chain, (3, 2, 0, 1)), ref_J, REL, f"chain-rule Jacobian level {level}"
+        )
 
 
 @pytest.mark.parametrize("jacobian", ["fused", "jacfwd"])
@@ -148,14 +164,24 @@ def test_one_lm_step_per_level(setup, jacobian):
     for level in setup.levels_with("fixed/lm_pose_out_level"):
         if f"features/sat_feat_level{level}" not in setup.d:
             continue
-        inp = lm.prepare_level(setup.sat(level), setup.grd(level), setup.K_image, setup.grd_hw, setup.extent_m, cfg)
+        inp = lm.prepare_level(
+            setup.sat(level), setup.grd(level), setup.K_image, setup.grd_hw, setup.extent_m, cfg
+        )
         draw = jnp.asarray(setup.d[f"fixed/lm_reset_draws_level{level}"][0])
         new_pose, info = lm.lm_step(setup.pose, inp, cfg, jnp.zeros(3), draw, jnp.zeros(3))
-        assert_rel(info.hessian, setup.d[f"fixed/lm_hessian_level{level}"][0], REL, f"H level {level}")
-        assert_rel(info.gradient, setup.d[f"fixed/lm_gradient_level{level}"][0], REL, f"g level {level}")
-        assert_rel(info.delta, setup.d[f"fixed/lm_delta_level{level}"][0], REL, f"delta level {level}")
+        assert_rel(
+            info.hessian, setup.d[f"fixed/lm_hessian_level{level}"][0], REL, f"H level {level}"
+        )
+        assert_rel(
+            info.gradient, setup.d[f"fixed/lm_gradient_level{level}"][0], REL, f"g level {level}"
+        )
+        assert_rel(
+            info.delta, setup.d[f"fixed/lm_delta_level{level}"][0], REL, f"delta level {level}"
+        )
         assert_rel(info.cost, setup.d[f"fixed/lm_cost_level{level}"][0], REL, f"cost level {level}")
-        np.testing.assert_allclose(np.asarray(new_pose), setup.d[f"fixed/lm_pose_out_level{level}"][0], atol=POSE_ATOL)
+        np.testing.assert_allclose(
+            np.asarray(new_pose), setup.d[f"fixed/lm_pose_out_level{level}"][0], atol=POSE_ATOL
+        )
 
 
 @pytest.mark.parametrize("key", ["forward_iter_first", "forward_level_first"])
@@ -168,10 +194,21 @@ def test_fifteen_step_trajectories(full_dump, key):
     levels = range(max(cfg.levels) + 1)
     result = jax.jit(
         lambda sats, grds, K, draws: lm.optimize_pose(
-            sats, grds, K, grd_image_hw=s.grd_hw, cfg=cfg, sat_extent_m=s.extent_m,
-            init_pose=jnp.asarray(d["inputs/init_pose"][0]), reset_draws=draws,
+            sats,
+            grds,
+            K,
+            grd_image_hw=s.grd_hw,
+            cfg=cfg,
+            sat_extent_m=s.extent_m,
+            init_pose=jnp.asarray(d["inputs/init_pose"][0]),
+            reset_draws=draws,
         )
-    )([s.sat(i) for i in levels], [s.grd(i) for i in levels], s.K_image, jnp.asarray(d[f"{key}/reset_draws"][:, 0]))
+    )(
+        [s.sat(i) for i in levels],
+        [s.grd(i) for i in levels],
+        s.K_image,
+        jnp.asarray(d[f"{key}/reset_draws"][:, 0]),
+    )
     np.testing.assert_allclose(np.asarray(result.poses), d[f"{key}/pose_out"][:, 0], atol=POSE_ATOL)
     # The reference's test-mode output is (ŝv, ŝu, θ̂) reordered to (u, v, θ) in the dump.
     np.testing.assert_allclose(np.asarray(result.pose), d[f"{key}/final_pose"][0], atol=POSE_ATOL)

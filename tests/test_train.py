@@ -267,7 +267,9 @@ def test_kill_and_resume_gives_the_same_parameters(data_cfg, tmp_path):
 
 def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path, capsys):
     cfg = tiny_train_config(epochs=3)
-    res = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=parallel.make_mesh(), progress=True)
+    res = tr.train(
+        TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=parallel.make_mesh(), progress=True
+    )
     bars = capsys.readouterr().err  # the progress bars, with loss and throughput
     assert "train:" in bars and "loss=" in bars and "samples_per_s=" in bars and "val:" in bars
     vals = [(h["step"], h["val"]["loss"]) for h in res.history if "val" in h]
@@ -398,7 +400,8 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent(
     assert worst_g < 1e-4, worst_g
     assert worst_p < 1e-6, worst_p
     try:
-        parallel.shard_batch({k: v[:1].repeat(3, 0) for k, v in batch.items()}, parallel.make_mesh())
+        three = {k: v[:1].repeat(3, 0) for k, v in batch.items()}
+        parallel.shard_batch(three, parallel.make_mesh())
         raise AssertionError("3 samples over 2 devices must be refused")
     except ValueError as e:
         assert "divisible" in str(e)

@@ -272,9 +272,12 @@ def test_auto_layout_resolves_per_backend_and_matches_explicit_layouts():
     variables = init_feature_extractor(cfg, jax.random.key(0))
     sat, grd = _images(1, (1, 32, 32, 3)), _images(2, (1, 16, 64, 3))
     outs = [
-        _apply(dataclasses.replace(cfg, layout=lay), variables, sat, grd) for lay in ("auto", "NHWC")
+        _apply(dataclasses.replace(cfg, layout=lay), variables, sat, grd)
+        for lay in ("auto", "NHWC")
     ]
-    for a, b in zip(outs[0][0].feats + outs[0][1].feats, outs[1][0].feats + outs[1][1].feats, strict=True):
+    for a, b in zip(
+        outs[0][0].feats + outs[0][1].feats, outs[1][0].feats + outs[1][1].feats, strict=True
+    ):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
 
 

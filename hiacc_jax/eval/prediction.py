@@ -256,9 +256,7 @@ def evaluate_predictions(
 ) -> tuple[dict, dict]:
     """Spec §11 summary (+ medians, camera-frame errors, the LM status counts, the mean training
     loss over the iterates, time per batch) and the per-sample errors."""
-    summary, errors = metrics.evaluate(
-        pred.pred_pose, pred.gt_pose, PoseScale.of(model_config.lm)
-    )
+    summary, errors = metrics.evaluate(pred.pred_pose, pred.gt_pose, PoseScale.of(model_config.lm))
     summary["loss"] = float(
         pose_loss(
             jnp.asarray(pred.poses, jnp.float32),

@@ -45,7 +45,9 @@ class CrossViewLocalizer(nn.Module):
         grd_confs = dict(zip(levels, grd_pyr.confs, strict=True))
         return sat_feats, grd_feats, grd_confs
 
-    def __call__(self, sat, grd, K, *, init_pose=None, reset_draws=None, sat_extent_m=None) -> LMResult:
+    def __call__(
+        self, sat, grd, K, *, init_pose=None, reset_draws=None, sat_extent_m=None
+    ) -> LMResult:
         """Localize a batch.
 
         Args:
@@ -59,7 +61,9 @@ class CrossViewLocalizer(nn.Module):
           :class:`LMResult` with a leading batch axis; ``pose`` (B, 3) normalised (ŝu, ŝv, θ̂).
         """
         if sat.ndim != 4 or grd.ndim != 4 or sat.shape[-1] != 3 or grd.shape[-1] != 3:
-            raise ValueError(f"expected sat (B, A, A, 3) and grd (B, H, W, 3), got {sat.shape}, {grd.shape}")
+            raise ValueError(
+                f"expected sat (B, A, A, 3) and grd (B, H, W, 3), got {sat.shape}, {grd.shape}"
+            )
         if K.shape != (grd.shape[0], 3, 3):
             raise ValueError(f"K must be (B, 3, 3) = ({grd.shape[0]}, 3, 3), got {K.shape}")
         sat_feats, grd_feats, grd_confs = self.extract(sat, grd)
@@ -114,7 +118,7 @@ def _init_refiners(config: ModelConfig, rng) -> dict:
 
 
 def _refiners_by_level(refine: dict) -> dict:
-    return {int(name[len("level"):]): params for name, params in refine.items()}
+    return {int(name[len("level") :]): params for name, params in refine.items()}
 
 
 def init_model(config: ModelConfig, rng, sat_hw=(512, 512), grd_hw=constants.GRD_IMAGE_HW) -> dict:
@@ -140,6 +144,8 @@ def params_from_reference_checkpoint(source, config: ModelConfig) -> dict:
     params = {"features": imported.params}
     if config.lm.damping == "trainable":
         if imported.damping is None:
-            raise ValueError(f"{source}: the checkpoint has no 'damping' tensor, but lm.damping='trainable'")
+            raise ValueError(
+                f"{source}: the checkpoint has no 'damping' tensor, but lm.damping='trainable'"
+            )
         params["damping"] = jnp.asarray(imported.damping, jnp.float32).reshape(3)
     return {"params": params}
