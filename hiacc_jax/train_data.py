@@ -29,7 +29,7 @@ from hiacc_jax.data.kitti import KittiCrossView
 from hiacc_jax.data.kitti_layout import read_split_file
 from hiacc_jax.data.loader import BatchLoader
 from hiacc_jax.eval.ford import FordConfig, ford_reader, level_inputs, strided_frames
-from hiacc_jax.eval.prediction import ModelInputs
+from hiacc_jax.eval.prediction import ModelInputs, reader_ranges
 from hiacc_jax.io import atomic_write_text
 
 # ----------------------------------------------------------------------------------------------
@@ -84,12 +84,9 @@ def training_datasets(
     train_txt, val_txt = carve_validation(
         root / data.train_list, split_dir, fraction=cfg.val_fraction, seed=cfg.seed
     )
-    lm = model_config.lm
     common = dict(
         grd_hw=tuple(data.grd_hw),
-        shift_range_lat_m=lm.shift_range_lat_m,
-        shift_range_lon_m=lm.shift_range_lon_m,
-        rotation_range_deg=lm.rotation_range_deg,
+        **reader_ranges(model_config.lm),
         preset=data.preset,
     )
     train_ds = KittiCrossView(root, train_txt, split="train", seed=cfg.seed, **common)

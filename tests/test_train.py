@@ -359,7 +359,7 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent(
     assert jax.device_count() == 2, jax.devices()
     from hiacc_jax import parallel
     from hiacc_jax import train as tr
-    from hiacc_jax.config import LMConfig, ModelConfig
+    from hiacc_jax.config import LMConfig, ModelConfig, TrainConfig
     model = ModelConfig.compact(8, lm=LMConfig(n_iters=1))
     cfg = TrainConfig(batch_size=2, learning_rate=1e-3)
     rng = np.random.default_rng(0)

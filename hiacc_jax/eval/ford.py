@@ -26,7 +26,7 @@ import numpy as np
 from hiacc_jax.config import ModelConfig
 from hiacc_jax.data import ford as F
 from hiacc_jax.data.ford_rectify import FordLevelCamera
-from hiacc_jax.eval.prediction import ModelInputs
+from hiacc_jax.eval.prediction import ModelInputs, reader_ranges
 
 #: Side of the paper's Ford satellite input in metres (512 px at 0.22 m/px).
 FORD_SAT_EXTENT_M = F.FORD_SAT_SIDE_PX * F.FORD_SAT_METERS_PER_PIXEL
@@ -96,7 +96,6 @@ def strided_frames(idx: np.ndarray, max_samples: int) -> np.ndarray:
 def ford_reader(root, log, split, model_config: ModelConfig, data, ford: FordConfig, **kw):
     """The Ford reader of one log at the model's tile extent and search ranges (``kw``: frame
     indices, seed)."""
-    lm = model_config.lm
     return F.FordMultiAV(
         root,
         log,
@@ -105,9 +104,7 @@ def ford_reader(root, log, split, model_config: ModelConfig, data, ford: FordCon
         grd_hw=tuple(data.grd_hw),
         sat_side_px=ford.reader_sat_side_px,
         meters_per_pixel=model_config.sat_extent_m / ford.reader_sat_side_px,
-        shift_range_lat_m=lm.shift_range_lat_m,
-        shift_range_lon_m=lm.shift_range_lon_m,
-        rotation_range_deg=lm.rotation_range_deg,
+        **reader_ranges(model_config.lm),
         preset=data.preset,
         **kw,
     )

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from hiacc_jax.config import ModelConfig
 from hiacc_jax.data.kitti import KittiCrossView
-from hiacc_jax.eval.prediction import ModelInputs
+from hiacc_jax.eval.prediction import ModelInputs, reader_ranges
 
 
 def kitti_test_splits(
@@ -21,7 +21,6 @@ def kitti_test_splits(
     names: Sequence[str] = ("test1", "test2"),
 ) -> dict[str, ModelInputs]:
     """``{"Test1": ..., "Test2": ...}`` over ``<root>/<name>_files.txt`` (KITTI layout)."""
-    lm = model_config.lm
     out = {}
     for name in names:
         ds = KittiCrossView(
@@ -29,9 +28,7 @@ def kitti_test_splits(
             Path(root) / f"{name}_files.txt",
             split="test",
             grd_hw=tuple(grd_hw),
-            shift_range_lat_m=lm.shift_range_lat_m,
-            shift_range_lon_m=lm.shift_range_lon_m,
-            rotation_range_deg=lm.rotation_range_deg,
+            **reader_ranges(model_config.lm),
             preset=preset,
         )
         out[name.capitalize()] = ModelInputs(ds, sat_side_px)

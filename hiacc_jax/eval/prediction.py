@@ -40,6 +40,17 @@ from hiacc_jax.pose import PoseScale
 # Inputs
 
 
+def reader_ranges(lm_cfg) -> dict:
+    """The search ranges of an :class:`~hiacc_jax.config.LMConfig` as the readers' keyword
+    arguments (``KittiCrossView``, ``FordMultiAV``: their labels are normalised by them)."""
+    scale = PoseScale.of(lm_cfg)
+    return {
+        "shift_range_lon_m": scale.lon_m,
+        "shift_range_lat_m": scale.lat_m,
+        "rotation_range_deg": scale.heading_deg,
+    }
+
+
 class ModelInputs:
     """A reader's items as model inputs: the satellite tile resized to ``sat_side_px``.
 
@@ -278,6 +289,7 @@ __all__ = [
     "evaluate_predictions",
     "make_forward",
     "predict",
+    "reader_ranges",
     "reset_draws_for",
     "zero_motion_predictions",
 ]
