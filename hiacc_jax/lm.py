@@ -33,6 +33,7 @@ import numpy as np
 
 from hiacc_jax import constants, geometry, warp
 from hiacc_jax.config import LMConfig
+from hiacc_jax.pose import Pose, PoseScale
 
 # Status bits (OR-ed over steps in LMResult.status).
 STATUS_OK = 0
@@ -101,9 +102,7 @@ class LMResult(NamedTuple):
 
 
 def _uv_fn(pose_norm, xyz_cam, mpp, origin_px, cfg: LMConfig):
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
+    pose_m = pose_norm * PoseScale.of(cfg).as_array(pose_norm.dtype, heading_unit="rad", xp=jnp)
     return geometry.sat_uv_from_ground_points(xyz_cam, pose_m, mpp, origin_px, cfg.camera_height_m)
 
 
@@ -162,13 +161,20 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
         # Per-pixel channel sums; the (P, C) Jacobian is never formed:
         # J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 9 sums per pixel.
         val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
-        sums = channel_sums((
-            dfu * dfu, dfu * dfv, dfv * dfv, dfu * val, dfv * val,
-            dfu * g_n, dfv * g_n, val * val, val * g_n,
-        ))
-        s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_g, s_v_g, s_val_val, s_val_g = (
-            x * m for x in sums
+        sums = channel_sums(
+            (
+                dfu * dfu,
+                dfu * dfv,
+                dfv * dfv,
+                dfu * val,
+                dfv * val,
+                dfu * g_n,
+                dfv * g_n,
+                val * val,
+                val * g_n,
+            )
         )
+        s_uu, s_uv, s_vv, s_u_val, s_v_val, s_u_g, s_v_g, s_val_val, s_val_g = (x * m for x in sums)
         n_s = _safe_norm_from_sq(jnp.sum(s_val_val)) if cfg.renormalize else 1.0
         inv = 1.0 / n_s
         duv = jax.jacfwd(uv_of)(pose_norm)  # (P, 2, 3)
@@ -286,8 +292,9 @@ def first_used_row(H: int, cfg: LMConfig) -> int:
     return int(H * cfg.residual_row_start)
 
 
-def prepare_level(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: LMConfig,
-                  grd_conf=None) -> LevelInputs:
+def prepare_level(
+    sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: LMConfig, grd_conf=None
+) -> LevelInputs:
     """Ground-plane points, masks, row crop and satellite scale of one level (one sample)."""
     A = sat_feat.shape[0]
     if sat_feat.shape[1] != A:
@@ -487,11 +494,8 @@ def run_schedule(step: Callable, carry, pose_of: Callable, cfg: LMConfig, xs=Non
 
 def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
     """Whether the camera at ``pose_norm`` lies outside the satellite map (or is not finite)."""
-    pose_m = geometry.denormalize_pose(
-        pose_norm, cfg.shift_range_lon_m, cfg.shift_range_lat_m, cfg.rotation_range_deg
-    )
     # Camera offset from the centre in metres, map axes.
-    offset = geometry.camera_position_px(pose_m, 1.0, 0.0)
+    offset = Pose.from_normalized(pose_norm, PoseScale.of(cfg)).camera_px(1.0, 0.0)
     half = jnp.asarray(sat_extent_m, pose_norm.dtype) / 2
     return jnp.any(jnp.abs(offset) > half) | ~jnp.all(jnp.isfinite(pose_norm))
 
@@ -508,8 +512,19 @@ def batch_defaults(sat_feats_by_level, cfg: LMConfig, sat_extent_m=None, init_po
     return B, sat_extent_m, init_pose
 
 
-def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, sat_extent_m=None,
-                          init_pose=None, grd_confs=None, damping_param=None, reset_draws=None):
+def optimize_pose_batched(
+    sat_feats,
+    grd_feats,
+    K_image,
+    *,
+    grd_image_hw,
+    cfg,
+    sat_extent_m=None,
+    init_pose=None,
+    grd_confs=None,
+    damping_param=None,
+    reset_draws=None,
+):
     """:func:`optimize_pose` ``vmap``-ped over a leading batch axis of every array argument.
 
     ``damping_param`` (3,) is shared across the batch; ``sat_extent_m`` may be a scalar or (B,).
@@ -524,8 +539,16 @@ def optimize_pose_batched(sat_feats, grd_feats, K_image, *, grd_image_hw, cfg, s
 
     def one(sf, gf, K, ext, init, gc, draws):
         return optimize_pose(
-            sf, gf, K, grd_image_hw=grd_image_hw, cfg=cfg, sat_extent_m=ext, init_pose=init,
-            grd_confs=gc, damping_param=damping_param, reset_draws=draws,
+            sf,
+            gf,
+            K,
+            grd_image_hw=grd_image_hw,
+            cfg=cfg,
+            sat_extent_m=ext,
+            init_pose=init,
+            grd_confs=gc,
+            damping_param=damping_param,
+            reset_draws=draws,
         )
 
     return jax.vmap(one)(

@@ -1,4 +1,5 @@
-"""Geometry: golden cases, frames and signs, Jacobians (jacfwd vs analytic vs finite differences)."""
+"""Geometry: golden cases, frames and signs, Jacobians (jacfwd vs analytic vs finite
+differences)."""
 
 from __future__ import annotations
 
@@ -8,13 +9,16 @@ import numpy as np
 import pytest
 
 from hiacc_jax import constants, geometry
+from hiacc_jax.pose import Pose, PoseScale
 
 ALPHA = 0.2  # m/px
 ORIGIN = 100.0
 
 
 def uv_of(xyz, pose_m):
-    return geometry.sat_uv_from_ground_points(jnp.asarray(xyz, jnp.float32), jnp.asarray(pose_m, jnp.float32), ALPHA, ORIGIN)
+    return geometry.sat_uv_from_ground_points(
+        jnp.asarray(xyz, jnp.float32), jnp.asarray(pose_m, jnp.float32), ALPHA, ORIGIN
+    )
 
 
 def test_signs_of_the_satellite_projection_at_the_prior():
@@ -22,7 +26,9 @@ def test_signs_of_the_satellite_projection_at_the_prior():
     ahead = uv_of([[0.0, 1.65, 10.0]], [0, 0, 0])[0]
     right = uv_of([[3.0, 1.65, 5.0]], [0, 0, 0])[0]
     np.testing.assert_allclose(np.asarray(ahead), [ORIGIN + 10 / ALPHA, ORIGIN], atol=1e-4)
-    np.testing.assert_allclose(np.asarray(right), [ORIGIN + 5 / ALPHA, ORIGIN + 3 / ALPHA], atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(right), [ORIGIN + 5 / ALPHA, ORIGIN + 3 / ALPHA], atol=1e-4
+    )
 
 
 def test_longitudinal_lateral_and_heading_signs():
@@ -36,7 +42,9 @@ def test_longitudinal_lateral_and_heading_signs():
     h = np.radians(90.0)
     ahead = uv_of([[0.0, 1.65, 10.0]], [0, 0, h])[0]
     np.testing.assert_allclose(np.asarray(ahead), [ORIGIN, ORIGIN - 10 / ALPHA], atol=1e-3)
-    np.testing.assert_allclose(np.asarray(geometry.camera_forward_px(jnp.float32(h))), [0, -1], atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(geometry.camera_forward_px(jnp.float32(h))), [0, -1], atol=1e-6
+    )
 
 
 def test_camera_position_matches_the_projection_of_the_point_below_the_camera():
@@ -44,16 +52,18 @@ def test_camera_position_matches_the_projection_of_the_point_below_the_camera():
     for _ in range(10):
         pose = rng.uniform([-20, -20, -0.3], [20, 20, 0.3]).astype(np.float32)
         below_camera = uv_of([[0.0, 1.65, 0.0]], pose)[0]
-        pos = geometry.camera_position_px(jnp.asarray(pose), ALPHA, ORIGIN)
+        pos = Pose.from_geometry(jnp.asarray(pose)).camera_px(ALPHA, ORIGIN)
         np.testing.assert_allclose(np.asarray(pos), np.asarray(below_camera), atol=1e-3)
 
 
 def test_normalise_round_trip_and_fixed_dof():
-    pose = jnp.asarray([3.0, -4.0, 0.1])
-    norm = geometry.normalize_pose(pose, 20.0, 20.0, 10.0)
+    pose = jnp.asarray([3.0, -4.0, 0.1])  # the geometry's form: metres, metres, radians
+    scale = PoseScale(20.0, 20.0, 10.0)
+    norm = Pose.from_geometry(pose).to_normalized(scale)
     np.testing.assert_allclose(np.asarray(norm), [0.15, -0.2, 0.1 / np.radians(10)], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(geometry.denormalize_pose(norm, 20.0, 20.0, 10.0)), pose, rtol=1e-6)
-    assert float(geometry.normalize_pose(pose, 20.0, 20.0, 0.0)[2]) == 0.0
+    back = Pose.from_normalized(norm, scale).as_geometry()
+    np.testing.assert_allclose(np.asarray(back), pose, rtol=1e-6)
+    assert float(Pose.from_geometry(pose).to_normalized(scale._replace(heading_deg=0.0))[2]) == 0.0
 
 
 def test_ground_plane_points_lie_on_the_plane_and_reproject():
@@ -94,20 +104,29 @@ def test_satellite_origin_conventions():
 def test_jacfwd_equals_analytic_equals_finite_differences():
     with jax.enable_x64(True):
         rng = np.random.default_rng(1)
-        xyz = jnp.asarray(np.c_[rng.uniform(-10, 10, 50), np.full(50, 1.65), rng.uniform(2, 40, 50)])
+        xyz = jnp.asarray(
+            np.c_[rng.uniform(-10, 10, 50), np.full(50, 1.65), rng.uniform(2, 40, 50)]
+        )
         scale = (20.0, 20.0, np.radians(10.0))
         pose_n = jnp.asarray([0.3, -0.2, 0.5])
 
+        rad_scale = PoseScale(20.0, 20.0, 10.0).as_array(jnp.float64, heading_unit="rad", xp=jnp)
+
         def f(p):
-            pm = geometry.denormalize_pose(p, 20.0, 20.0, 10.0)
+            pm = p * rad_scale
             return geometry.sat_uv_from_ground_points(xyz, pm, 0.39, 128.0)
 
         jac = np.asarray(jax.jacfwd(f)(pose_n))  # (50, 2, 3)
-        pm = geometry.denormalize_pose(pose_n, 20.0, 20.0, 10.0)
+        pm = pose_n * rad_scale
         analytic = np.asarray(geometry.sat_uv_jacobian_analytic(xyz, pm, 0.39, scale))
         eps = 1e-6
-        fd = np.stack([(np.asarray(f(pose_n + eps * e)) - np.asarray(f(pose_n - eps * e))) / (2 * eps)
-                       for e in np.eye(3)], axis=-1)
+        fd = np.stack(
+            [
+                (np.asarray(f(pose_n + eps * e)) - np.asarray(f(pose_n - eps * e))) / (2 * eps)
+                for e in np.eye(3)
+            ],
+            axis=-1,
+        )
         np.testing.assert_allclose(jac, analytic, rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-6)
 
@@ -122,7 +141,9 @@ def test_ground_to_satellite_inverts_satellite_to_ground():
     pts = uv_grd[in_front]
     ray = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(K).T
     xyz = ray * (1.65 / ray[:, 1:2])
-    back = np.asarray(geometry.sat_uv_from_ground_points(jnp.asarray(xyz, jnp.float32), pose, alpha, origin))
+    back = np.asarray(
+        geometry.sat_uv_from_ground_points(jnp.asarray(xyz, jnp.float32), pose, alpha, origin)
+    )
     v, u = np.meshgrid(np.arange(A), np.arange(A), indexing="ij")
     np.testing.assert_allclose(back, np.c_[u[in_front], v[in_front]], atol=2e-2)
     # Points behind the camera are flagged, not projected.

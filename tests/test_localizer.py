@@ -16,7 +16,8 @@ from conftest import REPO_ROOT, load_full_dump, parity_dir
 from reference_training import run_reference_training
 
 from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig
-from hiacc_jax.models.localizer import CrossViewLocalizer, init_model, pose_loss
+from hiacc_jax.losses import pose_loss
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
 
 # The shallow satellite-encoder layers whose gradients XLA:CPU's default build computes off the
 # dump by 1e-4..4.3e-3 relative (conv10 and everything before it). Cause, measured: one
@@ -50,7 +51,7 @@ def test_training_forward_loss_and_trajectory(reference_training_run):
 
 def test_full_parameter_gradients(reference_training_run):
     d, _, _, grads = reference_training_run
-    keys = [k[len("train/grad/"):] for k in d if k.startswith("train/grad/")]
+    keys = [k[len("train/grad/") :] for k in d if k.startswith("train/grad/")]
     assert keys, "the dump holds no full gradients"
     for key in keys:
         g = grads[key]
@@ -69,7 +70,7 @@ def test_gradient_norms(reference_training_run):
     for k in d:
         if not k.startswith("train/grad_norm/"):
             continue
-        key = k[len("train/grad_norm/"):]
+        key = k[len("train/grad_norm/") :]
         ref = float(d[k])
         err = abs(np.linalg.norm(grads[key]) - ref) / ref
         bound = 1e-2 if key.startswith(SAT_ENCODER_KNIFE_EDGE) else 1e-3
@@ -85,12 +86,14 @@ def test_gradient_norms_match_without_ynnpack_convolutions(reference_training_ru
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + NO_YNN_FLAG).strip()
     env["HIACC_PARITY_DIR"] = str(parity_dir())
-    env["PYTHONPATH"] = os.pathsep.join(
-        p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p
-    )
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
     proc = subprocess.run(
         [sys.executable, str(Path(__file__).with_name("reference_training.py"))],
-        env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
     )
     if proc.returncode != 0 and "xla_cpu_experimental_ynn_fusion_type" in proc.stderr:
         pytest.skip(f"this jaxlib does not know {NO_YNN_FLAG}: {proc.stderr[-300:]}")
@@ -100,7 +103,7 @@ def test_gradient_norms_match_without_ynnpack_convolutions(reference_training_ru
     checked = 0
     for k in d:
         if k.startswith("train/grad_norm/"):
-            key = k[len("train/grad_norm/"):]
+            key = k[len("train/grad_norm/") :]
             ref = float(d[k])
             err = abs(out["grad_norms"][key] - ref) / ref
             assert err <= 1e-3, f"{key}: gradient norm relative error {err:.3g}"
@@ -172,21 +175,3 @@ def test_trainable_damping_gradient_through_the_whole_model():
 def test_model_config_rejects_levels_the_unet_does_not_compute():
     with pytest.raises(ValueError, match="does not compute"):
         ModelConfig(unet=UNetConfig.compact(16, levels=(0, 1)), lm=LMConfig(levels=(0, 1, 2)))
-
-
-def test_pose_loss_reference_form_by_hand():
-    poses = jnp.asarray([[[0.1, 0.2, 0.3], [0.0, 0.0, 0.0]]])  # B=1, S=2
-    gt = jnp.zeros((1, 3))
-    # step 0: 100·(0.2 + 0.1 + 0.3) = 60; step 1: 0 -> mean 30
-    assert float(pose_loss(poses, gt, LMConfig())) == pytest.approx(30.0, rel=1e-6)
-    # heading not estimated: its term drops out
-    assert float(pose_loss(poses, gt, LMConfig(estimate_heading=False))) == pytest.approx(15.0, rel=1e-6)
-    # no longitudinal term (ablation): 100·(0.2 + 0.3) / 2
-    assert float(pose_loss(poses, gt, LMConfig(), weights=(100, 0, 100))) == pytest.approx(25.0, rel=1e-6)
-    # the sum form in metres and rotation-matrix entries
-    t = 0.2 * 20 + 0.1 * 20
-    h = np.radians(3.0)
-    r = 2 * abs(np.cos(h) - 1) + 2 * abs(np.sin(h))
-    assert float(pose_loss(poses, gt, LMConfig(), form="sum")) == pytest.approx(t + r, rel=1e-5)
-    with pytest.raises(ValueError):
-        pose_loss(poses, gt, LMConfig(), form="bogus")
