@@ -16,7 +16,9 @@ from lm_scenes import texture
 from hiacc_jax import constants, geometry, lm, project_sat_to_grd
 from hiacc_jax import inference as I
 from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig
+from hiacc_jax.inference import core as inference_core
 from hiacc_jax.models.localizer import CrossViewLocalizer
+from hiacc_jax.pose import POSE_ORDER, Pose
 
 EXTENT_M = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
 K_TINY = np.array([[72.9, 0, 62.0], [0, 60.3, 15.6], [0, 0, 1]], np.float32)  # 32x128 ground view
@@ -53,14 +55,20 @@ def _check_training_forward_parity(loc, sat, grd, result):
     np.testing.assert_allclose(result.pose_norm, np.asarray(ref.pose), atol=1e-5)
     scale = np.array([20.0, 20.0, 10.0])
     ref_steps = np.asarray(ref.poses) * scale  # (lon, lat, deg)
-    np.testing.assert_allclose(result.poses, ref_steps[..., [1, 0, 2]], atol=2e-4)
-    np.testing.assert_allclose(result.pose, result.poses[:, -1], atol=1e-6)
+    for i, field in enumerate(Pose._fields):  # the model's ξ is (lon, lat, heading) too
+        np.testing.assert_allclose(
+            getattr(result.poses, field), ref_steps[..., i], atol=2e-4, err_msg=field
+        )
+        np.testing.assert_allclose(
+            getattr(result.pose, field), getattr(result.poses, field)[:, -1], atol=1e-6
+        )
     np.testing.assert_array_equal(result.status, np.asarray(ref.status))
-    assert result.poses.shape == (2, loc.config.lm.n_steps, 3) and result.covariance.shape == (
+    assert isinstance(result.pose, Pose) and isinstance(result.poses, Pose)
+    assert result.pose.lat_m.shape == (2,) and result.poses.lat_m.shape == (
         2,
-        3,
-        3,
+        loc.config.lm.n_steps,
     )
+    assert result.covariance.shape == (2, 3, 3)
     # the reported cost is the finest level's at the final pose
     assert np.all(np.isfinite(result.cost)) and np.all(result.cost > 0)
 
@@ -79,11 +87,13 @@ def test_same_pose_as_the_training_forward_three_levels():
 def test_no_recompilation_on_a_second_call(unet_case):
     loc, sat, grd, result, first_traces = unet_case
     assert first_traces == 1  # the first call traced once
-    before, cache = I.TRACE_COUNT["core"], I._core._cache_size()
+    before, cache = I.TRACE_COUNT["core"], inference_core.core._cache_size()
     # new values, per-sample K: no new trace, no new executable
     again = loc.localize(sat[::-1].copy(), grd[::-1].copy(), np.stack([K_TINY, K_TINY]))
-    assert I.TRACE_COUNT["core"] == before and I._core._cache_size() == cache
-    np.testing.assert_allclose(again.pose[::-1], result.pose, atol=1e-5)  # batch-order independent
+    assert I.TRACE_COUNT["core"] == before and inference_core.core._cache_size() == cache
+    np.testing.assert_allclose(  # batch-order independent
+        again.pose.as_array()[::-1], result.pose.as_array(), atol=1e-5
+    )
 
 
 def test_exported_artefact_reproduces_the_live_function(unet_case, tmp_path):
@@ -92,13 +102,15 @@ def test_exported_artefact_reproduces_the_live_function(unet_case, tmp_path):
     loaded = I.load_exported(path)
     assert loaded.config == loc.config and loaded.options == I.InferenceOptions()
     out = loaded.localize(sat, grd, K_TINY)
+    assert isinstance(out.pose, Pose) and isinstance(out.poses, Pose)  # the same result type
     for name in ("pose", "poses", "covariance", "camera_px", "cost"):
-        np.testing.assert_allclose(
-            getattr(out, name), getattr(result, name), rtol=1e-5, atol=1e-5, err_msg=name
-        )
+        a, b = getattr(out, name), getattr(result, name)
+        if isinstance(a, Pose):
+            a, b = a.as_array(), b.as_array()
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
     np.testing.assert_array_equal(out.status, result.status)
     one = loaded.localize(sat[1:], grd[1:], K_TINY)  # another batch size, same artefact
-    np.testing.assert_allclose(one.pose, result.pose[1:], atol=1e-5)
+    np.testing.assert_allclose(one.pose.as_array(), result.pose.as_array()[1:], atol=1e-5)
     with pytest.raises(ValueError, match="exported for sat"):
         loaded.localize(np.zeros((1, 32, 32, 3), np.float32), grd[:1], K_TINY)
     with pytest.raises(FileNotFoundError, match="nope.npz"):
@@ -143,22 +155,24 @@ def rgb_case():
     return loc, sat, grd, K, single
 
 
-def _truth_lat_lon_deg():
-    t = np.asarray(TRUTHS_LON_LAT_DEG)
-    return t[:, [1, 0, 2]]
+TRUTHS = np.asarray(TRUTHS_LON_LAT_DEG)  # (N, 3) in POSE_ORDER
 
 
 def test_recovers_a_nearby_pose(rgb_case):
     _, _, _, _, r = rgb_case
-    err = np.abs(r.pose[0] - _truth_lat_lon_deg()[0])
+    err = Pose(*(np.abs(p - t) for p, t in zip(r.pose, Pose.from_array(TRUTHS), strict=True)))
     # the heading is weakly observed by raw RGB in a 64x256 view: 0.16 deg off after 8 steps
-    assert err[0] < 0.15 and err[1] < 0.2 and err[2] < 0.4, err
-    assert np.abs(r.pose[1:] - _truth_lat_lon_deg()[1:])[:, :2].max() > 5  # the far ones are lost
-    # camera position in tile pixels: the pose through the tile's geometry (origin (A−1)/2)
-    pose_m = jnp.asarray([r.pose[0, 1], r.pose[0, 0], math.radians(r.pose[0, 2])])
-    np.testing.assert_allclose(
-        r.camera_px[0], geometry.camera_position_px(pose_m, EXTENT_M / 128, 63.5), atol=1e-4
-    )
+    assert err.lat_m[0] < 0.15 and err.lon_m[0] < 0.2 and err.heading_deg[0] < 0.4, err
+    assert np.abs(r.pose.as_array()[1:] - TRUTHS[1:])[:, :2].max() > 5  # the far ones are lost
+    # camera position in tile pixels, closed form (spec §2.4; origin (A−1)/2 = 63.5):
+    # Δu = (lon cos h − lat sin h)/α, Δv = −(lat cos h + lon sin h)/α
+    lon, lat, h = r.pose.lon_m[0], r.pose.lat_m[0], math.radians(r.pose.heading_deg[0])
+    alpha = EXTENT_M / 128
+    expected_px = [
+        63.5 + (lon * math.cos(h) - lat * math.sin(h)) / alpha,
+        63.5 - (lat * math.cos(h) + lon * math.sin(h)) / alpha,
+    ]
+    np.testing.assert_allclose(r.camera_px[0], expected_px, atol=1e-4)
     # a forward offset moves the camera along +u, a left offset along −v
     assert r.camera_px[0, 0] > 63.5 + 2.5 / (EXTENT_M / 128) and r.camera_px[0, 1] > 63.5 + 1.5 / (
         EXTENT_M / 128
@@ -166,6 +180,63 @@ def test_recovers_a_nearby_pose(rgb_case):
     assert not r.left_map.any() and not r.degenerate.any()
     np.testing.assert_array_equal(r.n_steps, RGB_LM.n_steps)
     np.testing.assert_array_equal(r.start_index, 0)
+
+
+def test_a_lateral_offset_comes_out_lateral_with_its_sign(rgb_case):
+    """Guards against lateral/longitudinal mix-ups (and sign flips) at the public boundary.
+
+    Each ground view is rendered from the centre of a tile whose texture is shifted by whole
+    pixels, so the truth follows from the tile's axes alone (not from the renderer's pose
+    convention): a texture rolled down by d rows puts the camera d rows *up* (−v) in the unshifted
+    tile, which with the prior heading along +u is d·α to the vehicle's left."""
+    loc, sat, _, K, _ = rgb_case
+    tex = sat[0]
+    d, alpha = 4, EXTENT_M / 128  # 3.13 m
+    shifted = [
+        np.roll(tex, d, axis=0),  # camera d px up: left
+        np.roll(tex, -d, axis=0),  # camera d px down: right
+        np.roll(tex, d, axis=1),  # camera d px toward −u: behind
+    ]
+    grd = np.stack(
+        [
+            np.asarray(
+                project_sat_to_grd(t, K, (64, 256), (0.0, 0.0, 0.0), meters_per_pixel=alpha)[0]
+            )
+            for t in shifted
+        ]
+    )
+    r = loc.localize(sat, grd, K)  # the rgb case's shapes: no new compile
+    expected = Pose(
+        lon_m=np.array([0.0, 0.0, -d * alpha]),
+        lat_m=np.array([d * alpha, -d * alpha, 0.0]),
+        heading_deg=np.zeros(3),
+    )
+    np.testing.assert_allclose(r.pose.lat_m, expected.lat_m, atol=0.2)
+    np.testing.assert_allclose(r.pose.lon_m, expected.lon_m, atol=0.2)
+    np.testing.assert_allclose(r.pose.heading_deg, 0.0, atol=0.4)
+    np.testing.assert_array_equal(r.lateral_m, r.pose.lat_m)
+    np.testing.assert_array_equal(r.longitudinal_m, r.pose.lon_m)
+    np.testing.assert_array_equal(r.heading_deg, r.pose.heading_deg)
+    # every bare array is in POSE_ORDER (lon, lat, heading)
+    assert POSE_ORDER == ("lon", "lat", "heading")
+    np.testing.assert_allclose(r.pose_norm[:, 1] * 20.0, r.pose.lat_m, atol=1e-5)
+    np.testing.assert_allclose(r.pose.as_array()[:, 1], r.pose.lat_m)
+    # the camera in the tile: left = up (−v), behind = −u
+    np.testing.assert_allclose(r.camera_px[:, 0], [63.5, 63.5, 63.5 - d], atol=0.3)
+    np.testing.assert_allclose(r.camera_px[:, 1], [63.5 - d, 63.5 + d, 63.5], atol=0.3)
+    # the covariance is in the same order: a pure-lateral variance sits at [1, 1]
+    cov = r.covariance[0]
+    assert np.all(np.isfinite(cov)) and cov[1, 1] > 0 and cov[0, 0] > 0
+
+
+def test_prior_as_a_pose_equals_the_keyword_form(rgb_case):
+    loc, sat, grd, K, _ = rgb_case
+    lon, lat = np.array([1.0, -2.0, 0.5]), np.array([-1.5, 0.0, 2.0])
+    a = loc.localize(sat, grd, K, Pose(lon, lat, 0.5))
+    b = I.localize(loc, sat, grd, K, prior_lon_m=lon, prior_lat_m=lat, prior_heading_deg=0.5)
+    np.testing.assert_array_equal(a.pose.as_array(), b.pose.as_array())
+    _, _, _, init, _ = I.prepare_inputs(loc.config, sat, grd, K, Pose(lon, lat, 0.5))
+    np.testing.assert_allclose(init, np.stack([lon / 20, lat / 20, np.full(3, 0.05)], 1), 1e-6)
 
 
 def test_status_flags_left_map_and_degenerate(rgb_case):
@@ -184,7 +255,9 @@ def test_status_flags_left_map_and_degenerate(rgb_case):
     assert f.n_valid[2] == 0 and "left_map" in f.describe_status(2)
     assert np.all(np.isnan(f.covariance[1:])) and np.all(np.isfinite(f.covariance[0]))
     assert f.camera_px[2, 0] > 128  # off the tile, to the right (+u = forward)
-    np.testing.assert_allclose(f.pose[0], r.pose[0], atol=1e-5)  # the others are unaffected
+    np.testing.assert_allclose(  # the others are unaffected
+        f.pose.as_array()[0], r.pose.as_array()[0], atol=1e-5
+    )
 
 
 def test_multi_start_is_never_worse_and_escapes_local_minima(rgb_case):
@@ -194,9 +267,9 @@ def test_multi_start_is_never_worse_and_escapes_local_minima(rgb_case):
     np.testing.assert_allclose(
         multi.start_costs[:, 0], single.cost, rtol=1e-5
     )  # start 0 = the single start
-    np.testing.assert_allclose(multi.pose[0], single.pose[0], atol=0.1)
-    err_single = np.abs(single.pose - _truth_lat_lon_deg())[:, :2]
-    err_multi = np.abs(multi.pose - _truth_lat_lon_deg())[:, :2]
+    np.testing.assert_allclose(multi.pose.as_array()[0], single.pose.as_array()[0], atol=0.1)
+    err_single = np.abs(single.pose.as_array() - TRUTHS)[:, :2]
+    err_multi = np.abs(multi.pose.as_array() - TRUTHS)[:, :2]
     # the far samples: the single start is lost (> 5 m), a grid start finds the truth (< 0.5 m)
     assert np.all(err_single[1:].max(axis=1) > 5) and np.all(err_multi.max(axis=1) < 0.5), (
         err_single,
@@ -216,7 +289,7 @@ def test_early_stopping(rgb_case):
         sat, grd, K, options=I.InferenceOptions(early_stop=True, tolerance_m=0.0, tolerance_deg=0.0)
     )
     np.testing.assert_array_equal(full.n_steps, S)
-    np.testing.assert_allclose(full.poses, single.poses, atol=1e-5)
+    np.testing.assert_allclose(full.poses.as_array(), single.poses.as_array(), atol=1e-5)
     before = I.TRACE_COUNT["core"]
     # a loose tolerance stops early: fewer steps, the final pose repeated, costs NaN after the stop
     loose = loc.localize(
@@ -228,14 +301,16 @@ def test_early_stopping(rgb_case):
     assert I.TRACE_COUNT["core"] == before  # the tolerance is a traced value
     n = int(loose.n_steps[0])
     assert n < S and n % 2 == 0 and loose.converged[0], (n, loose.converged)
-    np.testing.assert_allclose(loose.poses[0, n:], np.broadcast_to(loose.pose[0], (S - n, 3)))
+    loose_poses, loose_pose = loose.poses.as_array(), loose.pose.as_array()
+    single_poses = single.poses.as_array()
+    np.testing.assert_allclose(loose_poses[0, n:], np.broadcast_to(loose_pose[0], (S - n, 3)))
     assert np.all(np.isnan(loose.step_cost[0, n:])) and np.all(np.isfinite(loose.step_cost[0, :n]))
-    np.testing.assert_allclose(loose.poses[0, :n], single.poses[0, :n], atol=1e-5)
+    np.testing.assert_allclose(loose_poses[0, :n], single_poses[0, :n], atol=1e-5)
     # the stop is right: the last round's steps were below the tolerance, the one before not
-    steps = np.abs(np.diff(np.concatenate([np.zeros((1, 3)), single.poses[0]]), axis=0))
-    tol = np.array([0.25, 0.25, 0.2])
+    steps = np.abs(np.diff(np.concatenate([np.zeros((1, 3)), single_poses[0]]), axis=0))
+    tol = np.array([0.25, 0.25, 0.2])  # (lon m, lat m, heading deg)
     assert np.all(steps[n - 2 : n] <= tol) and not np.all(steps[n - 4 : n - 2] <= tol)
-    assert abs(loose.pose[0] - _truth_lat_lon_deg()[0])[:2].max() < 0.3
+    assert abs(loose_pose[0] - TRUTHS[0])[:2].max() < 0.3
 
 
 def test_covariance_is_spd_and_equals_the_laplace_formula(rgb_case):
@@ -256,7 +331,7 @@ def test_covariance_is_spd_and_equals_the_laplace_formula(rgb_case):
         jnp.asarray(sat[0]), jnp.asarray(grd[0]), jnp.asarray(r.pose_norm[0])
     )
     sigma2 = float(cost) / (int(n_valid) * 3 - 3)
-    D = np.array([[0, 20.0, 0], [20.0, 0, 0], [0, 0, 10.0]])  # (lon, lat, θ̂) -> (lat m, lon m, deg)
+    D = np.diag([20.0, 20.0, 10.0])  # ξ (lon, lat, θ̂) -> (lon m, lat m, deg), POSE_ORDER
     expected = D @ (sigma2 * np.linalg.inv(np.asarray(H, np.float64))) @ D.T
     np.testing.assert_allclose(cov, expected, rtol=2e-3)
     assert float(cost) == pytest.approx(float(r.cost[0]), rel=1e-5) and int(n_valid) == r.n_valid[0]
@@ -265,7 +340,7 @@ def test_covariance_is_spd_and_equals_the_laplace_formula(rgb_case):
     scaled = loc.localize(sat, grd, K, options=I.InferenceOptions(covariance_scale=4.0))
     assert I.TRACE_COUNT["core"] == before
     np.testing.assert_allclose(scaled.covariance, 4.0 * r.covariance, rtol=1e-5)
-    np.testing.assert_array_equal(scaled.pose, r.pose)
+    np.testing.assert_array_equal(scaled.pose.as_array(), r.pose.as_array())
 
 
 @pytest.mark.slow
@@ -273,16 +348,16 @@ def test_known_heading_keeps_the_prior_heading(rgb_case):
     loc, sat, grd, K, _ = rgb_case
     prior = np.array([0.5, 0.0, -1.5])
     r = loc.localize(
-        sat, grd, K, prior_heading_deg=prior, options=I.InferenceOptions(known_heading=True)
+        sat, grd, K, Pose(0.0, 0.0, prior), options=I.InferenceOptions(known_heading=True)
     )
-    np.testing.assert_allclose(r.pose[:, 2], prior, atol=1e-5)
+    np.testing.assert_allclose(r.pose.heading_deg, prior, atol=1e-5)
     np.testing.assert_allclose(
-        r.poses[:, :, 2], np.broadcast_to(prior[:, None], r.poses.shape[:2]), atol=1e-5
+        r.poses.heading_deg, np.broadcast_to(prior[:, None], r.poses.heading_deg.shape), atol=1e-5
     )
     np.testing.assert_array_equal(r.covariance[:, 2], 0.0)
     np.testing.assert_array_equal(r.covariance[:, :, 2], 0.0)
     assert np.linalg.eigvalsh(r.covariance[0, :2, :2]).min() > 0
-    err = np.abs(r.pose[0, :2] - _truth_lat_lon_deg()[0, :2])
+    err = np.abs(r.pose.as_array()[0, :2] - TRUTHS[0, :2])
     assert err.max() < 0.15, err  # the true heading, known: the shifts come out right
 
 
@@ -366,6 +441,10 @@ def tiny_inputs():
         (dict(prior_heading_deg=[0.0, -11.0]), r"prior_heading_deg\[1\] = -11"),
         (dict(prior_lon_m=[1.0, 2.0, 3.0]), r"prior_lon_m must be a scalar or shape \(2,\)"),
         (dict(sat_extent_m=-5.0), "sat_extent_m must be > 0"),
+        (dict(prior=Pose(0.0, 25.0, 0.0)), r"prior\.lat_m\[0\] = 25 is outside the search range"),
+        (dict(prior=Pose(0.0, [0.0, np.inf], 0.0)), r"prior\.lat_m: sample 1 is not finite"),
+        (dict(prior=Pose(0.0, 0.0, 0.0), prior_lat_m=1.0), "not both"),
+        (dict(prior=np.zeros(3)), "must be a hiacc_jax.pose.Pose"),
     ],
 )
 def test_bad_inputs_are_rejected_before_tracing(tiny_inputs, change, match):

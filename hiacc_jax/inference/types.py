@@ -1,0 +1,146 @@
+"""What goes in and what comes out: :class:`InferenceOptions`, :func:`start_grid`,
+:class:`LocalizationResult` (numpy arrays; nothing here is traced)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from hiacc_jax.lm import describe_status
+from hiacc_jax.pose import POSE_ORDER, Pose
+
+FEATURE_MODES = ("unet", "rgb")
+
+
+@dataclass(frozen=True)
+class InferenceOptions:
+    """Inference options (hashable). ``early_stop``, ``starts`` and ``known_heading`` are part of
+    the jit cache key; the tolerances and ``covariance_scale`` are passed as traced values.
+
+    Attributes:
+      early_stop: stop the LM once a round's steps are all below the tolerance (``while_loop``).
+      tolerance_m, tolerance_deg: step size below which a step counts as converged (per DoF).
+        Also defines ``converged`` without early stopping (the last round's steps).
+      starts: initial offsets from the prior, each a :data:`~hiacc_jax.pose.POSE_ORDER` triple
+        ``(lon m, lat m, heading deg)``; ``(0, 0, 0)`` is added first if absent. Use
+        :func:`start_grid` for a grid.
+      known_heading: keep the heading at the prior (2-DoF, the paper's Fig. 4 setting).
+      covariance_scale: calibration factor κ of the Laplace covariance
+        (:mod:`hiacc_jax.inference.uncertainty`).
+    """
+
+    early_stop: bool = False
+    tolerance_m: float = 0.02
+    tolerance_deg: float = 0.01
+    starts: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),)
+    known_heading: bool = False
+    covariance_scale: float = 1.0
+
+    def __post_init__(self):
+        starts = tuple(tuple(float(x) for x in s) for s in self.starts)
+        if any(len(s) != 3 for s in starts):
+            raise ValueError(
+                "InferenceOptions.starts must be (lon m, lat m, heading deg) triples "
+                f"(POSE_ORDER {POSE_ORDER}), got {self.starts}"
+            )
+        if any(not all(math.isfinite(x) for x in s) for s in starts):
+            raise ValueError(f"InferenceOptions.starts must be finite, got {self.starts}")
+        if (0.0, 0.0, 0.0) not in starts:
+            starts = ((0.0, 0.0, 0.0),) + starts
+        else:  # the zero start first, order otherwise kept, duplicates dropped
+            rest = [s for s in dict.fromkeys(starts) if s != (0.0, 0.0, 0.0)]
+            starts = ((0.0, 0.0, 0.0), *rest)
+        object.__setattr__(self, "starts", starts)
+        for name in ("tolerance_m", "tolerance_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"InferenceOptions.{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.covariance_scale) and self.covariance_scale > 0):
+            raise ValueError(
+                f"InferenceOptions.covariance_scale must be > 0, got {self.covariance_scale}"
+            )
+
+    def replace(self, **changes) -> InferenceOptions:
+        return dataclasses.replace(self, **changes)
+
+
+def start_grid(lon_m=(-10.0, 0.0, 10.0), lat_m=(-10.0, 0.0, 10.0), heading_deg=(0.0,)):
+    """A grid of start offsets ``(lon m, lat m, heading deg)`` (:data:`~hiacc_jax.pose.POSE_ORDER`)
+    for ``InferenceOptions.starts``."""
+    return tuple((float(a), float(b), float(c)) for a in lon_m for b in lat_m for c in heading_deg)
+
+
+@dataclass(frozen=True)
+class LocalizationResult:
+    """What :func:`~hiacc_jax.inference.localize` returns for a batch of ``B`` samples (numpy).
+
+    The pose is the camera offset from the tile centre in the camera's heading frame
+    (:mod:`hiacc_jax.pose`): ``lon_m`` forward, ``lat_m`` positive to the vehicle's **left**,
+    ``heading_deg`` counter-clockwise as displayed. Every bare pose array here is in
+    :data:`~hiacc_jax.pose.POSE_ORDER` = (lon, lat, heading).
+
+    Attributes:
+      pose: :class:`~hiacc_jax.pose.Pose` with (B,) fields (m, m, deg): the final pose.
+      poses: :class:`~hiacc_jax.pose.Pose` with (B, S) fields: the pose after every LM step
+        (after an early stop: the final pose repeated).
+      pose_norm: (B, 3) the LM's normalised pose ξ = (ŝu, ŝv, θ̂) (POSE_ORDER; spec §2.4).
+      camera_px: (B, 2) camera centre (u, v) in the satellite tile's pixels (column, row).
+      cost: (B,) the finest step level's cost Σ w‖e‖² at the final pose.
+      step_cost: (B, S) cost at each step's input pose (NaN for steps not run).
+      covariance: (B, 3, 3) in POSE_ORDER, units (m, m, deg); zero rows/columns for fixed DoF;
+        NaN where ``degenerate``.
+      n_valid: (B,) used ground pixels inside the map at the final pose (finest step level).
+      n_steps: (B,) LM steps run (``S`` without early stopping).
+      start_index: (B,) index into ``InferenceOptions.starts`` of the winning start.
+      start_costs: (B, n_starts) final cost of every start (inf for a degenerate or off-map one).
+      status: (B,) int32 LM status bits (:data:`hiacc_jax.lm.STATUS_NAMES`) of the winning start.
+      converged: (B,) the last round's steps were all below the tolerance, and not degenerate.
+      left_map: (B,) the camera position left the satellite tile.
+      degenerate: (B,) a step was skipped (singular / non-finite system, no valid pixels) or the
+        final Hessian is not positive definite on the estimated DoF.
+    """
+
+    pose: Pose
+    poses: Pose
+    pose_norm: np.ndarray
+    camera_px: np.ndarray
+    cost: np.ndarray
+    step_cost: np.ndarray
+    covariance: np.ndarray
+    n_valid: np.ndarray
+    n_steps: np.ndarray
+    start_index: np.ndarray
+    start_costs: np.ndarray
+    status: np.ndarray
+    converged: np.ndarray
+    left_map: np.ndarray
+    degenerate: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, out: Mapping) -> LocalizationResult:
+        """From the jitted core's dict of arrays (``pose`` (B, 3), ``poses`` (B, S, 3) metric in
+        POSE_ORDER; the other fields as they are)."""
+        arrays = {f.name: np.asarray(out[f.name]) for f in dataclasses.fields(cls)}
+        arrays["pose"] = Pose.from_array(arrays["pose"])
+        arrays["poses"] = Pose.from_array(arrays["poses"])
+        return cls(**arrays)
+
+    @property
+    def lateral_m(self) -> np.ndarray:
+        return self.pose.lat_m
+
+    @property
+    def longitudinal_m(self) -> np.ndarray:
+        return self.pose.lon_m
+
+    @property
+    def heading_deg(self) -> np.ndarray:
+        return self.pose.heading_deg
+
+    def describe_status(self, index: int) -> list[str]:
+        """Names of the status bits of sample ``index``."""
+        return describe_status(int(self.status[index]))
