@@ -4,7 +4,7 @@ A batch of random images (or, with ``--data-root``, the first frames of a test s
 CPU-scale model (``experiments.configs`` ``cpu``: compact U-Nets, satellite 256², ground
 128×512, 3 LM rounds) with random weights, or a trained run (``--run-dir``). For each option set:
 the first call (trace + compile + run) and the median of ``--runs`` further calls, and the mean
-number of LM steps run (early stopping).
+number of LM steps run (early stopping). Smallest setting: ``--batch 1 --runs 1 --only fixed``.
 
     python benchmarks/bench_inference.py [--run-dir D] [--data-root R --split test1]
                                          [--batch 4] [--runs 3] [--only fixed,early,grid,known]
@@ -67,10 +67,11 @@ def main(argv=None) -> int:
         "preset": exp.data.preset,
     }
     if args.run_dir:
-        from hiacc_jax import train as tr
+        from hiacc_jax.checkpoints import load_run_params
+        from hiacc_jax.config import ModelConfig, from_dict
 
-        loc = inf.Localizer.from_checkpoint(args.run_dir)
-        rec = tr.read_run_config(args.run_dir)
+        params, rec = load_run_params(args.run_dir, "best")  # what Localizer.from_checkpoint reads
+        loc = inf.Localizer(params, from_dict(ModelConfig, rec["model"]))
         sizes = {
             "sat_side_px": int(rec["data"]["sat_side_px"]),
             "grd_hw": tuple(rec["data"]["grd_hw"]),

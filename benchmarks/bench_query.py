@@ -8,7 +8,11 @@ Runs unchanged on a GPU (the device is printed). The reference (PyTorch, no_grad
 6.45 s per query on the 2-core CPU; the target is <= 3.3 s (<= 20 ms on an H100).
 
     python benchmarks/bench_query.py [--runs 5] [--batches 1,4] [--preset default|reference]
-   """
+
+It times the model's forward (:class:`~hiacc_jax.models.localizer.CrossViewLocalizer`); the
+public API's own overhead (input checks, covariance, several starts) is what
+``benchmarks/bench_inference.py`` measures.
+"""
 
 from __future__ import annotations
 
@@ -28,8 +32,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
-from hiacc_jax.config import ModelConfig
-from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
+from hiacc_jax.config import ModelConfig  # noqa: E402
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model  # noqa: E402
 
 
 def _time(fn, args, runs):
@@ -69,8 +73,16 @@ def main(argv=None):
     K0 = np.asarray(constants.REFERENCE_K_256x1024, np.float32).copy()
     K0[:2] *= np.array([gw / 1024.0, gh / 256.0], np.float32)[:, None]
     rows = []
-    print(json.dumps({"device": str(jax.devices()[0]), "jax": jax.__version__,
-                      "cpu_count": os.cpu_count(), "loadavg_before": os.getloadavg()}))
+    print(
+        json.dumps(
+            {
+                "device": str(jax.devices()[0]),
+                "jax": jax.__version__,
+                "cpu_count": os.cpu_count(),
+                "loadavg_before": os.getloadavg(),
+            }
+        )
+    )
     for batch in (int(b) for b in args.batches.split(",")):
         sat = jnp.asarray(rng.uniform(size=(batch, args.sat, args.sat, 3)).astype(np.float32))
         grd = jnp.asarray(rng.uniform(size=(batch, gh, gw, 3)).astype(np.float32))
@@ -83,7 +95,7 @@ def main(argv=None):
         row = {
             "batch": batch,
             "preset": args.preset,
-                "query_median_s": round(statistics.median(tq), 4),
+            "query_median_s": round(statistics.median(tq), 4),
             "query_min_s": round(min(tq), 4),
             "query_max_s": round(max(tq), 4),
             "features_median_s": round(statistics.median(tf), 4),
