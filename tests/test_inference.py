@@ -3,9 +3,12 @@ validation."""
 
 from __future__ import annotations
 
+import ast
+import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -118,6 +121,14 @@ def test_exported_artefact_reproduces_the_live_function(unet_case, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.npz"):
         I.load_exported(tmp_path / "junk.npz")
+    # an artefact of the old (lat, lon, heading) output layout is refused, not misread
+    with np.load(path) as z:
+        arrays = dict(z)
+    meta = json.loads(str(arrays["meta"]))
+    arrays["meta"] = np.asarray(json.dumps({**meta, "format": "hiacc_jax.inference.export/1"}))
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.raises(ValueError, match="export/1"):
+        I.load_exported(tmp_path / "old.npz")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -372,6 +383,29 @@ def test_options_and_start_grid():
         I.InferenceOptions(starts=((1, 2),))
     with pytest.raises(ValueError, match="feature_mode"):
         I.Localizer({}, ModelConfig(), "sift")
+
+
+#: The package's modules, each importing only those before it.
+INFERENCE_LAYERS = ("types", "checks", "uncertainty", "core", "export", "api")
+
+
+def test_inference_modules_import_only_the_layers_below():
+    root = Path(I.__file__).parent
+    assert sorted(p.stem for p in root.glob("*.py")) == sorted((*INFERENCE_LAYERS, "__init__"))
+    for i, name in enumerate(INFERENCE_LAYERS):
+        tree = ast.parse((root / f"{name}.py").read_text())
+        used = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                mods = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                mods = [a.name for a in node.names]
+            else:
+                continue
+            prefix = "hiacc_jax.inference."
+            used |= {m[len(prefix) :].split(".")[0] for m in mods if m.startswith(prefix)}
+        above = used - set(INFERENCE_LAYERS[:i])
+        assert not above, f"inference.{name} imports {sorted(above)}, not below it"
 
 
 def test_inference_does_not_import_the_training_code():
