@@ -192,11 +192,11 @@ def run_retrieval(
     train: bool = True,
     reuse: bool = True,
 ) -> dict:
-    """The fine-grained retrieval baseline (:mod:`hiacc_jax.ablations.retrieval`) on the
+    """The fine-grained retrieval baseline (:mod:`hiacc_jax.baselines.retrieval`) on the
     method's config of ``scale`` (same U-Nets, data, batch, learning rate, seed, training
     length), ``grid × grid`` candidates; a record like :func:`run_variant`'s with the variant
     ``retrieval_<g>x<g>``. Finished runs are reused by resolved config."""
-    from hiacc_jax.ablations import retrieval
+    from hiacc_jax.baselines import retrieval
 
     rcfg = retrieval.RetrievalConfig(grid=grid)
     family, method = "optimizer", BASELINE["optimizer"]

@@ -93,7 +93,7 @@ def _is_value(token: str) -> bool:
 def check_args_and_read_run(args) -> dict | None:
     """The option checks ``train`` and ``eval`` share, and the ``config.json`` of ``--run-dir``
     when the run is evaluated or resumed (None otherwise)."""
-    from hiacc_jax import train as tr
+    from hiacc_jax import checkpoints
 
     if args.resume and not args.run_dir:
         raise SystemExit("--resume needs the --run-dir to continue")
@@ -105,10 +105,11 @@ def check_args_and_read_run(args) -> dict | None:
         check_model_source(args.weights, args.run_dir, args.untrained)
     if not (args.run_dir and (args.mode == "eval" or args.resume)):
         return None
-    record = tr.read_run_config(Path(args.run_dir))
+    record = checkpoints.read_run_config(Path(args.run_dir))
     if record is None:
         raise SystemExit(
-            f"--run-dir {args.run_dir} has no {tr.CONFIG_FILE}: not a training run directory"
+            f"--run-dir {args.run_dir} has no {checkpoints.CONFIG_FILE}: "
+            "not a training run directory"
         )
     return record
 
@@ -132,7 +133,7 @@ def fresh_dir(path: Path, explicit: bool) -> Path:
 
 def print_tables(title: str, summaries: dict, notice: str | None) -> str:
     """Print (and return) the paper-style tables of ``summaries`` and the ``notice`` below."""
-    from hiacc_jax.evaluate import format_tables
+    from hiacc_jax.eval.reports import format_tables
 
     text = format_tables(summaries, title)
     if notice:
@@ -163,6 +164,7 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
     """``(params, title, out_dir)`` for exactly one of ``weights`` (the authors' ``.pth`` or an
     ``.npz``), ``run_dir`` (its best checkpoint) and ``untrained`` (the seeded initialisation);
     the output folder is ``out`` (must be new or empty) or a fresh default."""
+    from hiacc_jax import checkpoints
     from hiacc_jax import train as tr
 
     check_model_source(weights, run_dir, untrained)
@@ -174,7 +176,7 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
         params = params_from_reference_checkpoint(weights, exp.model)["params"]
         title = f"weights {Path(weights).name} ({exp.name})"
     elif run_dir:
-        params, _ = tr.load_run_params(run_dir, "best")
+        params, _ = checkpoints.load_run_params(run_dir, "best")
         title = f"run {run_dir} (best)"
     else:
         params = tr.init_train_state(
@@ -195,8 +197,9 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
     ``<split> untrained``) and return ``(best params, title, out_dir)`` for the trained rows."""
     import jax
 
-    from hiacc_jax import evaluate as ev
+    from hiacc_jax import checkpoints, parallel
     from hiacc_jax import train as tr
+    from hiacc_jax.eval import reports
 
     print(
         f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
@@ -207,9 +210,9 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
     if exp.eval.untrained_baseline:
         # The run's starting point (seeded init, plus VGG16 encoders when given).
         params0 = jax.device_put(
-            tr.init_train_state(exp.model, exp.train).params, ev.replicated(mesh)
+            tr.init_train_state(exp.model, exp.train).params, parallel.replicated(mesh)
         )
-        base = ev.evaluate_splits(
+        base = reports.evaluate_splits(
             params0,
             exp.model,
             splits,
@@ -218,7 +221,7 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
             **common,
         )
         rows.update({f"{k} untrained": v for k, v in base.items()})
-    params, _ = tr.load_run_params(run_dir, "best")
+    params, _ = checkpoints.load_run_params(run_dir, "best")
     title = f"trained ({exp.name}, step {result.best_step})"
     return params, title, fresh_dir(run_dir / "eval", False)
 
@@ -228,10 +231,11 @@ def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, r
     or ``model``), print every row's tables and the wall time since ``t0``."""
     import jax
 
-    from hiacc_jax import evaluate as ev
+    from hiacc_jax import parallel
+    from hiacc_jax.eval import reports
 
-    params = jax.device_put(params, ev.replicated(mesh))
-    summaries = ev.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
+    params = jax.device_put(params, parallel.replicated(mesh))
+    summaries = reports.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
     rows.update({f"{k} {row}": v for k, v in summaries.items()})
     print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
     print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)

@@ -164,7 +164,7 @@ def experiment_from_record(record: dict) -> FordExperiment:
 
 def _prepare(exp: FordExperiment, progress: bool, command: list[str] | None):
     """``exp`` on its checked data root, the mesh, the test logs and the results record."""
-    from hiacc_jax import evaluate as ev
+    from hiacc_jax import parallel
     from hiacc_jax.eval import ford as fe
 
     root = Path(exp.data.root)
@@ -172,7 +172,7 @@ def _prepare(exp: FordExperiment, progress: bool, command: list[str] | None):
         raise SystemExit(f"Ford data root {root} is not a directory")
     root = root.absolute()
     exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=str(root)))
-    mesh = ev.make_mesh()
+    mesh = parallel.make_mesh()
     splits = fe.ford_test_splits(root, exp.model, exp.data, exp.ford)
     record = {"experiment": configs.describe(exp), "command": command}
     return exp, mesh, splits, record
@@ -197,14 +197,14 @@ def train_and_evaluate(
     ``run_dir`` (default ``runs/<name>-<time>``; ``resume`` continues it), then evaluate the best
     (validation) checkpoint on its test logs. Returns ``{"summaries", "run_dir", "out_dir"}``
     (rows ``<log> trained``)."""
-    from hiacc_jax.eval import ford as fe
+    from hiacc_jax import train as train_mod
 
     t0 = time.perf_counter()
     exp, mesh, splits, record = _prepare(exp, progress, command)
     common = cli.evaluation_options(exp, mesh, record, progress)
     rows: dict[str, dict] = {}
     run_dir = Path(run_dir or f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    result = fe.train_ford(
+    result = train_mod.train_ford(
         exp.model,
         exp.data,
         exp.ford,

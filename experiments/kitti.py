@@ -127,15 +127,16 @@ def resolve_data_root(
 
 def _prepare(exp, data_root, cache_dir, run_record, progress, command):
     """``exp`` on its data root, the notice, the mesh, the test splits and the results record."""
-    from hiacc_jax import evaluate as ev
+    from hiacc_jax import parallel
+    from hiacc_jax.eval import kitti as kitti_eval
 
     root, synthetic = resolve_data_root(
         exp, data_root, cache_dir=cache_dir, run_record=run_record, progress=progress
     )
     exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, root=root))
     notice = cli.SYNTHETIC_NOTICE.format(root=root) if synthetic else None
-    mesh = ev.make_mesh()
-    splits = ev.kitti_test_splits(
+    mesh = parallel.make_mesh()
+    splits = kitti_eval.kitti_test_splits(
         root,
         exp.model,
         sat_side_px=exp.data.sat_side_px,

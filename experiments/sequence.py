@@ -115,9 +115,9 @@ def load_model(args):
         if not args.run_dir:
             print(f"using the newest training run {run_dir} (pass --run-dir to choose)", flush=True)
         loc = Localizer.from_checkpoint(run_dir, "best")
-        from hiacc_jax import train as tr
+        from hiacc_jax import checkpoints
 
-        rec = tr.read_run_config(run_dir)
+        rec = checkpoints.read_run_config(run_dir)
         sizes = {
             "sat_side_px": int(rec["data"]["sat_side_px"]),
             "grd_hw": tuple(rec["data"]["grd_hw"]),

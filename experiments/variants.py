@@ -10,10 +10,10 @@ The families (paper table in brackets; the first variant of each is the method i
 ``orientation``  unknown (±10° heading noise, 3-DoF) / known (no heading noise, 2-DoF; Fig. 5)
 ``search``       40m / 20m / 10m (search region side; shift ranges ±20/±10/±5 m, supp. Table
                  "search_region")
-``optimizer``    lm / sgd / adam / net (Table 4; spec §9, :mod:`hiacc_jax.ablations.optimizers`)
+``optimizer``    lm / sgd / adam / net (Table 4; spec §9, :mod:`hiacc_jax.solvers.first_order`)
 ``projection``   s2gp_homography / s2gp_polar / g2sp_homography / g2sp_learned (Table 3; the
                  last is its learned "G2SP NN" row: the ground U-Net reshapes its maps into an
-                 overhead grid, the pose moves it in-plane; :mod:`hiacc_jax.ablations.projections`.
+                 overhead grid, the pose moves it in-plane; :mod:`hiacc_jax.solvers.projections`.
                  It needs ground images W = 4H and satellite side 2H, as both scales have)
 """
 

@@ -2,7 +2,7 @@
 
 The notebooks hold no logic: a parameters cell (overridable through the ``HIACC_ABLATION_PARAMS``
 environment variable, a JSON object), one call of :func:`experiments.ablations.run_family`, the
-table, the paper's rows and a plot from :mod:`hiacc_jax.ablations.tables`.
+table, the paper's rows and a plot from :mod:`hiacc_jax.eval.ablation_tables`.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ PARAMS"""
 
 RUN_CELL = """\
 from experiments.ablations import run_family
-from hiacc_jax.ablations import tables
+from hiacc_jax.eval import ablation_tables as tables
 
 records = run_family(
     FAMILY,
@@ -136,7 +136,7 @@ RETRIEVAL = (
 
 RETRIEVAL_RUN_CELL = """\
 from experiments.ablations import run_retrieval, run_variant
-from hiacc_jax.ablations import tables
+from hiacc_jax.eval import ablation_tables as tables
 
 common = dict(
     scale=PARAMS["scale"],

@@ -190,11 +190,11 @@ def test_cli_refuses_to_overwrite_a_run(trained):
 def test_cli_eval_imported_weights(trained, cache, tmp_path):
     """``eval --weights`` reads an authors'-format state_dict (here written from known params)
     and evaluates exactly those parameters."""
-    from hiacc_jax import train as tr
+    from hiacc_jax import checkpoints
     from hiacc_jax.models.weights import export_reference_state_dict
 
     base, run_dir, _, out = trained
-    params, _ = tr.load_run_params(run_dir, "best")
+    params, _ = checkpoints.load_run_params(run_dir, "best")
     sd = export_reference_state_dict(params["features"])
     path = tmp_path / "model.npz"
     np.savez(path, **sd)

@@ -14,6 +14,7 @@ from hiacc_jax.data.kitti import align_satellite, rotation_ccw_displayed
 from hiacc_jax.data.kitti_layout import OXTS_FIELDS, make_oxts_values
 from hiacc_jax.data.satellite_tiles import MERCATOR_TO_GROUND_AT_BENCHMARK
 from hiacc_jax.mercator import mercator_m_to_latlon
+from hiacc_jax.pose import Pose
 
 MPP = constants.KITTI_SAT_METERS_PER_PIXEL
 C = (constants.KITTI_SAT_SIDE_PX - 1) / 2
@@ -54,11 +55,10 @@ def test_tile_frame_matches_the_data_pipeline(yaw, label):
     np.testing.assert_allclose(sq.world_to_estimate(prior, cam), est, atol=1e-9)
 
 
-def test_camera_position_px_is_where_the_camera_is_in_the_aligned_tile():
-    """geometry.camera_position_px (used by inference.camera_px) agrees with the reader."""
+def test_camera_px_is_where_the_camera_is_in_the_aligned_tile():
+    """Pose.camera_px (used by inference's camera_px) agrees with the reader."""
     import jax.numpy as jnp
 
-    from hiacc_jax import geometry
 
     yaw, label = 1.1, (0.4, 0.3, -0.6)
     cam_local = sq.rot2(yaw) @ np.asarray(sq.CAMERA_FROM_IMU_FL_M)  # camera rel. to the GPS fix
@@ -70,7 +70,7 @@ def test_camera_position_px_is_where_the_camera_is_in_the_aligned_tile():
     shift = np.array([c0 + 0.5 - col, r0 + 0.5 - row])  # the block's centre minus the camera
     q = _centroid(align_satellite(tile, yaw, label))
     pose_m = jnp.asarray([label[0] * 20, label[1] * 20, math.radians(label[2] * 10)])
-    px = np.asarray(geometry.camera_position_px(pose_m, MPP, C))
+    px = np.asarray(Pose.from_geometry(pose_m).camera_px(MPP, C))
     # the block's centre moves with the tile's rotation (yaw − heading noise)
     psi_p = yaw - float(pose_m[2])
     R_disp = rotation_ccw_displayed(-math.degrees(psi_p))

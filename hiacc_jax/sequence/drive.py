@@ -30,7 +30,7 @@ def open_split(root: Path, split_list: Path, loc, sizes: dict):
     """``(dataset, model inputs)`` of a test-format list for the localizer ``loc``: its search
     ranges, and ``sizes`` ``{"sat_side_px", "grd_hw", "preset"}``."""
     from hiacc_jax.data.kitti import KittiCrossView
-    from hiacc_jax.evaluate import ModelInputs
+    from hiacc_jax.eval.prediction import ModelInputs
 
     lm = loc.config.lm
     ds = KittiCrossView(
@@ -73,8 +73,9 @@ def localize_items(loc, inputs, indices, batch_size: int, options, progress: boo
             1,
         )
         for k, v in (
-            ("pose", r.pose),
-            ("covariance", r.covariance),
+            # (lat, lon, deg): the order of this module's estimates and of the labels above
+            ("pose", np.stack([r.pose.lat_m, r.pose.lon_m, r.pose.heading_deg], axis=1)),
+            ("covariance", r.covariance[:, [1, 0, 2]][:, :, [1, 0, 2]]),
             ("converged", r.converged),
             ("left_map", r.left_map),
             ("degenerate", r.degenerate),

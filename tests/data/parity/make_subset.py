@@ -18,11 +18,13 @@ PROJ_CHANNELS = 32
 
 def main():
     here = os.path.dirname(os.path.abspath(__file__))
-    src = sys.argv[1] if len(sys.argv) > 1 else os.path.join(here, "..", "..", "..", "..", "shared", "parity")
+    default = os.path.join(here, "..", "..", "..", "..", "shared", "parity")
+    src = sys.argv[1] if len(sys.argv) > 1 else default
     d = np.load(os.path.join(src, "peer_dump.npz"))
     out = {}
     for k in d.files:
-        if k.startswith(("meta/", "probe/")) or k in ("inputs/K_image", "inputs/K_256x1024", "fixed/pose"):
+        fixed = ("inputs/K_image", "inputs/K_256x1024", "fixed/pose")
+        if k.startswith(("meta/", "probe/")) or k in fixed:
             out[k] = d[k]
     for level in range(3):
         for name in ("K_level", "xyz_grd_level", "grd_mask_level"):
