@@ -128,6 +128,12 @@ def test_imports_run_downward():
     assert not upward, "imports that run back up:\n" + "\n".join(upward)
 
 
+def test_ablation_variants_are_pure_data():
+    # experiments.configs builds its named configs from them: importing a runner would close
+    # the old circle configs -> ablations -> configs.
+    assert _edges("experiments")["experiments.variants"] == set()
+
+
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
     found, state, stack = [], {}, []
 

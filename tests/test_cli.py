@@ -259,42 +259,6 @@ def test_cli_help_runs():
     assert proc.returncode == 0 and "--data-root" in proc.stdout and "key=value" in proc.stdout
 
 
-def _imports(path: Path) -> set[str]:
-    """Every module an ``import`` or ``from ... import`` anywhere in ``path`` names (function
-    bodies included), with ``from pkg import mod`` also giving ``pkg.mod``."""
-    import ast
-
-    out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            out |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            out.add(node.module)
-            out |= {f"{node.module}.{a.name}" for a in node.names}
-    return out
-
-
-def test_experiments_import_without_a_circle_and_the_library_never_imports_them():
-    modules = {f"experiments.{p.stem}": p for p in (REPO / "experiments").glob("*.py")}
-    graph = {m: sorted(_imports(p) & set(modules) - {m}) for m, p in modules.items()}
-    assert graph["experiments.variants"] == []  # pure data
-    state: dict[str, str] = {}
-
-    def visit(m, path):
-        if state.get(m) == "open":
-            raise AssertionError(f"import circle: {' -> '.join([*path, m])}")
-        if state.get(m) != "done":
-            state[m] = "open"
-            for dep in graph[m]:
-                visit(dep, [*path, m])
-            state[m] = "done"
-
-    for m in graph:
-        visit(m, [])
-    for p in (REPO / "hiacc_jax").rglob("*.py"):
-        assert not {m for m in _imports(p) if m.split(".")[0] == "experiments"}, p
-
-
 # ----------------------------------------------------------------------------------------------
 # Robustness of the command lines
 
