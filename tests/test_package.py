@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import importlib
 import pkgutil
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 import hiacc_jax
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("name", hiacc_jax.__all__)
@@ -39,12 +44,39 @@ def test_the_data_module_list_is_complete():
     assert any(m.startswith("hiacc_jax.data.synthetic") for m in DATA_MODULES), DATA_MODULES
 
 
-@pytest.mark.parametrize("module", DATA_MODULES)
-def test_data_modules_do_not_import_jax(module):
+def test_data_modules_do_not_import_jax():
     # Data-loading worker processes import hiacc_jax.data only; no data module may pull in JAX.
+    # One fresh process imports them in turn and names the first one after which JAX is loaded.
     code = (
-        f"import sys, importlib; importlib.import_module({module!r}); "
-        "print(sorted(m for m in ('jax', 'flax', 'optax') if m in sys.modules))"
+        "import sys, importlib\n"
+        f"for name in {DATA_MODULES!r}:\n"
+        "    importlib.import_module(name)\n"
+        "    bad = sorted(m for m in ('jax', 'flax', 'optax') if m in sys.modules)\n"
+        "    if bad:\n"
+        "        print(name, 'imports', bad); break\n"
+        "else:\n"
+        "    print('clean')\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+    assert out.stdout.strip() == "clean", out.stdout + out.stderr
+
+
+def _readme_names() -> list[str]:
+    """Every dotted ``hiacc_jax...`` / ``experiments...`` name the README shows in backticks."""
+    text = (REPO / "README.md").read_text()
+    names = re.findall(r"`((?:hiacc_jax|experiments)(?:\.[A-Za-z_][A-Za-z0-9_]*)+)", text)
+    return sorted(set(names))
+
+
+@pytest.mark.parametrize("name", _readme_names())
+def test_every_name_the_readme_shows_exists(name):
+    parts = name.split(".")
+    for split in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:split]))
+        except ModuleNotFoundError:
+            continue
+        for attr in parts[split:]:
+            obj = getattr(obj, attr)
+        return
+    raise AssertionError(f"README names {name}, which does not exist")
