@@ -44,21 +44,22 @@ def test_tile_frame_matches_the_data_pipeline(yaw, label):
     aligned = align_satellite(_dot_tile(col, row), yaw, label)
     q = _centroid(aligned)
     cam = np.array([*(sq.rot2(yaw) @ np.asarray(sq.CAMERA_FROM_IMU_FL_M)), yaw])
-    lab_m = np.array([label[0] * 20, label[1] * 20, math.radians(label[2] * 10)])
-    prior = sq.tile_prior_from_truth(cam, lab_m)
+    # the reader's labels are normalised ξ in POSE_ORDER (lon, lat, heading)
+    est = Pose(lon_m=label[0] * 20, lat_m=label[1] * 20, heading_deg=label[2] * 10)
+    prior = sq.tile_prior_from_truth(cam, est)
     # tile pixel -> world: +u along the prior heading, −v to its left
     local = np.array([(q[0] - C) * MPP, (C - q[1]) * MPP])
     np.testing.assert_allclose(prior[:2] + sq.rot2(prior[2]) @ local, world, atol=0.03)
     # the labels as an estimate give back the true camera
-    est = np.array([lab_m[1], lab_m[0], math.degrees(lab_m[2])])
     np.testing.assert_allclose(sq.estimate_to_world(prior, est), cam, atol=1e-9)
-    np.testing.assert_allclose(sq.world_to_estimate(prior, cam), est, atol=1e-9)
+    back = sq.world_to_estimate(prior, cam)
+    assert isinstance(back, Pose)
+    np.testing.assert_allclose(back.as_array(), est.as_array(), atol=1e-9)
 
 
 def test_camera_px_is_where_the_camera_is_in_the_aligned_tile():
     """Pose.camera_px (used by inference's camera_px) agrees with the reader."""
     import jax.numpy as jnp
-
 
     yaw, label = 1.1, (0.4, 0.3, -0.6)
     cam_local = sq.rot2(yaw) @ np.asarray(sq.CAMERA_FROM_IMU_FL_M)  # camera rel. to the GPS fix
@@ -81,29 +82,74 @@ def test_estimate_to_world_signs():
     prior = np.array([10.0, 20.0, math.pi / 2])  # heading north
     # forward 1 m -> north; left 1 m -> west; heading +5 deg -> CCW
     np.testing.assert_allclose(
-        sq.estimate_to_world(prior, [0, 1, 0]), [10, 21, math.pi / 2], atol=1e-12
+        sq.estimate_to_world(prior, Pose(lon_m=1, lat_m=0, heading_deg=0)),
+        [10, 21, math.pi / 2],
+        atol=1e-12,
     )
     np.testing.assert_allclose(
-        sq.estimate_to_world(prior, [1, 0, 0]), [9, 20, math.pi / 2], atol=1e-12
+        sq.estimate_to_world(prior, Pose(lon_m=0, lat_m=1, heading_deg=0)),
+        [9, 20, math.pi / 2],
+        atol=1e-12,
     )
     np.testing.assert_allclose(
-        sq.estimate_to_world(prior, [0, 0, 5])[2], math.pi / 2 + math.radians(5)
+        sq.estimate_to_world(prior, Pose(lon_m=0, lat_m=0, heading_deg=5))[2],
+        math.pi / 2 + math.radians(5),
     )
-    # the covariance follows: a pure longitudinal variance becomes a north variance
-    _, R = sq.estimate_to_world(prior, [0, 0, 0], np.diag([0.0, 4.0, 0.0]))
+    # the covariance (POSE_ORDER) follows: a pure longitudinal variance becomes a north variance
+    zero = Pose(lon_m=0, lat_m=0, heading_deg=0)
+    _, R = sq.estimate_to_world(prior, zero, np.diag([4.0, 0.0, 0.0]))
     np.testing.assert_allclose(R, np.diag([0.0, 4.0, 0.0]), atol=1e-12)
     # the first-order covariance map equals a finite-difference Jacobian
-    est = np.array([1.5, -3.0, 4.0])
-    cov = np.array([[0.5, 0.1, 0.05], [0.1, 2.0, -0.2], [0.05, -0.2, 1.5]])
-    _, R = sq.estimate_to_world(prior, est, cov)
+    est = np.array([-3.0, 1.5, 4.0])  # POSE_ORDER: lon, lat, heading
+    cov = np.array([[2.0, 0.1, -0.2], [0.1, 0.5, 0.05], [-0.2, 0.05, 1.5]])
+    _, R = sq.estimate_to_world(prior, Pose.from_array(est), cov)
     J = np.zeros((3, 3))
     for i in range(3):
         d = np.zeros(3)
         d[i] = 1e-6
         J[:, i] = (
-            sq.estimate_to_world(prior, est + d) - sq.estimate_to_world(prior, est - d)
+            sq.estimate_to_world(prior, Pose.from_array(est + d))
+            - sq.estimate_to_world(prior, Pose.from_array(est - d))
         ) / 2e-6
     np.testing.assert_allclose(R, J @ cov @ J.T, rtol=1e-6, atol=1e-9)
+    # a bare array is refused: its order would be a guess
+    with pytest.raises(TypeError, match="Pose"):
+        sq.estimate_to_world(prior, [0.0, 1.0, 0.0])
+
+
+@pytest.mark.parametrize("heading_deg", [90.0, 30.0, -135.0])
+def test_lateral_and_longitudinal_are_not_swapped(heading_deg):
+    """Lateral is to the vehicle's left and longitudinal along its heading, in every direction of
+    the sequence path: estimate -> world, world -> estimate, world errors -> camera frame."""
+    psi = math.radians(heading_deg)
+    fwd, left = np.array([math.cos(psi), math.sin(psi)]), np.array([-math.sin(psi), math.cos(psi)])
+    prior = np.array([10.0, 20.0, psi])
+    z = sq.estimate_to_world(prior, Pose(lon_m=0.0, lat_m=2.0, heading_deg=0.0))  # 2 m left
+    np.testing.assert_allclose(z[:2], prior[:2] + 2.0 * left, atol=1e-12)
+    z = sq.estimate_to_world(prior, Pose(lon_m=3.0, lat_m=0.0, heading_deg=0.0))  # 3 m ahead
+    np.testing.assert_allclose(z[:2], prior[:2] + 3.0 * fwd, atol=1e-12)
+    back = sq.world_to_estimate(prior, np.array([*(prior[:2] + 2.0 * left), psi]))
+    assert (back.lon_m, back.lat_m, back.heading_deg) == pytest.approx((0.0, 2.0, 0.0), abs=1e-9)
+    # a lateral variance stays lateral: all of it along the vehicle's left axis
+    _, R = sq.estimate_to_world(
+        prior, Pose(lon_m=0.0, lat_m=0.0, heading_deg=0.0), np.diag([0.0, 4.0, 0.0])
+    )
+    np.testing.assert_allclose(R[:2, :2], 4.0 * np.outer(left, left), atol=1e-12)
+    # errors: a purely longitudinal world offset is a lon_m error, a lateral one a lat_m error
+    truth = np.array([[5.0, -7.0, psi]] * 2)
+    pose = truth.copy()
+    pose[0, :2] += 1.5 * fwd
+    pose[1, :2] -= 0.5 * left  # 0.5 m to the right
+    err = sq.errors_in_camera_frame(pose, truth)
+    assert isinstance(err, Pose)
+    np.testing.assert_allclose(err.lon_m, [1.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(err.lat_m, [0.0, -0.5], atol=1e-12)
+    np.testing.assert_allclose(err.heading_deg, [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(err.as_array(), [[1.5, 0.0, 0.0], [0.0, -0.5, 0.0]], atol=1e-12)
+    summary = sq.error_summary(err)
+    assert summary["mean_lon_m"] == pytest.approx(0.75)
+    assert summary["mean_lat_m"] == pytest.approx(0.25)
+    assert sq.errors_record(err)["lat_m"] == pytest.approx([0.0, -0.5])
 
 
 def test_prediction_signs():
@@ -169,7 +215,10 @@ def test_timestamps_and_errors():
         sq.odometry_from_oxts(np.zeros((2, 30)), [0.0, 0.0])
 
 
-def _simulate(seed, n=150, dt=0.1, sig=(0.5, 3.0, 1.0)):
+SIGMA = Pose(lon_m=3.0, lat_m=0.5, heading_deg=1.0)
+
+
+def _simulate(seed, n=150, dt=0.1, sig=SIGMA):
     """Truth, noisy odometry and per-frame tile-frame estimates with known covariance."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) * dt
@@ -192,24 +241,36 @@ def _simulate(seed, n=150, dt=0.1, sig=(0.5, 3.0, 1.0)):
     prior = truth + np.stack(
         [rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), np.radians(rng.uniform(-8, 8, n))], 1
     )
-    cov = np.diag(np.square(sig))
-    est = sq.world_to_estimate(prior, truth) + rng.normal(size=(n, 3)) * np.asarray(sig)
+    cov = np.diag(np.square(sig.as_array()))  # POSE_ORDER
+    exact = sq.world_to_estimate(prior, truth)
+    n_lat, n_lon, n_head = rng.normal(size=(n, 3)).T
+    est = Pose(
+        lon_m=exact.lon_m + n_lon * sig.lon_m,
+        lat_m=exact.lat_m + n_lat * sig.lat_m,
+        heading_deg=exact.heading_deg + n_head * sig.heading_deg,
+    )
     z, R = sq.estimate_to_world(prior, est, np.broadcast_to(cov, (n, 3, 3)))
     return truth, odo, z, R, cfg
+
+
+def _position_abs(err: Pose) -> np.ndarray:
+    """(N, 2) absolute position errors (lat, lon): the median over both is order-free."""
+    return np.abs(np.stack([err.lat_m, err.lon_m], axis=-1))
 
 
 def test_kalman_filter_reduces_error_and_is_consistent():
     truth, odo, z, R, cfg = _simulate(0)
     res = sq.run_filter(z, R, odo, z[0], R[0], cfg)
     burn = 20
-    e_single = np.abs(sq.errors_in_camera_frame(z, truth))[burn:]
-    e_fused = np.abs(sq.errors_in_camera_frame(res.x, truth))[burn:]
-    med_s, med_f = np.median(e_single, 0), np.median(e_fused, 0)
+    e_single = np.abs(sq.errors_in_camera_frame(z, truth).as_array())[burn:]
+    e_fused = np.abs(sq.errors_in_camera_frame(res.x, truth).as_array())[burn:]
+    med_s = Pose.from_array(np.median(e_single, 0))
+    med_f = Pose.from_array(np.median(e_fused, 0))
     # the single-frame medians are the simulated ones (0.674 σ) and fusion beats them clearly
-    np.testing.assert_allclose(med_s, 0.674 * np.array([0.5, 3.0, 1.0]), rtol=0.25)
-    assert med_f[1] < 0.35 * med_s[1], (med_f, med_s)  # longitudinal
-    assert med_f[0] < 0.8 * med_s[0], (med_f, med_s)  # lateral
-    assert med_f[2] < 0.6 * med_s[2], (med_f, med_s)
+    np.testing.assert_allclose(med_s.as_array(), 0.674 * SIGMA.as_array(), rtol=0.25)
+    assert med_f.lon_m < 0.35 * med_s.lon_m, (med_f, med_s)  # longitudinal
+    assert med_f.lat_m < 0.8 * med_s.lat_m, (med_f, med_s)  # lateral
+    assert med_f.heading_deg < 0.6 * med_s.heading_deg, (med_f, med_s)
     assert res.accepted.mean() > 0.97
     # the filter's covariance is consistent with its errors (NEES inside the 95 % ellipsoid)
     err = res.x[burn:] - truth[burn:]
@@ -224,13 +285,13 @@ def test_kalman_gate_rejects_outliers_and_wrong_signs_fail():
     z_bad[50:60, :2] += 40.0  # gross failures (a wrong local minimum)
     res = sq.run_filter(z_bad, R, odo, z[0], R[0], cfg)
     assert not res.accepted[50:60].any() and res.accepted[60:].mean() > 0.95
-    assert np.median(np.abs(sq.errors_in_camera_frame(res.x, truth))[50:60, :2]) < 1.0
+    assert np.median(_position_abs(sq.errors_in_camera_frame(res.x, truth))[50:60]) < 1.0
     # negative check: odometry with the lateral/yaw signs flipped is much worse
     flipped = sq.Odometry(odo.t_s, odo.v_forward_mps, -odo.v_left_mps, -odo.yaw_rate_radps)
     ok = sq.run_filter(z, R, odo, z[0], R[0], cfg)
     bad = sq.run_filter(z, R, flipped, z[0], R[0], cfg)
-    err_ok = np.median(np.abs(sq.errors_in_camera_frame(ok.x, truth))[20:, :2])
-    err_bad = np.median(np.abs(sq.errors_in_camera_frame(bad.x, truth))[20:, :2])
+    err_ok = np.median(_position_abs(sq.errors_in_camera_frame(ok.x, truth))[20:])
+    err_bad = np.median(_position_abs(sq.errors_in_camera_frame(bad.x, truth))[20:])
     assert err_bad > 1.5 * err_ok
 
 
@@ -240,14 +301,14 @@ def test_reinit_recovers_from_a_wrong_start_and_is_off_by_default():
     z_bad[0, :2] += 30.0  # the first frame in a wrong minimum, and the filter started there
     locked = sq.run_filter(z_bad, R, odo, z_bad[0], R[0], cfg)
     assert locked.accepted[1:].mean() < 0.2 and not locked.reinit.any()
-    err_locked = np.median(np.abs(sq.errors_in_camera_frame(locked.x, truth))[10:, :2])
+    err_locked = np.median(_position_abs(sq.errors_in_camera_frame(locked.x, truth))[10:])
     cfg3 = sq.KalmanConfig(
         sigma_velocity_mps=0.1, sigma_yaw_rate_radps=math.radians(0.5), reinit_after=3
     )
     res = sq.run_filter(z_bad, R, odo, z_bad[0], R[0], cfg3)
     assert res.reinit[3] and res.reinit.sum() == 1 and not res.accepted[1:4].any()
     assert res.accepted[4:].mean() > 0.9
-    err = np.median(np.abs(sq.errors_in_camera_frame(res.x, truth))[10:, :2])
+    err = np.median(_position_abs(sq.errors_in_camera_frame(res.x, truth))[10:])
     assert err < 1.0 and err_locked > 10.0, (err, err_locked)
     with pytest.raises(ValueError, match="reinit_after"):
         sq.KalmanConfig(reinit_after=0)
@@ -310,8 +371,9 @@ def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path):
     lab = np.abs(np.array([e.offsets for e in entries]) * [20.0, 20.0, 10.0])
     init = r["summaries"]["init (tile centre)"]
     assert init["n"] == 6
-    assert init["median_lateral_m"] == pytest.approx(np.median(lab[:, 1]), abs=0.02)
-    assert init["median_longitudinal_m"] == pytest.approx(np.median(lab[:, 0]), abs=0.02)
+    # the offsets are normalised ξ in POSE_ORDER: column 0 longitudinal, column 1 lateral
+    assert init["median_lat_m"] == pytest.approx(np.median(lab[:, 1]), abs=0.02)
+    assert init["median_lon_m"] == pytest.approx(np.median(lab[:, 0]), abs=0.02)
     assert init["median_heading_deg"] == pytest.approx(np.median(lab[:, 2]), abs=0.01)
     # between frames whose measurement was gated out the fused track moves with the odometry:
     # the displacement in its own heading frame is the true one in the camera's (exact oxts)

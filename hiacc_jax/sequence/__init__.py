@@ -8,15 +8,18 @@ sequences").
 * :mod:`~hiacc_jax.sequence.figures`: the figure of one fused drive (matplotlib; not imported
   here).
 
-The names of the first two are importable from here.
+The names of the first two are importable from here. Tile-frame poses (estimates, labels,
+errors) are :class:`hiacc_jax.pose.Pose`, their bare arrays (covariances, the estimates' arrays)
+in :data:`hiacc_jax.pose.POSE_ORDER` = (lon, lat, heading); world poses, the filter's states,
+are ``(E, N, ψ)`` arrays.
 """
 
 from hiacc_jax.sequence.drive import (
-    POSE_NAMES,
     DriveResult,
     active_dofs,
     calibrate_covariance,
     error_summary,
+    errors_record,
     format_table,
     frame_errors,
     fuse_drive,
@@ -53,7 +56,6 @@ from hiacc_jax.sequence.kalman import (
 __all__ = [
     "CAMERA_FROM_IMU_FL_M",
     "CHI2_3_999",
-    "POSE_NAMES",
     "DriveResult",
     "FilterResult",
     "KalmanConfig",
@@ -63,6 +65,7 @@ __all__ = [
     "camera_pose_from_oxts",
     "dead_reckoning",
     "error_summary",
+    "errors_record",
     "errors_in_camera_frame",
     "estimate_to_world",
     "format_table",

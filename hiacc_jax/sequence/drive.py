@@ -5,6 +5,12 @@ and coverage summaries.
 
 Errors are camera-position errors in the TRUE camera's heading frame (lateral positive left), for
 the prior (the tile centre, "init"), the single frames and the fused track alike.
+
+Poses: :class:`~hiacc_jax.pose.Pose` where one crosses a function boundary; the bare arrays of
+the estimates (:func:`localize_items`: ``pose``, ``label``, ``covariance``) and of the frame
+errors are in :data:`~hiacc_jax.pose.POSE_ORDER` = (lon, lat, heading), metres / degrees; the
+summaries and records name each component by its field (``lon_m``, ``lat_m``, ``heading_deg``).
+World-frame poses (the filter's states, ``DriveResult``'s arrays) are ``(E, N, ψ)``.
 """
 
 from __future__ import annotations
@@ -16,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from hiacc_jax.data.kitti_layout import OXTS_FIELDS
+from hiacc_jax.pose import POSE_ORDER, Pose, PoseScale
 from hiacc_jax.sequence import kalman as sq
 
-#: Columns of an error summary, in the order of the error arrays.
-POSE_NAMES = ("lateral_m", "longitudinal_m", "heading_deg")
+_HEADING = POSE_ORDER.index("heading")
+_POSITION = [POSE_ORDER.index("lon"), POSE_ORDER.index("lat")]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -30,26 +37,26 @@ def open_split(root: Path, split_list: Path, loc, sizes: dict):
     """``(dataset, model inputs)`` of a test-format list for the localizer ``loc``: its search
     ranges, and ``sizes`` ``{"sat_side_px", "grd_hw", "preset"}``."""
     from hiacc_jax.data.kitti import KittiCrossView
-    from hiacc_jax.eval.prediction import ModelInputs
+    from hiacc_jax.eval.prediction import ModelInputs, reader_ranges
 
-    lm = loc.config.lm
     ds = KittiCrossView(
         root,
         split_list,
         split="test",
         grd_hw=sizes["grd_hw"],
-        shift_range_lat_m=lm.shift_range_lat_m,
-        shift_range_lon_m=lm.shift_range_lon_m,
-        rotation_range_deg=lm.rotation_range_deg,
         preset=sizes["preset"],
+        **reader_ranges(loc.config.lm),
     )
     return ds, ModelInputs(ds, sizes["sat_side_px"])
 
 
 def localize_items(loc, inputs, indices, batch_size: int, options, progress: bool):
-    """Run the localizer over dataset items; returns (pose (N, 3), cov (N, 3, 3), flags dict,
-    labels (N, 3) in (lat m, lon m, deg)). Batches are padded to ``batch_size`` (one compile)."""
-    lm = loc.config.lm
+    """Run the localizer over dataset items. Returns ``{"pose" (N, 3), "covariance" (N, 3, 3),
+    "label" (N, 3), "converged", "left_map", "degenerate" (N,)}``: the estimates, their
+    covariances and the labels in :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading), metres
+    / degrees (``Pose.from_array`` names them). Batches are padded to ``batch_size`` (one
+    compile)."""
+    scale = PoseScale.of(loc.config.lm)  # the readers' labels are normalised by these ranges
     out = {k: [] for k in ("pose", "covariance", "converged", "left_map", "degenerate", "label")}
     chunks = [indices[i : i + batch_size] for i in range(0, len(indices), batch_size)]
     it = chunks
@@ -63,19 +70,10 @@ def localize_items(loc, inputs, indices, batch_size: int, options, progress: boo
         items += [items[-1]] * (batch_size - n)
         stack = {k: np.stack([it_[k] for it_ in items]) for k in ("sat", "grd", "K", "pose")}
         r = loc.localize(stack["sat"], stack["grd"], stack["K"], options=options)
-        lab = stack["pose"].astype(np.float64)
-        lab = np.stack(
-            [
-                lab[:, 1] * lm.shift_range_lat_m,
-                lab[:, 0] * lm.shift_range_lon_m,
-                lab[:, 2] * lm.rotation_range_deg,
-            ],
-            1,
-        )
+        lab = Pose.from_normalized(stack["pose"].astype(np.float64), scale).as_array()
         for k, v in (
-            # (lat, lon, deg): the order of this module's estimates and of the labels above
-            ("pose", np.stack([r.pose.lat_m, r.pose.lon_m, r.pose.heading_deg], axis=1)),
-            ("covariance", r.covariance[:, [1, 0, 2]][:, :, [1, 0, 2]]),
+            ("pose", r.pose.as_array()),
+            ("covariance", r.covariance),
             ("converged", r.converged),
             ("left_map", r.left_map),
             ("degenerate", r.degenerate),
@@ -86,16 +84,16 @@ def localize_items(loc, inputs, indices, batch_size: int, options, progress: boo
 
 
 def active_dofs(loc) -> tuple[bool, bool, bool]:
-    """Estimated DoF in :data:`hiacc_jax.inference.POSE_ORDER` (lateral, longitudinal, heading)."""
-    lon, lat, head = loc.config.lm.active_dofs
-    return (lat, lon, head)
+    """Estimated DoF in :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading)."""
+    return tuple(loc.config.lm.active_dofs)
 
 
 def frame_errors(est: dict) -> tuple[np.ndarray, np.ndarray]:
-    """``(errors (N, 3), ok (N,))`` of :func:`localize_items` estimates: pose − label in (lat m,
-    lon m, deg, wrapped to [−180, 180)), and the frames neither degenerate nor off the map."""
+    """``(errors (N, 3), ok (N,))`` of :func:`localize_items` estimates: pose − label in
+    :data:`~hiacc_jax.pose.POSE_ORDER` (lon m, lat m, deg wrapped to [−180, 180); the order of
+    their covariances), and the frames neither degenerate nor off the map."""
     err = est["pose"] - est["label"]
-    err[:, 2] = (err[:, 2] + 180) % 360 - 180
+    err[:, _HEADING] = (err[:, _HEADING] + 180) % 360 - 180
     return err, ~est["degenerate"] & ~est["left_map"]
 
 
@@ -167,13 +165,13 @@ def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, k
     odo = sq.odometry_from_oxts(oxts[span], t_s[span])
     k = idx - lo
     truth = truth_all[k]
-    lm = loc.config.lm
-    lab = est["label"]  # (lat m, lon m, deg)
-    label_metric = np.stack([lab[:, 1], lab[:, 0], np.radians(lab[:, 2])], 1)
-    prior = sq.tile_prior_from_truth(truth, label_metric)
-    cov = est["covariance"]
+    scale = PoseScale.of(loc.config.lm)
+    prior = sq.tile_prior_from_truth(truth, Pose.from_array(est["label"]))
+    cov = est["covariance"]  # POSE_ORDER, like est["pose"]
     usable = ~(est["degenerate"] | est["left_map"]) & np.all(np.isfinite(cov), axis=(1, 2))
-    z, R = sq.estimate_to_world(prior, est["pose"], np.where(usable[:, None, None], cov, 0.0))
+    z, R = sq.estimate_to_world(
+        prior, Pose.from_array(est["pose"]), np.where(usable[:, None, None], cov, 0.0)
+    )
     R = np.where(usable[:, None, None], R, np.nan)
     F_ = hi - lo + 1
     z_all, R_all = np.full((F_, 3), np.nan), np.full((F_, 3, 3), np.nan)
@@ -181,10 +179,10 @@ def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, k
     z_all[k], R_all[k], valid[k] = z, R, usable
     # the initial state: the first frame's prior (the coarse position a system starts from),
     # uncertain over the search ranges (uniform: variance range²/3)
-    s_lon, s_lat = lm.shift_range_lon_m, lm.shift_range_lat_m
-    s_rot = math.radians(lm.rotation_range_deg)
+    s_lon, s_lat = scale.lon_m, scale.lat_m
+    s_rot = math.radians(scale.heading_deg)
     c, s = math.cos(prior[0, 2]), math.sin(prior[0, 2])
-    rot = np.array([[c, -s], [s, c]])
+    rot = np.array([[c, -s], [s, c]])  # the prior's (forward, left) axes in (E, N)
     P0 = np.zeros((3, 3))
     P0[:2, :2] = rot @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rot.T
     P0[2, 2] = max(s_rot**2 / 3, 1e-8)
@@ -258,29 +256,45 @@ def localize_and_fuse(
 # Numbers
 
 
-def error_summary(err: np.ndarray) -> dict:
-    """``{"n", "median_<name>", "mean_<name>"}`` of the absolute finite errors (N, 3) in the
-    order of :data:`POSE_NAMES`."""
-    a = np.abs(np.asarray(err, np.float64))
-    a = a[np.all(np.isfinite(a), axis=1)]
-    out = {"n": int(len(a))}
-    for j, name in enumerate(POSE_NAMES):
-        out[f"median_{name}"] = float(np.median(a[:, j])) if len(a) else math.nan
-        out[f"mean_{name}"] = float(np.mean(a[:, j])) if len(a) else math.nan
+def _take(pose: Pose, where) -> Pose:
+    """The Pose of the selected elements of each field (a boolean or index array)."""
+    return Pose(*(np.asarray(f)[where] for f in pose))
+
+
+def error_summary(err: Pose) -> dict:
+    """``{"n", "median_<field>", "mean_<field>"}`` of the absolute errors ``err``, a
+    :class:`~hiacc_jax.pose.Pose` with (N,) fields (as from
+    :func:`~hiacc_jax.sequence.kalman.errors_in_camera_frame`), over the elements finite in every
+    field; ``<field>``: ``lon_m``, ``lat_m``, ``heading_deg``."""
+    if not isinstance(err, Pose):
+        raise TypeError(f"err must be a hiacc_jax.pose.Pose, got {type(err).__name__}")
+    a = {name: np.abs(np.asarray(f, np.float64)) for name, f in err._asdict().items()}
+    finite = np.all([np.isfinite(v) for v in a.values()], axis=0)
+    out = {"n": int(finite.sum())}
+    for name, v in a.items():
+        v = v[finite]
+        out[f"median_{name}"] = float(np.median(v)) if len(v) else math.nan
+        out[f"mean_{name}"] = float(np.mean(v)) if len(v) else math.nan
     return out
 
 
+def errors_record(err: Pose) -> dict:
+    """``{"lon_m": [...], "lat_m": [...], "heading_deg": [...]}`` of a Pose (JSON-ready)."""
+    return {name: np.asarray(f, np.float64).tolist() for name, f in err._asdict().items()}
+
+
 def format_table(rows: dict) -> str:
-    """The text table of ``{row name: error_summary}``."""
+    """The text table of ``{row name: error_summary}``: lateral first, as in the paper's tables
+    (every column taken by its field name)."""
     head = f"{'':24s} {'n':>5s} | {'lat med':>8s} {'lon med':>8s} {'head med':>8s} | "
     head += f"{'lat mean':>8s} {'lon mean':>8s} {'head mean':>9s}"
     lines = [head, "-" * len(head)]
     for name, r in rows.items():
         lines.append(
-            f"{name:24s} {r['n']:5d} | {r['median_lateral_m']:8.3f} "
-            f"{r['median_longitudinal_m']:8.3f} {r['median_heading_deg']:8.3f} | "
-            f"{r['mean_lateral_m']:8.3f} "
-            f"{r['mean_longitudinal_m']:8.3f} {r['mean_heading_deg']:9.3f}"
+            f"{name:24s} {r['n']:5d} | {r['median_lat_m']:8.3f} "
+            f"{r['median_lon_m']:8.3f} {r['median_heading_deg']:8.3f} | "
+            f"{r['mean_lat_m']:8.3f} "
+            f"{r['mean_lon_m']:8.3f} {r['mean_heading_deg']:9.3f}"
         )
     lines.append("(metres / degrees; camera-position errors in the true camera's heading frame)")
     return "\n".join(lines)
@@ -302,17 +316,20 @@ def summarize(drives: list[DriveResult], est: dict, kappa: float, active) -> tup
         "init (tile centre)": error_summary(
             sq.errors_in_camera_frame(cat(lambda d: d.prior), truth)
         ),
-        "single frame": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.z), truth)[usable]),
+        "single frame": error_summary(
+            _take(sq.errors_in_camera_frame(cat(lambda d: d.z), truth), usable)
+        ),
         "sequence-fused": error_summary(sq.errors_in_camera_frame(cat(lambda d: d.fused), truth)),
         "fused priors (no model)": error_summary(
             sq.errors_in_camera_frame(cat(lambda d: d.fused_priors), truth)
         ),
     }
-    err, ok = frame_errors(est)
+    err, ok = frame_errors(est)  # POSE_ORDER, like the covariances and ``active``
+    pos = np.asarray(_POSITION)
     coverage = {
         "single_frame_95": inf.coverage_95(err[ok], est["covariance"][ok], active),
         "single_frame_95_position": inf.coverage_95(
-            err[ok][:, :2], est["covariance"][ok][:, :2, :2], (True, True)
+            err[ok][:, pos], est["covariance"][ok][:, pos][:, :, pos], (True, True)
         ),
         "single_frame_95_uncalibrated": inf.coverage_95(
             err[ok], est["covariance"][ok] / kappa, active
@@ -323,7 +340,7 @@ def summarize(drives: list[DriveResult], est: dict, kappa: float, active) -> tup
         "rejected_by_gate": int(cat(lambda d: d.usable & ~d.accepted).sum()),
         "reinitialised": int(cat(lambda d: d.reinit).sum()),
     }
-    fe = cat(lambda d: d.fused) - truth
+    fe = cat(lambda d: d.fused) - truth  # world frame (E, N, ψ)
     fe[:, 2] = sq.wrap_angle(fe[:, 2])
     Pf = cat(lambda d: d.fused_P)
     d2 = np.einsum("ni,ni->n", fe, np.linalg.solve(Pf, fe[..., None])[..., 0])
@@ -332,17 +349,21 @@ def summarize(drives: list[DriveResult], est: dict, kappa: float, active) -> tup
 
 
 def per_drive_record(drives: list[DriveResult]) -> dict:
-    """``{drive: {frames, single/fused summaries and errors, flags}}`` (JSON-ready)."""
-    return {
-        d.drive: {
+    """``{drive: {frames, single/fused summaries and errors, flags}}`` (JSON-ready); the errors
+    of every listed frame by field: ``{"lon_m": [...], "lat_m": [...], "heading_deg": [...]}``."""
+
+    def record(d: DriveResult) -> dict:
+        single = sq.errors_in_camera_frame(d.z, d.truth)
+        fused = sq.errors_in_camera_frame(d.fused, d.truth)
+        return {
             "frames": d.frames,
-            "single": error_summary(sq.errors_in_camera_frame(d.z, d.truth)[d.usable]),
-            "fused": error_summary(sq.errors_in_camera_frame(d.fused, d.truth)),
-            "single_errors": sq.errors_in_camera_frame(d.z, d.truth).tolist(),
-            "fused_errors": sq.errors_in_camera_frame(d.fused, d.truth).tolist(),
+            "single": error_summary(_take(single, d.usable)),
+            "fused": error_summary(fused),
+            "single_errors": errors_record(single),
+            "fused_errors": errors_record(fused),
             "usable": d.usable.tolist(),
             "accepted": d.accepted.tolist(),
             "reinit": d.reinit.tolist(),
         }
-        for d in drives
-    }
+
+    return {d.drive: record(d) for d in drives}

@@ -12,14 +12,21 @@ Frames and units
   oxts lat/lon into it with the benchmark's Web-Mercator scale (a tile pixel is exactly
   0.195828508653 m there).
 * State ``x = (E, N, ψ)`` of the **camera** (the left colour camera, 1.08 m ahead of and 0.26 m
-  to the right of the GPS/IMU point).
+  to the right of the GPS/IMU point). World poses are bare ``(..., 3)`` arrays in the order
+  ``(E, N, ψ)``: a different frame from the tile-frame pose, and not in
+  :data:`~hiacc_jax.pose.POSE_ORDER` (which orders the tile-frame pose only).
 * Tile frame of one frame (reference spec §2.4, :mod:`hiacc_jax.data.kitti`): the aligned tile's
   centre is the prior camera position ``p_p`` and its ``+u`` axis points along the prior heading
-  ``ψ_p``. An estimate ``(su, sv, h)`` (longitudinal forward, lateral **left**-positive, heading
-  CCW) is the camera at ``ψ = ψ_p + h``, ``p = p_p + R(ψ)·(su, sv)`` with ``R`` the CCW rotation:
-  ``(su, sv)`` is the offset from the tile centre in the camera's own heading frame.
-  For a test-list frame with true camera pose ``(p*, ψ*)`` and labels ``(su*, sv*, h*)`` the prior
-  is ``ψ_p = ψ* − h*``, ``p_p = p* − R(ψ*)·(su*, sv*)`` (:func:`tile_prior_from_truth`).
+  ``ψ_p``. A tile-frame pose is a :class:`~hiacc_jax.pose.Pose` ``(lon_m, lat_m, heading_deg)``
+  (longitudinal forward, lateral **left**-positive, heading CCW); an estimate is the camera at
+  ``ψ = ψ_p + h``, ``p = p_p + R(ψ)·(lon_m, lat_m)`` with ``R`` the CCW rotation:
+  ``(lon_m, lat_m)`` is the offset from the tile centre in the camera's own heading frame. Where a
+  bare array of it remains (a covariance) it is in :data:`~hiacc_jax.pose.POSE_ORDER` =
+  ``(lon, lat, heading)``, metres and degrees.
+  For a test-list frame with true camera pose ``(p*, ψ*)`` and labels ``(lon*, lat*, h*)`` the
+  prior is ``ψ_p = ψ* − h*``, ``p_p = p* − R(ψ*)·(lon*, lat*)`` (:func:`tile_prior_from_truth`).
+* Errors (:func:`errors_in_camera_frame`) are a :class:`~hiacc_jax.pose.Pose` too: the position
+  error in the TRUE camera's heading frame, named ``lon_m`` / ``lat_m``.
 
 Odometry: the oxts body velocities ``vf`` (forward), ``vl`` (left) and yaw rate ``wu`` refer to
 the IMU; the camera at body offset ``r = (1.08, −0.26)`` (forward, left) moves with
@@ -39,6 +46,7 @@ import numpy as np
 
 from hiacc_jax import constants
 from hiacc_jax.data.kitti_layout import OXTS_FIELDS
+from hiacc_jax.pose import Pose
 
 #: Camera offset from the GPS/IMU point in the body frame (forward, left), metres.
 CAMERA_FROM_IMU_FL_M = (constants.CAMERA_GPS_SHIFT_FORWARD_M, -constants.CAMERA_GPS_SHIFT_RIGHT_M)
@@ -174,69 +182,92 @@ def read_drive(root: str | os.PathLike, day: str, drive: str, frames=None):
 # Tile frame <-> world
 
 
-def tile_prior_from_truth(camera_pose_world, label_metric):
-    """World pose (E, N, ψ) of an aligned tile's prior (centre, +u direction) from the true camera
-    pose (..., 3) and the frame's labels (..., 3) = (lon m, lat m, heading rad)."""
+def _require_pose(value, what: str) -> Pose:
+    if not isinstance(value, Pose):
+        raise TypeError(
+            f"{what} must be a hiacc_jax.pose.Pose (lon_m, lat_m, heading_deg), got "
+            f"{type(value).__name__}; a bare (..., 3) array in POSE_ORDER: Pose.from_array(a)"
+        )
+    return value
+
+
+def tile_prior_from_truth(camera_pose_world, label: Pose):
+    """World pose (..., 3) = (E, N, ψ) of an aligned tile's prior (centre, +u direction) from the
+    true camera pose (..., 3) = (E, N, ψ) and the frame's label, a :class:`~hiacc_jax.pose.Pose`
+    (metres, degrees) with (...,) fields: the camera's offset from the tile centre."""
+    label = _require_pose(label, "label")
     cam = np.asarray(camera_pose_world, np.float64)
-    lab = np.asarray(label_metric, np.float64)
+    lab = np.asarray(label.as_geometry(), np.float64)  # (lon m, lat m, heading rad)
     psi_p = cam[..., 2] - lab[..., 2]
     p_p = cam[..., :2] - np.einsum("...ij,...j->...i", rot2(cam[..., 2]), lab[..., :2])
     return np.concatenate([p_p, psi_p[..., None]], axis=-1)
 
 
-def estimate_to_world(prior_pose_world, pose_lat_lon_deg, cov_lat_lon_deg=None):
+def estimate_to_world(prior_pose_world, estimate: Pose, covariance=None):
     """World camera pose (and covariance) of a localizer estimate.
 
     Args:
       prior_pose_world: (..., 3) the tile's prior (E, N, ψ) (see :func:`tile_prior_from_truth`).
-      pose_lat_lon_deg: (..., 3) (lateral m, longitudinal m, heading deg), the order of
-        :data:`hiacc_jax.inference.POSE_ORDER`.
-      cov_lat_lon_deg: (..., 3, 3) covariance in the same order and units.
+      estimate: :class:`~hiacc_jax.pose.Pose` with (...,) fields (m, m, deg), the camera's offset
+        from the tile centre (``LocalizationResult.pose``).
+      covariance: (..., 3, 3) its covariance in :data:`~hiacc_jax.pose.POSE_ORDER`
+        (lon, lat, heading), m / m / deg (``LocalizationResult.covariance``).
     Returns:
-      z (..., 3) = (E, N, ψ rad) and, if a covariance is given, R (..., 3, 3) = J Σ Jᵀ with J the
-      Jacobian of the map (first order).
+      z (..., 3) = (E, N, ψ rad) and, if a covariance is given, R (..., 3, 3) over (E, N, ψ) =
+      J Σ Jᵀ with J the Jacobian of the map (first order).
     """
+    estimate = _require_pose(estimate, "estimate")
     prior = np.asarray(prior_pose_world, np.float64)
-    est = np.asarray(pose_lat_lon_deg, np.float64)
-    sv, su, h = est[..., 0], est[..., 1], np.radians(est[..., 2])
+    su = np.asarray(estimate.lon_m, np.float64)
+    sv = np.asarray(estimate.lat_m, np.float64)
+    h = np.radians(np.asarray(estimate.heading_deg, np.float64))
     psi = prior[..., 2] + h
     c, s = np.cos(psi), np.sin(psi)
     e = prior[..., 0] + c * su - s * sv
     n = prior[..., 1] + s * su + c * sv
     z = np.stack([e, n, psi], axis=-1)
-    if cov_lat_lon_deg is None:
+    if covariance is None:
         return z
     d = math.pi / 180
     zero, one = np.zeros_like(psi), np.ones_like(psi)
-    # columns: d/d lat, d/d lon, d/d heading_deg
+    # rows (E, N, ψ); columns in POSE_ORDER: d/d lon_m, d/d lat_m, d/d heading_deg
     J = np.stack(
         [
-            np.stack([-s, c, (-s * su - c * sv) * d], -1),
-            np.stack([c, s, (c * su - s * sv) * d], -1),
+            np.stack([c, -s, (-s * su - c * sv) * d], -1),
+            np.stack([s, c, (c * su - s * sv) * d], -1),
             np.stack([zero, zero, one * d], -1),
         ],
         -2,
     )
-    R = J @ np.asarray(cov_lat_lon_deg, np.float64) @ np.swapaxes(J, -1, -2)
+    R = J @ np.asarray(covariance, np.float64) @ np.swapaxes(J, -1, -2)
     return z, 0.5 * (R + np.swapaxes(R, -1, -2))
 
 
-def world_to_estimate(prior_pose_world, pose_world):
-    """Inverse of :func:`estimate_to_world` (without covariance): (..., 3) (lat m, lon m, deg)."""
+def world_to_estimate(prior_pose_world, pose_world) -> Pose:
+    """Inverse of :func:`estimate_to_world` (without covariance): the
+    :class:`~hiacc_jax.pose.Pose` (m, m, deg; (...,) fields) of world poses (..., 3) = (E, N, ψ)
+    relative to the tile priors (..., 3)."""
     prior = np.asarray(prior_pose_world, np.float64)
     x = np.asarray(pose_world, np.float64)
     h = wrap_angle(x[..., 2] - prior[..., 2])
     d = x[..., :2] - prior[..., :2]
-    local = np.einsum("...ji,...j->...i", rot2(x[..., 2]), d)  # R(ψ)ᵀ d = (su, sv)
-    return np.stack([local[..., 1], local[..., 0], np.degrees(h)], axis=-1)
+    local = np.einsum("...ji,...j->...i", rot2(x[..., 2]), d)  # R(ψ)ᵀ d = (lon, lat)
+    return Pose(lon_m=local[..., 0], lat_m=local[..., 1], heading_deg=np.degrees(h))
 
 
-def errors_in_camera_frame(pose_world, truth_world):
-    """(..., 3) errors (lateral m, longitudinal m, heading deg) of world poses, the position error
-    expressed in the TRUE camera's heading frame (lateral positive left)."""
+def errors_in_camera_frame(pose_world, truth_world) -> Pose:
+    """Errors of world poses (..., 3) = (E, N, ψ) against the truth (..., 3), as a
+    :class:`~hiacc_jax.pose.Pose` with (...,) fields: the position error expressed in the TRUE
+    camera's heading frame (``lon_m`` forward, ``lat_m`` positive left) and the heading error in
+    degrees, wrapped to [−180, 180). ``.as_array()`` gives them in
+    :data:`~hiacc_jax.pose.POSE_ORDER`."""
     x, t = np.asarray(pose_world, np.float64), np.asarray(truth_world, np.float64)
     d = np.einsum("...ji,...j->...i", rot2(t[..., 2]), x[..., :2] - t[..., :2])
-    return np.stack([d[..., 1], d[..., 0], np.degrees(wrap_angle(x[..., 2] - t[..., 2]))], axis=-1)
+    return Pose(
+        lon_m=d[..., 0],
+        lat_m=d[..., 1],
+        heading_deg=np.degrees(wrap_angle(x[..., 2] - t[..., 2])),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
