@@ -21,7 +21,10 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   test-format list given as a path) so that 95 % of that split's errors fall in the 95 % ellipse.
 
 Errors are camera-position errors in the true camera's heading frame (lateral positive left),
-for the prior (the tile centre, "init"), the single frames and the fused track alike.
+for the prior (the tile centre, "init"), the single frames and the fused track alike. The table
+shows lateral first (as the paper's tables do); the record ``sequence_results.json`` names every
+component by its :class:`hiacc_jax.pose.Pose` field (``lon_m``, ``lat_m``, ``heading_deg``):
+summaries ``median_<field>`` / ``mean_<field>``, per-drive errors ``{field: [per frame]}``.
 Importable: :func:`run` returns the numbers; the maths is in :mod:`hiacc_jax.sequence` and the
 figure in :mod:`hiacc_jax.sequence.figures`.
 """

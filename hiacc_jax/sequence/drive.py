@@ -130,6 +130,9 @@ def items_by_drive(ds) -> dict[tuple[str, str], list[int]]:
 
 @dataclass
 class DriveResult:
+    """One fused drive. Every pose array is in the world frame, ``(E, N, ψ)`` (metres, radians;
+    :mod:`hiacc_jax.sequence.kalman`), not a tile-frame pose: POSE_ORDER does not apply."""
+
     drive: str
     day: str
     frames: list[str]  # the listed (measured) frames
