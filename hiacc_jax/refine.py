@@ -24,6 +24,7 @@ final cost (at the finest refined level) wins.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -44,12 +45,21 @@ class RefineConfig:
       levels: levels refined in order (coarse to fine); ``None`` = the finest of ``LMConfig.levels``
         only (measured to converge at least as well from the dense search's candidates, see the
         benchmark).
+      candidate_levels: levels on which every dense-search candidate is refined and the
+        candidates compared (:func:`search_and_refine`); only the winner is then refined on
+        ``levels``. Default ``(1,)``: a quarter of the finest level's pixels (measured: the same
+        winners, 40 % less time than refining every candidate on the finest level). ``None``, or
+        levels ``lm_cfg`` does not have: every candidate is refined on ``levels``.
+      candidate_max_steps: iterations per level for the candidates (all k run under one vmapped
+        loop: the slowest one sets the time).
       max_steps: iterations (accepted + rejected) per level.
       tol_m, tol_deg: a step below both (every DoF) ends the level as converged.
       lambda_init, lambda_up, lambda_down, lambda_max: Marquardt damping schedule.
     """
 
     levels: tuple[int, ...] | None = None
+    candidate_levels: tuple[int, ...] | None = (1,)
+    candidate_max_steps: int = 10
     max_steps: int = 30
     tol_m: float = 0.01
     tol_deg: float = 0.01
@@ -59,8 +69,8 @@ class RefineConfig:
     lambda_max: float = 1e6
 
     def __post_init__(self):
-        if self.max_steps < 1:
-            raise ValueError(f"RefineConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.max_steps < 1 or self.candidate_max_steps < 1:
+            raise ValueError("RefineConfig.max_steps and candidate_max_steps must be >= 1")
         if self.tol_m <= 0 or self.tol_deg <= 0:
             raise ValueError("RefineConfig tolerances must be > 0")
         if not (self.lambda_down < 1.0 < self.lambda_up) or self.lambda_init <= 0:
@@ -68,6 +78,17 @@ class RefineConfig:
 
     def levels_for(self, lm_cfg: LMConfig) -> tuple[int, ...]:
         return (lm_cfg.levels[-1],) if self.levels is None else tuple(self.levels)
+
+    def for_candidates(self, lm_cfg: LMConfig) -> RefineConfig | None:
+        """The config refining the candidates when they are refined on other levels than the
+        winner (else None: the candidates are refined like the winner)."""
+        cand = self.candidate_levels
+        if cand is None or not set(cand) <= set(lm_cfg.levels):
+            return None
+        if tuple(cand) == self.levels_for(lm_cfg):
+            return None
+        return dataclasses.replace(self, levels=tuple(cand), candidate_levels=None,
+                                   max_steps=self.candidate_max_steps)
 
 
 class RefineResult(NamedTuple):
@@ -200,18 +221,18 @@ class SearchResult(NamedTuple):
     """One sample (leading batch axis after vmap)."""
 
     pose: Pose  # fields (): lon_m, lat_m, heading_deg, the winner
-    cost: jax.Array  # () its final cost at the finest refined level
+    cost: jax.Array  # () its final cost at the last refined level
     candidates: Pose  # fields (k,): the dense search's distinct minima, best first
     candidate_dense_cost: jax.Array  # (k,) their dense costs (+inf: fewer minima than k)
-    candidate_cost: jax.Array  # (k,) each candidate's cost after refinement
-    refined: Pose  # fields (k,): each candidate after refinement
+    candidate_cost: jax.Array  # (k,) each candidate's cost after refinement (candidate levels)
+    refined: Pose  # fields (k,): each candidate after refinement (candidate levels)
     ambiguity: jax.Array  # () c₁/c₂ of the dense minima (search.ambiguity)
     refined_ambiguity: jax.Array  # () c₁/c₂ after refinement: the winner vs the best refined
     #   candidate outside its NMS box (1: an equally good distinct pose; 0: none)
     converged: jax.Array  # () bool: the winner's refinement ended by tolerance
     degenerate: jax.Array  # () bool: search.is_degenerate
     left_region: jax.Array  # () bool: the winner lies outside the search region (or the map)
-    n_steps: jax.Array  # () int32 the winner's refinement iterations
+    n_steps: jax.Array  # () int32 the winner's refinement iterations (all its levels)
 
 
 def prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg: LMConfig,
@@ -249,20 +270,30 @@ def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m,
     cand = search.top_k_minima(dc.cost, dc.grid, search_cfg.top_k, search_cfg.nms_radius_m,
                                search_cfg.nms_radius_deg)
     scale = PoseScale.of(lm_cfg)
-    levels = refine_cfg.levels_for(lm_cfg)
+    cand_cfg = refine_cfg.for_candidates(lm_cfg)
+    levels = set(refine_cfg.levels_for(lm_cfg))
+    if cand_cfg is not None:
+        levels |= set(cand_cfg.levels_for(lm_cfg))
     inputs = prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg,
-                            levels, confs)
+                            sorted(levels), confs)
     starts = cand.pose.to_normalized(scale)  # (k, 3)
-    res = jax.vmap(lambda x: refine(x, inputs, lm_cfg, refine_cfg))(starts)
+    res = jax.vmap(lambda x: refine(x, inputs, lm_cfg, cand_cfg or refine_cfg))(starts)
     final_cost = jnp.where(cand.valid & jnp.isfinite(res.cost), res.cost, jnp.inf)
     best = jnp.argmin(final_cost)
     refined = Pose.from_normalized(res.pose_norm, scale)
-    win = Pose(*(x[best] for x in refined))
+    if cand_cfg is None:
+        win_norm, win_cost = res.pose_norm[best], final_cost[best]
+        converged, n_steps = res.converged[best], res.n_steps[best]
+    else:
+        last = refine(res.pose_norm[best], inputs, lm_cfg, refine_cfg)
+        win_norm, win_cost = last.pose_norm, last.cost
+        converged, n_steps = last.converged, last.n_steps + res.n_steps[best]
+    win = Pose.from_normalized(win_norm, scale)
     outside = (
         (jnp.abs(win.lon_m) > lm_cfg.shift_range_lon_m)
         | (jnp.abs(win.lat_m) > lm_cfg.shift_range_lat_m)
         | (jnp.abs(win.heading_deg) > lm_cfg.rotation_range_deg)
-        | lm.outside_map(res.pose_norm[best], sat_extent_m, lm_cfg)
+        | lm.outside_map(win_norm, sat_extent_m, lm_cfg)
     )
     r_m, r_deg = search_cfg.nms_radius_m, search_cfg.nms_radius_deg
     distinct = (
@@ -270,18 +301,19 @@ def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m,
         | (jnp.abs(refined.lat_m - win.lat_m) > r_m)
         | (jnp.abs(refined.heading_deg - win.heading_deg) > r_deg)
     )
+    # Candidates are compared at the candidate level: the ratio is taken there.
     second = jnp.min(jnp.where(distinct, final_cost, jnp.inf))
     return SearchResult(
         pose=win,
-        cost=final_cost[best],
+        cost=win_cost,
         candidates=cand.pose,
         candidate_dense_cost=cand.cost,
         candidate_cost=final_cost,
         refined=refined,
         ambiguity=search.ambiguity(cand.cost),
         refined_ambiguity=search.ambiguity(jnp.stack([final_cost[best], second])),
-        converged=res.converged[best],
+        converged=converged,
         degenerate=search.is_degenerate(dc, search_cfg),
         left_region=outside,
-        n_steps=res.n_steps[best],
+        n_steps=n_steps,
     )

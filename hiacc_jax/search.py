@@ -79,8 +79,10 @@ class SearchConfig:
       heading_step_deg: heading grid step, degrees.
       subpixel: translation step = ``1/subpixel`` cell of the level (``k²`` correlations/heading).
       chunk: (heading, sub-offset) slices per ``lax.map`` batch (memory bound); 0 = all at once.
-      exact_border: four anchor splats (the LM's cost exactly) or one bilinear splat (approximate
-        in the one-cell band outside the map; module docstring).
+      exact_border: four anchor splats (the LM's cost exactly) or one bilinear splat (default;
+        approximate only for points in the one-cell band outside the map, module docstring; 4×
+        fewer C-channel FFTs: 0.65 s vs 4.5 s at level 0, full resolution, on the 2-core CPU).
+        The refinement that follows uses the exact LM cost either way.
       top_k: candidates (:func:`top_k_minima`) refined by
         :func:`~hiacc_jax.refine.search_and_refine`.
       nms_radius_m, nms_radius_deg: non-maximum suppression box half-sizes in lon/lat metres and
@@ -96,7 +98,7 @@ class SearchConfig:
     heading_step_deg: float = 1.0
     subpixel: int = 1
     chunk: int = 8
-    exact_border: bool = True
+    exact_border: bool = False
     top_k: int = 4
     nms_radius_m: float = 5.0
     nms_radius_deg: float = 10.0

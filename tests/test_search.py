@@ -43,7 +43,8 @@ def test_dense_cost_equals_lm_cost_at_grid_poses(scene, subpixel, use_conf):
     if use_conf:
         rng = np.random.default_rng(3)
         conf = jnp.asarray(rng.uniform(0.2, 1.0, grds[level].shape[:2] + (1,)), jnp.float32)
-    scfg = search.SearchConfig(level=level, subpixel=subpixel, heading_step_deg=2.5)
+    scfg = search.SearchConfig(level=level, subpixel=subpixel, heading_step_deg=2.5,
+                               exact_border=True)
     dc = dense_cost(sats[level], grds[level], K, GRD_HW, EXTENT_M, cfg, scfg, conf)
     assert dc.cost.shape == (9, dc.shift_px.size, dc.shift_px.size)
     inp = lm.prepare_level(sats[level], grds[level], K, GRD_HW, EXTENT_M, cfg, conf)
@@ -63,9 +64,9 @@ def test_approximate_border_is_exact_inside_and_bounded(scene):
     level = 1
     kw = dict(level=level, heading_step_deg=5.0)
     exact = dense_cost(sats[level], grds[level], K, GRD_HW, EXTENT_M, CFG,
-                              search.SearchConfig(**kw))
+                       search.SearchConfig(exact_border=True, **kw))
     approx = dense_cost(sats[level], grds[level], K, GRD_HW, EXTENT_M, CFG,
-                               search.SearchConfig(exact_border=False, **kw))
+                        search.SearchConfig(exact_border=False, **kw))
     both = np.asarray(exact.valid & approx.valid)
     err = np.abs(np.asarray(exact.cost - approx.cost))[both]
     assert np.median(err) < 1e-2
