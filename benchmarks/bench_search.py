@@ -15,7 +15,11 @@ the in-house accept/reject LM (finest level; coarse to fine) and with
 ``optimistix.least_squares(LevenbergMarquardt)`` on the finest level's residual vector: errors,
 steps and wall time per solve.
 
-    PYTHONPATH=. python benchmarks/bench_search.py [timing|accuracy|all] [--runs 3] [--scenes 5]
+``solvers`` — the same comparison on made scenes with the real feature shapes (64 channels at
+the finest level), with time and compiled memory.
+
+    PYTHONPATH=. python benchmarks/bench_search.py [timing|accuracy|solvers|all] [--runs 3]
+        [--scenes 5] [--batches 1 4]
 """
 
 from __future__ import annotations
@@ -165,8 +169,17 @@ def timing(runs, batches=(1, 4)):
           f", p99 {np.quantile(err, 0.99):.2e}, max {err.max():.2e} (cost spread {spread:.3f})")
 
 
+def _optimistix():
+    try:
+        import optimistix
+    except ImportError:  # the comparison is optional once optimistix leaves the dependencies
+        print("optimistix not installed: its rows are skipped")
+        return None
+    return optimistix
+
+
 def accuracy(n_scenes):
-    import optimistix as optx
+    optx = _optimistix()
 
     from tests.search_scenes import consistent_scene, pooled_scene
 
@@ -202,9 +215,10 @@ def accuracy(n_scenes):
     solvers = {
         "in-house LM, finest level": inhouse(refine.RefineConfig()),
         "in-house LM, levels 0-1-2": inhouse(refine.RefineConfig(levels=(0, 1, 2))),
-        "optimistix LM rtol=atol=1e-4": optimistix_lm(1e-4, 1e-4),
-        "optimistix LM rtol=atol=1e-6": optimistix_lm(1e-6, 1e-6),
     }
+    if optx is not None:
+        solvers["optimistix LM rtol=atol=1e-4"] = optimistix_lm(1e-4, 1e-4)
+        solvers["optimistix LM rtol=atol=1e-6"] = optimistix_lm(1e-6, 1e-6)
     full = {"cand. L1 x10, winner L2 (default)": sr(refine.RefineConfig()),
             "every candidate on L2": sr(refine.RefineConfig(candidate_levels=None)),
             "every candidate on 0-1-2": sr(refine.RefineConfig(levels=(0, 1, 2),
@@ -239,9 +253,60 @@ def accuracy(n_scenes):
                   f"{np.median([r[1] for r in rs]):>6.0f} {np.median([r[2] for r in rs]):>7.3f}")
 
 
+def solvers(n_scenes, runs):
+    """In-house accept/reject LM vs optimistix.least_squares(LevenbergMarquardt) on the finest
+    level of made scenes with the real feature shapes (level 2: 128x512 ground, 64 channels),
+    from priors 2 m / 2 m / 3° off; one sample per call, jitted."""
+    optx = _optimistix()
+
+    sats, grds, poses = scene_features(n_scenes, seed=3)
+    rng = np.random.default_rng(5)
+    start = poses + rng.choice([-1.0, 1.0], poses.shape) * np.array([2.0, 2.0, 3.0])
+    x0s = jnp.asarray(Pose.from_array(start).to_normalized(SCALE), jnp.float32)
+    rcfg = refine.RefineConfig()
+
+    def inp_of(s, g):
+        return refine.prepare_inputs({2: s}, {2: g}, K_IMAGE, IMAGE_HW, EXTENT_M, CFG, (2,))
+
+    def inhouse(s, g, x0):
+        r = refine.refine(x0, inp_of(s, g), CFG, rcfg)
+        return r.pose_norm, r.n_steps
+
+    def make_optx(tol):
+        solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
+
+        def f(s, g, x0):
+            inp = inp_of(s, g)[2]
+            sol = optx.least_squares(lambda x, _: refine.residual_vector(x, inp, CFG), solver,
+                                     x0, max_steps=100, throw=False)
+            return sol.value, sol.stats["num_steps"]
+        return f
+
+    print(f"\nsolvers, level 2 (128x512 ground, 64 ch), {n_scenes} made scenes, from 2m/2m/3°")
+    print(f"{'solver':<34} {'max lon/lat m':>13} {'max deg':>8} {'steps':>6} {'time s':>7}"
+          f" {'temp MiB':>9}")
+    entries = [("in-house accept/reject LM", inhouse)]
+    if optx is not None:
+        entries += [("optimistix LM rtol=atol=1e-4", make_optx(1e-4)),
+                    ("optimistix LM rtol=atol=1e-6", make_optx(1e-6))]
+    for name, fn in entries:
+        c, mib = compiled(fn, sats[2][0], grds[2][0], x0s[0])
+        errs, steps, times = [], [], []
+        for b in range(n_scenes):
+            args = (sats[2][b], grds[2][b], x0s[b])
+            times.append(timed(c, *args, runs=runs))
+            xi, n = c(*args)
+            errs.append(np.abs(np.asarray(Pose.from_normalized(xi, SCALE).as_array()) - poses[b]))
+            steps.append(int(n))
+        e = np.stack(errs)
+        print(f"{name:<34} {e[:, :2].max():>13.3f} {e[:, 2].max():>8.3f} "
+              f"{np.median(steps):>6.0f} {np.median(times):>7.3f} {mib:>9.1f}", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", nargs="?", choices=("timing", "accuracy", "all"), default="all")
+    ap.add_argument("part", nargs="?", choices=("timing", "accuracy", "solvers", "all"),
+                    default="all")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--scenes", type=int, default=5)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4])
@@ -252,6 +317,8 @@ def main(argv=None):
         timing(args.runs, tuple(args.batches))
     if args.part in ("accuracy", "all"):
         accuracy(args.scenes)
+    if args.part in ("solvers", "all"):
+        solvers(args.scenes, args.runs)
 
 
 if __name__ == "__main__":
