@@ -18,8 +18,9 @@ level from the previous one's result.
 solvers such as ``optimistix.least_squares``; ``Σ residual² = cost``).
 
 :func:`search_and_refine` is the whole pipeline for one sample: the dense cost
-(:func:`hiacc_jax.search.dense_cost`) → its top-k distinct minima → each refined → the lowest
-final cost (at the finest refined level) wins.
+(:func:`hiacc_jax.search.dense_cost`) → its top-k distinct minima → each refined on the candidate
+levels (default level 1, ``candidate_max_steps``) → the lowest cost there wins → the winner is
+refined on ``RefineConfig.levels`` (default the finest) until converged.
 """
 
 from __future__ import annotations
@@ -250,7 +251,8 @@ def prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm
 def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg: LMConfig,
                       search_cfg: search.SearchConfig, refine_cfg: RefineConfig,
                       grd_confs=None) -> SearchResult:
-    """Dense search → top-k distinct minima → each refined → lowest final cost wins (one sample).
+    """Dense search → top-k distinct minima → each refined (candidate levels) → the lowest cost
+    wins → the winner refined on the final levels (one sample; module docstring).
 
     Args:
       sat_feats, grd_feats: per-level features (sequence indexed by level or ``{level: array}``):

@@ -10,7 +10,7 @@ import pytest
 from hiacc_jax import lm, refine, search
 from hiacc_jax.config import LMConfig
 from hiacc_jax.pose import Pose, PoseScale
-from tests.search_scenes import EXTENT_M, consistent_scene
+from tests.search_scenes import EXTENT_M, consistent_scene, pooled_scene
 
 CFG = LMConfig()
 SCALE = PoseScale.of(CFG)
@@ -21,8 +21,8 @@ def _poses(n, seed):
     return np.stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(-10, 10, n)], -1)
 
 
-def _stacked_scenes(sat_side, grd_hw, poses):
-    scenes = [consistent_scene(sat_side, grd_hw, tuple(p), seed=i) for i, p in enumerate(poses)]
+def _stacked_scenes(sat_side, grd_hw, poses, make=consistent_scene):
+    scenes = [make(sat_side, grd_hw, tuple(p), seed=i) for i, p in enumerate(poses)]
     sats = [jnp.stack([s[0][lvl] for s in scenes]) for lvl in range(3)]
     grds = [jnp.stack([s[1][lvl] for s in scenes]) for lvl in range(3)]
     return sats, grds, scenes[0][2]
@@ -32,9 +32,9 @@ def _errors(pose: Pose, truth):
     return np.abs(np.stack([np.asarray(x) for x in pose], -1) - truth)
 
 
-def _recover(sat_side, grd_hw, search_level, n=10, seed=1):
+def _recover(sat_side, grd_hw, search_level, n=10, seed=1, make=consistent_scene):
     truth = _poses(n, seed)
-    sats, grds, K = _stacked_scenes(sat_side, grd_hw, truth)
+    sats, grds, K = _stacked_scenes(sat_side, grd_hw, truth, make)
     scfg = search.SearchConfig(level=search_level)
     rcfg = refine.RefineConfig()
     run = jax.jit(jax.vmap(
@@ -57,9 +57,11 @@ def test_search_and_refine_recovers_poses_anywhere_in_region():
 
 
 @pytest.mark.slow
-def test_search_and_refine_full_resolution():
-    """Sat 512², ground 256×1024, searched on the coarsest level (64², 1.57 m cells)."""
-    truth, r = _recover(512, (256, 1024), search_level=0)
+@pytest.mark.parametrize("make", [consistent_scene, pooled_scene], ids=["consistent", "pooled"])
+def test_search_and_refine_full_resolution(make):
+    """Sat 512², ground 256×1024, searched on the coarsest level (64², 1.57 m cells); also the
+    render-then-pool scene of tests/lm_scenes.py (its cost minimum is not exactly the truth)."""
+    truth, r = _recover(512, (256, 1024), search_level=0, make=make)
     err = _errors(r.pose, truth)
     assert np.all(err[:, :2] <= 0.2) and np.all(err[:, 2] <= 0.2), err
 
