@@ -79,6 +79,8 @@ class SearchConfig:
       heading_step_deg: heading grid step, degrees.
       subpixel: translation step = ``1/subpixel`` cell of the level (``k²`` correlations/heading).
       chunk: (heading, sub-offset) slices per ``lax.map`` batch (memory bound); 0 = all at once.
+        Default 1: measured fastest on the 2-core CPU (level 0, full resolution: 0.21 s and
+        35 MiB temp at 1, 0.42 s / 301 MiB at 8, 0.54 s / 414 MiB all at once).
       exact_border: four anchor splats (the LM's cost exactly) or one bilinear splat (default;
         approximate only for points in the one-cell band outside the map, module docstring; 4×
         fewer C-channel FFTs: 0.65 s vs 4.5 s at level 0, full resolution, on the 2-core CPU).
@@ -97,7 +99,7 @@ class SearchConfig:
     level: int = 0
     heading_step_deg: float = 1.0
     subpixel: int = 1
-    chunk: int = 8
+    chunk: int = 1
     exact_border: bool = False
     top_k: int = 4
     nms_radius_m: float = 5.0
