@@ -19,7 +19,7 @@ LAYERS = (
     ("config", "pose", "io"),
     ("geometry", "warp"),
     ("projection", "lm"),
-    ("search", "solvers"),
+    ("search", "refine", "solvers"),
     ("losses",),
     ("models",),
     ("parallel", "checkpoints"),
