@@ -9,6 +9,8 @@ directories, checkpoints and exported localizers alike.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -30,6 +32,44 @@ LR_SCHEDULES = ("constant", "reference")
 UNET_VARIANTS = ("reference", "default")
 UNET_LAYOUTS = ("auto", "NHWC", "NCHW")
 UNET_PRECISIONS = ("default", "high", "highest")
+
+
+def _parse_interval(spec: str):
+    lo_c, body, hi_c = spec[0], spec[1:-1], spec[-1]
+    if lo_c not in "[(" or hi_c not in "])":
+        raise ValueError(f"bad interval {spec!r}")
+    lo, hi = (float(x) for x in body.split(","))
+    return lo, hi, lo_c == "[", hi_c == "]"
+
+
+def check_numeric_fields(obj, ranges: Mapping[str, str] | None = None) -> None:
+    """Reject non-finite and out-of-range numeric fields of the config dataclass ``obj``.
+
+    Every field annotated ``float`` or ``int`` must be a finite real number (NaN/inf never pass:
+    ``x <= 0`` alone misses NaN); ``ranges`` maps field names to intervals such as ``"(0, inf)"``
+    or ``"[0, 1)"``. A ValueError names the class, the field and the value."""
+    cls = type(obj).__name__
+    hints = typing.get_type_hints(type(obj))
+    ranges = dict(ranges or {})
+    for f in dataclasses.fields(obj):
+        hint = hints.get(f.name)
+        if hint not in (float, int):
+            continue
+        v = getattr(obj, f.name)
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise ValueError(f"{cls}.{f.name} must be a number, got {v!r}")
+        if not math.isfinite(float(v)):
+            raise ValueError(f"{cls}.{f.name} must be finite, got {v!r}")
+        if hint is int and float(v) != int(v):
+            raise ValueError(f"{cls}.{f.name} must be an integer, got {v!r}")
+        spec = ranges.pop(f.name, None)
+        if spec is not None:
+            lo, hi, lo_in, hi_in = _parse_interval(spec)
+            ok = (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
+            if not ok:
+                raise ValueError(f"{cls}.{f.name} must be in {spec}, got {v!r}")
+    if ranges:
+        raise ValueError(f"{cls}: ranges given for unknown numeric fields {sorted(ranges)}")
 
 
 @dataclass(frozen=True)
@@ -105,6 +145,19 @@ class LMConfig:
     remat_steps: bool = False
 
     def __post_init__(self):
+        check_numeric_fields(
+            self,
+            {
+                "n_iters": "[1, inf)",
+                "damping_value": "[0, inf)",
+                "residual_row_start": "[0, 1)",
+                "reset_bound": "(0, inf)",
+                "shift_range_lon_m": "[0, inf)",
+                "shift_range_lat_m": "[0, inf)",
+                "rotation_range_deg": "[0, 180]",
+                "camera_height_m": "(0, inf)",
+            },
+        )
         for name, allowed in (
             ("schedule", SCHEDULES),
             ("damping", DAMPINGS),
@@ -218,6 +271,7 @@ class UNetConfig:
     overhead_reshape: bool = False
 
     def __post_init__(self):
+        check_numeric_fields(self)
         if not isinstance(self.overhead_reshape, bool):
             raise ValueError(
                 f"UNetConfig.overhead_reshape must be a bool, got {self.overhead_reshape!r}"
@@ -329,6 +383,7 @@ class ModelConfig:
     projection: str = "s2gp_homography"
 
     def __post_init__(self):
+        check_numeric_fields(self, {"sat_extent_m": "(0, inf)"})
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ModelConfig.optimizer={self.optimizer!r} is not one of {OPTIMIZERS}")
         if self.projection not in PROJECTIONS:
@@ -396,6 +451,15 @@ class DataConfig:
     preset: str = "default"
     num_workers: int = 2
 
+    def __post_init__(self):
+        check_numeric_fields(self, {"sat_side_px": "[1, inf)", "num_workers": "[0, inf)"})
+        hw = tuple(self.grd_hw)
+        if len(hw) != 2 or any(
+            isinstance(x, bool) or not isinstance(x, numbers.Integral) or x < 1 for x in hw
+        ):
+            raise ValueError(f"DataConfig.grd_hw must be two integers >= 1, got {self.grd_hw!r}")
+        object.__setattr__(self, "grd_hw", tuple(int(x) for x in hw))
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -443,6 +507,26 @@ class TrainConfig:
     log_every_steps: int = 10
 
     def __post_init__(self):
+        check_numeric_fields(
+            self,
+            {
+                "seed": "[0, inf)",
+                "learning_rate": "(0, inf)",
+                "beta1": "[0, 1)",
+                "beta2": "[0, 1)",
+                "eps": "[0, inf)",
+                "val_fraction": "(0, 1)",
+                "val_max_samples": "[0, inf)",
+                "max_steps": "[0, inf)",
+                "max_train_seconds": "[0, inf)",
+                "batch_size": "[1, inf)",
+                "epochs": "[1, inf)",
+                "checkpoint_every_steps": "[1, inf)",
+                "keep_checkpoints": "[1, inf)",
+                "eval_batch_size": "[1, inf)",
+                "log_every_steps": "[1, inf)",
+            },
+        )
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainConfig.lr_schedule={self.lr_schedule!r} not in {LR_SCHEDULES}")
         if self.loss_form not in LOSS_FORMS:

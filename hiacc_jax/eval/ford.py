@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hiacc_jax.config import ModelConfig
+from hiacc_jax.config import ModelConfig, check_numeric_fields
 from hiacc_jax.data import ford as F
 from hiacc_jax.data.ford_rectify import FordLevelCamera
 from hiacc_jax.eval.prediction import ModelInputs, reader_ranges
@@ -62,6 +62,15 @@ class FordConfig:
     reader_sat_side_px: int = F.FORD_SAT_SIDE_PX
 
     def __post_init__(self):
+        check_numeric_fields(
+            self,
+            {
+                "max_train_samples": "[0, inf)",
+                "max_test_samples": "[0, inf)",
+                "val_gap_frames": "[0, inf)",
+                "reader_sat_side_px": "[8, inf)",
+            },
+        )
         for name in ("train_logs", "test_logs"):
             logs = getattr(self, name)
             if isinstance(logs, str) or not all(isinstance(x, str) and x for x in logs):

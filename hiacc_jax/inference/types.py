@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hiacc_jax.config import check_numeric_fields
 from hiacc_jax.lm import describe_status
 from hiacc_jax.pose import POSE_ORDER, Pose
 
@@ -41,6 +42,14 @@ class InferenceOptions:
     covariance_scale: float = 1.0
 
     def __post_init__(self):
+        check_numeric_fields(
+            self,
+            {
+                "tolerance_m": "[0, inf)",
+                "tolerance_deg": "[0, inf)",
+                "covariance_scale": "(0, inf)",
+            },
+        )
         starts = tuple(tuple(float(x) for x in s) for s in self.starts)
         if any(len(s) != 3 for s in starts):
             raise ValueError(
