@@ -3,17 +3,24 @@
 A run directory holds ``config.json`` (the resolved config, written first and atomically),
 ``checkpoints/<step>`` (the last ``keep`` training states) and ``best/<step>`` (the state with the
 lowest validation loss), each an orbax composite of ``state`` (the train state pytree) and
-``meta`` (JSON: step, epoch, position, steps_per_epoch, val_loss), and ``train_log.jsonl``. A run
-holding a different config is never overwritten; an existing one is continued only on request.
-This module knows nothing of the optimizer: a resume restores into the caller's state template,
-and :func:`load_run_params` restores the parameters alone.
+``meta`` (JSON: step, epoch, position, steps_per_epoch, validated, val_loss), and
+``train_log.jsonl``. A run holding a different config is never overwritten; an existing one is
+continued only on request. This module knows nothing of the optimizer: a resume restores into the
+caller's state template, and :func:`load_run_params` restores the parameters alone.
+
+A checkpoint that cannot be read (a truncated TensorStore file, an emptied metadata JSON) is
+skipped with a warning naming it: the newest *intact* one is used (:func:`restore_checkpoint`,
+:func:`load_run_params`); a resume moves the broken ones to ``<run>/broken/`` so that the step can
+be saved again. No intact checkpoint at all is an error naming the run.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+import shutil
+import warnings
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -76,22 +83,62 @@ def save_checkpoint(mngr, state: Any, meta: dict) -> None:
     mngr.wait_until_finished()
 
 
-def restore_checkpoint(mngr, template: Any, step: int | None = None):
-    """(state, meta) of ``step`` (default the latest) restored into ``template``'s structure and
-    shardings, or None when the manager holds no checkpoint."""
+class BrokenCheckpointWarning(UserWarning):
+    """A checkpoint could not be read and was skipped (the message names it)."""
+
+
+def _newest_intact(mngr, read: Callable[[int], Any], what: str, quarantine: bool = False):
+    """``(step, read(step))`` of the newest checkpoint of ``mngr`` that ``read`` can load, or
+    None when it holds none; unreadable ones are skipped with a :class:`BrokenCheckpointWarning`
+    (and moved to ``<run>/broken/`` when ``quarantine``). None intact: a ValueError naming
+    ``what``."""
+    steps = sorted(mngr.all_steps(), reverse=True)
+    broken = []
+    for step in steps:
+        path = Path(mngr.directory) / str(step)
+        try:
+            got = read(step)
+        except Exception as exc:  # orbax/TensorStore/JSON errors of every kind
+            broken.append(path)
+            msg = f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc})"
+            if quarantine:
+                dest = path.parent.parent / "broken" / f"{path.parent.name}-{step}"
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(path), str(dest))
+                mngr.reload()
+                msg += f"; moved to {dest}"
+            warnings.warn(msg + "; using the next older one", BrokenCheckpointWarning, stacklevel=3)
+            continue
+        return step, got
+    if broken:
+        raise ValueError(
+            f"{what}: no intact checkpoint under {mngr.directory} "
+            f"(unreadable: {', '.join(str(p) for p in broken)})"
+        )
+    return None
+
+
+def restore_checkpoint(mngr, template: Any, step: int | None = None, *, quarantine: bool = False):
+    """(state, meta) of ``step`` (default: the newest intact one, see the module docstring)
+    restored into ``template``'s structure and shardings, or None when the manager holds no
+    checkpoint. ``quarantine`` moves unreadable ones to ``<run>/broken/`` (a resume does)."""
     import orbax.checkpoint as ocp
 
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        return None
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    got = mngr.restore(
-        step,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-        ),
-    )
-    return got["state"], dict(got["meta"])
+
+    def read(s):
+        got = mngr.restore(
+            s,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
+        return got["state"], dict(got["meta"])
+
+    if step is not None:
+        return read(step)
+    got = _newest_intact(mngr, read, str(Path(mngr.directory).parent), quarantine)
+    return None if got is None else got[1]
 
 
 def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[Any, dict]:
@@ -118,11 +165,17 @@ def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[An
         restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
         partial_restore=True,
     )
+
+    def read(mngr):
+        # (the meta too: a checkpoint whose metadata is broken counts as broken)
+        return lambda s: mngr.restore(
+            s, args=ocp.args.Composite(state=restore, meta=ocp.args.JsonRestore())
+        )
+
     for mngr in [{"best": best, "latest": latest}[name] for name in order]:
-        step = mngr.latest_step()
-        if step is not None:
-            got = mngr.restore(step, args=ocp.args.Composite(state=restore))
-            return got["state"]["params"], record
+        got = _newest_intact(mngr, read(mngr), f"run {run} ({which!r})")
+        if got is not None:
+            return got[1]["state"]["params"], record
     raise FileNotFoundError(f"{run}: no checkpoint under checkpoints/ or best/")
 
 
@@ -164,8 +217,10 @@ def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -
     """Create or check the run directory; returns True when an existing run is continued.
 
     A new directory gets ``config.json`` (atomically). An existing run is continued only with
-    ``resume=True`` and only if its config equals ``record`` up to :data:`RUNTIME_KEYS`; otherwise
-    a ValueError names the differing keys. Nothing already written is ever replaced.
+    ``resume=True`` and only if its config equals ``record`` up to :data:`RUNTIME_KEYS`;
+    otherwise a ValueError names the differing keys. Nothing already written is ever replaced.
+    The resume counter is bumped by :func:`mark_resumed` once the resume has really started (its
+    checkpoint restored).
     """
     run = Path(run_dir)
     old = read_run_config(run)
@@ -189,10 +244,55 @@ def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -
             f"run directory {run} already holds a run; pass --resume (resume=True) "
             "to continue it or choose another --run-dir"
         )
+    return True
+
+
+def mark_resumed(run_dir: str | os.PathLike, record: dict) -> None:
+    """Write ``record`` (the runtime keys as now given) to ``config.json`` with the resume
+    counter of the run's old one plus one."""
+    run = Path(run_dir)
+    old = read_run_config(run) or {}
     merged = dict(record)
     merged["resumed"] = int(old.get("resumed", 0)) + 1
     atomic_write_text(run / CONFIG_FILE, json.dumps(merged, indent=2) + "\n")
-    return True
+
+
+def remove_failed_start(run_dir: str | os.PathLike, created: bool) -> None:
+    """Undo a first start that failed before its first checkpoint: remove ``config.json``,
+    ``splits/``, the log and the (empty) checkpoint folders, and the run directory itself when
+    the start ``created`` it and it is now empty. Anything else found there is left alone."""
+    run = Path(run_dir)
+    for name in (CONFIG_FILE, LOG_FILE):
+        if (run / name).is_file():
+            (run / name).unlink()
+    shutil.rmtree(run / "splits", ignore_errors=True)
+    for sub in ("checkpoints", "best"):
+        d = run / sub
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+    if created and run.is_dir() and not any(run.iterdir()):
+        run.rmdir()
+
+
+def truncate_log(path: Path, last_step: int, drop_validation: bool = False) -> None:
+    """Keep only the lines of ``train_log.jsonl`` up to ``last_step`` (a resume from the
+    checkpoint of that step redoes the steps after it; their old lines would repeat), without the
+    validation line of ``last_step`` itself when ``drop_validation`` (it is redone). A torn last
+    line (a kill mid-write) is dropped too."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if not isinstance(entry, dict) or int(entry.get("step", 0)) > last_step:
+            continue
+        if drop_validation and "val" in entry and int(entry["step"]) == last_step:
+            continue
+        keep.append(line)
+    atomic_write_text(path, "".join(x + "\n" for x in keep))
 
 
 def append_log(path: Path, entry: dict) -> None:
@@ -206,11 +306,15 @@ __all__ = [
     "CONFIG_FILE",
     "LOG_FILE",
     "RUNTIME_KEYS",
+    "BrokenCheckpointWarning",
     "append_log",
     "load_run_params",
     "managers",
+    "mark_resumed",
     "prepare_run_dir",
     "read_run_config",
+    "remove_failed_start",
     "restore_checkpoint",
     "save_checkpoint",
+    "truncate_log",
 ]

@@ -53,10 +53,13 @@ from hiacc_jax.checkpoints import (
     LOG_FILE,
     append_log,
     managers,
+    mark_resumed,
     prepare_run_dir,
     read_run_config,
+    remove_failed_start,
     restore_checkpoint,
     save_checkpoint,
+    truncate_log,
 )
 from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, to_dict
 from hiacc_jax.eval.ford import FordConfig
@@ -75,6 +78,19 @@ from hiacc_jax.train_data import epoch_batches, ford_training_datasets, training
 
 # ----------------------------------------------------------------------------------------------
 # State, optimizer, step
+
+#: Bits of the step's ``nonfinite`` metric (computed inside the jitted step, checked every step).
+NONFINITE_LOSS, NONFINITE_GRADS, NONFINITE_PARAMS = 1, 2, 4
+
+
+class NonFiniteTrainingError(FloatingPointError):
+    """The loss, the gradients or the parameters of a training step became NaN/inf; training
+    stopped before anything of that step was saved (``best/`` and the checkpoints stay finite)."""
+
+
+def describe_nonfinite(bits: int) -> list[str]:
+    names = ((NONFINITE_LOSS, "loss"), (NONFINITE_GRADS, "gradients"), (NONFINITE_PARAMS, "params"))
+    return [name for bit, name in names if bits & bit]
 
 
 class TrainState(struct.PyTreeNode):
@@ -142,8 +158,10 @@ def make_train_step(
 
     ``batch``: dict of ``sat (B, A, A, 3)``, ``grd (B, H, W, 3)``, ``K (B, 3, 3)``, ``pose (B, 3)``
     (normalised labels), on the devices (batch-sharded over ``mesh`` when given).
-    ``metrics``: ``loss``, ``grad_norm``, ``lr`` and the final pose's mean absolute errors
-    ``lat_m``, ``lon_m``, ``heading_deg`` (scalars).
+    ``metrics``: ``loss``, ``grad_norm``, ``lr``, the final pose's mean absolute errors
+    ``lat_m``, ``lon_m``, ``heading_deg`` (scalars) and ``nonfinite`` (int32 bits
+    :data:`NONFINITE_LOSS` | :data:`NONFINITE_GRADS` | :data:`NONFINITE_PARAMS`: which of them is
+    not finite after the update; 0 normally).
 
     The learning rate lives in the state, so the compiled step depends only on the model, the loss
     form, remat, Adam's β/ε and the mesh: steps for equal settings are shared (one compilation per
@@ -182,9 +200,19 @@ def _build_train_step(model_config: ModelConfig, remat: bool, loss_form: str, tx
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         err = jnp.mean(jnp.abs(pose - batch["pose"]), axis=0) * scale
+        grad_norm = optax.tree.norm(grads)
+        params_finite = jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)])
+        )
+        nonfinite = (
+            jnp.where(jnp.isfinite(loss), 0, NONFINITE_LOSS)
+            | jnp.where(jnp.isfinite(grad_norm), 0, NONFINITE_GRADS)
+            | jnp.where(params_finite, 0, NONFINITE_PARAMS)
+        ).astype(jnp.int32)
         out = {
             "loss": loss,
-            "grad_norm": optax.tree.norm(grads),
+            "grad_norm": grad_norm,
+            "nonfinite": nonfinite,
             "lr": state.opt_state.hyperparams["learning_rate"],
             "lon_m": err[0],
             "lat_m": err[1],
@@ -285,8 +313,32 @@ def train(
         "train": to_dict(cfg),
         **dict(extra_record or {}),
     }
+    created = not run.exists()
     continuing = prepare_run_dir(run, record, resume=resume)
+    saved = [False]  # a first start that fails before its first checkpoint is undone
+    try:
+        return _train_loop(
+            model_config,
+            data,
+            cfg,
+            run,
+            record,
+            continuing,
+            mesh,
+            progress,
+            on_step,
+            datasets,
+            saved,
+        )
+    except BaseException:
+        if not continuing and not saved[0]:
+            remove_failed_start(run, created)
+        raise
 
+
+def _train_loop(
+    model_config, data, cfg, run, record, continuing, mesh, progress, on_step, datasets, saved
+) -> TrainResult:
     build = training_datasets if datasets is None else datasets
     train_ds, val_ds = build(model_config, data, cfg, run / "splits")
     steps_per_epoch = len(train_ds) // cfg.batch_size
@@ -300,8 +352,10 @@ def train(
     latest, best = managers(run, cfg.keep_checkpoints)
     state = replicate_state(init_train_state(model_config, cfg, tx), mesh)
     best_val, best_step = math.inf, -1
+    log_path = run / LOG_FILE
+    pending_validation = False
     if continuing:
-        got = restore_checkpoint(latest, state)
+        got = restore_checkpoint(latest, state, quarantine=True)
         if got is not None:
             state, meta = got
             state = replicate_state(state, mesh)
@@ -310,40 +364,65 @@ def train(
                     f"{run}: checkpoint has steps_per_epoch "
                     f"{meta.get('steps_per_epoch')}, the data now gives {steps_per_epoch}"
                 )
-        got_best = restore_checkpoint(best, state)
+            # An epoch-end checkpoint written before its validation finished (or by an older
+            # version that saved before validating) is validated again.
+            pending_validation = int(meta["step"]) % steps_per_epoch == 0 and not meta.get(
+                "validated", False
+            )
+        got_best = restore_checkpoint(best, state, quarantine=True)
         if got_best is not None:
             best_val = float(got_best[1]["val_loss"])
             best_step = int(got_best[1]["step"])
+            # (a best step after the restored one: the kill came between its best/ and
+            # checkpoints/ saves; the redone validation gives the same loss and keeps it)
+        truncate_log(log_path, int(state.step), drop_validation=pending_validation)
+        mark_resumed(run, record)
 
     step_fn = make_train_step(model_config, cfg, mesh=mesh)
     forward = make_forward(model_config, mesh)
-    log_path = run / LOG_FILE
     history: list[dict] = []
     t_start = time.perf_counter()
     step = int(state.step)
     stopped = "finished"
 
-    def meta_for(val_loss=None):
+    def meta_for(val_loss=None, validated=False):
         m = {
             "step": int(state.step),
             "epoch": int(state.step) // steps_per_epoch,
             "position": int(state.step) % steps_per_epoch,
             "steps_per_epoch": steps_per_epoch,
+            "validated": bool(validated),
         }
         if val_loss is not None:
             m["val_loss"] = float(val_loss)
         return m
 
+    def save_latest(validated=False):
+        save_checkpoint(latest, state, meta_for(validated=validated))
+        saved[0] = True
+
     def run_validation():
         nonlocal best_val, best_step
         summary = validate(state.params, model_config, val_ds, cfg, mesh, forward, progress)
         entry = {"step": int(state.step), "val": summary}
-        append_log(log_path, entry)
-        history.append(entry)
         if summary["loss"] < best_val:
             best_val, best_step = summary["loss"], int(state.step)
-            save_checkpoint(best, state, meta_for(summary["loss"]))
+            save_checkpoint(best, state, meta_for(summary["loss"], validated=True))
+            saved[0] = True
+        append_log(log_path, entry)
+        history.append(entry)
         return summary
+
+    def validate_and_save(replace=False):
+        # Validation first, then the checkpoint that records it: a kill during the validation
+        # resumes from an earlier checkpoint and redoes it.
+        run_validation()
+        if replace and int(state.step) in latest.all_steps():
+            latest.delete(int(state.step))  # the same state, now recorded as validated
+        save_latest(validated=True)
+
+    if pending_validation:
+        validate_and_save(replace=True)
 
     bar = None
     if progress:
@@ -374,6 +453,15 @@ def train(
                 batch = shard_batch(host, mesh)
                 state, m = step_fn(state, batch)
                 step += 1
+                bad = int(m["nonfinite"])
+                if bad:
+                    raise NonFiniteTrainingError(
+                        f"{run}: step {step} (epoch {epoch}): the "
+                        f"{' and '.join(describe_nonfinite(bad))} became non-finite "
+                        f"(learning rate {float(m['lr']):g}); stopped without saving this step. "
+                        f"Last checkpoint: {latest.latest_step()}, best: {best.latest_step()} "
+                        "(both finite)"
+                    )
                 if step % cfg.log_every_steps == 0 or step == total:
                     m = {key: float(v) for key, v in jax.device_get(m).items()}
                     # Throughput over the steps since the last log line (data loading and, for
@@ -398,8 +486,8 @@ def train(
                         )
                 if bar is not None:
                     bar.update(1)
-                if step % cfg.checkpoint_every_steps == 0:
-                    save_checkpoint(latest, state, meta_for())
+                if step % cfg.checkpoint_every_steps == 0 and step % steps_per_epoch != 0:
+                    save_latest()  # (an epoch end is saved after its validation)
                 if on_step is not None:
                     on_step(step, m)
                 if cfg.max_train_seconds and time.perf_counter() - t_start > cfg.max_train_seconds:
@@ -408,8 +496,7 @@ def train(
             if stopped == "time":
                 break
             if step % steps_per_epoch == 0:
-                save_checkpoint(latest, state, meta_for())
-                run_validation()
+                validate_and_save()
         if (
             stopped == "finished"
             and cfg.max_steps
@@ -417,9 +504,10 @@ def train(
         ):
             stopped = "max_steps"
         if step % steps_per_epoch != 0 or stopped == "time":
-            save_checkpoint(latest, state, meta_for())
             if best_step != step:
-                run_validation()
+                validate_and_save()
+            else:
+                save_latest(validated=True)
     finally:
         if bar is not None:
             bar.close()
