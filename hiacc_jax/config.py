@@ -88,8 +88,9 @@ class LMConfig:
       0.78 m / 0.39 m / 0.20 m off at levels 0/1/2 (spec §14.2).
     * ``border="clean"``: bilinear sampling interpolates on the last row/column instead of
       returning 0 there (spec §14.3).
-    * ``reset="prior"``: a shift that leaves ``±reset_bound`` is put back to the prior
-      deterministically instead of to a fresh random draw (spec §14.4).
+    * ``reset="clip"``, ``reset_bound=1``, ``reset_heading=True``: a shift or heading that
+      leaves the search region (``|ξ| > 1``) is clipped to its edge, deterministically, instead of
+      a fresh random draw for shifts beyond ±2.5 and no bound on the heading (spec §14.4).
 
     Attributes:
       levels: feature levels used, coarse to fine (indices into the feature lists).
@@ -105,7 +106,11 @@ class LMConfig:
       renormalize: re-normalise projected and ground features over the used rows (spec §7.1-2).
       reset: what happens to a shift outside ``(−reset_bound, reset_bound)`` after a step:
         ``"reference"`` a U(−1, 1) draw (injectable), ``"prior"`` the initial value, ``"clip"``
-        clipped to the bound, ``"none"`` left alone.
+        clipped to the bound (``|ŝ| > bound`` only), ``"none"`` left alone.
+      reset_bound: in normalised units; the default 1 is the search region (the shift ranges),
+        so a default estimate never leaves it; the reference's 2.5 (50 m) lets it.
+      reset_heading: apply the rule to the heading too (``"clip"``: clipped to ±``reset_bound``;
+        ``"prior"``/``"reference"``: the initial heading); the reference never bounds it.
       intrinsics: ``"per_sample"`` or ``"reference"`` (the hard-coded 256×1024 KITTI K).
       jacobian: how JᵀWJ and JᵀWe are formed; both give the same numbers up to float rounding.
         ``"fused"`` (default): 9 per-pixel channel sums from the sampler's value and spatial
@@ -130,8 +135,9 @@ class LMConfig:
     use_confidence: bool = False
     residual_row_start: float = 0.5
     renormalize: bool = True
-    reset: str = "prior"
-    reset_bound: float = 2.5
+    reset: str = "clip"
+    reset_bound: float = 1.0
+    reset_heading: bool = True
     border: str = "clean"
     satellite_origin: str = "center"
     intrinsics: str = "per_sample"
@@ -196,6 +202,8 @@ class LMConfig:
             satellite_origin="reference",
             border="reference",
             reset="reference",
+            reset_bound=2.5,
+            reset_heading=False,
         )
         base.update(overrides)
         return cls(**base)
@@ -230,7 +238,9 @@ DEFAULT_FIXES = {
     "cell_center_intrinsics": "pixel-centre-consistent K scaling to feature levels (spec §14.2)",
     "satellite_origin": "prior position at the map centre (A-1)/2, not A/2 (spec §14.2)",
     "border": "bilinear sampling valid on the last row/column (spec §14.3)",
-    "reset": "deterministic reset to the prior instead of a random draw (spec §14.4)",
+    "reset": "shifts clipped at the search region instead of a random draw (spec §14.4)",
+    "reset_bound": "the bound is the search region (±1), not ±2.5 (50 m)",
+    "reset_heading": "the heading is bounded to the search region too",
 }
 
 

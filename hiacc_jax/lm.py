@@ -38,11 +38,14 @@ from hiacc_jax.pose import Pose, PoseScale
 # Status bits (OR-ed over steps in LMResult.status).
 STATUS_OK = 0
 STATUS_NO_VALID_PIXELS = 1  #: no used ground pixel projected inside the satellite map at a step
-STATUS_DEGENERATE = 2  #: the damped system was singular; the step was skipped
+#: the damped system was singular, or the cost does not depend on the pose (the used ground
+#: features are all zero, e.g. an all-black image); the step was skipped
+STATUS_DEGENERATE = 2
 STATUS_NONFINITE = 4  #: features or the system contained NaN/inf; the step was skipped
 STATUS_RESET = 8  #: a shift left ±reset_bound and was reset
 STATUS_INVALID_INIT = 16  #: the initial pose was not finite; the prior (0) was used instead
 STATUS_LEFT_MAP = 32  #: the final camera position lies outside the satellite map
+STATUS_LEFT_REGION = 64  #: the final pose lies outside the search region (|ξ| > 1, active DoF)
 
 STATUS_NAMES = {
     STATUS_NO_VALID_PIXELS: "no_valid_pixels",
@@ -51,6 +54,7 @@ STATUS_NAMES = {
     STATUS_RESET: "reset",
     STATUS_INVALID_INIT: "invalid_init",
     STATUS_LEFT_MAP: "left_map",
+    STATUS_LEFT_REGION: "left_region",
 }
 
 
@@ -243,7 +247,10 @@ def lm_step(pose_norm, inp: LevelInputs, cfg: LMConfig, damping_param, reset_dra
     finite = jnp.all(jnp.isfinite(Hd)) & jnp.all(jnp.isfinite(g_act))
     det = jnp.linalg.det(jnp.where(finite, Hd, jnp.eye(3, dtype=H.dtype)))
     scale = jnp.prod(jnp.maximum(jnp.abs(jnp.diag(Hd)), 1e-30))
-    solvable = finite & (jnp.abs(det) > 1e-12 * scale) & (n_valid > 0)
+    # No ground signal on the used rows: the (re-normalised) cost is the same at every pose, the
+    # Gauss-Newton step would follow the satellite features alone.
+    signal = jnp.sum(inp.grd_sq * inp.grd_weight) > 0
+    solvable = finite & (jnp.abs(det) > 1e-12 * scale) & (n_valid > 0) & signal
     H_safe = jnp.where(solvable, Hd, jnp.eye(3, dtype=H.dtype))
     g_safe = jnp.where(solvable, g_act, 0.0)
     delta = -jnp.linalg.solve(H_safe, g_safe)
@@ -255,7 +262,10 @@ def lm_step(pose_norm, inp: LevelInputs, cfg: LMConfig, damping_param, reset_dra
 
     if cfg.reset != "none" and active[0] and active[1]:
         shifts = new_pose[:2]
-        out = ~((shifts > -cfg.reset_bound) & (shifts < cfg.reset_bound))
+        if cfg.reset == "clip":
+            out = jnp.abs(shifts) > cfg.reset_bound
+        else:
+            out = ~((shifts > -cfg.reset_bound) & (shifts < cfg.reset_bound))
         if cfg.reset == "reference":
             if not active[2]:
                 out = jnp.zeros_like(out)  # the reference resets only in its 3-DoF branch
@@ -267,6 +277,15 @@ def lm_step(pose_norm, inp: LevelInputs, cfg: LMConfig, damping_param, reset_dra
         shifts = jnp.where(out, replacement, shifts)
         new_pose = jnp.concatenate([shifts, new_pose[2:]])
         status |= jnp.where(jnp.any(out), STATUS_RESET, 0)
+    if cfg.reset != "none" and cfg.reset_heading and active[2]:
+        heading = new_pose[2]
+        out_h = jnp.abs(heading) > cfg.reset_bound
+        if cfg.reset == "clip":
+            replacement = jnp.clip(heading, -cfg.reset_bound, cfg.reset_bound)
+        else:
+            replacement = prior_pose[2]
+        new_pose = new_pose.at[2].set(jnp.where(out_h, replacement, heading))
+        status |= jnp.where(out_h, STATUS_RESET, 0)
 
     info = StepInfo(cost, H, g, new_pose - pose_norm, n_valid, status.astype(jnp.int32))
     return new_pose, info
@@ -412,11 +431,13 @@ def result_from_steps(
     final, poses, infos: StepInfo, bad_init, sat_extent_m, cfg: LMConfig
 ) -> LMResult:
     """An :class:`LMResult` from a schedule's final pose, per-step poses and stacked
-    :class:`StepInfo`: the status ORs every step's bits with the invalid-init and left-map checks.
+    :class:`StepInfo`: the status ORs every step's bits with the invalid-init, left-map and
+    left-region checks.
     (Shared by every pose optimizer that runs the coarse-to-fine schedule.)"""
     status = jax.lax.reduce(infos.status, np.int32(0), jax.lax.bitwise_or, (0,))
     status |= jnp.where(bad_init, STATUS_INVALID_INIT, 0).astype(jnp.int32)
     status |= jnp.where(outside_map(final, sat_extent_m, cfg), STATUS_LEFT_MAP, 0).astype(jnp.int32)
+    status |= jnp.where(outside_region(final, cfg), STATUS_LEFT_REGION, 0).astype(jnp.int32)
     return LMResult(
         pose=final,
         poses=poses,
@@ -498,6 +519,13 @@ def outside_map(pose_norm, sat_extent_m, cfg: LMConfig):
     offset = Pose.from_normalized(pose_norm, PoseScale.of(cfg)).camera_px(1.0, 0.0)
     half = jnp.asarray(sat_extent_m, pose_norm.dtype) / 2
     return jnp.any(jnp.abs(offset) > half) | ~jnp.all(jnp.isfinite(pose_norm))
+
+
+def outside_region(pose_norm, cfg: LMConfig):
+    """Whether ``pose_norm`` lies outside the search region: ``|ξ| > 1`` on an active DoF (or is
+    not finite)."""
+    act = jnp.asarray(cfg.active_dofs)
+    return jnp.any(act & (jnp.abs(pose_norm) > 1.0)) | ~jnp.all(jnp.isfinite(pose_norm))
 
 
 def batch_defaults(sat_feats_by_level, cfg: LMConfig, sat_extent_m=None, init_pose=None):

@@ -244,7 +244,7 @@ def test_singular_marquardt_system_is_flagged_not_nan():
 def test_reset_rules(rule, expected_u):
     rng = np.random.default_rng(11)
     sats, grds = random_features(rng)
-    cfg = LMConfig(n_iters=1, levels=(0,), reset=rule)
+    cfg = LMConfig(n_iters=1, levels=(0,), reset=rule, reset_bound=2.5)
     inp = lm.prepare_level(sats[0], grds[0], K_SMALL, SMALL_IMAGE_HW, EXTENT_M, cfg)
     pose = jnp.asarray([3.0, 0.2, 0.0])  # already outside ±2.5: the step cannot bring it back
     new, info = lm.lm_step(
@@ -340,3 +340,58 @@ def test_remat_steps_changes_nothing_but_memory():
         a, b = np.asarray(a), np.asarray(b)
         assert np.abs(b).max() > 0
         assert np.max(np.abs(a - b)) <= 1e-5 * np.max(np.abs(b))
+
+
+# ----------------------------------------------------------------------------------------------
+# the search region (issue 16)
+
+
+def test_heading_is_bounded_by_default_not_in_the_reference():
+    """A step that leaves the rotation range: the default clips the heading at the region's edge
+    (STATUS_RESET), the reference leaves it (its numbers are unchanged)."""
+    rng = np.random.default_rng(11)
+    sats, grds = random_features(rng)
+    pose = jnp.asarray([0.1, 0.2, 1.6])  # heading already beyond ±1 (10 deg)
+    for cfg, bounded in ((LMConfig(levels=(0,)), True), (LMConfig.reference(levels=(0,)), False)):
+        inp = lm.prepare_level(sats[0], grds[0], K_SMALL, SMALL_IMAGE_HW, EXTENT_M, cfg)
+        new, info = lm.lm_step(pose, inp, cfg, jnp.zeros(3), jnp.zeros(2), jnp.zeros(3))
+        if bounded:
+            assert abs(float(new[2])) == pytest.approx(1.0)
+            assert int(info.status) & lm.STATUS_RESET
+        else:
+            assert abs(float(new[2])) > 1.0
+
+
+def test_left_region_status_and_the_default_stays_inside():
+    """A scene whose true heading (13 deg) lies beyond the rotation range, the LM started at the
+    range edge: without a bound (reset='none', no heading bound) the estimate follows it out of
+    the search region and STATUS_LEFT_REGION says so; the default keeps every iterate inside
+    (|ξ| <= 1) and sets no such bit."""
+    sats, grds, K, truth = textured_plane_scene(128, (64, 256), (2.0, -1.0, 13.0))
+    init = jnp.asarray([truth[0], truth[1], 0.98])
+    kw = dict(K=K, image_hw=(64, 256), init_pose=init)
+    free = run(sats, grds, LMConfig(n_iters=3, reset="none", reset_heading=False), **kw)
+    assert float(free.pose[2]) > 1.05  # it left the ±10 deg range
+    assert int(free.status) & lm.STATUS_LEFT_REGION
+    assert "left_region" in lm.describe_status(int(free.status))
+    bounded = run(sats, grds, LMConfig(n_iters=3), **kw)
+    assert np.all(np.abs(np.asarray(bounded.poses)) <= 1.0 + 1e-6)
+    assert not int(bounded.status) & lm.STATUS_LEFT_REGION
+    # a fixed DoF never counts
+    fixed = LMConfig(n_iters=1, estimate_heading=False, reset="none")
+    assert not bool(lm.outside_region(jnp.asarray([0.5, 0.5, 3.0]), fixed))
+    assert bool(lm.outside_region(jnp.asarray([0.5, 1.5, 0.0]), fixed))
+
+
+@pytest.mark.parametrize("cfg", [LMConfig(n_iters=2), LMConfig.reference(n_iters=2)])
+def test_zero_ground_features_are_degenerate_and_keep_the_prior(cfg):
+    """An all-black ground image (zero features on the used rows): the re-normalised cost is the
+    same at every pose; every step is skipped as degenerate and the estimate is the prior."""
+    rng = np.random.default_rng(5)
+    sats, grds = random_features(rng)
+    zeros = [jnp.zeros_like(g) for g in grds]
+    init = jnp.asarray([0.2, -0.1, 0.05])
+    res = run(sats, zeros, cfg, init_pose=init)
+    assert int(res.status) & lm.STATUS_DEGENERATE
+    np.testing.assert_array_equal(np.asarray(res.pose), np.asarray(init))
+    assert np.all(np.asarray(res.step_status) & lm.STATUS_DEGENERATE)
