@@ -518,3 +518,64 @@ def test_ablation_models_are_refused_not_run_as_the_method(change):
     get the method's optimizer, so it is refused up front."""
     with pytest.raises(ValueError, match="ablation"):
         I.Localizer({}, ModelConfig(**change))
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 16: flags for a pose-independent cost and the search region; chunked batches
+
+
+def test_all_black_ground_image_is_degenerate_and_returns_the_prior(rgb_case):
+    """Zero ground features: the cost does not depend on the pose. The result is the prior,
+    flagged degenerate, with a NaN covariance (not a 24 m move with a finite one)."""
+    loc, sat, grd, K, r = rgb_case
+    grd2 = grd.copy()
+    grd2[0] = 0.0
+    f = loc.localize(sat, grd2, K, prior_lat_m=[5.0, 0.0, 0.0])
+    assert f.degenerate[0] and not f.converged[0] and not f.left_region[0]
+    assert f.pose.lat_m[0] == pytest.approx(5.0) and f.pose.lon_m[0] == 0.0
+    assert f.pose.heading_deg[0] == 0.0
+    assert np.all(np.isnan(f.covariance[0])) and "degenerate" in f.describe_status(0)
+    np.testing.assert_allclose(f.pose.as_array()[1:], r.pose.as_array()[1:], atol=1e-5)
+
+
+def test_left_region_flag(rgb_case):
+    """The default LM keeps the estimate inside the search region; a final ξ outside it (or the
+    LM's STATUS_LEFT_REGION) sets ``left_region``."""
+    _, _, _, _, r = rgb_case
+    np.testing.assert_array_equal(r.left_region, False)
+    assert np.all(np.abs(r.pose_norm) <= 1.0)
+    out = {f: getattr(r, f) for f in ("pose_norm", "camera_px", "cost", "step_cost")}
+    out.update({f: getattr(r, f) for f in ("covariance", "n_valid", "n_steps", "start_index")})
+    out.update({f: getattr(r, f) for f in ("start_costs", "converged", "left_map", "degenerate")})
+    out["pose"], out["poses"] = r.pose.as_array(), r.poses.as_array()
+    out["pose_norm"] = r.pose_norm.copy()
+    out["pose_norm"][1, 1] = -1.85  # lateral -37 m
+    out["status"] = r.status.copy()
+    out["status"][2] |= lm.STATUS_LEFT_REGION
+    again = I.LocalizationResult.from_arrays(out)
+    np.testing.assert_array_equal(again.left_region, [False, True, True])
+
+
+def test_max_batch_chunks_give_the_unchunked_result(rgb_case):
+    """``max_batch=1`` and ``2`` (a padded last chunk) equal one call over the whole batch (up
+    to float rounding: XLA compiles each batch size on its own, measured <= 3e-8 in ξ); the
+    flags exactly; ``max_batch`` >= B is the one call itself."""
+    loc, sat, grd, K, r = rgb_case
+    for mb in (1, 2):
+        c = loc.localize(sat, grd, K, max_batch=mb)
+        for field in ("status", "degenerate", "converged", "left_map", "left_region", "n_valid"):
+            np.testing.assert_array_equal(getattr(c, field), getattr(r, field), err_msg=field)
+        for field in ("pose_norm", "covariance", "cost", "step_cost"):
+            np.testing.assert_allclose(
+                getattr(c, field), getattr(r, field), rtol=1e-5, atol=1e-6, err_msg=field
+            )
+    c = I.localize(loc, sat, grd, K, max_batch=3)
+    np.testing.assert_array_equal(c.pose_norm, r.pose_norm)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="max_batch"):
+            loc.localize(sat, grd, K, max_batch=bad)
+    from hiacc_jax.inference.api import default_max_batch
+
+    assert default_max_batch((1, 512, 512, 3), (1, 256, 1024, 3)) == 4
+    assert default_max_batch((1, 64, 64, 3), (1, 32, 128, 3)) == 256
+    assert default_max_batch((1, 8192, 8192, 3), (1, 256, 1024, 3)) == 1

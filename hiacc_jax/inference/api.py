@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from hiacc_jax.config import LMConfig, ModelConfig, UNetConfig, from_dict
 from hiacc_jax.inference import core
@@ -22,6 +23,41 @@ from hiacc_jax.inference.export import export_localizer
 from hiacc_jax.inference.types import FEATURE_MODES, InferenceOptions, LocalizationResult
 from hiacc_jax.models.localizer import init_model
 from hiacc_jax.pose import Pose
+
+#: Memory a :func:`localize` call plans for its working set (features, LM), by default.
+DEFAULT_MEMORY_BUDGET_BYTES = 2 * 1024**3
+#: Working bytes per input pixel and sample, a deliberately high estimate: float32 activations of
+#: up to 256 channels per pixel alive at once (the U-Nets at full resolution and the LM's
+#: per-pixel sums) with XLA's temporaries.
+BYTES_PER_PIXEL = 256 * 4
+
+
+def default_max_batch(
+    sat_shape, grd_shape, memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES
+) -> int:
+    """Chunk size of :func:`localize` when ``max_batch`` is not given: the samples whose
+    estimated working set (:data:`BYTES_PER_PIXEL` per satellite and ground pixel) fits
+    ``memory_budget_bytes`` (at least 1). 4 at the paper's 512² / 256x1024, 256 at 64² / 32x128.
+    """
+    pixels = int(np.prod(sat_shape[1:3])) + int(np.prod(grd_shape[1:3]))
+    return max(1, int(memory_budget_bytes // (pixels * BYTES_PER_PIXEL)))
+
+
+def _run_chunked(run, args, max_batch: int) -> dict:
+    """``run(*args)`` over chunks of ``max_batch`` samples (axis 0 of every arg), the last one
+    padded by repeating its first sample (one compiled shape) and the padding dropped."""
+    B = args[0].shape[0]
+    if B <= max_batch:
+        return jax.device_get(run(*args))
+    outs = []
+    for start in range(0, B, max_batch):
+        part = [a[start : start + max_batch] for a in args]
+        n = part[0].shape[0]
+        if n < max_batch:
+            part = [np.concatenate([p, np.repeat(p[:1], max_batch - n, 0)]) for p in part]
+        out = jax.device_get(run(*part))
+        outs.append({k: np.asarray(v)[:n] for k, v in out.items()})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,9 +137,16 @@ class Localizer:
         prior_heading_deg=None,
         sat_extent_m=None,
         options: InferenceOptions | None = None,
+        max_batch: int | None = None,
     ) -> LocalizationResult:
         """See :func:`localize`."""
         options = InferenceOptions() if options is None else options
+        if max_batch is not None and (
+            isinstance(max_batch, bool)
+            or not isinstance(max_batch, (int, np.integer))
+            or max_batch < 1
+        ):
+            raise ValueError(f"max_batch must be a positive integer or None, got {max_batch!r}")
         args = prepare_inputs(
             self.config,
             sat,
@@ -116,15 +159,22 @@ class Localizer:
             sat_extent_m=sat_extent_m,
             feature_mode=self.feature_mode,
         )
-        out = core.core(
-            self.params,
-            *args,
-            core.dynamic_options(options),
-            model_config=self.config,
-            options=core.static_options(options),
-            feature_mode=self.feature_mode,
-        )
-        return LocalizationResult.from_arrays(out)
+        dyn = core.dynamic_options(options)
+        static = core.static_options(options)
+
+        def run(*chunk):
+            return core.core(
+                self.params,
+                *chunk,
+                dyn,
+                model_config=self.config,
+                options=static,
+                feature_mode=self.feature_mode,
+            )
+
+        if max_batch is None:
+            max_batch = default_max_batch(args[0].shape, args[1].shape)
+        return LocalizationResult.from_arrays(_run_chunked(run, args, int(max_batch)))
 
     def export(self, path: str | os.PathLike, **kwargs) -> Path:
         """See :func:`~hiacc_jax.inference.export.export_localizer`."""
@@ -143,6 +193,7 @@ def localize(
     prior_heading_deg=None,
     sat_extent_m=None,
     options: InferenceOptions | None = None,
+    max_batch: int | None = None,
 ) -> LocalizationResult:
     """Localize a batch of ground images in their satellite tiles.
 
@@ -164,6 +215,10 @@ def localize(
         a missing one 0); not together with ``prior``.
       sat_extent_m: scalar or (B,) side of the tiles in metres (default ``config.sat_extent_m``).
       options: :class:`~hiacc_jax.inference.types.InferenceOptions`.
+      max_batch: the samples run at once; a larger batch is split into chunks of this size
+        (the last padded to it: one compiled shape) with the same result as one call. Default
+        :func:`default_max_batch`: what fits :data:`DEFAULT_MEMORY_BUDGET_BYTES` (2 GiB) by a
+        high per-pixel estimate, so a huge batch is split rather than exhausting memory.
     Returns:
       :class:`~hiacc_jax.inference.types.LocalizationResult`: ``pose`` a Pose of (B,) fields,
       ``covariance`` (B, 3, 3) in POSE_ORDER (lon, lat, heading), m/m/deg. The jitted core is
@@ -182,4 +237,5 @@ def localize(
         prior_heading_deg=prior_heading_deg,
         sat_extent_m=sat_extent_m,
         options=options,
+        max_batch=max_batch,
     )

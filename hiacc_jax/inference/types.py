@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hiacc_jax.config import check_numeric_fields
-from hiacc_jax.lm import describe_status
+from hiacc_jax.lm import STATUS_DEGENERATE, STATUS_LEFT_REGION, describe_status
 from hiacc_jax.pose import POSE_ORDER, Pose
 
 FEATURE_MODES = ("unet", "rgb")
@@ -109,8 +109,11 @@ class LocalizationResult:
       status: (B,) int32 LM status bits (:data:`hiacc_jax.lm.STATUS_NAMES`) of the winning start.
       converged: (B,) the last round's steps were all below the tolerance, and not degenerate.
       left_map: (B,) the camera position left the satellite tile.
-      degenerate: (B,) a step was skipped (singular / non-finite system, no valid pixels) or the
-        final Hessian is not positive definite on the estimated DoF.
+      left_region: (B,) the final pose lies outside the search region (``|ξ| > 1`` on an
+        estimated DoF: beyond the shift or rotation range; the default LM keeps it inside).
+      degenerate: (B,) a step was skipped (singular / non-finite system, no valid pixels, a cost
+        that does not depend on the pose such as an all-black ground image) or the final Hessian
+        is not positive definite on the estimated DoF.
     """
 
     pose: Pose
@@ -127,13 +130,33 @@ class LocalizationResult:
     status: np.ndarray
     converged: np.ndarray
     left_map: np.ndarray
+    left_region: np.ndarray
     degenerate: np.ndarray
 
     @classmethod
     def from_arrays(cls, out: Mapping) -> LocalizationResult:
         """From the jitted core's dict of arrays (``pose`` (B, 3), ``poses`` (B, S, 3) metric in
         POSE_ORDER; the other fields as they are)."""
-        arrays = {f.name: np.asarray(out[f.name]) for f in dataclasses.fields(cls)}
+        derived = ("left_region",)
+        arrays = {
+            f.name: np.asarray(out[f.name])
+            for f in dataclasses.fields(cls)
+            if f.name not in derived or f.name in out
+        }
+        status = arrays["status"].astype(np.int64)
+        if "left_region" not in arrays:
+            # every path (early stop included) judges the final ξ the same way
+            xi = arrays["pose_norm"]
+            arrays["left_region"] = ((status & STATUS_LEFT_REGION) != 0) | np.any(
+                ~np.isfinite(xi) | (np.abs(xi) > 1.0 + 1e-6), axis=-1
+            )
+        # the documented contract, whatever set the flag: NaN covariance, not converged
+        degenerate = arrays["degenerate"] | ((status & STATUS_DEGENERATE) != 0)
+        arrays["degenerate"] = degenerate
+        arrays["converged"] = arrays["converged"] & ~degenerate
+        cov = np.array(arrays["covariance"], dtype=np.float32, copy=True)
+        cov[degenerate] = np.nan
+        arrays["covariance"] = cov
         arrays["pose"] = Pose.from_array(arrays["pose"])
         arrays["poses"] = Pose.from_array(arrays["poses"])
         return cls(**arrays)
