@@ -17,14 +17,21 @@
   The U-Nets are not checkpointed: wrapping them in ``jax.checkpoint`` (whole, or each branch on
   its own) did not lower the compiled step's peak there (1.68 -> 1.82 GiB), so it is not done.
 * :func:`train`: the loop (:func:`train_ford`: the same on Ford logs). Orbax checkpoints every
-  ``checkpoint_every_steps`` and at each epoch end
+  ``checkpoint_every_steps`` and at each epoch end, the epoch end's written after its validation
+  and marked ``validated`` (a kill during a validation resumes from the checkpoint before it and
+  redoes it; the log is cut back to the restored step, so no line repeats)
   (the last ``keep_checkpoints`` kept, in ``<run>/checkpoints``), validation at each epoch end on a
   split carved deterministically from the training list by drive (never from a test split; the
   reference selects on test1, spec §14.13), the best by validation loss kept in ``<run>/best``.
   The resolved config is written to ``<run>/config.json`` before anything else; a run directory
   holding a different config is never overwritten, and an existing one is only continued with
   ``resume=True`` (the run directory and orbax: :mod:`hiacc_jax.checkpoints`; the training and
-  validation inputs and the epoch order: :mod:`hiacc_jax.train_data`).
+  validation inputs and the epoch order: :mod:`hiacc_jax.train_data`). A first start that fails
+  before its first checkpoint removes what it wrote (a corrected retry into the same directory
+  starts); a resume never removes anything.
+* Non-finite training: the step computes a ``nonfinite`` flag (loss, gradients, parameters) and
+  the loop raises :class:`NonFiniteTrainingError` at the first such step, before saving it, so
+  ``best/`` and the checkpoints only ever hold finite parameters.
 
 Multi-host: call ``jax.distributed.initialize()`` first in every process;
 :func:`hiacc_jax.parallel.make_mesh` over
