@@ -203,6 +203,11 @@ def test_resume_falls_back_past_a_broken_newest_checkpoint(data_cfg, full, tmp_p
     with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4"):
         params, _ = checkpoints.load_run_params(run, "latest")
     assert (run / "checkpoints" / "4").is_dir()  # loading never moves anything
+    from hiacc_jax.inference import Localizer
+
+    with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4"):
+        loc = Localizer.from_checkpoint(run, "latest")
+    _assert_same(loc.params, params)  # checkpoint 3's
     with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4.*moved to"):
         resumed = _train(data_cfg, run, resume=True)
     assert (run / "broken" / "checkpoints-4").is_dir()
