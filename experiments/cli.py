@@ -155,6 +155,92 @@ def evaluation_options(exp, mesh, record: dict, progress: bool) -> dict:
     )
 
 
+def inference_options(infer):
+    """The :class:`hiacc_jax.inference.InferenceOptions` of an
+    :class:`~experiments.configs.InferConfig`."""
+    from hiacc_jax.inference import InferenceOptions
+    from hiacc_jax.refine import RefineConfig
+    from hiacc_jax.search import SearchConfig
+
+    return InferenceOptions(
+        early_stop=infer.early_stop,
+        tolerance_m=infer.tolerance_m,
+        tolerance_deg=infer.tolerance_deg,
+        search=infer.search,
+        refinement=infer.refinement,
+        search_config=SearchConfig(
+            level=infer.search_level,
+            heading_step_deg=infer.heading_step_deg,
+            subpixel=infer.subpixel,
+            top_k=infer.top_k,
+        ),
+        refine_config=RefineConfig(
+            max_steps=infer.max_steps, candidate_max_steps=infer.candidate_max_steps
+        ),
+    )
+
+
+def inference_forward(model_config, infer):
+    """``forward(params, sat, grd, K, reset_draws) -> dict(pose, poses, status, cost)`` (the
+    contract of :func:`hiacc_jax.eval.prediction.make_forward`, normalised poses) running the
+    inference core with the options of ``infer`` (the prior at the tile centre, the model's
+    satellite extent); ``reset_draws`` is unused (no reset rule runs there)."""
+    import jax.numpy as jnp
+
+    from hiacc_jax.inference import core
+    from hiacc_jax.pose import Pose, PoseScale
+
+    options = inference_options(infer)
+    scale = PoseScale.of(core.lm_config(model_config, options))
+    dyn = core.dynamic_options(options)
+    static = core.static_options(options)
+
+    def forward(params, sat, grd, K, reset_draws):
+        del reset_draws
+        B = sat.shape[0]
+        out = core.core(
+            params,
+            sat,
+            grd,
+            K,
+            jnp.zeros((B, 3), jnp.float32),
+            jnp.full((B,), model_config.sat_extent_m, jnp.float32),
+            dyn,
+            model_config=model_config,
+            options=static,
+            feature_mode="unet",
+        )
+        poses = Pose.from_array(out["poses"]).to_normalized(scale)
+        return {
+            "pose": out["pose_norm"],
+            "poses": poses,
+            "status": out["status"],
+            "cost": out["step_cost"],
+        }
+
+    return forward
+
+
+def infer_variants(infer) -> dict:
+    """``{row suffix: InferConfig}`` to evaluate: the one configured, or with
+    ``compare_search`` both search modes (``""`` and ``"dense"``)."""
+    if not infer.compare_search:
+        return {"": infer}
+    plain = dataclasses.replace(infer, search="none", compare_search=False)
+    dense = dataclasses.replace(infer, search="dense", early_stop=False, compare_search=False)
+    return {"": plain, "dense": dense}
+
+
+def describe_infer(infer) -> str:
+    if infer.training_forward:
+        return "plain (the paper's schedule)"
+    if infer.search == "dense":
+        return f"dense search (top {infer.top_k}) + refinement until converged"
+    if infer.refinement == "converged":
+        return "plain, refined until converged"
+    return "plain, the schedule with early stop"
+
+
 def check_model_source(weights, run_dir, untrained) -> None:
     if sum(bool(x) for x in (weights, run_dir, untrained)) != 1:
         raise SystemExit("eval needs exactly one of --weights, --run-dir, --untrained")
@@ -235,8 +321,26 @@ def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, r
     from hiacc_jax.eval import reports
 
     params = jax.device_put(params, parallel.replicated(mesh))
-    summaries = reports.evaluate_splits(params, exp.model, splits, out_dir, title=title, **common)
-    rows.update({f"{k} {row}": v for k, v in summaries.items()})
+    variants = infer_variants(exp.infer)
+    for suffix, infer in variants.items():
+        forward = None if infer.training_forward else inference_forward(exp.model, infer)
+        sub = out_dir / (suffix or "plain") if len(variants) > 1 else out_dir
+        t1 = time.perf_counter()
+        summaries = reports.evaluate_splits(
+            params,
+            exp.model,
+            splits,
+            sub,
+            title=f"{title}; {describe_infer(infer)}",
+            forward=forward,
+            **common,
+        )
+        name = f"{row} {suffix}".strip()
+        rows.update({f"{k} {name}": v for k, v in summaries.items()})
+        print(
+            f"{describe_infer(infer)}: {time.perf_counter() - t1:.0f} s for {len(splits)} splits",
+            flush=True,
+        )
     print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
     print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
 
@@ -267,6 +371,9 @@ __all__ = [
     "evaluate_and_print",
     "evaluation_options",
     "fresh_dir",
+    "inference_forward",
+    "inference_options",
+    "infer_variants",
     "params_after_training",
     "params_to_evaluate",
     "print_tables",

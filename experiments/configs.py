@@ -75,6 +75,54 @@ class EvalConfig:
     untrained_baseline: bool = False
 
 
+INFER_SEARCH = ("none", "dense")
+INFER_REFINEMENT = ("schedule", "converged")
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """How ``eval`` localizes: the fields of :class:`hiacc_jax.inference.InferenceOptions`, flat
+    (``infer.search=dense infer.top_k=4 ...``; :func:`experiments.cli.inference_options`).
+
+    The default is the paper's method as trained (``refinement="schedule"``, no early stop: the
+    training forward itself, bit for bit); any other setting runs the inference core
+    (:mod:`hiacc_jax.inference.core`). ``compare_search`` (``--compare-search``) evaluates both
+    ``search="none"`` and ``search="dense"`` with the other settings and prints both tables.
+
+    search: ``"none"`` | ``"dense"``; refinement: ``"schedule"`` | ``"converged"`` (search
+    ``"none"``); early_stop: the schedule's early exit; tolerance_m, tolerance_deg: convergence
+    tolerances; max_steps: iterations per level of the until-converged refinement;
+    candidate_max_steps: per candidate (dense); top_k, heading_step_deg, subpixel, search_level:
+    the dense search (:class:`hiacc_jax.search.SearchConfig`).
+    """
+
+    search: str = "none"
+    refinement: str = "schedule"
+    early_stop: bool = False
+    tolerance_m: float = 0.02
+    tolerance_deg: float = 0.01
+    max_steps: int = 30
+    candidate_max_steps: int = 10
+    top_k: int = 4
+    heading_step_deg: float = 1.0
+    subpixel: int = 1
+    search_level: int = 0
+    compare_search: bool = False
+
+    def __post_init__(self):
+        if self.search not in INFER_SEARCH:
+            raise ValueError(f"infer.search must be one of {INFER_SEARCH}, got {self.search!r}")
+        if self.refinement not in INFER_REFINEMENT:
+            raise ValueError(
+                f"infer.refinement must be one of {INFER_REFINEMENT}, got {self.refinement!r}"
+            )
+
+    @property
+    def training_forward(self) -> bool:
+        """Whether this is the paper's forward exactly (evaluated with the training forward)."""
+        return self.search == "none" and self.refinement == "schedule" and not self.early_stop
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     name: str
@@ -82,6 +130,7 @@ class ExperimentConfig:
     data: DataConfig = DataConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
+    infer: InferConfig = InferConfig()
     synthetic: SyntheticConfig = SyntheticConfig()
     description: str = ""
 
@@ -353,6 +402,7 @@ __all__ = [
     "BASE_CONFIGS",
     "CONFIGS",
     "EvalConfig",
+    "InferConfig",
     "ExperimentConfig",
     "SyntheticConfig",
     "ablation_config",

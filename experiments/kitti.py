@@ -1,5 +1,5 @@
 """``python -m experiments.kitti [train|eval] [--config paper|reference|cpu] [--data-root R]
-[--weights model.pth] [--run-dir D] [key=value ...]``
+[--weights model.pth] [--run-dir D] [--compare-search] [key=value ...]``
 
 * no arguments: generate the synthetic world once (cached), train the ``cpu`` config (about 12
   minutes on 2 cores), evaluate test1 and test2 (and the untrained model as a baseline), print the
@@ -8,7 +8,10 @@
   (validation) checkpoint on the test splits.
 * ``eval``: evaluate ``--weights`` (the authors' ``.pth``/``.npz``; use ``--config reference``),
   a run's best checkpoint (``--run-dir``: the run's own config and data unless ``--config`` /
-  ``--data-root`` say otherwise), or the untrained model (``--untrained``).
+  ``--data-root`` say otherwise), or the untrained model (``--untrained``). ``infer.*``
+  overrides choose how it localizes (:class:`~experiments.configs.InferConfig`: default the
+  paper's schedule; ``infer.search=dense``, ``infer.refinement=converged``, ``infer.top_k=4``,
+  ...); ``--compare-search`` prints the plain method and dense+refine side by side.
 
 Nothing written is replaced: a run directory is continued only with ``--resume`` (same config up
 to runtime keys), an evaluation goes to a fresh folder (``<run>/eval``, else ``eval-2``, ...), and
@@ -68,6 +71,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--untrained", action="store_true", help="eval: the randomly initialised model")
     ap.add_argument("--out", default=None, help="eval: output directory (default <run-dir>/eval)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument(
+        "--compare-search",
+        action="store_true",
+        help="eval: the plain method and dense search + refinement side by side "
+        "(infer.compare_search=true; other infer.* options apply to both)",
+    )
     ap.add_argument(
         "--distributed",
         action="store_true",
@@ -262,6 +271,10 @@ def experiment_from_args(args, run_record: dict | None) -> configs.ExperimentCon
     else:
         exp = configs.get_config(args.config or "cpu")
     exp = configs.apply_overrides(exp, args.overrides)
+    if getattr(args, "compare_search", False):
+        exp = dataclasses.replace(
+            exp, infer=dataclasses.replace(exp.infer, compare_search=True)
+        )
     if args.vgg16:
         exp = dataclasses.replace(
             exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)

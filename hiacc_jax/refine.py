@@ -101,10 +101,11 @@ class RefineResult(NamedTuple):
     n_accepted: jax.Array  # () int32
     converged: jax.Array  # () bool: the last level ended by tolerance
     cost_trace: jax.Array  # (L, max_steps) accepted cost after each iteration (+inf past the end)
+    pose_trace: jax.Array  # (L, max_steps, 3) accepted ξ per iteration (final ξ past the end)
 
 
-def step_small(delta_norm, scale: PoseScale, tol_m: float, tol_deg: float):
-    """() bool: every DoF of a normalised step below the metric tolerances."""
+def step_small(delta_norm, scale: PoseScale, tol_m, tol_deg):
+    """() bool: every DoF of a normalised step below the metric tolerances (floats or traced)."""
     d = Pose.from_normalized(delta_norm, scale)
     return (jnp.abs(d.lon_m) <= tol_m) & (jnp.abs(d.lat_m) <= tol_m) & (
         jnp.abs(d.heading_deg) <= tol_deg
@@ -124,36 +125,50 @@ def _solve(H, g, lam, act):
     return jnp.where(ok, delta, 0.0), ok
 
 
-def refine_level(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig, rcfg: RefineConfig):
+def _tolerances(rcfg: RefineConfig, tol):
+    """(tol_m, tol_deg): ``tol`` = (lon m, lat m, heading deg) (may be traced) or the config's."""
+    if tol is None:
+        return rcfg.tol_m, rcfg.tol_deg
+    tol = jnp.asarray(tol)
+    return jnp.minimum(tol[0], tol[1]), tol[2]
+
+
+def refine_level(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig, rcfg: RefineConfig, tol=None):
     """Until-converged LM with accept/reject at one level (module docstring).
 
     Args:
       pose_norm: (3,) start, normalised ξ (``Pose.to_normalized(PoseScale.of(lm_cfg))``).
       inp: the level's :class:`hiacc_jax.lm.LevelInputs` (``lm.prepare_level``).
+      tol: optional (3,) tolerances (lon m, lat m, heading deg; traced values allowed, so a new
+        tolerance does not recompile) replacing ``rcfg.tol_m`` / ``rcfg.tol_deg``.
     Returns:
-      ``(pose_norm (3,), cost (), n_steps, n_accepted, converged, cost_trace (max_steps,))``.
+      ``(pose_norm (3,), cost (), n_steps, n_accepted, converged, cost_trace (max_steps,),
+      pose_trace (max_steps, 3))``; the traces hold the accepted iterate after each iteration
+      (cost +inf and the final ξ past the end).
     """
+    tol_m, tol_deg = _tolerances(rcfg, tol)
     scale = PoseScale.of(lm_cfg)
     act = jnp.asarray(np.asarray(lm_cfg.active_dofs, np.float32), pose_norm.dtype)
     H0, g0, c0, nv0 = lm.normal_equations(pose_norm, inp, lm_cfg)
     c0 = jnp.where((nv0 > 0) & jnp.isfinite(c0), c0, jnp.inf)
     trace0 = jnp.full((rcfg.max_steps,), jnp.inf, c0.dtype)
+    ptrace0 = jnp.zeros((rcfg.max_steps, 3), pose_norm.dtype)
     lam0 = jnp.asarray(rcfg.lambda_init, c0.dtype)
-    # state: pose, H, g, cost, lam, i, n_acc, done, converged, trace
+    # state: pose, H, g, cost, lam, i, n_acc, done, converged, cost trace, pose trace
     state = (pose_norm, H0, g0, c0, lam0, jnp.int32(0), jnp.int32(0), ~jnp.isfinite(c0),
-             jnp.array(False), trace0)
+             jnp.array(False), trace0, ptrace0)
 
     def cond(s):
         return (s[5] < rcfg.max_steps) & ~s[7]
 
     def body(s):
-        pose, H, g, cost, lam, i, n_acc, _, _, trace = s
+        pose, H, g, cost, lam, i, n_acc, _, _, trace, ptrace = s
         delta, ok = _solve(H, g, lam, act)
         new = pose + delta
         H1, g1, c1, nv1 = lm.normal_equations(new, inp, lm_cfg)
         c1 = jnp.where((nv1 > 0) & jnp.isfinite(c1) & ok, c1, jnp.inf)
         accept = c1 <= cost
-        small = step_small(delta, scale, rcfg.tol_m, rcfg.tol_deg)
+        small = step_small(delta, scale, tol_m, tol_deg)
         noise = jnp.abs(c1 - cost) <= 1e-6 * jnp.maximum(jnp.abs(cost), 1e-6)
         converged = small & (accept | noise)
         pose = jnp.where(accept, new, pose)
@@ -163,32 +178,38 @@ def refine_level(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig, rcfg: RefineC
         lam = jnp.where(accept, lam * rcfg.lambda_down, lam * rcfg.lambda_up)
         lam = jnp.maximum(lam, 1e-12)
         trace = trace.at[i].set(cost)
+        ptrace = ptrace.at[i].set(pose)
         done = converged | (lam > rcfg.lambda_max)
         return (pose, H, g, cost, lam, i + 1, n_acc + accept.astype(jnp.int32), done, converged,
-                trace)
+                trace, ptrace)
 
-    pose, _, _, cost, _, n, n_acc, _, conv, trace = jax.lax.while_loop(cond, body, state)
-    return pose, cost, n, n_acc, conv, trace
+    pose, _, _, cost, _, n, n_acc, _, conv, trace, ptrace = jax.lax.while_loop(cond, body, state)
+    ptrace = jnp.where((jnp.arange(rcfg.max_steps) >= n)[:, None], pose, ptrace)
+    return pose, cost, n, n_acc, conv, trace, ptrace
 
 
-def refine(pose_norm, inputs: dict, lm_cfg: LMConfig, rcfg: RefineConfig) -> RefineResult:
+def refine(pose_norm, inputs: dict, lm_cfg: LMConfig, rcfg: RefineConfig, tol=None
+           ) -> RefineResult:
     """:func:`refine_level` over ``rcfg.levels_for(lm_cfg)`` in order, each from the previous
     result.
 
     Args:
       pose_norm: (3,) normalised start.
       inputs: ``{level: LevelInputs}`` (at least the refined levels).
+      tol: optional traced tolerances (:func:`refine_level`).
     """
-    traces = []
+    traces, ptraces = [], []
     n_tot, acc_tot = jnp.int32(0), jnp.int32(0)
     cost, conv = None, None
     for level in rcfg.levels_for(lm_cfg):
-        pose_norm, cost, n, n_acc, conv, trace = refine_level(
-            pose_norm, inputs[level], lm_cfg, rcfg
+        pose_norm, cost, n, n_acc, conv, trace, ptrace = refine_level(
+            pose_norm, inputs[level], lm_cfg, rcfg, tol
         )
         n_tot, acc_tot = n_tot + n, acc_tot + n_acc
         traces.append(trace)
-    return RefineResult(pose_norm, cost, n_tot, acc_tot, conv, jnp.stack(traces))
+        ptraces.append(ptrace)
+    return RefineResult(pose_norm, cost, n_tot, acc_tot, conv, jnp.stack(traces),
+                        jnp.stack(ptraces))
 
 
 def residual_vector(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig):
@@ -234,6 +255,9 @@ class SearchResult(NamedTuple):
     degenerate: jax.Array  # () bool: search.is_degenerate
     left_region: jax.Array  # () bool: the winner lies outside the search region (or the map)
     n_steps: jax.Array  # () int32 the winner's refinement iterations (all its levels)
+    pose_norm: jax.Array  # (3,) the winner's normalised ξ
+    cost_trace: jax.Array  # (L, max_steps) the winner's accepted costs (final levels; +inf past)
+    pose_trace: jax.Array  # (L, max_steps, 3) the winner's accepted ξ (final levels)
 
 
 def prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg: LMConfig,
@@ -250,7 +274,7 @@ def prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm
 
 def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg: LMConfig,
                       search_cfg: search.SearchConfig, refine_cfg: RefineConfig,
-                      grd_confs=None) -> SearchResult:
+                      grd_confs=None, *, tol=None, inputs=None) -> SearchResult:
     """Dense search → top-k distinct minima → each refined (candidate levels) → the lowest cost
     wins → the winner refined on the final levels (one sample; module docstring).
 
@@ -260,8 +284,12 @@ def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m,
       K_image: (3, 3) intrinsics of the ground image of static size ``grd_image_hw``.
       sat_extent_m: tile side in metres (scalar, may be traced).
       grd_confs: per-level ground confidences (H_l, W_l, 1) when ``lm_cfg.use_confidence``.
+      tol: optional traced tolerances (lon m, lat m, heading deg) for every refinement.
+      inputs: optional ``{level: LevelInputs}`` already prepared (:func:`prepare_inputs`) for at
+        least the refined levels (the caller's, reused; else prepared here).
     Returns:
-      :class:`SearchResult` (metric poses relative to the prior, camera heading frame).
+      :class:`SearchResult` (metric poses relative to the tile centre, camera heading frame; the
+      search covers the whole region around the tile centre, whatever the prior).
     """
     sat_feats, grd_feats = lm.by_level(sat_feats), lm.by_level(grd_feats)
     confs = None if grd_confs is None else lm.by_level(grd_confs)
@@ -276,20 +304,23 @@ def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m,
     levels = set(refine_cfg.levels_for(lm_cfg))
     if cand_cfg is not None:
         levels |= set(cand_cfg.levels_for(lm_cfg))
-    inputs = prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg,
-                            sorted(levels), confs)
+    if inputs is None or not levels <= set(inputs):
+        inputs = prepare_inputs(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m, lm_cfg,
+                                sorted(levels), confs)
     starts = cand.pose.to_normalized(scale)  # (k, 3)
-    res = jax.vmap(lambda x: refine(x, inputs, lm_cfg, cand_cfg or refine_cfg))(starts)
+    res = jax.vmap(lambda x: refine(x, inputs, lm_cfg, cand_cfg or refine_cfg, tol))(starts)
     final_cost = jnp.where(cand.valid & jnp.isfinite(res.cost), res.cost, jnp.inf)
     best = jnp.argmin(final_cost)
     refined = Pose.from_normalized(res.pose_norm, scale)
     if cand_cfg is None:
         win_norm, win_cost = res.pose_norm[best], final_cost[best]
         converged, n_steps = res.converged[best], res.n_steps[best]
+        cost_trace, pose_trace = res.cost_trace[best], res.pose_trace[best]
     else:
-        last = refine(res.pose_norm[best], inputs, lm_cfg, refine_cfg)
+        last = refine(res.pose_norm[best], inputs, lm_cfg, refine_cfg, tol)
         win_norm, win_cost = last.pose_norm, last.cost
         converged, n_steps = last.converged, last.n_steps + res.n_steps[best]
+        cost_trace, pose_trace = last.cost_trace, last.pose_trace
     win = Pose.from_normalized(win_norm, scale)
     outside = (
         (jnp.abs(win.lon_m) > lm_cfg.shift_range_lon_m)
@@ -318,4 +349,7 @@ def search_and_refine(sat_feats, grd_feats, K_image, grd_image_hw, sat_extent_m,
         degenerate=search.is_degenerate(dc, search_cfg),
         left_region=outside,
         n_steps=n_steps,
+        pose_norm=win_norm,
+        cost_trace=cost_trace,
+        pose_trace=pose_trace,
     )

@@ -56,3 +56,20 @@ def periodic_texture(side, period_px, seed=0):
     tile = texture(side, seed)[:, :period_px]
     reps = -(-side // period_px)
     return np.tile(tile, (1, reps, 1))[:, :side]
+
+
+def rgb_scene(truths, side=512, grd_hw=(256, 1024), seed=0, tex=None):
+    """Raw-RGB inputs of ``localize``: one textured tile (side², RGB in [0, 1], KITTI's metric
+    extent) and the ground view rendered from each truth ``(lon m, lat m, heading deg)``
+    (flat ground, KITTI intrinsics scaled to ``grd_hw``, no domain gap). Returns
+    ``(sat (N, side, side, 3), grd (N, H, W, 3), K (3, 3))``."""
+    tex = texture(side, seed) if tex is None else tex
+    tex = np.clip(0.5 + 0.25 * tex, 0.0, 1.0).astype(np.float32)
+    K = kitti_K(grd_hw)
+    grds = [
+        np.asarray(project_sat_to_grd(tex, K, grd_hw, tuple(float(x) for x in t),
+                                      meters_per_pixel=EXTENT_M / side)[0])
+        for t in truths
+    ]
+    sat = np.broadcast_to(tex, (len(truths), *tex.shape)).copy()
+    return sat, np.stack(grds).astype(np.float32), K

@@ -25,6 +25,8 @@ from hiacc_jax.pose import POSE_ORDER, Pose
 
 EXTENT_M = constants.KITTI_SAT_METERS_PER_PIXEL * constants.KITTI_SAT_SIDE_PX
 K_TINY = np.array([[72.9, 0, 62.0], [0, 60.3, 15.6], [0, 0, 1]], np.float32)  # 32x128 ground view
+#: The paper's schedule (the default is the until-converged refinement): these tests pin it.
+SCHEDULE = I.InferenceOptions(refinement="schedule")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -40,7 +42,7 @@ def _unet_case(levels):
     sat = rng.uniform(size=(2, 64, 64, 3)).astype(np.float32)
     grd = rng.uniform(size=(2, 32, 128, 3)).astype(np.float32)
     before = I.TRACE_COUNT["core"]
-    result = loc.localize(sat, grd, K_TINY)
+    result = loc.localize(sat, grd, K_TINY, options=SCHEDULE)
     return loc, sat, grd, result, I.TRACE_COUNT["core"] - before
 
 
@@ -92,7 +94,9 @@ def test_no_recompilation_on_a_second_call(unet_case):
     assert first_traces == 1  # the first call traced once
     before, cache = I.TRACE_COUNT["core"], inference_core.core._cache_size()
     # new values, per-sample K: no new trace, no new executable
-    again = loc.localize(sat[::-1].copy(), grd[::-1].copy(), np.stack([K_TINY, K_TINY]))
+    again = loc.localize(
+        sat[::-1].copy(), grd[::-1].copy(), np.stack([K_TINY, K_TINY]), options=SCHEDULE
+    )
     assert I.TRACE_COUNT["core"] == before and inference_core.core._cache_size() == cache
     np.testing.assert_allclose(  # batch-order independent
         again.pose.as_array()[::-1], result.pose.as_array(), atol=1e-5
@@ -101,9 +105,11 @@ def test_no_recompilation_on_a_second_call(unet_case):
 
 def test_exported_artefact_reproduces_the_live_function(unet_case, tmp_path):
     loc, sat, grd, result, _ = unet_case
-    path = loc.export(tmp_path / "loc.npz", sat_side=64, grd_hw=(32, 128))  # symbolic batch
+    path = loc.export(  # symbolic batch
+        tmp_path / "loc.npz", sat_side=64, grd_hw=(32, 128), options=SCHEDULE
+    )
     loaded = I.load_exported(path)
-    assert loaded.config == loc.config and loaded.options == I.InferenceOptions()
+    assert loaded.config == loc.config and loaded.options == SCHEDULE
     out = loaded.localize(sat, grd, K_TINY)
     assert isinstance(out.pose, Pose) and isinstance(out.poses, Pose)  # the same result type
     for name in ("pose", "poses", "covariance", "camera_px", "cost"):
@@ -162,7 +168,7 @@ def _scene(truths=TRUTHS_LON_LAT_DEG, side=128, grd_hw=(64, 256), seed=0):
 def rgb_case():
     loc = I.Localizer.raw_rgb(RGB_LM)
     sat, grd, K = _scene()
-    single = loc.localize(sat, grd, K)
+    single = loc.localize(sat, grd, K, options=SCHEDULE)
     return loc, sat, grd, K, single
 
 
@@ -216,7 +222,7 @@ def test_a_lateral_offset_comes_out_lateral_with_its_sign(rgb_case):
             for t in shifted
         ]
     )
-    r = loc.localize(sat, grd, K)  # the rgb case's shapes: no new compile
+    r = loc.localize(sat, grd, K, options=SCHEDULE)  # the rgb case's shapes: no new compile
     expected = Pose(
         lon_m=np.array([0.0, 0.0, -d * alpha]),
         lat_m=np.array([d * alpha, -d * alpha, 0.0]),
@@ -243,8 +249,9 @@ def test_a_lateral_offset_comes_out_lateral_with_its_sign(rgb_case):
 def test_prior_as_a_pose_equals_the_keyword_form(rgb_case):
     loc, sat, grd, K, _ = rgb_case
     lon, lat = np.array([1.0, -2.0, 0.5]), np.array([-1.5, 0.0, 2.0])
-    a = loc.localize(sat, grd, K, Pose(lon, lat, 0.5))
-    b = I.localize(loc, sat, grd, K, prior_lon_m=lon, prior_lat_m=lat, prior_heading_deg=0.5)
+    a = loc.localize(sat, grd, K, Pose(lon, lat, 0.5), options=SCHEDULE)
+    b = I.localize(loc, sat, grd, K, prior_lon_m=lon, prior_lat_m=lat, prior_heading_deg=0.5,
+                   options=SCHEDULE)
     np.testing.assert_array_equal(a.pose.as_array(), b.pose.as_array())
     _, _, _, init, _ = I.prepare_inputs(loc.config, sat, grd, K, Pose(lon, lat, 0.5))
     np.testing.assert_allclose(init, np.stack([lon / 20, lat / 20, np.full(3, 0.05)], 1), 1e-6)
@@ -257,7 +264,8 @@ def test_status_flags_left_map_and_degenerate(rgb_case):
     before = I.TRACE_COUNT["core"]
     # sample 2: a 30 m tile with the prior 18 m ahead: the camera is outside the map
     f = loc.localize(
-        sat2, grd, K, prior_lon_m=[0.0, 0.0, 18.0], sat_extent_m=[EXTENT_M, EXTENT_M, 30.0]
+        sat2, grd, K, prior_lon_m=[0.0, 0.0, 18.0], sat_extent_m=[EXTENT_M, EXTENT_M, 30.0],
+        options=SCHEDULE,
     )
     assert I.TRACE_COUNT["core"] == before  # per-sample extents and priors are traced values
     np.testing.assert_array_equal(f.left_map, [False, False, True])
@@ -273,7 +281,7 @@ def test_status_flags_left_map_and_degenerate(rgb_case):
 
 def test_multi_start_is_never_worse_and_escapes_local_minima(rgb_case):
     loc, sat, grd, K, single = rgb_case
-    multi = loc.localize(sat, grd, K, options=I.InferenceOptions(starts=I.start_grid()))
+    multi = loc.localize(sat, grd, K, options=SCHEDULE.replace(starts=I.start_grid()))
     assert np.all(multi.cost <= single.cost * (1 + 1e-5)), (multi.cost, single.cost)
     np.testing.assert_allclose(
         multi.start_costs[:, 0], single.cost, rtol=1e-5
@@ -297,7 +305,7 @@ def test_early_stopping(rgb_case):
     S = RGB_LM.n_steps
     # tolerance 0: runs every step, exactly the fixed schedule
     full = loc.localize(
-        sat, grd, K, options=I.InferenceOptions(early_stop=True, tolerance_m=0.0, tolerance_deg=0.0)
+        sat, grd, K, options=SCHEDULE.replace(early_stop=True, tolerance_m=0.0, tolerance_deg=0.0)
     )
     np.testing.assert_array_equal(full.n_steps, S)
     np.testing.assert_allclose(full.poses.as_array(), single.poses.as_array(), atol=1e-5)
@@ -307,7 +315,7 @@ def test_early_stopping(rgb_case):
         sat,
         grd,
         K,
-        options=I.InferenceOptions(early_stop=True, tolerance_m=0.25, tolerance_deg=0.2),
+        options=SCHEDULE.replace(early_stop=True, tolerance_m=0.25, tolerance_deg=0.2),
     )
     assert I.TRACE_COUNT["core"] == before  # the tolerance is a traced value
     n = int(loose.n_steps[0])
@@ -348,7 +356,7 @@ def test_covariance_is_spd_and_equals_the_laplace_formula(rgb_case):
     assert float(cost) == pytest.approx(float(r.cost[0]), rel=1e-5) and int(n_valid) == r.n_valid[0]
     # κ scales it, without recompiling
     before = I.TRACE_COUNT["core"]
-    scaled = loc.localize(sat, grd, K, options=I.InferenceOptions(covariance_scale=4.0))
+    scaled = loc.localize(sat, grd, K, options=SCHEDULE.replace(covariance_scale=4.0))
     assert I.TRACE_COUNT["core"] == before
     np.testing.assert_allclose(scaled.covariance, 4.0 * r.covariance, rtol=1e-5)
     np.testing.assert_array_equal(scaled.pose.as_array(), r.pose.as_array())
@@ -359,7 +367,7 @@ def test_known_heading_keeps_the_prior_heading(rgb_case):
     loc, sat, grd, K, _ = rgb_case
     prior = np.array([0.5, 0.0, -1.5])
     r = loc.localize(
-        sat, grd, K, Pose(0.0, 0.0, prior), options=I.InferenceOptions(known_heading=True)
+        sat, grd, K, Pose(0.0, 0.0, prior), options=SCHEDULE.replace(known_heading=True)
     )
     np.testing.assert_allclose(r.pose.heading_deg, prior, atol=1e-5)
     np.testing.assert_allclose(

@@ -108,7 +108,7 @@ def test_refine_rejects_cost_increase_and_recovers():
     inp = lm.prepare_level(sats[2], grds[2], K, (64, 256), EXTENT_M, CFG)
     rcfg = refine.RefineConfig(lambda_init=1e-9, max_steps=40)
     x0 = jnp.asarray(Pose(15.0, 8.0, 8.0).to_normalized(SCALE), jnp.float32)
-    pose, cost, n, n_acc, conv, trace = jax.jit(
+    pose, cost, n, n_acc, conv, trace, _ = jax.jit(
         lambda x: refine.refine_level(x, inp, CFG, rcfg)
     )(x0)
     c0 = float(lm.normal_equations(x0, inp, CFG)[2])

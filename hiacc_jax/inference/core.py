@@ -1,21 +1,29 @@
-"""The jitted core: features (U-Net or raw RGB), the coarse-to-fine LM with an early exit, every
-start, the best start, the covariance. Arrays only (bare poses in
-:data:`~hiacc_jax.pose.POSE_ORDER`); the named types are built at the API boundary.
+"""The jitted core: features (U-Net or raw RGB), then per sample one of
 
-The early-stopping schedule is for inference only: a ``lax.while_loop`` over LM rounds that stops
-once every step of a round moved the pose by less than the tolerance. Without it the fixed
-schedule of :func:`hiacc_jax.lm.optimize_pose` runs, bit-for-bit the training-mode forward.
+* ``search="none"``, ``refinement="converged"``: every start refined coarse to fine over the LM
+  levels by the accept/reject LM until converged (:func:`hiacc_jax.refine.refine`);
+* ``search="none"``, ``refinement="schedule"``: the paper's coarse-to-fine LM, with an early exit
+  (``early_stop``: a ``lax.while_loop`` over LM rounds that stops once every step of a round moved
+  the pose by less than the tolerance) or the fixed schedule of :func:`hiacc_jax.lm.optimize_pose`,
+  bit-for-bit the training-mode forward;
+* ``search="dense"``: :func:`hiacc_jax.refine.search_and_refine` (dense cost, top-k minima, each
+  refined, the lowest cost refined to convergence);
+
+the best start, the covariance at the final pose (finest level). Arrays only (bare poses in
+:data:`~hiacc_jax.pose.POSE_ORDER`); the named types are built at the API boundary. Everything
+but the fixed schedule is for inference only (``while_loop``: not reverse-differentiable).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hiacc_jax import geometry, lm
+from hiacc_jax import geometry, lm, refine
 from hiacc_jax.config import LMConfig, ModelConfig
 from hiacc_jax.inference.types import InferenceOptions
 from hiacc_jax.inference.uncertainty import laplace_covariance
@@ -162,6 +170,15 @@ def origin_image_px(A: int, stride: int, convention: str) -> float:
     return stride * geometry.satellite_origin_px(A // stride, convention) + (stride - 1) / 2
 
 
+def refine_config(cfg: LMConfig, options: InferenceOptions) -> refine.RefineConfig:
+    """The until-converged refinement of ``options`` (search="none": every LM level, coarse to
+    fine; search="dense": ``options.refine_config`` as it is)."""
+    rcfg = options.refine_config
+    if options.search == "none":
+        rcfg = dataclasses.replace(rcfg, levels=tuple(cfg.levels), candidate_levels=None)
+    return rcfg
+
+
 def dynamic_options(options: InferenceOptions) -> np.ndarray:
     """The options passed as traced values: (tol lon m, tol lat m, tol heading deg, κ)."""
     return np.asarray(
@@ -219,8 +236,23 @@ def core_impl(
     last_level = cfg.step_levels[-1]
     n_channels = sat_feats[last_level].shape[-1]
 
+    rcfg = refine_config(cfg, options)
+
+    def traces(res_cost, res_pose):
+        """(L, M) / (L, M, 3) refinement traces as the result's (S,) step costs and (S, 3) poses."""
+        costs = res_cost.reshape(-1)
+        poses = res_pose.reshape(-1, 3)
+        return poses, jnp.where(jnp.isfinite(costs), costs, jnp.nan)
+
     def one_start(sf, gf, gc, Kb, ext, inputs, start):
-        if options.early_stop:
+        if options.refinement == "converged":
+            res = refine.refine(start, inputs, cfg, rcfg, tol)
+            pose = res.pose_norm
+            poses, costs = traces(res.cost_trace, res.pose_trace)
+            status = jnp.where(jnp.isfinite(res.cost), 0, lm.STATUS_NO_VALID_PIXELS)
+            status = status | jnp.where(lm.outside_map(pose, ext, cfg), lm.STATUS_LEFT_MAP, 0)
+            n_steps, small = res.n_steps, res.converged
+        elif options.early_stop:
             pose, poses, costs, status, n_steps, small = lm_early_stop(
                 inputs, start, cfg, tol, damping
             )
@@ -249,15 +281,45 @@ def core_impl(
             )
             for level in cfg.levels
         }
-        starts = init[None, :] + start_offsets
-        out = jax.vmap(lambda s: one_start(sf, gf, gc, Kb, ext, inputs, s))(starts)
-        status, cost = out[3], out[7]
-        usable = ((status & _BAD_START) == 0) & jnp.isfinite(cost)
-        start_costs = jnp.where(usable, cost, jnp.inf)
-        best = jnp.where(jnp.any(usable), jnp.argmin(start_costs), 0)
-        pose, poses, costs, status, n_steps, small, H, cost, n_valid = (x[best] for x in out)
+        k = options.search_config.top_k if options.search == "dense" else 0
+        search_out = {
+            "candidates": jnp.zeros((k, 3), jnp.float32),
+            "candidate_dense_cost": jnp.zeros((k,), jnp.float32),
+            "candidate_cost": jnp.zeros((k,), jnp.float32),
+            "ambiguity": jnp.float32(jnp.nan),
+            "refined_ambiguity": jnp.float32(jnp.nan),
+        }
+        search_degenerate = jnp.bool_(False)
+        if options.search == "dense":
+            sr = refine.search_and_refine(sf, gf, Kb, grd_hw, ext, cfg, options.search_config,
+                                          rcfg, gc, tol=tol, inputs=inputs)
+            pose = sr.pose_norm
+            poses, costs = traces(sr.cost_trace, sr.pose_trace)
+            H, _, cost, n_valid = lm.normal_equations(pose, inputs[last_level], cfg)
+            status = jnp.where(jnp.isfinite(sr.cost), 0, lm.STATUS_NO_VALID_PIXELS)
+            status = status | jnp.where(lm.outside_map(pose, ext, cfg), lm.STATUS_LEFT_MAP, 0)
+            status = status.astype(jnp.int32)
+            n_steps, small = sr.n_steps, sr.converged
+            best = jnp.int32(0)
+            start_costs = jnp.where(jnp.isfinite(cost), cost, jnp.inf)[None]
+            search_out = {
+                "candidates": sr.candidates.as_array(),
+                "candidate_dense_cost": sr.candidate_dense_cost,
+                "candidate_cost": sr.candidate_cost,
+                "ambiguity": sr.ambiguity,
+                "refined_ambiguity": sr.refined_ambiguity,
+            }
+            search_degenerate = sr.degenerate
+        else:
+            starts = init[None, :] + start_offsets
+            out = jax.vmap(lambda s: one_start(sf, gf, gc, Kb, ext, inputs, s))(starts)
+            status, cost = out[3], out[7]
+            usable = ((status & _BAD_START) == 0) & jnp.isfinite(cost)
+            start_costs = jnp.where(usable, cost, jnp.inf)
+            best = jnp.where(jnp.any(usable), jnp.argmin(start_costs), 0)
+            pose, poses, costs, status, n_steps, small, H, cost, n_valid = (x[best] for x in out)
         cov, pd = laplace_covariance(H, cost, n_valid, n_channels, cfg.active_dofs, kappa, scale)
-        degenerate = ~pd | (n_valid == 0) | ((status & _BAD_SYSTEM) != 0)
+        degenerate = ~pd | (n_valid == 0) | ((status & _BAD_SYSTEM) != 0) | search_degenerate
         pose_m = Pose.from_normalized(pose, scale)
         stride = 2 ** (3 - last_level)
         cam_px = pose_m.camera_px(ext / A, origin_image_px(A, stride, cfg.satellite_origin))
@@ -277,6 +339,7 @@ def core_impl(
             "converged": small & ~degenerate,
             "left_map": (status & lm.STATUS_LEFT_MAP) != 0,
             "degenerate": degenerate,
+            **search_out,
         }
 
     return jax.vmap(one_sample)(sat_feats, grd_feats, grd_confs, K, sat_extent_m, init_pose_norm)

@@ -12,25 +12,54 @@ import numpy as np
 
 from hiacc_jax.lm import describe_status
 from hiacc_jax.pose import POSE_ORDER, Pose
+from hiacc_jax.refine import RefineConfig
+from hiacc_jax.search import SearchConfig
 
 FEATURE_MODES = ("unet", "rgb")
+#: ``InferenceOptions.search``: the local LM from the starts, or the dense search + refinement.
+SEARCH_MODES = ("none", "dense")
+#: ``InferenceOptions.refinement`` (search="none"): the paper's schedule (fixed count, or
+#: ``early_stop``) or the accept/reject LM run until converged (:mod:`hiacc_jax.refine`).
+REFINEMENTS = ("schedule", "converged")
 
 
 @dataclass(frozen=True)
 class InferenceOptions:
-    """Inference options (hashable). ``early_stop``, ``starts`` and ``known_heading`` are part of
-    the jit cache key; the tolerances and ``covariance_scale`` are passed as traced values.
+    """Inference options (hashable). Every field but the tolerances and ``covariance_scale``
+    is part of the jit cache key; those are passed as traced values.
 
     Attributes:
-      early_stop: stop the LM once a round's steps are all below the tolerance (``while_loop``).
+      search: ``"none"`` (the LM from the prior + ``starts``) or ``"dense"`` (the dense search
+        over the whole region around the tile centre, :mod:`hiacc_jax.search`, its
+        ``search_config.top_k`` distinct minima refined until converged, lowest cost wins;
+        :func:`hiacc_jax.refine.search_and_refine`). The dense search does not use the prior
+        (the region is the tile's, centred on the coarse prior by the data pipeline) nor
+        ``starts``.
+      refinement: with ``search="none"``: ``"converged"`` (coarse to fine over every LM level,
+        each level the accept/reject LM of :mod:`hiacc_jax.refine` until a step is below the
+        tolerances or ``refine_config.max_steps``; a step that raises the cost is never
+        accepted) or ``"schedule"`` (the paper's fixed schedule, bit for bit the training
+        forward, or its early-stopping version with ``early_stop``).
+      early_stop: (``refinement="schedule"``) stop the LM once a round's steps are all below the
+        tolerance (``while_loop``).
       tolerance_m, tolerance_deg: step size below which a step counts as converged (per DoF).
-        Also defines ``converged`` without early stopping (the last round's steps).
+        Also defines ``converged`` without early stopping (the last round's steps), and the
+        stopping rule of the until-converged refinement (both search modes).
       starts: initial offsets from the prior, each a :data:`~hiacc_jax.pose.POSE_ORDER` triple
         ``(lon m, lat m, heading deg)``; ``(0, 0, 0)`` is added first if absent. Use
         :func:`start_grid` for a grid.
       known_heading: keep the heading at the prior (2-DoF, the paper's Fig. 4 setting).
       covariance_scale: calibration factor κ of the Laplace covariance
         (:mod:`hiacc_jax.inference.uncertainty`).
+      search_config: :class:`~hiacc_jax.search.SearchConfig` (grid steps: ``heading_step_deg``,
+        ``subpixel``; ``level``; ``top_k``; NMS radii; chunking).
+      refine_config: :class:`~hiacc_jax.refine.RefineConfig` (``max_steps`` per level, damping;
+        its ``tol_m``/``tol_deg`` are replaced by ``tolerance_m``/``tolerance_deg``; ``levels``
+        and ``candidate_levels`` apply to the dense search's refinement, the plain
+        ``"converged"`` refinement runs over every LM level).
+
+    The defaults are the measured best on the synthetic benchmark among the options that
+    converge (README, "Using the localizer from other code").
     """
 
     early_stop: bool = False
@@ -39,6 +68,10 @@ class InferenceOptions:
     starts: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),)
     known_heading: bool = False
     covariance_scale: float = 1.0
+    search: str = "none"
+    refinement: str = "converged"
+    search_config: SearchConfig = SearchConfig()
+    refine_config: RefineConfig = RefineConfig()
 
     def __post_init__(self):
         starts = tuple(tuple(float(x) for x in s) for s in self.starts)
@@ -63,9 +96,30 @@ class InferenceOptions:
             raise ValueError(
                 f"InferenceOptions.covariance_scale must be > 0, got {self.covariance_scale}"
             )
+        if self.search not in SEARCH_MODES:
+            raise ValueError(f"InferenceOptions.search must be one of {SEARCH_MODES}, got "
+                             f"{self.search!r}")
+        if self.refinement not in REFINEMENTS:
+            raise ValueError(f"InferenceOptions.refinement must be one of {REFINEMENTS}, got "
+                             f"{self.refinement!r}")
+        if not isinstance(self.search_config, SearchConfig):
+            raise ValueError("InferenceOptions.search_config must be a SearchConfig")
+        if not isinstance(self.refine_config, RefineConfig):
+            raise ValueError("InferenceOptions.refine_config must be a RefineConfig")
+        if self.search == "dense" and len(starts) > 1:
+            raise ValueError("InferenceOptions: search='dense' replaces the start grid; "
+                             "leave starts at the default")
+        if self.search == "dense" and self.early_stop:
+            raise ValueError("InferenceOptions: early_stop is a setting of the paper's schedule "
+                             "(search='none', refinement='schedule')")
 
     def replace(self, **changes) -> InferenceOptions:
         return dataclasses.replace(self, **changes)
+
+    @property
+    def until_converged(self) -> bool:
+        """Whether the accept/reject LM runs until converged (dense search or refinement)."""
+        return self.search == "dense" or self.refinement == "converged"
 
 
 def start_grid(lon_m=(-10.0, 0.0, 10.0), lat_m=(-10.0, 0.0, 10.0), heading_deg=(0.0,)):
@@ -101,7 +155,16 @@ class LocalizationResult:
       converged: (B,) the last round's steps were all below the tolerance, and not degenerate.
       left_map: (B,) the camera position left the satellite tile.
       degenerate: (B,) a step was skipped (singular / non-finite system, no valid pixels) or the
-        final Hessian is not positive definite on the estimated DoF.
+        final Hessian is not positive definite on the estimated DoF; with ``search="dense"``
+        also a flat cost volume or a blank satellite map (:func:`hiacc_jax.search.is_degenerate`).
+      candidates: :class:`~hiacc_jax.pose.Pose` with (B, k) fields: the dense cost's ``top_k``
+        distinct minima, best first (k = 0 with ``search="none"``).
+      candidate_dense_cost: (B, k) their dense costs (+inf: fewer than k minima).
+      candidate_cost: (B, k) each candidate's cost after its refinement (the candidate levels).
+      ambiguity: (B,) c₁/c₂ of the two best dense minima, in [0, 1]: near 0 one clear minimum
+        (a confident fix), near 1 two equally good poses (ambiguous); NaN with ``search="none"``.
+      refined_ambiguity: (B,) the same ratio after refinement (the winner against the best
+        refined candidate outside its NMS box); NaN with ``search="none"``.
     """
 
     pose: Pose
@@ -119,14 +182,19 @@ class LocalizationResult:
     converged: np.ndarray
     left_map: np.ndarray
     degenerate: np.ndarray
+    candidates: Pose
+    candidate_dense_cost: np.ndarray
+    candidate_cost: np.ndarray
+    ambiguity: np.ndarray
+    refined_ambiguity: np.ndarray
 
     @classmethod
     def from_arrays(cls, out: Mapping) -> LocalizationResult:
-        """From the jitted core's dict of arrays (``pose`` (B, 3), ``poses`` (B, S, 3) metric in
-        POSE_ORDER; the other fields as they are)."""
+        """From the jitted core's dict of arrays (``pose`` (B, 3), ``poses`` (B, S, 3),
+        ``candidates`` (B, k, 3) metric in POSE_ORDER; the other fields as they are)."""
         arrays = {f.name: np.asarray(out[f.name]) for f in dataclasses.fields(cls)}
-        arrays["pose"] = Pose.from_array(arrays["pose"])
-        arrays["poses"] = Pose.from_array(arrays["poses"])
+        for name in ("pose", "poses", "candidates"):
+            arrays[name] = Pose.from_array(arrays[name])
         return cls(**arrays)
 
     @property
