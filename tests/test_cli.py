@@ -327,3 +327,41 @@ def test_a_failed_first_start_can_be_retried_in_the_same_run_dir(cache, tmp_path
     assert json.loads((run_dir / "config.json").read_text())["data"]["train_list"] == (
         "train_files.txt"
     )
+
+
+def test_eval_takes_the_inference_options_and_compares_the_search(cache, tmp_path, capsys):
+    """``infer.*`` overrides reach the evaluation; ``--compare-search`` evaluates the plain
+    method and dense search + refinement side by side (two rows per split, two result folders)."""
+    exp = configs.apply_overrides(
+        configs.get_config("cpu"), ["infer.search=dense", "infer.top_k=2", "infer.max_steps=5"]
+    )
+    assert exp.infer.search == "dense" and exp.infer.top_k == 2
+    assert configs.get_config("cpu").infer.training_forward  # default: the paper's forward
+    for bad, msg in (("infer.search=global", "infer.search"), ("infer.topk=2", "top_k")):
+        with pytest.raises(ValueError, match=msg):
+            configs.apply_overrides(configs.get_config("cpu"), [bad])
+    out = tmp_path / "ev"
+    got = cli.run(
+        [
+            "eval",
+            "--untrained",
+            "--compare-search",
+            "--out",
+            str(out),
+            "--quiet",
+            "--cache-dir",
+            str(cache[0]),
+            *TINY,
+            "infer.refinement=converged",
+            "infer.top_k=2",
+            "infer.max_steps=4",
+            "infer.candidate_max_steps=2",
+            'eval.splits=["test1"]',
+        ]
+    )
+    rows = got["summaries"]
+    for row in ("Test1 model", "Test1 model dense"):
+        assert np.isfinite(rows[row]["mean_lateral_m"]), row
+    assert (out / "plain" / "results.json").is_file() and (out / "dense" / "results.json").is_file()
+    printed = capsys.readouterr().out
+    assert "dense search (top 2)" in printed and "Test1 model dense" in printed
