@@ -7,7 +7,8 @@ Gauss-Newton system ``H = JᵀWJ``, ``g = JᵀWe`` and Marquardt damping with ac
 
     δ = −(H + λ·diag(H))⁻¹ g;  cost(ξ + δ) ≤ cost(ξ): accept, λ ← λ·λ_down; else reject, λ ← λ·λ_up
 
-so the cost of the accepted iterates never rises. It stops (converged) when a step is below
+so the cost of the accepted iterates never rises (with ``stay_in_region`` each step is first
+projected onto the search region). It stops (converged) when a step is below
 ``tol_m`` in both shifts AND ``tol_deg`` in heading and was accepted (or changed the cost by less
 than float noise), or at ``max_steps`` iterations, or when λ exceeds ``lambda_max`` (stalled). It
 runs under ``lax.while_loop``: not reverse-differentiable, for inference only (training keeps the
@@ -56,6 +57,11 @@ class RefineConfig:
       max_steps: iterations (accepted + rejected) per level.
       tol_m, tol_deg: a step below both (every DoF) ends the level as converged.
       lambda_init, lambda_up, lambda_down, lambda_max: Marquardt damping schedule.
+      stay_in_region: every step is projected onto the search region (``|ξ_i| ≤ 1``: the
+        LMConfig's ±shift / ±rotation ranges; the truth lies there). Measured on the synthetic
+        benchmark with paper-trained features, whose cost is nearly flat: unconstrained, the
+        refinement drifted to headings far outside ±10° (mean heading error 15.7° / 20.0° on
+        test1 / test2 against 5.5° / 8.5° projected).
     """
 
     levels: tuple[int, ...] | None = None
@@ -68,6 +74,7 @@ class RefineConfig:
     lambda_up: float = 10.0
     lambda_down: float = 0.1
     lambda_max: float = 1e6
+    stay_in_region: bool = True
 
     def __post_init__(self):
         if self.max_steps < 1 or self.candidate_max_steps < 1:
@@ -164,6 +171,8 @@ def refine_level(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig, rcfg: RefineC
     def body(s):
         pose, H, g, cost, lam, i, n_acc, _, _, trace, ptrace = s
         delta, ok = _solve(H, g, lam, act)
+        if rcfg.stay_in_region:  # projected onto the region; the step is what remains
+            delta = jnp.clip(pose + delta, -1.0, 1.0) - pose
         new = pose + delta
         H1, g1, c1, nv1 = lm.normal_equations(new, inp, lm_cfg)
         c1 = jnp.where((nv1 > 0) & jnp.isfinite(c1) & ok, c1, jnp.inf)
