@@ -61,7 +61,7 @@ class RefineConfig:
         LMConfig's ±shift / ±rotation ranges; the truth lies there). Measured on the synthetic
         benchmark with paper-trained features, whose cost is nearly flat: unconstrained, the
         refinement drifted to headings far outside ±10° (mean heading error 15.7° / 20.0° on
-        test1 / test2 against 5.5° / 8.5° projected).
+        test1 / test2 against 5.8° / 7.8° projected).
     """
 
     levels: tuple[int, ...] | None = None
