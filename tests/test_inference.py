@@ -538,11 +538,14 @@ def test_all_black_ground_image_is_degenerate_and_returns_the_prior(rgb_case):
     loc, sat, grd, K, r = rgb_case
     grd2 = grd.copy()
     grd2[0] = 0.0
-    f = loc.localize(sat, grd2, K, prior_lat_m=[5.0, 0.0, 0.0])
-    assert f.degenerate[0] and not f.converged[0] and not f.left_region[0]
-    assert f.pose.lat_m[0] == pytest.approx(5.0) and f.pose.lon_m[0] == 0.0
-    assert f.pose.heading_deg[0] == 0.0
-    assert np.all(np.isnan(f.covariance[0])) and "degenerate" in f.describe_status(0)
+    # the paper's schedule (the fixture's options) and the default until-converged refinement
+    for options in (SCHEDULE, I.InferenceOptions()):
+        f = loc.localize(sat, grd2, K, prior_lat_m=[5.0, 0.0, 0.0], options=options)
+        assert f.degenerate[0] and not f.converged[0] and not f.left_region[0], options
+        assert f.pose.lat_m[0] == pytest.approx(5.0) and f.pose.lon_m[0] == 0.0
+        assert f.pose.heading_deg[0] == 0.0
+        assert np.all(np.isnan(f.covariance[0])) and "degenerate" in f.describe_status(0)
+    f = loc.localize(sat, grd2, K, prior_lat_m=[5.0, 0.0, 0.0], options=SCHEDULE)
     np.testing.assert_allclose(f.pose.as_array()[1:], r.pose.as_array()[1:], atol=1e-5)
 
 
@@ -555,7 +558,10 @@ def test_left_region_flag(rgb_case):
     out = {f: getattr(r, f) for f in ("pose_norm", "camera_px", "cost", "step_cost")}
     out.update({f: getattr(r, f) for f in ("covariance", "n_valid", "n_steps", "start_index")})
     out.update({f: getattr(r, f) for f in ("start_costs", "converged", "left_map", "degenerate")})
+    out.update({f: getattr(r, f) for f in ("candidate_dense_cost", "candidate_cost")})
+    out.update({f: getattr(r, f) for f in ("ambiguity", "refined_ambiguity")})
     out["pose"], out["poses"] = r.pose.as_array(), r.poses.as_array()
+    out["candidates"] = r.candidates.as_array()
     out["pose_norm"] = r.pose_norm.copy()
     out["pose_norm"][1, 1] = -1.85  # lateral -37 m
     out["status"] = r.status.copy()
@@ -570,14 +576,14 @@ def test_max_batch_chunks_give_the_unchunked_result(rgb_case):
     flags exactly; ``max_batch`` >= B is the one call itself."""
     loc, sat, grd, K, r = rgb_case
     for mb in (1, 2):
-        c = loc.localize(sat, grd, K, max_batch=mb)
+        c = loc.localize(sat, grd, K, max_batch=mb, options=SCHEDULE)
         for field in ("status", "degenerate", "converged", "left_map", "left_region", "n_valid"):
             np.testing.assert_array_equal(getattr(c, field), getattr(r, field), err_msg=field)
         for field in ("pose_norm", "covariance", "cost", "step_cost"):
             np.testing.assert_allclose(
                 getattr(c, field), getattr(r, field), rtol=1e-5, atol=1e-6, err_msg=field
             )
-    c = I.localize(loc, sat, grd, K, max_batch=3)
+    c = I.localize(loc, sat, grd, K, max_batch=3, options=SCHEDULE)
     np.testing.assert_array_equal(c.pose_norm, r.pose_norm)
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="max_batch"):

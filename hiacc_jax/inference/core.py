@@ -318,6 +318,15 @@ def core_impl(
             start_costs = jnp.where(usable, cost, jnp.inf)
             best = jnp.where(jnp.any(usable), jnp.argmin(start_costs), 0)
             pose, poses, costs, status, n_steps, small, H, cost, n_valid = (x[best] for x in out)
+        # No ground signal on the used rows of a level (an all-black image): the cost does not
+        # depend on the pose, so whatever the search or a refinement did, the answer is the prior
+        # (the schedule's LM steps already refuse such a system, lm.lm_step).
+        no_signal = ~jnp.all(
+            jnp.stack([jnp.sum(inp.grd_sq * inp.grd_weight) > 0 for inp in inputs.values()])
+        )
+        pose = jnp.where(no_signal, init, pose)
+        poses = jnp.where(no_signal, init, poses)
+        status = status | jnp.where(no_signal, lm.STATUS_DEGENERATE, 0).astype(jnp.int32)
         cov, pd = laplace_covariance(H, cost, n_valid, n_channels, cfg.active_dofs, kappa, scale)
         degenerate = ~pd | (n_valid == 0) | ((status & _BAD_SYSTEM) != 0) | search_degenerate
         pose_m = Pose.from_normalized(pose, scale)
