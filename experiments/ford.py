@@ -46,6 +46,7 @@ class FordExperiment:
     eval: configs.EvalConfig
     ford: FordConfig = FordConfig()
     description: str = ""
+    infer: configs.InferConfig = configs.InferConfig()
 
 
 def _from_kitti(exp: configs.ExperimentConfig, description: str) -> FordExperiment:
@@ -56,6 +57,7 @@ def _from_kitti(exp: configs.ExperimentConfig, description: str) -> FordExperime
         train=exp.train,
         eval=dataclasses.replace(exp.eval, splits=()),
         description=description,
+        infer=exp.infer,
     )
 
 
@@ -159,6 +161,7 @@ def experiment_from_record(record: dict) -> FordExperiment:
         eval=base.eval,
         ford=from_dict(FordConfig, record["ford"]),
         description="from a run's config",
+        infer=base.infer,
     )
 
 
@@ -265,9 +268,10 @@ def experiment_from_args(args, run_record: dict | None) -> FordExperiment:
         exp = get_config(args.config or "cpu")
     exp = configs.apply_overrides(exp, args.overrides)
     if args.camera_height_m is not None:
+        # checked here, before the override, for an error that names the option
+        if not args.camera_height_m > 0:
+            raise ValueError(f"the camera height must be > 0 m, got {args.camera_height_m}")
         exp = configs.apply_overrides(exp, [f"model.lm.camera_height_m={args.camera_height_m!r}"])
-    if not exp.model.lm.camera_height_m > 0:
-        raise ValueError(f"the camera height must be > 0 m, got {exp.model.lm.camera_height_m}")
     if args.vgg16:
         exp = dataclasses.replace(
             exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)
