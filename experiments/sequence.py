@@ -194,7 +194,6 @@ def run(argv: list[str] | None = None) -> dict:
     if not split_list.is_file():
         raise SystemExit(f"--split {args.split}: {split_list} does not exist")
     out = Path(args.out) if args.out else Path(f"runs/sequence-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
     starts = inf.start_grid() if args.starts == "grid" else ((0.0, 0.0, 0.0),)
     options = inf.InferenceOptions(starts=starts)
     progress = not args.quiet
@@ -242,6 +241,7 @@ def run(argv: list[str] | None = None) -> dict:
         progress=progress,
     )
     mpp = constants.KITTI_SAT_METERS_PER_PIXEL
+    out.mkdir(parents=True, exist_ok=True)  # only now: a run refused above leaves no folder
     figures = [str(plot_drive(d, out / f"sequence_{d.drive}.png", mpp)) for d in drives]
     rows, coverage = sq.summarize(drives, est, kappa, sq.active_dofs(loc))
 

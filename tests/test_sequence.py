@@ -350,7 +350,7 @@ def tiny_world(tmp_path_factory):
     return root
 
 
-def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path):
+def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path, monkeypatch):
     import json
 
     from experiments import sequence as exp
@@ -393,7 +393,10 @@ def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path):
     fig = read_png_rgb(r["figures"][0], "figure")
     assert fig.shape[0] > 300 and fig.shape[1] > 300 and fig.std() > 10
     assert "sequence-fused" in (out / "sequence_report.txt").read_text()
+    # a refused run (here without --out, from an empty working directory) writes nothing
+    monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit, match="not in"):
         exp.run(argv[:-3] + ["--drive", "2000_01_01_drive_9999_sync", "--quiet"])
+    assert not (tmp_path / "runs").exists()
     with pytest.raises(SystemExit, match="does not exist"):
         exp.run(argv + ["--split", "nope"])
