@@ -32,6 +32,7 @@ import statistics
 import time
 
 import numpy as np
+from common import median_seconds
 
 from hiacc_jax import inference as inf
 
@@ -58,18 +59,6 @@ def make_inputs(args, loc, sizes):
         rng.uniform(size=(args.batch, H, W, 3)).astype(np.float32),
         K,
     )
-
-
-def _timed(fn, *args, runs=2):
-    import jax
-
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def _temp_mib(fn, *args):
@@ -113,7 +102,7 @@ def dense_report(batches, runs) -> None:
         sat, grd, K = rgb_scene(truth, 512, hw)
         Kb = jnp.asarray(np.broadcast_to(K, (batch, 3, 3)))
         feats = jax.jit(lambda p, s, g: core.features(p, s, g, cfg, "unet"))
-        t_feat = _timed(feats, loc.params, jnp.asarray(sat), jnp.asarray(grd), runs=runs)
+        t_feat = median_seconds(feats, loc.params, jnp.asarray(sat), jnp.asarray(grd), runs=runs)
         sf, gf, _ = feats(loc.params, jnp.asarray(sat), jnp.asarray(grd))
 
         def dense_fn(sf, gf, Kb):
@@ -130,14 +119,14 @@ def dense_report(batches, runs) -> None:
                 return refine.refine(jnp.zeros(3, jnp.float32), inputs, lm_cfg, plain_rcfg)
             return jax.vmap(one)(sf, gf, Kb)
 
-        t_dense = _timed(jax.jit(dense_fn), sf, gf, Kb, runs=runs)
-        t_sar = _timed(jax.jit(sar_fn), sf, gf, Kb, runs=runs)
-        t_plain_ref = _timed(jax.jit(plain_fn), sf, gf, Kb, runs=runs)
+        t_dense = median_seconds(jax.jit(dense_fn), sf, gf, Kb, runs=runs)
+        t_sar = median_seconds(jax.jit(sar_fn), sf, gf, Kb, runs=runs)
+        t_plain_ref = median_seconds(jax.jit(plain_fn), sf, gf, Kb, runs=runs)
         steps = float(np.mean(np.asarray(jax.jit(plain_fn)(sf, gf, Kb).n_steps)))
         q = {}
         for name, opt in (("plain_schedule", schedule), ("plain_converged", plain),
                           ("dense_refine", dense)):
-            q[name] = _timed(
+            q[name] = median_seconds(
                 lambda o=opt, s=sat, g=grd, k=K: loc.localize(s, g, k, options=o).cost, runs=runs
             )
         emit(batch=batch, sat=512, grd_hw=list(hw), features_s=round(t_feat, 3),
@@ -163,7 +152,7 @@ def dense_report(batches, runs) -> None:
             shape = jax.eval_shape(fine_fn, sf, gf, Kb).shape
             emit(batch=batch, dense_grid_finer=finer, heading_step_deg=fcfg.heading_step_deg,
                  translation_step_cells=1 / fcfg.subpixel, grid=list(shape[1:]),
-                 dense_search_s=round(_timed(jax.jit(fine_fn), sf, gf, Kb, runs=1), 3),
+                 dense_search_s=round(median_seconds(jax.jit(fine_fn), sf, gf, Kb, runs=1), 3),
                  temp_mib=_temp_mib(fine_fn, sf, gf, Kb))
 
 

@@ -20,26 +20,16 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import random_feature_pyramid
 
 from hiacc_jax import constants
 from hiacc_jax.config import LMConfig
 from hiacc_jax.lm import optimize_pose_batched
 
-SAT_SIDES = (64, 128, 256)
-GRD_HW = ((32, 128), (64, 256), (128, 512))
-CHANNELS = (256, 128, 64)
-
 
 def make_inputs(batch: int, seed: int = 0):
     rng = np.random.default_rng(seed)
-    sats, grds = [], []
-    for A, (h, w), c in zip(SAT_SIDES, GRD_HW, CHANNELS, strict=True):
-        s = rng.standard_normal((batch, A, A, c)).astype(np.float32)
-        g = rng.standard_normal((batch, h, w, c)).astype(np.float32)
-        s /= np.linalg.norm(s.reshape(batch, -1), axis=1)[:, None, None, None]
-        g /= np.linalg.norm(g.reshape(batch, -1), axis=1)[:, None, None, None]
-        sats.append(jnp.asarray(s))
-        grds.append(jnp.asarray(g))
+    sats, grds = random_feature_pyramid(rng, batch)
     K = np.asarray(constants.REFERENCE_K_256x1024, np.float32)
     K = jnp.asarray(np.broadcast_to(K, (batch, 3, 3)).copy())
     init = jnp.asarray(rng.uniform(-0.3, 0.3, (batch, 3)).astype(np.float32))

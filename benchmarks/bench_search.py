@@ -25,20 +25,17 @@ the finest level), with time and compiled memory.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import CHANNELS, GRD_HW, SAT_SIDES, median_seconds, random_feature_pyramid
 
 from hiacc_jax import constants, refine, search
 from hiacc_jax.config import LMConfig
 from hiacc_jax.pose import Pose, PoseScale
 
-SAT_SIDES = (64, 128, 256)
-GRD_HW = ((32, 128), (64, 256), (128, 512))
-CHANNELS = (256, 128, 64)
 IMAGE_HW = constants.GRD_IMAGE_HW
 EXTENT_M = constants.KITTI_SAT_EXTENT_M
 CFG = LMConfig()
@@ -47,15 +44,7 @@ K_IMAGE = jnp.asarray(np.asarray(constants.REFERENCE_K_256x1024, np.float32))
 
 
 def random_features(batch, seed=0):
-    rng = np.random.default_rng(seed)
-    sats, grds = [], []
-    for A, (h, w), c in zip(SAT_SIDES, GRD_HW, CHANNELS, strict=True):
-        s = rng.standard_normal((batch, A, A, c)).astype(np.float32)
-        g = rng.standard_normal((batch, h, w, c)).astype(np.float32)
-        s /= np.linalg.norm(s.reshape(batch, -1), axis=1)[:, None, None, None]
-        g /= np.linalg.norm(g.reshape(batch, -1), axis=1)[:, None, None, None]
-        sats.append(jnp.asarray(s))
-        grds.append(jnp.asarray(g))
+    sats, grds = random_feature_pyramid(np.random.default_rng(seed), batch)
     K = jnp.asarray(np.asarray(constants.REFERENCE_K_256x1024, np.float32))
     return sats, grds, K
 
@@ -85,16 +74,6 @@ def scene_features(batch, seed=0):
             poses)
 
 
-def timed(fn, *args, runs=3):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
-
 def compiled(fn, *args):
     """(compiled function, its XLA temp + output memory in MiB)."""
     c = jax.jit(fn).lower(*args).compile()
@@ -108,7 +87,7 @@ def compiled(fn, *args):
 
 def row(batch, what, fn, args, runs):
     c, mib = compiled(fn, *args)
-    t = timed(c, *args, runs=runs)
+    t = median_seconds(c, *args, runs=runs)
     print(f"{batch:>5}  {what:<66} {t:>8.3f} {mib:>9.1f}", flush=True)
     return c
 
@@ -294,7 +273,7 @@ def solvers(n_scenes, runs):
         errs, steps, times = [], [], []
         for b in range(n_scenes):
             args = (sats[2][b], grds[2][b], x0s[b])
-            times.append(timed(c, *args, runs=runs))
+            times.append(median_seconds(c, *args, runs=runs))
             xi, n = c(*args)
             errs.append(np.abs(np.asarray(Pose.from_normalized(xi, SCALE).as_array()) - poses[b]))
             steps.append(int(n))
