@@ -10,7 +10,8 @@
                ``python -m experiments.kitti eval --config reference --weights model.pth
                --data-root KITTI``.
 ``cpu``        CPU scale: compact U-Nets (widths / 8), satellite 256², ground 128×512, 3 LM rounds,
-               batch 4, a time budget of 12 minutes of training on the 2-core machine; with no
+               batch 4, a fixed ``CPU_DEMO_STEPS`` training steps (about 10 minutes on 2 idle
+               cores) under a cosine learning-rate decay, validated every 4 epochs; with no
                ``--data-root`` it trains on the synthetic world (300 frames, generated once).
                Command: ``python -m experiments.kitti`` (the no-argument default).
 ``<scale>-<family>-<variant>``  every ablation variant of :mod:`experiments.variants` (scale
@@ -101,9 +102,9 @@ class InferConfig:
     early_stop: bool = False
     tolerance_m: float = 0.02
     tolerance_deg: float = 0.01
-    max_steps: int = 30
-    candidate_max_steps: int = 10
-    top_k: int = 4
+    max_steps: int = 20
+    candidate_max_steps: int = 6
+    top_k: int = 3
     heading_step_deg: float = 1.0
     subpixel: int = 1
     search_level: int = 0
@@ -171,6 +172,11 @@ def reference() -> ExperimentConfig:
     )
 
 
+#: The CPU demo's training length: a fixed number of steps (so its result does not depend on the
+#: machine's speed or load), chosen to take about 10 minutes on 2 idle cores.
+CPU_DEMO_STEPS = 900
+
+
 def cpu() -> ExperimentConfig:
     return ExperimentConfig(
         name="cpu",
@@ -178,17 +184,19 @@ def cpu() -> ExperimentConfig:
         data=DataConfig(sat_side_px=256, grd_hw=(128, 512), preset="default", num_workers=2),
         train=TrainConfig(
             batch_size=4,
-            epochs=40,
+            epochs=100,
             learning_rate=1e-3,
+            lr_schedule="cosine",
             checkpoint_every_steps=100,
-            max_train_seconds=720.0,
+            max_steps=CPU_DEMO_STEPS,
             eval_batch_size=4,
             log_every_steps=5,
             val_fraction=0.1,
+            val_every_epochs=4,
         ),
         eval=EvalConfig(batch_size=4, untrained_baseline=True),
         description="CPU scale: compact U-Nets, satellite 256², ground 128x512, 3 LM rounds, "
-        "12 minutes of training",
+        f"{CPU_DEMO_STEPS} training steps (cosine decay)",
     )
 
 

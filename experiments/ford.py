@@ -68,7 +68,9 @@ def paper() -> FordExperiment:
 
 def cpu() -> FordExperiment:
     """CPU scale (``experiments.configs.cpu``): compact U-Nets, satellite 256², ground 128×512."""
-    return _from_kitti(configs.cpu(), "CPU scale on Ford: compact U-Nets, 12 minutes of training")
+    return _from_kitti(
+        configs.cpu(), f"CPU scale on Ford: compact U-Nets, {configs.CPU_DEMO_STEPS} training steps"
+    )
 
 
 CONFIGS = {"paper": paper, "cpu": cpu}

@@ -60,7 +60,15 @@ SCALES = ("cpu", "paper")
 #: different amounts of training and make their rows depend on the machine's load; a fixed count
 #: gives each the same number of updates on the same batches (the ``paper`` scale is epoch-based
 #: already). 500 steps is about 45% of what the plain ``cpu`` config reaches in 12 minutes here.
-CPU_ABLATION_TRAINING: tuple[str, ...] = ("train.max_steps=500", "train.max_train_seconds=0")
+#: The schedule and validation cadence are pinned to those the ablation tables were measured with
+#: (the ``cpu`` demo itself moved to a cosine decay and validation every 4 epochs).
+CPU_ABLATION_TRAINING: tuple[str, ...] = (
+    "train.max_steps=500",
+    "train.max_train_seconds=0",
+    "train.lr_schedule=constant",
+    "train.val_every_epochs=1",
+    "train.epochs=40",
+)
 
 #: Base overrides of each scale, applied before the family's.
 SCALE_OVERRIDES: dict[str, tuple[str, ...]] = {"cpu": CPU_ABLATION_TRAINING, "paper": ()}

@@ -28,7 +28,7 @@ BORDERS = ("reference", "clean")
 OPTIMIZERS = ("lm", "sgd", "adam", "net")
 PROJECTIONS = ("s2gp_homography", "s2gp_polar", "g2sp_homography", "g2sp_learned")
 LOSS_FORMS = ("reference", "sum", "no_longitudinal")
-LR_SCHEDULES = ("constant", "reference")
+LR_SCHEDULES = ("constant", "reference", "cosine")
 UNET_VARIANTS = ("reference", "default")
 UNET_LAYOUTS = ("auto", "NHWC", "NCHW")
 UNET_PRECISIONS = ("default", "high", "highest")
@@ -480,12 +480,17 @@ class TrainConfig:
       batch_size: global batch (split over the devices; must divide by their number).
       epochs: passes over the training split (drop-last batches).
       learning_rate, beta1, beta2, eps: Adam.
-      lr_schedule: ``"constant"`` or ``"reference"``: ``lr·(1 − epoch/100)`` per epoch (spec §10).
+      lr_schedule: ``"constant"``; ``"reference"``: ``lr·(1 − epoch/100)`` per epoch (spec §10);
+        ``"cosine"``: ``lr·(1 + cos(π·epoch/E))/2`` per epoch, E = the epochs the run takes
+        (``epochs``, or fewer when ``max_steps`` ends it first), so a fixed-length run ends with a
+        small learning rate and its last checkpoints differ little (the CPU demo).
       reset_optimizer_each_epoch: a fresh Adam state every epoch, as the reference does.
       loss_form: ``"reference"`` (mean over the iterates, weights 100) or ``"sum"`` (paper Eq. 8).
       remat: ``jax.checkpoint`` the feature networks (memory for compute).
       val_fraction: fraction of the training drives held out for validation.
       val_max_samples: cap on validation samples (the first ones of the carved list); 0 = all.
+      val_every_epochs: validate (and consider for ``best/``) at the end of every k-th epoch,
+        and always at the run's last step.
       vgg16_weights: torchvision ``vgg16-397923af.pth`` (or ``.npz``) for both encoders.
       checkpoint_every_steps, keep_checkpoints: orbax cadence and how many recent ones to keep.
       max_steps: stop after this many steps in total (0 = no limit).
@@ -508,6 +513,7 @@ class TrainConfig:
     remat: bool = False
     val_fraction: float = 0.1
     val_max_samples: int = 0
+    val_every_epochs: int = 1
     vgg16_weights: str = ""
     checkpoint_every_steps: int = 500
     keep_checkpoints: int = 3
@@ -527,6 +533,7 @@ class TrainConfig:
                 "eps": "[0, inf)",
                 "val_fraction": "(0, 1)",
                 "val_max_samples": "[0, inf)",
+                "val_every_epochs": "[1, inf)",
                 "max_steps": "[0, inf)",
                 "max_train_seconds": "[0, inf)",
                 "batch_size": "[1, inf)",
@@ -548,6 +555,7 @@ class TrainConfig:
             "keep_checkpoints",
             "eval_batch_size",
             "log_every_steps",
+            "val_every_epochs",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -556,10 +564,23 @@ class TrainConfig:
         if self.learning_rate <= 0:
             raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate}")
 
-    def learning_rate_at(self, epoch: int) -> float:
+    def learning_rate_at(self, epoch: int, n_epochs: int | None = None) -> float:
+        """The learning rate of ``epoch`` (0-based); ``n_epochs``: how many epochs the run takes
+        (``"cosine"`` only; default ``epochs``)."""
         if self.lr_schedule == "reference":
             return self.learning_rate * (1.0 - epoch / 100.0)
+        if self.lr_schedule == "cosine":
+            n = max(int(n_epochs if n_epochs is not None else self.epochs), 1)
+            return self.learning_rate * 0.5 * (1.0 + math.cos(math.pi * min(epoch, n) / n))
         return self.learning_rate
+
+    def run_epochs(self, steps_per_epoch: int) -> int:
+        """The epochs a run takes (the last may be partial): ``epochs``, or fewer with
+        ``max_steps``."""
+        total = self.epochs * steps_per_epoch
+        if self.max_steps:
+            total = min(total, self.max_steps)
+        return -(-total // steps_per_epoch)
 
 
 def to_dict(obj) -> Any:

@@ -66,8 +66,8 @@ class RefineConfig:
 
     levels: tuple[int, ...] | None = None
     candidate_levels: tuple[int, ...] | None = (1,)
-    candidate_max_steps: int = 10
-    max_steps: int = 30
+    candidate_max_steps: int = 6
+    max_steps: int = 20
     tol_m: float = 0.01
     tol_deg: float = 0.01
     lambda_init: float = 1e-3

@@ -101,7 +101,7 @@ class SearchConfig:
     subpixel: int = 1
     chunk: int = 1
     exact_border: bool = False
-    top_k: int = 4
+    top_k: int = 3
     nms_radius_m: float = 5.0
     nms_radius_deg: float = 10.0
     grid_extent_m: float = constants.KITTI_SAT_EXTENT_M

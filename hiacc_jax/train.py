@@ -20,8 +20,9 @@
   ``checkpoint_every_steps`` and at each epoch end, the epoch end's written after its validation
   and marked ``validated`` (a kill during a validation resumes from the checkpoint before it and
   redoes it; the log is cut back to the restored step, so no line repeats)
-  (the last ``keep_checkpoints`` kept, in ``<run>/checkpoints``), validation at each epoch end on a
-  split carved deterministically from the training list by drive (never from a test split; the
+  (the last ``keep_checkpoints`` kept, in ``<run>/checkpoints``), validation at the end of every
+  ``val_every_epochs``-th epoch and at the last step, on a split carved deterministically from
+  the training list by drive (never from a test split; the
   reference selects on test1, spec §14.13), the best by validation loss kept in ``<run>/best``.
   The resolved config is written to ``<run>/config.json`` before anything else; a run directory
   holding a different config is never overwritten, and an existing one is only continued with
@@ -354,6 +355,11 @@ def _train_loop(
     total = cfg.epochs * steps_per_epoch
     if cfg.max_steps:
         total = min(total, cfg.max_steps)
+    n_epochs = cfg.run_epochs(steps_per_epoch)  # (the cosine schedule's length)
+
+    def validation_point(s: int) -> bool:
+        # Epoch ends of every ``val_every_epochs``-th epoch (the run's last step is validated too).
+        return s % steps_per_epoch == 0 and (s // steps_per_epoch) % cfg.val_every_epochs == 0
 
     tx = make_optimizer(cfg)
     latest, best = managers(run, cfg.keep_checkpoints)
@@ -373,7 +379,7 @@ def _train_loop(
                 )
             # An epoch-end checkpoint written before its validation finished (or by an older
             # version that saved before validating) is validated again.
-            pending_validation = int(meta["step"]) % steps_per_epoch == 0 and not meta.get(
+            pending_validation = validation_point(int(meta["step"])) and not meta.get(
                 "validated", False
             )
         got_best = restore_checkpoint(best, state, quarantine=True)
@@ -447,7 +453,9 @@ def _train_loop(
                     opt_state = tx.init(state.params)
                 state = replicate_state(
                     state.replace(
-                        opt_state=with_learning_rate(opt_state, cfg.learning_rate_at(epoch))
+                        opt_state=with_learning_rate(
+                            opt_state, cfg.learning_rate_at(epoch, n_epochs)
+                        )
                     ),
                     mesh,
                 )
@@ -494,7 +502,7 @@ def _train_loop(
                 if bar is not None:
                     bar.update(1)
                 if step % cfg.checkpoint_every_steps == 0 and step % steps_per_epoch != 0:
-                    save_latest()  # (an epoch end is saved after its validation)
+                    save_latest()  # (an epoch end is saved below, after its validation if any)
                 if on_step is not None:
                     on_step(step, m)
                 if cfg.max_train_seconds and time.perf_counter() - t_start > cfg.max_train_seconds:
@@ -502,15 +510,17 @@ def _train_loop(
                     break
             if stopped == "time":
                 break
-            if step % steps_per_epoch == 0:
+            if validation_point(step):
                 validate_and_save()
+            elif step % steps_per_epoch == 0 and step < total:
+                save_latest()  # an epoch end without validation (the last step: below)
         if (
             stopped == "finished"
             and cfg.max_steps
             and step >= cfg.max_steps < cfg.epochs * steps_per_epoch
         ):
             stopped = "max_steps"
-        if step % steps_per_epoch != 0 or stopped == "time":
+        if not validation_point(step) or stopped == "time":
             if best_step != step:
                 validate_and_save()
             else:

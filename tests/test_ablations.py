@@ -56,11 +56,19 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
                 assert exp.name == name
                 d = flat(configs.describe(exp))
                 changed = {k for k in d if d[k] != b[k]} - {"name", "description"}
-                # the cpu scale trains every variant a fixed number of steps, not 12 minutes
-                length = {"train.max_steps", "train.max_train_seconds"} if scale == "cpu" else set()
+                # the cpu scale trains every variant a fixed 500 steps at a constant learning
+                # rate, validated every epoch (as its tables were measured), not the demo's recipe
+                length = (
+                    {"train.max_steps", "train.lr_schedule", "train.val_every_epochs",
+                     "train.epochs"}
+                    if scale == "cpu"
+                    else set()
+                )
                 assert changed == expected.get((family, variant), set()) | length, name
                 if scale == "cpu":
-                    assert (exp.train.max_steps, exp.train.max_train_seconds) == (500, 0.0)
+                    t = exp.train
+                    assert (t.max_steps, t.max_train_seconds, t.lr_schedule, t.val_every_epochs,
+                            t.epochs) == (500, 0.0, "constant", 1, 40)
                 n += 1
     assert n == len(configs.ablation_configs()) == 2 * sum(map(len, FAMILIES.values()))
     assert configs.get_config("cpu-search-10m").model.lm.shift_range_lat_m == 5.0

@@ -211,8 +211,18 @@ def test_learning_rate_schedule_and_reset():
     tx = tr.make_optimizer(ref)
     s = tr.with_learning_rate(tx.init({"w": jnp.zeros(2)}), 0.5)
     assert float(s.hyperparams["learning_rate"]) == 0.5
+    cos = tiny_train_config(lr_schedule="cosine", learning_rate=1e-3, epochs=4)
+    assert [cos.learning_rate_at(e) for e in range(4)] == pytest.approx(
+        [1e-3, 1e-3 * (1 + 2**-0.5) / 2, 0.5e-3, 1e-3 * (1 - 2**-0.5) / 2]
+    )
+    # a run cut by max_steps: the schedule spans the epochs it really takes
+    assert tiny_train_config(epochs=40, max_steps=7).run_epochs(3) == 3
+    assert tiny_train_config(epochs=2).run_epochs(3) == 2
+    assert cos.learning_rate_at(1, n_epochs=2) == pytest.approx(0.5e-3)
     with pytest.raises(ValueError, match="lr_schedule"):
-        TrainConfig(lr_schedule="cosine")
+        TrainConfig(lr_schedule="linear")
+    with pytest.raises(ValueError, match="val_every_epochs"):
+        TrainConfig(val_every_epochs=0)
     with pytest.raises(ValueError, match="loss_form"):
         TrainConfig(loss_form="l2")
 
@@ -282,6 +292,41 @@ def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path, capsy
     ]
     assert [e["step"] for e in log if "loss" in e] == list(range(1, 10))
     assert all(e["samples_per_s"] > 0 and np.isfinite(e["loss"]) for e in log if "loss" in e)
+
+
+def test_validation_every_k_epochs_and_at_the_last_step(data_cfg, tmp_path):
+    """``val_every_epochs=2`` with 3 steps per epoch and ``max_steps=8``: validations at the end
+    of epoch 2 (step 6) and at the last step (8) only; a run killed at step 7 and resumed gives
+    the same parameters, validations and best checkpoint; the cosine schedule spans the 3 epochs
+    the run takes."""
+    cfg = tiny_train_config(
+        epochs=10, max_steps=8, val_every_epochs=2, lr_schedule="cosine", checkpoint_every_steps=2
+    )
+    mesh = parallel.make_mesh()
+    full = tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "full", mesh=mesh, progress=False)
+    assert full.stopped == "max_steps" and int(full.state.step) == 8
+    assert [h["step"] for h in full.history if "val" in h] == [6, 8]
+    lrs = {h["step"]: h["lr"] for h in full.history if "lr" in h}
+    assert lrs[1] == pytest.approx(1e-3) and lrs[4] == pytest.approx(0.75e-3)
+    assert lrs[7] == pytest.approx(0.25e-3)
+
+    def kill(step, _metrics):
+        if step == 7:
+            raise _Killed
+
+    with pytest.raises(_Killed):
+        tr.train(TINY_MODEL, data_cfg, cfg, tmp_path / "cut", mesh=mesh, progress=False,
+                 on_step=kill)
+    resumed = tr.train(
+        TINY_MODEL, data_cfg, cfg, tmp_path / "cut", mesh=mesh, progress=False, resume=True
+    )
+    for a, b in zip(jax.tree_util.tree_leaves(jax.device_get(full.state)),
+                    jax.tree_util.tree_leaves(jax.device_get(resumed.state)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [h["step"] for h in resumed.history if "val" in h] == [8]
+    assert resumed.best_step == full.best_step and resumed.best_val_loss == full.best_val_loss
+    log = [json.loads(x) for x in (tmp_path / "cut" / "train_log.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in log if "val" in e] == [6, 8]
 
 
 # ----------------------------------------------------------------------------------------------
