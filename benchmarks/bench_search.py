@@ -133,7 +133,7 @@ def timing(runs, batches=(1, 4)):
             steps = int(np.max(np.asarray(r.n_steps)))
             cand = (f"cand. L{rc.candidate_levels[0]} x{rc.candidate_max_steps}"
                     if rc.candidate_levels else f"cand. L2 x{rc.max_steps}")
-            what = (f"search+refine top 4, {cand} (winner {steps} it., err "
+            what = (f"search+refine top {scfg.top_k}, {cand} (winner {steps} it., err "
                     f"{err[:, :2].max():.2f} m {err[:, 2].max():.2f}°)")
             row(batch, what, whole, (sats, grds), runs)
 
