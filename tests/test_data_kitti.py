@@ -9,12 +9,12 @@ and the full dump from $HIACC_PARITY_DIR (default <repo>/../shared/parity) when 
 from __future__ import annotations
 
 import math
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import parity_dir
 
 from hiacc_jax import constants
 from hiacc_jax.data import kitti_layout as layout
@@ -29,11 +29,7 @@ TEST_LINES = (DATA / "test1_files_head.txt").read_text().splitlines()
 MPP = 0.195828508653  # spec §1
 C = 255.5  # geometric centre of a 512 tile (pixel-centre coordinates)
 GRD_HW = (64, 256)
-PARITY_DIR = Path(
-    os.environ.get(
-        "HIACC_PARITY_DIR", Path(__file__).resolve().parents[1].parent / "shared" / "parity"
-    )
-)
+PARITY_DIR = parity_dir()  # the one resolved form (tests/conftest.py)
 
 
 def smooth_image(h: int, w: int, seed: int) -> np.ndarray:

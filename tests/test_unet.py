@@ -1,13 +1,12 @@
 """Tests of hiacc_jax.models.unet: parity with the reference dump, shapes, norms, variants."""
 
 import dataclasses
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import parity_dir
 
 from hiacc_jax.config import UNetConfig
 from hiacc_jax.models.unet import (
@@ -21,11 +20,7 @@ from hiacc_jax.models.unet import (
     resize_nearest,
 )
 
-PARITY_DIR = Path(
-    os.environ.get(
-        "HIACC_PARITY_DIR", Path(__file__).resolve().parents[1] / ".." / "shared" / "parity"
-    )
-)
+PARITY_DIR = parity_dir()  # the one resolved form (tests/conftest.py)
 
 
 def _apply(cfg, variables, sat, grd):

@@ -1,12 +1,11 @@
 """Tests of hiacc_jax.models.weights: reference checkpoints, torchvision VGG16, errors."""
 
-import os
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from conftest import parity_dir
 
 from hiacc_jax.config import UNetConfig
 from hiacc_jax.models.unet import init_feature_extractor
@@ -19,11 +18,7 @@ from hiacc_jax.models.weights import (
     read_state_dict,
 )
 
-PARITY_DIR = Path(
-    os.environ.get(
-        "HIACC_PARITY_DIR", Path(__file__).resolve().parents[1] / ".." / "shared" / "parity"
-    )
-)
+PARITY_DIR = parity_dir()  # the one resolved form (tests/conftest.py)
 # torchvision VGG16 `features` convs: index -> (out, in).
 VGG16_CONVS = {
     0: (64, 3),
