@@ -132,14 +132,54 @@ def fresh_dir(path: Path, explicit: bool) -> Path:
 
 
 def print_tables(title: str, summaries: dict, notice: str | None) -> str:
-    """Print (and return) the paper-style tables of ``summaries`` and the ``notice`` below."""
+    """Print (and return) the compact summary table of ``summaries`` (at most 100 columns; the
+    wide tables are in each evaluation folder's ``table.txt``), its legend and the ``notice``."""
     from hiacc_jax.eval.reports import format_tables
 
-    text = format_tables(summaries, title)
+    text = format_tables(summaries, title, wide=False)
+    text += "the paper's full tables (1/3/5 m and °, means, camera-frame errors): table.txt\n"
     if notice:
         text += "\n" + notice + "\n"
     print(text, flush=True)
     return text
+
+
+def config_overrides(exp) -> list[str]:
+    """``key=value`` of every field in which ``exp`` differs from its named config (the data
+    root excepted), for the tables' titles; empty when ``exp.name`` is no named config."""
+    from experiments import configs
+
+    if exp.name not in configs.CONFIGS:
+        return []
+    base = configs.describe(configs.get_config(exp.name))
+    now = configs.describe(exp)
+    out = []
+    for section, values in now.items():
+        if not isinstance(values, dict) or not isinstance(base.get(section), dict):
+            continue
+        out += _diff(section, base[section], values)
+    return out
+
+
+def _diff(prefix: str, old: dict, new: dict) -> list[str]:
+    out = []
+    for key, value in new.items():
+        name = f"{prefix}.{key}"
+        if name == "data.root":
+            continue
+        before = old.get(key)
+        if isinstance(value, dict) and isinstance(before, dict):
+            out += _diff(name, before, value)
+        elif value != before:
+            shown = str(list(value) if isinstance(value, tuple) else value).replace(" ", "")
+            out.append(f"{name}={shown}")
+    return out
+
+
+def describe_overrides(exp) -> str:
+    """``"overrides: a=1 b=2"`` against ``exp``'s named config, or ``"no overrides"``."""
+    diff = config_overrides(exp)
+    return f"overrides: {' '.join(diff)}" if diff else f"no overrides of {exp.name}"
 
 
 def evaluation_options(exp, mesh, record: dict, progress: bool) -> dict:
@@ -263,7 +303,9 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
         title = f"weights {Path(weights).name} ({exp.name})"
     elif run_dir:
         params, _ = checkpoints.load_run_params(run_dir, "best")
-        title = f"run {run_dir} (best)"
+        step = best_step_of(Path(run_dir))
+        which = f"best, step {step}" if step is not None else "no best/: its latest checkpoint"
+        title = f"run {run_dir} ({which})"
     else:
         params = tr.init_train_state(
             exp.model, dataclasses.replace(exp.train, vgg16_weights="")
@@ -278,6 +320,40 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
     return params, title, out_dir
 
 
+def best_step_of(run_dir: Path) -> int | None:
+    """The step of a run's best checkpoint (``best/<step>``, orbax's step folders); None when
+    ``best/`` holds none (:func:`hiacc_jax.checkpoints.load_run_params` then reads the latest)."""
+    steps = [int(p.name) for p in (run_dir / "best").glob("*") if p.name.isdigit()]
+    return max(steps) if steps else None
+
+
+def print_run_dir(run_dir: Path, resume: bool) -> None:
+    """The run directory, before training starts."""
+    what = "continuing" if resume else "writing"
+    print(f"run directory: {run_dir} ({what}; config.json, checkpoints, eval/)", flush=True)
+
+
+def nothing_to_do(result, run_dir: Path, rows: dict) -> bool:
+    """After a resume that trained no step (:attr:`TrainResult.stopped` ``nothing_to_do``):
+    whether the run's evaluation is already in ``<run>/eval`` (then its summaries go into
+    ``rows`` and nothing is evaluated again)."""
+    import json
+
+    if result.stopped != "nothing_to_do":
+        return False
+    done = run_dir / "eval" / "results.json"
+    if not done.is_file():
+        print("the run has no evaluation yet (eval/results.json): evaluating it", flush=True)
+        return False
+    for sub, row in (("eval_untrained", "untrained"), ("eval", "trained")):
+        path = run_dir / sub / "results.json"
+        if path.is_file():
+            splits = json.loads(path.read_text()).get("splits", {})
+            rows.update({f"{k} {row}": v for k, v in splits.items()})
+    print(f"its evaluation is in {run_dir / 'eval'} (not repeated)", flush=True)
+    return True
+
+
 def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows: dict):
     """After training: evaluate the run's starting point (``eval.untrained_baseline``, rows
     ``<split> untrained``) and return ``(best params, title, out_dir)`` for the trained rows."""
@@ -289,8 +365,12 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
 
     print(
         f"training stopped ({result.stopped}) at step {int(result.state.step)} after "
-        f"{result.train_seconds:.0f} s; best validation loss {result.best_val_loss:.3f} "
-        f"at step {result.best_step}",
+        f"{result.train_seconds:.0f} s",
+        flush=True,
+    )
+    print(
+        f"best checkpoint: step {result.best_step} (validation loss {result.best_val_loss:.3f}), "
+        f"{run_dir / 'best'}",
         flush=True,
     )
     if exp.eval.untrained_baseline:
@@ -303,12 +383,13 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
             exp.model,
             splits,
             fresh_dir(run_dir / "eval_untrained", False),
-            title="untrained",
+            title=f"untrained ({exp.name}, step 0); {describe_overrides(exp)}",
+            row_label="untrained",
             **common,
         )
         rows.update({f"{k} untrained": v for k, v in base.items()})
     params, _ = checkpoints.load_run_params(run_dir, "best")
-    title = f"trained ({exp.name}, step {result.best_step})"
+    title = f"trained ({exp.name}, best checkpoint, step {result.best_step})"
     return params, title, fresh_dir(run_dir / "eval", False)
 
 
@@ -326,22 +407,23 @@ def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, r
         forward = None if infer.training_forward else inference_forward(exp.model, infer)
         sub = out_dir / (suffix or "plain") if len(variants) > 1 else out_dir
         t1 = time.perf_counter()
+        name = f"{row} {suffix}".strip()
         summaries = reports.evaluate_splits(
             params,
             exp.model,
             splits,
             sub,
-            title=f"{title}; {describe_infer(infer)}",
+            title=f"{title}; {describe_infer(infer)}; {describe_overrides(exp)}",
             forward=forward,
+            row_label=name,
             **common,
         )
-        name = f"{row} {suffix}".strip()
         rows.update({f"{k} {name}": v for k, v in summaries.items()})
         print(
             f"{describe_infer(infer)}: {time.perf_counter() - t1:.0f} s for {len(splits)} splits",
             flush=True,
         )
-    print_tables(f"{title}; rows 'init' = the zero-motion prior", rows, notice)
+    print_tables(f"{title}; {describe_overrides(exp)}", rows, notice)
     print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
 
 
@@ -366,7 +448,10 @@ def run_cli(run_fn, argv: list[str] | None = None) -> int:
 __all__ = [
     "SYNTHETIC_NOTICE",
     "check_args_and_read_run",
+    "best_step_of",
     "check_model_source",
+    "config_overrides",
+    "describe_overrides",
     "command_line",
     "evaluate_and_print",
     "evaluation_options",
@@ -374,8 +459,10 @@ __all__ = [
     "inference_forward",
     "inference_options",
     "infer_variants",
+    "nothing_to_do",
     "params_after_training",
     "params_to_evaluate",
+    "print_run_dir",
     "print_tables",
     "run_cli",
     "split_overrides",

@@ -30,6 +30,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -365,7 +366,9 @@ def ensure_synthetic_dataset(
     """The synthetic world's root for ``spec``, generated once; returns ``(root, generated_now)``.
 
     Generation writes into a temporary sibling folder and renames it when complete, so an
-    interrupted generation is never mistaken for a finished one.
+    interrupted generation is never mistaken for a finished one. Prints one line: ``synthetic
+    world: cached at ROOT``, or ``... generating N frames into ROOT`` before and ``... generated
+    at ROOT in S s`` after a generation (``progress``: the frames bar between them).
     """
     from hiacc_jax.data.synthetic import write_dataset
     from hiacc_jax.data.synthetic.town import TownConfig
@@ -373,7 +376,14 @@ def ensure_synthetic_dataset(
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     root = cache / synthetic_key(spec)
     if (root / "synthetic_world.json").is_file():
+        print(f"synthetic world: cached at {root}", flush=True)
         return root, False
+    print(
+        f"synthetic world: generating {spec.frames} frames into {root} (once; cached for later "
+        "runs)",
+        flush=True,
+    )
+    t0 = time.perf_counter()
     cache.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=root.name + ".partial-", dir=cache))
     try:
@@ -399,6 +409,7 @@ def ensure_synthetic_dataset(
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+    print(f"synthetic world: generated at {root} in {time.perf_counter() - t0:.0f} s", flush=True)
     return root, True
 
 

@@ -1,9 +1,10 @@
 """``python -m experiments.kitti [train|eval] [--config paper|reference|cpu] [--data-root R]
 [--weights model.pth] [--run-dir D] [--compare-search] [key=value ...]``
 
-* no arguments: generate the synthetic world once (cached), train the ``cpu`` config (about 12
-  minutes on 2 cores), evaluate test1 and test2 (and the untrained model as a baseline), print the
-  paper-style table; it says plainly that it ran on synthetic data.
+* no arguments (the demo; the same as ``train``): generate the synthetic world once (cached),
+  train the ``cpu`` config (a fixed number of steps, about 10 minutes on 2 cores), evaluate test1
+  and test2 (and the untrained model as a baseline), print the tables; it says plainly that it
+  ran on synthetic data.
 * ``train``: train a config (``--resume`` continues ``--run-dir``), then evaluate its best
   (validation) checkpoint on the test splits.
 * ``eval``: evaluate ``--weights`` (the authors' ``.pth``/``.npz``; use ``--config reference``),
@@ -14,8 +15,14 @@
   ...); ``--compare-search`` prints the plain method and dense+refine side by side.
 
 Nothing written is replaced: a run directory is continued only with ``--resume`` (same config up
-to runtime keys), an evaluation goes to a fresh folder (``<run>/eval``, else ``eval-2``, ...), and
-an explicit ``--out`` that already holds files is refused. Bad input ends with one ``error:`` line
+to runtime keys; a resume with no steps left says so and re-evaluates nothing that is already
+in ``<run>/eval``), an evaluation goes to a fresh folder (``<run>/eval``, else the next free
+``eval-2``, ``eval-3``, ...), and an explicit ``--out`` that already holds files is refused.
+
+The console shows one line per phase: the synthetic world (generated, with its time, or cached at
+PATH), the run directory, the training (a bar over the steps it will run; plain lines every 10 %
+when the output is not a terminal), each validation (step, loss, median errors), the best
+checkpoint, and each split's evaluation, then the tables. Bad input ends with one ``error:`` line
 (exit status 2) from :func:`main`.
 
 Everything is importable: :func:`train_and_evaluate` and :func:`evaluate` take an
@@ -37,14 +44,26 @@ from experiments import cli, configs
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
-        prog="python -m experiments.kitti", description=__doc__.split("\n\n")[0].replace("``", "")
+        prog="python -m experiments.kitti",
+        description="Train and/or evaluate the localizer on KITTI (or the synthetic world). "
+        "Without a mode: the demo, i.e. train the cpu config on the synthetic world "
+        "(generated once, cached), then evaluate test1/test2 and print the tables.",
     )
-    ap.add_argument("mode", nargs="?", choices=("train", "eval"), default="train")
+    ap.add_argument(
+        "mode",
+        nargs="?",
+        choices=("train", "eval"),
+        default="train",
+        help="train (the default: train, then evaluate the best checkpoint) or eval",
+    )
+    bases = ", ".join(configs.BASE_CONFIGS)
     ap.add_argument(
         "--config",
         default=None,
-        choices=sorted(configs.CONFIGS),
-        help="named config (default: cpu; eval of a --run-dir uses the run's own)",
+        metavar="NAME",
+        help=f"named config: {bases}, or an ablation variant <scale>-<family>-<variant> "
+        f"({len(configs.CONFIGS) - len(configs.BASE_CONFIGS)} of them, "
+        "experiments/variants.py); default: cpu; eval of a --run-dir uses the run's own",
     )
     ap.add_argument(
         "--data-root",
@@ -69,8 +88,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument("--resume", action="store_true", help="train: continue --run-dir")
     ap.add_argument("--untrained", action="store_true", help="eval: the randomly initialised model")
-    ap.add_argument("--out", default=None, help="eval: output directory (default <run-dir>/eval)")
-    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="eval: output directory, new or empty (default: <run-dir>/eval, or the next free "
+        "<run-dir>/eval-2, eval-3, ... when it holds results; without --run-dir "
+        "runs/eval-<config>-<time>)",
+    )
+    ap.add_argument("--quiet", action="store_true", help="no progress bars (the phase lines stay)")
     ap.add_argument(
         "--compare-search",
         action="store_true",
@@ -82,9 +107,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="multi-host: call jax.distributed.initialize() first (cluster from the environment)",
     )
-    ap.epilog = "key=value overrides (anywhere on the line): e.g. train.epochs=3 model.lm.n_iters=2"
+    ap.epilog = (
+        "key=value overrides (anywhere on the line): e.g. train.max_steps=1200 model.lm.n_iters=2"
+    )
     rest, overrides = cli.split_overrides(ap, list(sys.argv[1:] if argv is None else argv))
     args = ap.parse_args(rest)
+    if args.config is not None and args.config not in configs.CONFIGS:
+        ap.error(
+            f"--config {args.config!r} is not a named config; choose {bases} or an ablation "
+            "variant (experiments/variants.py)"
+        )
     args.overrides = overrides
     return args
 
@@ -127,10 +159,7 @@ def resolve_data_root(
                 "how it was generated; pass --data-root"
             )
         # Gone (a cleared cache): regenerated below from the recorded spec (``exp.synthetic``).
-    root, generated = configs.ensure_synthetic_dataset(exp.synthetic, cache_dir, progress=progress)
-    print(
-        ("generated" if generated else "using cached") + f" synthetic world at {root}", flush=True
-    )
+    root, _ = configs.ensure_synthetic_dataset(exp.synthetic, cache_dir, progress=progress)
     return str(root.absolute()), True
 
 
@@ -272,9 +301,7 @@ def experiment_from_args(args, run_record: dict | None) -> configs.ExperimentCon
         exp = configs.get_config(args.config or "cpu")
     exp = configs.apply_overrides(exp, args.overrides)
     if getattr(args, "compare_search", False):
-        exp = dataclasses.replace(
-            exp, infer=dataclasses.replace(exp.infer, compare_search=True)
-        )
+        exp = dataclasses.replace(exp, infer=dataclasses.replace(exp.infer, compare_search=True))
     if args.vgg16:
         exp = dataclasses.replace(
             exp, train=dataclasses.replace(exp.train, vgg16_weights=args.vgg16)

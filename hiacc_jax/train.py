@@ -82,6 +82,7 @@ from hiacc_jax.losses import pose_loss
 from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
 from hiacc_jax.parallel import make_mesh, replicated, shard_batch
 from hiacc_jax.pose import PoseScale
+from hiacc_jax.progress import echo
 from hiacc_jax.train_data import epoch_batches, ford_training_datasets, training_datasets
 
 # ----------------------------------------------------------------------------------------------
@@ -252,7 +253,7 @@ class TrainResult:
     best_val_loss: float
     best_step: int
     history: list[dict]
-    stopped: str  # "finished", "max_steps", "time"
+    stopped: str  # "finished", "max_steps", "time", "nothing_to_do" (a resume at its target)
     train_seconds: float
 
 
@@ -265,6 +266,12 @@ def validate(
     forward,
     progress: bool,
 ) -> dict:
+    """The validation summary of ``params`` (:func:`hiacc_jax.eval.prediction.evaluate_predictions`:
+    ``loss``, ``median_lateral_m``, ``median_longitudinal_m``, ``median_angle_deg``, ...). Its bar
+    is drawn on a terminal only: in a log, a validation is its one line (:func:`validation_line`).
+    """
+    from hiacc_jax.progress import interactive
+
     pred = predict(
         forward,
         params,
@@ -274,11 +281,20 @@ def validate(
         mesh=mesh,
         seed=cfg.seed,
         num_workers=0,
-        progress=progress,
+        progress=progress and interactive(),
         desc="val",
     )
     summary, _ = evaluate_predictions(pred, model_config, cfg.loss_form)
     return summary
+
+
+def validation_line(step: int, epoch: int, summary: Mapping, best: bool) -> str:
+    """The one console line of a validation: its step, loss and median errors (m, deg)."""
+    return (
+        f"validation at step {step} (epoch {epoch}): loss {summary['loss']:.3f}, median lateral "
+        f"{summary['median_lateral_m']:.2f} m, longitudinal {summary['median_longitudinal_m']:.2f}"
+        f" m, heading {summary['median_angle_deg']:.2f} deg" + (" (best so far)" if best else "")
+    )
 
 
 def train(
@@ -367,10 +383,12 @@ def _train_loop(
     best_val, best_step = math.inf, -1
     log_path = run / LOG_FILE
     pending_validation = False
+    validated_at_start = False  # the restored state's validation is on record (or redone below)
     if continuing:
         got = restore_checkpoint(latest, state, quarantine=True)
         if got is not None:
             state, meta = got
+            validated_at_start = bool(meta.get("validated", False))
             state = replicate_state(state, mesh)
             if meta.get("steps_per_epoch") != steps_per_epoch:
                 raise ValueError(
@@ -382,6 +400,7 @@ def _train_loop(
             pending_validation = validation_point(int(meta["step"])) and not meta.get(
                 "validated", False
             )
+            validated_at_start = validated_at_start or pending_validation
         got_best = restore_checkpoint(best, state, quarantine=True)
         if got_best is not None:
             best_val = float(got_best[1]["val_loss"])
@@ -418,10 +437,14 @@ def _train_loop(
         nonlocal best_val, best_step
         summary = validate(state.params, model_config, val_ds, cfg, mesh, forward, progress)
         entry = {"step": int(state.step), "val": summary}
-        if summary["loss"] < best_val:
+        improved = summary["loss"] < best_val
+        if improved:
             best_val, best_step = summary["loss"], int(state.step)
             save_checkpoint(best, state, meta_for(summary["loss"], validated=True))
             saved[0] = True
+        echo(
+            validation_line(int(state.step), int(state.step) // steps_per_epoch, summary, improved)
+        )
         append_log(log_path, entry)
         history.append(entry)
         return summary
@@ -434,16 +457,43 @@ def _train_loop(
             latest.delete(int(state.step))  # the same state, now recorded as validated
         save_latest(validated=True)
 
+    if step >= total and validated_at_start:
+        # Nothing to add (a resume at or past its target): no validation is redone and no
+        # record appended.
+        if pending_validation:
+            validate_and_save(replace=True)
+        echo(
+            f"training: nothing to do, the run is at step {step} of {total} "
+            "(raise train.max_steps or train.epochs to continue it)"
+        )
+        return TrainResult(
+            state=state,
+            run_dir=run,
+            steps_per_epoch=steps_per_epoch,
+            best_val_loss=best_val,
+            best_step=best_step,
+            history=history,
+            stopped="nothing_to_do",
+            train_seconds=0.0,
+        )
+    every = f"every {cfg.val_every_epochs} epochs" if cfg.val_every_epochs > 1 else "every epoch"
+    echo(
+        f"training: steps {step}..{total} of {total} ({steps_per_epoch} steps per epoch of "
+        f"{len(train_ds)} samples, batch {cfg.batch_size}); validation on {len(val_ds)} samples "
+        f"{every} and at the last step"
+        + (f"; stops after {cfg.max_train_seconds:g} s" if cfg.max_train_seconds else "")
+    )
     if pending_validation:
         validate_and_save(replace=True)
 
     bar = None
-    if progress:
-        from tqdm.auto import tqdm
 
-        bar = tqdm(
-            total=total, initial=min(step, total), desc="train", unit="step", dynamic_ncols=True
-        )
+    def open_bar():
+        # Opened after the first step: its rate and ETA do not count the compilation.
+        from hiacc_jax.progress import progress_bar
+
+        return progress_bar(total, "train", "step", initial=min(step, total))
+
     try:
         while step < total:
             epoch, position = divmod(step, steps_per_epoch)
@@ -499,8 +549,11 @@ def _train_loop(
                             lat_m=f"{m['lat_m']:.2f}",
                             samples_per_s=f"{rate:.2f}",
                         )
-                if bar is not None:
-                    bar.update(1)
+                if progress:
+                    if bar is None:
+                        bar = open_bar()
+                    else:
+                        bar.update(1)
                 if step % cfg.checkpoint_every_steps == 0 and step % steps_per_epoch != 0:
                     save_latest()  # (an epoch end is saved below, after its validation if any)
                 if on_step is not None:

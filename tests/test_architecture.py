@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: Layers, low to high, by top-level name under ``hiacc_jax`` (a package name covers its modules).
 LAYERS = (
-    ("constants", "mercator"),
+    ("constants", "mercator", "progress"),
     ("config", "pose", "io"),
     ("geometry", "warp"),
     ("projection", "lm"),
@@ -31,7 +31,7 @@ LAYERS = (
 )
 #: ``hiacc_jax.data`` holds numpy-only readers: it may import only these (and itself); any layer
 #: above ``config`` may import it.
-DATA_MAY_IMPORT = ("constants", "mercator", "data")
+DATA_MAY_IMPORT = ("constants", "mercator", "progress", "data")
 
 
 def _module_name(path: Path, root: Path = REPO) -> str:

@@ -280,8 +280,14 @@ def test_best_checkpoint_is_the_lowest_validation_loss(data_cfg, tmp_path, capsy
     res = tr.train(
         TINY_MODEL, data_cfg, cfg, tmp_path / "r", mesh=parallel.make_mesh(), progress=True
     )
-    bars = capsys.readouterr().err  # the progress bars, with loss and throughput
-    assert "train:" in bars and "loss=" in bars and "samples_per_s=" in bars and "val:" in bars
+    out = capsys.readouterr()
+    bars = out.err  # the progress bars (plain lines: not a terminal), with loss and throughput
+    assert "train:" in bars and "loss=" in bars and "samples_per_s=" in bars
+    assert "\x1b" not in bars and "9/9 step (100 %)" in bars
+    # each validation is one line (its bar is drawn on a terminal only)
+    assert [line.split(":")[0] for line in out.out.splitlines() if "validation at" in line] == [
+        f"validation at step {s} (epoch {s // 3})" for s in (3, 6, 9)
+    ]
     vals = [(h["step"], h["val"]["loss"]) for h in res.history if "val" in h]
     assert [s for s, _ in vals] == [3, 6, 9]
     step, loss = min(vals, key=lambda t: t[1])

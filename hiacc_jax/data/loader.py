@@ -86,7 +86,8 @@ class BatchLoader:
       drop_last: drop a final batch smaller than `batch_size`.
       num_workers: worker threads; 0 loads in the calling thread.
       prefetch_batches: how many batches ahead of the consumer items are loaded.
-      progress: show a tqdm progress bar (one tick per batch); `desc` labels it.
+      progress: show a progress bar (one tick per batch; plain lines every 10 % when stderr
+        is not a terminal, :func:`hiacc_jax.progress.progress_bar`); `desc` labels it.
       item_fn: overrides the item function.
     Iterate with `loader.epoch(e)` (explicit epoch), or `iter(loader)`, which runs epochs 0, 1, 2 …
     on successive calls. `len(loader)` is the number of batches per epoch.
@@ -157,9 +158,9 @@ class BatchLoader:
         batches = self.batch_indices(epoch)
         bar = None
         if self.progress:
-            from tqdm.auto import tqdm
+            from hiacc_jax.progress import progress_bar
 
-            bar = tqdm(total=len(batches), desc=self.desc, unit="batch")
+            bar = progress_bar(len(batches), self.desc, "batch")
         try:
             for batch in self._batches(batches, epoch):
                 if bar is not None:

@@ -1,13 +1,16 @@
 """Figures of a localization (matplotlib, Agg backend; no window is ever opened).
 
 :func:`plot_localization` draws, for a few samples, the paper's Fig. 5: the aligned satellite tile
-with the camera pose as arrows (initial = the prior, every LM iterate, the final and the true
-pose), and beside it the real ground image over the satellite image warped into the ground view at
-the final pose (the flat-ground homography of :func:`hiacc_jax.projection.project_sat_to_grd`).
-A well-localized sample shows the road markings and kerbs of the warped view where the real image
-has them.
+with the poses (the prior: circle, every LM iterate: dots on the path, the truth: star, the final
+estimate: cross; each with a tick along its heading), a scale bar in metres, a zoomed inset around
+the truth and the sample's errors (lateral/longitudinal m, heading deg) in the title; beside it
+the real ground image over the satellite image warped into the ground view at the final pose (the
+flat-ground homography of :func:`hiacc_jax.projection.project_sat_to_grd`). A well-localized
+sample shows the road markings and kerbs of the warped view where the real image has them.
+:func:`plot_error_cdf` draws a whole split's error distributions (lateral, longitudinal, heading),
+the zero-motion prior against the model.
 
-Poses are normalised ``(ŝu, ŝv, θ̂)`` (spec §2.4); the arrows use
+Poses are normalised ``(ŝu, ŝv, θ̂)`` (spec §2.4); the markers use
 :meth:`hiacc_jax.pose.Pose.camera_px` and :func:`hiacc_jax.geometry.camera_forward_px`
 (satellite pixels, ``u`` right, ``v`` down, heading counter-clockwise as displayed).
 """
@@ -26,12 +29,20 @@ import numpy as np  # noqa: E402
 
 from hiacc_jax import geometry  # noqa: E402
 from hiacc_jax.config import ModelConfig  # noqa: E402
+from hiacc_jax.eval import metrics  # noqa: E402
 from hiacc_jax.pose import Pose, PoseScale  # noqa: E402
 from hiacc_jax.projection import project_sat_to_grd  # noqa: E402
 
-#: Arrow colours: prior, iterates, final, truth.
-COLORS = {"init": "#1f77b4", "iterate": "#ffbf00", "final": "#d62728", "truth": "#2ca02c"}
-ARROW_LENGTH_M = 6.0
+#: Marker colour, shape and size (points) of the prior, the iterates, the truth and the final
+#: estimate: distinct shapes, so that no marker reads as a car of the satellite image.
+MARKERS = {
+    "init": ("#1f77b4", "o", 9),
+    "iterate": ("#ffbf00", ".", 6),
+    "truth": ("#00e000", "*", 15),
+    "final": ("#ff00ff", "X", 10),
+}
+#: Length of the heading tick drawn from each marker (metres).
+HEADING_TICK_M = 4.0
 
 
 @dataclass
@@ -86,34 +97,82 @@ def warp_satellite_to_ground(sample: LocalizationSample, pose_norm, model_config
     return np.asarray(values), np.asarray(valid)
 
 
-def _draw_arrows(ax, tails, dirs, length_px, color, width, label, alpha=1.0):
-    for k, ((u, v), (du, dv)) in enumerate(zip(tails, dirs, strict=True)):
-        ax.arrow(
-            u,
-            v,
-            du * length_px,
-            dv * length_px,
-            color=color,
-            width=width,
-            head_width=4 * width,
-            length_includes_head=True,
-            alpha=alpha,
-            label=label if k == 0 else None,
+def sample_errors(sample: LocalizationSample, model_config: ModelConfig) -> dict[str, float]:
+    """The final estimate's and the prior's errors of one sample: ``lateral_m``,
+    ``longitudinal_m``, ``angle_deg`` and ``init_...`` (:func:`hiacc_jax.eval.metrics.
+    per_sample_errors`, the tables' definitions)."""
+    final = np.asarray(sample.poses, np.float64).reshape(-1, 3)[-1:]
+    errs = metrics.per_sample_errors(
+        final, np.asarray(sample.gt_pose, np.float64)[None], PoseScale.of(model_config.lm)
+    )
+    return {k: float(v[0]) for k, v in errs.items()}
+
+
+def _scale_bar_m(extent_m: float) -> float:
+    """A round length (m) of about a fifth of ``extent_m``."""
+    for length in (1, 2, 5, 10, 20, 25, 50, 100, 200, 500):
+        if length >= extent_m / 5:
+            return float(length)
+    return float(round(extent_m / 5))
+
+
+def _draw_scale_bar(ax, mpp: float, extent_m: float) -> None:
+    from matplotlib.offsetbox import AnchoredOffsetbox, AuxTransformBox, TextArea, VPacker
+    from matplotlib.patches import Rectangle
+
+    length_m = _scale_bar_m(extent_m)
+    box = AuxTransformBox(ax.transData)
+    box.add_artist(Rectangle((0, 0), length_m / mpp, 0, ec="white", lw=3))
+    label = TextArea(f"{length_m:g} m", textprops=dict(color="white", fontsize=8))
+    packed = VPacker(children=[box, label], align="center", pad=0, sep=3)
+    bar = AnchoredOffsetbox(loc="lower left", child=packed, pad=0.4, frameon=True, borderpad=0.4)
+    bar.patch.set(facecolor="black", alpha=0.5, edgecolor="none")
+    ax.add_artist(bar)
+
+
+def _draw_poses(ax, s: LocalizationSample, model_config: ModelConfig, tick_px: float, legend):
+    poses = np.asarray(s.poses, np.float64).reshape(-1, 3)
+    side = s.sat.shape[0]
+    path_px, _ = pose_arrows_px(
+        np.concatenate([np.asarray(s.init_pose)[None], poses]), side, model_config
+    )
+    color = MARKERS["iterate"][0]
+    ax.plot(path_px[:, 0], path_px[:, 1], "-", color=color, lw=0.8, alpha=0.8)
+    for key, group in (
+        ("iterate", poses[:-1]),
+        ("init", np.asarray(s.init_pose)[None]),
+        ("truth", np.asarray(s.gt_pose)[None]),
+        ("final", poses[-1:]),
+    ):
+        if len(group) == 0:
+            continue
+        color, marker, size = MARKERS[key]
+        tails, dirs = pose_arrows_px(group, side, model_config)
+        heads = tails + dirs * tick_px
+        for (u0, v0), (u1, v1) in zip(tails, heads, strict=True):
+            ax.plot([u0, u1], [v0, v1], "-", color=color, lw=1.2)
+        ax.plot(
+            tails[:, 0],
+            tails[:, 1],
+            linestyle="none",
+            marker=marker,
+            markersize=size,
+            markerfacecolor=color,
+            markeredgecolor="black",
+            markeredgewidth=0.6,
+            label=key if legend else None,
         )
 
 
-def plot_localization(
-    samples: list[LocalizationSample], model_config: ModelConfig, title: str = "", dpi: int = 100
-) -> bytes:
-    """A PNG (bytes): one row per sample, [satellite + pose arrows | real ground over warped].
-
-    Raises ValueError for an empty sample list or inconsistent shapes.
-    """
+def localization_figure(
+    samples: list[LocalizationSample], model_config: ModelConfig, title: str = ""
+):
+    """The figure of :func:`plot_localization` (a matplotlib Figure; close it when done)."""
     if not samples:
         raise ValueError("plot_localization needs at least one sample")
     n = len(samples)
     fig, axes = plt.subplots(
-        n, 2, figsize=(11, 4.2 * n), squeeze=False, gridspec_kw={"width_ratios": [1, 1.6]}
+        n, 2, figsize=(11, 4.6 * n), squeeze=False, gridspec_kw={"width_ratios": [1, 1.6]}
     )
     for row, s in enumerate(samples):
         if s.sat.ndim != 3 or s.sat.shape[0] != s.sat.shape[1]:
@@ -122,38 +181,41 @@ def plot_localization(
             )
         poses = np.asarray(s.poses, np.float64).reshape(-1, 3)
         side = s.sat.shape[0]
-        length_px = ARROW_LENGTH_M / (model_config.sat_extent_m / side)
-        width = max(side / 400.0, 0.4)
+        mpp = model_config.sat_extent_m / side
+        tick_px = HEADING_TICK_M / mpp
+        err = sample_errors(s, model_config)
         ax = axes[row, 0]
         ax.imshow(np.clip(s.sat, 0, 1))
-        for key, group, alpha in (
-            ("iterate", poses[:-1], 0.7),
-            ("init", np.asarray(s.init_pose)[None], 1.0),
-            ("truth", np.asarray(s.gt_pose)[None], 1.0),
-            ("final", poses[-1:], 1.0),
-        ):
-            if len(group) == 0:
-                continue
-            tails, dirs = pose_arrows_px(group, side, model_config)
-            _draw_arrows(
-                ax,
-                tails,
-                dirs,
-                length_px,
-                COLORS[key],
-                width * (0.6 if key == "iterate" else 1.0),
-                key,
-                alpha,
-            )
-        path_px, _ = pose_arrows_px(
-            np.concatenate([np.asarray(s.init_pose)[None], poses]), side, model_config
-        )
-        ax.plot(path_px[:, 0], path_px[:, 1], "-", color=COLORS["iterate"], lw=0.8, alpha=0.7)
+        _draw_poses(ax, s, model_config, tick_px, legend=True)
         ax.set_xlim(0, side - 1)
         ax.set_ylim(side - 1, 0)
-        ax.set_title(s.name, fontsize=8)
-        ax.legend(loc="lower right", fontsize=7)
-        ax.axis("off")
+        ax.set_title(
+            f"{s.name}\nerror: lateral {err['lateral_m']:.2f} m, longitudinal "
+            f"{err['longitudinal_m']:.2f} m, heading {err['angle_deg']:.2f}°\n(prior: "
+            f"{err['init_lateral_m']:.2f} m, {err['init_longitudinal_m']:.2f} m, "
+            f"{err['init_angle_deg']:.2f}°)",
+            fontsize=7,
+        )
+        ax.legend(loc="lower right", fontsize=7, framealpha=0.7)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        _draw_scale_bar(ax, mpp, model_config.sat_extent_m)
+
+        # The zoom around the truth: wide enough for the final estimate when it is near.
+        (tu, tv), _ = pose_arrows_px(np.asarray(s.gt_pose)[None], side, model_config)
+        tu, tv = float(tu[0]), float(tv[0])
+        (fu, fv), _ = pose_arrows_px(poses[-1:], side, model_config)
+        miss_px = float(np.hypot(fu[0] - tu, fv[0] - tv))
+        half = float(np.clip(1.3 * miss_px, 5.0 / mpp, side / 6))
+        inset = ax.inset_axes([0.60, 0.60, 0.39, 0.39])
+        inset.imshow(np.clip(s.sat, 0, 1))
+        _draw_poses(inset, s, model_config, tick_px * 0.5, legend=False)
+        inset.set_xlim(tu - half, tu + half)
+        inset.set_ylim(tv + half, tv - half)
+        inset.set_xticks([])
+        inset.set_yticks([])
+        inset.set_title(f"zoom: {2 * half * mpp:.0f} m across", fontsize=6, pad=2)
+        ax.indicate_inset_zoom(inset, edgecolor="white")
 
         warped, valid = warp_satellite_to_ground(s, poses[-1], model_config)
         grd = np.clip(np.asarray(s.grd, np.float32), 0, 1)
@@ -164,9 +226,68 @@ def plot_localization(
         ax.set_title("ground image (top) / satellite warped at the final pose (bottom)", fontsize=8)
         ax.axis("off")
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontsize=9)
     fig.tight_layout()
+    return fig
+
+
+def _png(fig, dpi: int) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     return buf.getvalue()
+
+
+def plot_localization(
+    samples: list[LocalizationSample], model_config: ModelConfig, title: str = "", dpi: int = 100
+) -> bytes:
+    """A PNG (bytes): one row per sample, [satellite with the poses | real ground over warped].
+
+    The satellite panel shows the prior (circle), the LM iterates (dots on the path), the truth
+    (star) and the final estimate (cross), each with a heading tick, a scale bar in metres, a
+    zoomed inset around the truth, and the sample's errors (m, deg) in its title.
+    Raises ValueError for an empty sample list or inconsistent shapes.
+    """
+    return _png(localization_figure(samples, model_config, title), dpi)
+
+
+def error_cdf_figure(errors: dict, title: str = ""):
+    """The figure of :func:`plot_error_cdf` (a matplotlib Figure; close it when done)."""
+    panels = (
+        ("lateral_m", "lateral error (m)"),
+        ("longitudinal_m", "longitudinal error (m)"),
+        ("angle_deg", "heading error (deg)"),
+    )
+    for key, _ in panels:
+        for k in (key, f"init_{key}"):
+            if k not in errors:
+                raise KeyError(f"errors lack {k!r}; pass metrics.per_sample_errors' result")
+    fig, axes = plt.subplots(1, len(panels), figsize=(12, 3.6), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels, strict=True):
+        for k, name, style in ((f"init_{key}", "prior (zero motion)", "--"), (key, "model", "-")):
+            v = np.sort(np.abs(np.asarray(errors[k], np.float64)))
+            frac = np.arange(1, len(v) + 1) / len(v)
+            ax.step(
+                v,
+                frac * 100,
+                where="post",
+                linestyle=style,
+                label=f"{name}, median {np.median(v):.2f}",
+            )
+        ax.set_xlabel(label)
+        ax.set_ylabel("frames within (%)")
+        ax.set_ylim(0, 100)
+        ax.set_xlim(left=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    n = len(np.asarray(errors[panels[0][0]]))
+    fig.suptitle(f"{title}: error distribution over {n} frames".strip(": "), fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_cdf(errors: dict, title: str = "", dpi: int = 100) -> bytes:
+    """A PNG (bytes): the cumulative distribution of the lateral, longitudinal and heading errors
+    of a whole split, the zero-motion prior (dashed) against the model (solid). ``errors``:
+    :func:`hiacc_jax.eval.metrics.per_sample_errors`' per-sample arrays (with ``init_``)."""
+    return _png(error_cdf_figure(errors, title), dpi)

@@ -193,9 +193,9 @@ def predict(
     )
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from hiacc_jax.progress import progress_bar
 
-        bar = tqdm(total=len(dataset), desc=desc, unit="sample", dynamic_ncols=True)
+        bar = progress_bar(len(dataset), desc, "sample", every_pct=50)
     key = jax.random.PRNGKey(seed)
     outs: dict[str, list] = {k: [] for k in ("pose", "poses", "status", "cost")}
     gts, names = [], []

@@ -289,11 +289,18 @@ def write_dataset(
 
 def _write_frames(out: Path, results, meta, progress: bool) -> None:
     it = zip(results, meta, strict=True)
+    bar = None
     if progress:
-        from tqdm import tqdm
+        from hiacc_jax.progress import progress_bar
 
-        it = tqdm(it, total=len(meta), desc="frames", unit="frame")
-    for (grd, sat), (_split, rel) in it:
-        day, drive, name = rel.split("/")
-        _imwrite(out / "raw_data" / day / drive / "image_02" / "data" / name, grd)
-        _imwrite(out / "satmap" / day / drive / name, sat)
+        bar = progress_bar(len(meta), "frames", "frame")
+    try:
+        for (grd, sat), (_split, rel) in it:
+            day, drive, name = rel.split("/")
+            _imwrite(out / "raw_data" / day / drive / "image_02" / "data" / name, grd)
+            _imwrite(out / "satmap" / day / drive / name, sat)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
