@@ -177,9 +177,14 @@ def _diff(prefix: str, old: dict, new: dict) -> list[str]:
 
 
 def describe_overrides(exp) -> str:
-    """``"overrides: a=1 b=2"`` against ``exp``'s named config, or ``"no overrides"``."""
+    """``"; overrides: a=1 b=2"`` against ``exp``'s named config, ``"; no overrides"``, or
+    ``""`` when ``exp.name`` is no named config (a Ford experiment)."""
+    from experiments import configs
+
+    if exp.name not in configs.CONFIGS:
+        return ""
     diff = config_overrides(exp)
-    return f"overrides: {' '.join(diff)}" if diff else f"no overrides of {exp.name}"
+    return f"; overrides: {' '.join(diff)}" if diff else "; no overrides"
 
 
 def evaluation_options(exp, mesh, record: dict, progress: bool) -> dict:
@@ -383,7 +388,7 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
             exp.model,
             splits,
             fresh_dir(run_dir / "eval_untrained", False),
-            title=f"untrained ({exp.name}, step 0); {describe_overrides(exp)}",
+            title=f"untrained ({exp.name}, step 0){describe_overrides(exp)}",
             row_label="untrained",
             **common,
         )
@@ -413,7 +418,7 @@ def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, r
             exp.model,
             splits,
             sub,
-            title=f"{title}; {describe_infer(infer)}; {describe_overrides(exp)}",
+            title=f"{title}; {describe_infer(infer)}{describe_overrides(exp)}",
             forward=forward,
             row_label=name,
             **common,
@@ -423,7 +428,7 @@ def evaluate_and_print(params, exp, splits, out_dir, title, row, mesh, common, r
             f"{describe_infer(infer)}: {time.perf_counter() - t1:.0f} s for {len(splits)} splits",
             flush=True,
         )
-    print_tables(f"{title}; {describe_overrides(exp)}", rows, notice)
+    print_tables(f"{title}{describe_overrides(exp)}", rows, notice)
     print(f"results in {out_dir}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
 
 

@@ -152,6 +152,7 @@ def resolve_data_root(
     if run_record is not None:
         root = Path(run_record.get("data", {}).get("root", ""))
         if (root / "synthetic_world.json").is_file():
+            print(f"synthetic world: the run's, at {root}", flush=True)
             return str(root.absolute()), True
         if not isinstance(run_record.get("synthetic_world"), dict):
             raise SystemExit(
@@ -223,6 +224,7 @@ def train_and_evaluate(
 
         raise MissingFileError(f"the training list {train_list} does not exist")
     described = configs.describe(exp)
+    cli.print_run_dir(run_dir, resume)
     result = tr.train(
         exp.model,
         exp.data,
@@ -239,6 +241,15 @@ def train_and_evaluate(
             "command": command,
         },
     )
+    if cli.nothing_to_do(result, run_dir, rows):
+        cli.print_tables(f"run {run_dir} (best, step {result.best_step})", rows, notice)
+        return {
+            "summaries": rows,
+            "run_dir": run_dir,
+            "out_dir": run_dir / "eval",
+            "synthetic": synthetic,
+            "train_seconds": 0.0,
+        }
     params, title, out_dir = cli.params_after_training(
         result, exp, run_dir, splits, mesh, common, rows
     )

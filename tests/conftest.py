@@ -1,13 +1,20 @@
-"""Shared fixtures: the reference parity dumps.
+"""Shared fixtures: the reference parity dumps; the session's check that the suite leaves no
+files in the checkout.
 
 The full dump is read from ``$HIACC_PARITY_DIR`` (default ``<repo>/../shared/parity``); a small
 subset kept in ``tests/data/parity/core_subset.npz`` lets geometry and LM parity run on a fresh
 clone. Parity tests derive every size and constant from the dump itself.
+
+Every session compares the checkout before and after (:func:`checkout_entries`): a new entry in
+the repository root, in ``runs/`` or ``outputs/`` (ignored by git, where runs land), or a new file
+anywhere that git does not ignore fails the session, naming it. Entries that were there before the
+session (a developer's own runs) never count.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -80,3 +87,64 @@ def tiny_batch():
     grd = jnp.asarray(rng.uniform(0, 1, (2, 16, 64, 3)).astype(np.float32))
     K = jnp.asarray(np.asarray(K) * np.array([[0.5], [0.5], [1.0]], np.float32))
     return sat, grd, jnp.stack([K, K])
+
+
+# ----------------------------------------------------------------------------------------------
+# The suite leaves no files in the checkout
+
+#: Tool caches that may appear in the repository root (ignored by git, not results).
+CACHE_NAMES = frozenset({"__pycache__", ".pytest_cache", ".ruff_cache", ".hypothesis"})
+#: Ignored folders of the repository root where runs and outputs land by default.
+RUN_FOLDERS = ("runs", "outputs")
+
+
+def checkout_entries(root: Path = REPO_ROOT) -> set[str]:
+    """What a test could leave behind in the checkout ``root``: its top-level entries, the
+    entries of ``runs/`` and ``outputs/``, and every file git does not ignore that it does not
+    track (``git ls-files --others --exclude-standard``; skipped when ``root`` is no git
+    checkout). Tool caches are left out."""
+    root = Path(root)
+    out = {p.name for p in root.iterdir() if p.name not in CACHE_NAMES}
+    out = {n for n in out if not n.endswith(".egg-info")}
+    for sub in RUN_FOLDERS:
+        if (root / sub).is_dir():
+            out |= {f"{sub}/{p.name}" for p in (root / sub).iterdir()}
+    try:
+        res = subprocess.run(
+            ["git", "ls-files", "--others", "--exclude-standard"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+    except OSError:  # no git: the folders above are still checked
+        return out
+    if res.returncode == 0:
+        out |= {line for line in res.stdout.splitlines() if line}
+    return out
+
+
+def pytest_sessionstart(session):
+    session.config._checkout_before = checkout_entries()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    before = getattr(session.config, "_checkout_before", None)
+    if before is None:
+        return
+    new = sorted(checkout_entries() - before)
+    if not new:
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    message = (
+        f"the test session left {len(new)} new entries in the checkout {REPO_ROOT}: "
+        + ", ".join(new[:20])
+        + (" ..." if len(new) > 20 else "")
+        + " (tests must write under tmp_path)"
+    )
+    if reporter is not None:
+        reporter.write_line(f"ERROR: {message}", red=True)
+    else:
+        print(f"ERROR: {message}")
+    if session.exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

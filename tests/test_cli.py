@@ -113,19 +113,65 @@ def test_interrupted_generation_leaves_no_world(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, cache):
+    """The tiny run, trained and evaluated once, with its console output (stdout, stderr: not a
+    terminal, so its bars are plain lines)."""
+    import contextlib
+    import io
+
     base = tmp_path_factory.mktemp("cli")
     run_dir = base / "run"
-    argv = [
-        "train",
-        "--cache-dir",
-        str(cache[0]),
-        "--run-dir",
-        str(run_dir),
-        "--quiet",
-        *TINY,
-    ]
-    out = cli.run(argv)
+    argv = ["train", "--cache-dir", str(cache[0]), "--run-dir", str(run_dir), *TINY]
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        out = cli.run(argv)
+    out["console"] = (stdout.getvalue(), stderr.getvalue())
     return base, run_dir, argv, out
+
+
+def test_console_shows_each_phase_once_in_plain_lines(trained, cache):
+    base, run_dir, _, out = trained
+    stdout, stderr = out["console"]
+    assert "\x1b" not in stdout + stderr and "\r" not in stdout + stderr  # not a terminal
+    lines = stdout.splitlines()
+
+    def once(prefix):
+        hits = [i for i, line in enumerate(lines) if line.startswith(prefix)]
+        assert len(hits) == 1, (prefix, hits, stdout)
+        return hits[0]
+
+    world = once(f"synthetic world: cached at {cache[1]}")
+    run = once(f"run directory: {run_dir} (writing")
+    start = once("training: steps 0..")
+    total = int(lines[start].split("..")[1].split()[0])
+    vals = [line for line in lines if line.startswith("validation at step ")]
+    steps = [int(v.split()[3]) for v in vals]
+    assert steps == sorted(set(steps)) and steps[-1] == total  # each once, the last step too
+    assert all(
+        "median lateral" in v and " m, heading " in v and v.endswith(("deg", ")")) for v in vals
+    )
+    best = once("best checkpoint: step ")
+    best_step = int(lines[best].split()[3])
+    assert best_step in steps and f"validation at step {best_step} " in stdout
+    evals = [
+        once(f"evaluation of {who} on {split}: ")
+        for who in ("untrained (cpu, step 0)", f"trained (cpu, best checkpoint, step {best_step})")
+        for split in ("Test1", "Test2")
+    ]
+    assert world < run < start < best < min(evals)
+    # the training bar: plain lines up to exactly the steps it runs (never past, never short)
+    bar = [line for line in stderr.splitlines() if line.startswith("train: ")]
+    assert bar and bar[-1].startswith(f"train: {total}/{total} step (100 %)")
+    assert len(bar) <= 11 and all("/" + str(total) + " step" in line for line in bar)
+    assert not any(line.startswith("val: ") for line in stderr.splitlines())  # one line each
+    # the tables: one init row per split, within 100 columns, the step and overrides in the title
+    table = [line for line in lines if line.startswith(("split ", "Test1 ", "Test2 "))]
+    assert max(len(line) for line in table) <= 100
+    for split in ("Test1", "Test2"):
+        labels = [line.split()[1] for line in table if line.startswith(split + " ")]
+        assert labels == ["init", "untrained", "trained"], (split, labels)
+    title = next(line for line in lines if line.startswith("trained (cpu, best checkpoint"))
+    assert f"step {best_step})" in title and "overrides: " in stdout
+    assert "synthetic.frames=10" in stdout and "zero-motion prior" in stdout
 
 
 def test_cli_train_then_eval_end_to_end(trained, capsys):
@@ -155,8 +201,12 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
     # the earlier results kept (the new ones go to eval-2)
     capsys.readouterr()
     again = cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "--cache-dir", str(base / "c2")])
-    printed = capsys.readouterr().out
-    assert "SYNTHETIC" in printed and "lat<1m" in printed
+    printed = capsys.readouterr()
+    assert "SYNTHETIC" in printed.out and "lat<1m" in printed.out
+    step = int(out["console"][0].split("best checkpoint: step ")[1].split()[0])
+    assert f"run {run_dir} (best, step {step})" in printed.out and "overrides: " in printed.out
+    assert f"synthetic world: the run's, at {cache_root(record)}" in printed.out
+    assert printed.err == ""  # --quiet: no bars
     assert not (base / "c2").exists()
     assert (
         again["out_dir"] == run_dir / "eval-2" and (run_dir / "eval-2" / "results.json").is_file()
@@ -172,6 +222,30 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
     with pytest.raises(SystemExit, match="never overwritten"):
         cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "--out", str(run_dir / "eval")])
     assert {p: p.read_bytes() for p in (run_dir / "eval").iterdir()} == written
+
+
+def cache_root(record):
+    return record["data"]["root"]
+
+
+def test_resume_with_no_steps_left_does_nothing_again(trained, capsys):
+    """A resume at its target step redoes no validation, appends no record and evaluates
+    nothing again (the run's evaluation is already in <run>/eval)."""
+    base, run_dir, argv, out = trained
+    log = (run_dir / "train_log.jsonl").read_bytes()
+    before = sorted(p.name for p in run_dir.iterdir())
+    capsys.readouterr()
+    again = cli.run([*argv, "--resume", "--quiet"])
+    printed = capsys.readouterr().out
+    assert "training: nothing to do, the run is at step" in printed
+    assert "validation at step" not in printed and "evaluation of" not in printed
+    assert f"its evaluation is in {run_dir / 'eval'}" in printed
+    assert (run_dir / "train_log.jsonl").read_bytes() == log
+    assert sorted(p.name for p in run_dir.iterdir()) == before  # no eval-N, no new checkpoint
+    for row in ("Test1 trained", "Test2 untrained"):
+        assert again["summaries"][row]["mean_lateral_m"] == pytest.approx(
+            out["summaries"][row]["mean_lateral_m"]
+        )
 
 
 def test_cli_refuses_to_overwrite_a_run(trained):
@@ -257,6 +331,10 @@ def test_cli_help_runs():
         timeout=120,
     )
     assert proc.returncode == 0 and "--data-root" in proc.stdout and "key=value" in proc.stdout
+    text = " ".join(proc.stdout.split())
+    assert "cpu-schedule-level_first" not in text and "--config NAME" in text  # no name list
+    assert "Without a mode: the demo" in text  # what no mode does
+    assert "<run-dir>/eval-2, eval-3" in text  # what --out really defaults to
 
 
 # ----------------------------------------------------------------------------------------------
@@ -364,4 +442,7 @@ def test_eval_takes_the_inference_options_and_compares_the_search(cache, tmp_pat
         assert np.isfinite(rows[row]["mean_lateral_m"]), row
     assert (out / "plain" / "results.json").is_file() and (out / "dense" / "results.json").is_file()
     printed = capsys.readouterr().out
-    assert "dense search (top 2)" in printed and "Test1 model dense" in printed
+    assert "dense search (top 2)" in printed
+    rows = [line.split()[:3] for line in printed.splitlines() if line.startswith("Test1 ")]
+    assert [r[1] for r in rows] == ["init", "model", "model"]  # the prior once
+    assert rows[1][2].isdigit() and rows[2][2] == "dense"

@@ -193,8 +193,15 @@ def test_evaluate_splits_writes_every_file(params, tmp_path):
     assert npz["poses"].shape == (3, TINY_MODEL.lm.n_steps, 3)
     img = cv2.imread(str(out / "figure_test1.png"))
     assert img is not None and img.shape[0] > 300 and img.std() > 10
+    cdf = cv2.imread(str(out / "errors_test2.png"))
+    assert cdf is not None and cdf.shape[1] > cdf.shape[0] and cdf.std() > 10
     table = (out / "table.txt").read_text()
     assert "Test1" in table and "lat<1m" in table and "median" in table
+    # the files hold the compact and the wide tables, one init row per split
+    assert "head<3° %" in table and "cam lat median m" in table
+    for split in ("Test1", "Test2"):
+        lines = [line.split() for line in table.splitlines() if line.startswith(split + " ")]
+        assert [w[1] for w in lines] == ["init", "model"] * 3, split
     # the zero-motion evaluation needs no parameters and reproduces the init rows
     zm = reports.evaluate_splits(
         None, TINY_MODEL, splits, tmp_path / "zm", zero_motion=True, progress=False
@@ -334,3 +341,138 @@ def test_metrics_module_is_the_one_used():
     ref, _ = metrics.evaluate(pred, gt, PoseScale.of(TINY_MODEL.lm))
     for k, v in ref.items():
         assert s[k] == v
+
+
+# ----------------------------------------------------------------------------------------------
+# tables and figures of a report (issue 18)
+
+
+def _summary(seed, n=20, noise=0.05, offset_seed=0):
+    """A summary and the per-sample errors of predictions ``noise`` off known test offsets."""
+    gt = np.random.default_rng(offset_seed).uniform(-1, 1, (n, 3))
+    pred = gt + np.random.default_rng(seed).normal(0, noise, (n, 3))
+    return metrics.evaluate(pred, gt, PoseScale.of(TINY_MODEL.lm))
+
+
+def test_tables_state_the_prior_once_per_split_and_fit_100_columns():
+    rows = {
+        "Test1 untrained": _summary(1, noise=0.3)[0],
+        "Test1 trained": _summary(2)[0],
+        "Test1 trained dense": _summary(3)[0],
+        "Test2 untrained": _summary(4, noise=0.3, offset_seed=9)[0],
+        "Test2 trained": _summary(5, offset_seed=9)[0],
+    }
+    text = reports.format_tables(rows, "trained (cpu, best checkpoint, step 12); overrides: a=1")
+    lines = text.splitlines()
+    assert lines[0].startswith("trained (cpu, best checkpoint, step 12)")
+    for split, labels in (
+        ("Test1", ["init", "untrained", "trained", "trained dense"]),
+        ("Test2", ["init", "untrained", "trained"]),
+    ):
+        got = [line[7:22].strip() for line in lines if line.startswith(split + " ")]
+        assert got == labels * 3, (split, got)  # the compact table and the two wide ones
+    compact = reports.format_tables(rows, wide=False)
+    assert "cam lat" not in compact and "lat m" in compact and "head<1° %" in compact
+    assert max(len(line) for line in compact.splitlines()) <= reports.CONSOLE_WIDTH
+    assert "zero-motion prior" in compact and "'cam'" in compact  # the legend
+    # the prior's values, in the model's columns, in the init row
+    init = next(line for line in compact.splitlines() if line.startswith("Test2  init"))
+    assert f"{rows['Test2 trained']['init_median_lateral_m']:.2f}" in init.split()
+    # long split names (Ford logs) still fit: trailing share columns are dropped
+    long = {f"2017-10-26-V2-Log{i} trained dense": _summary(i)[0] for i in range(2)}
+    narrow = reports.format_summary_table(long)
+    assert max(len(line) for line in narrow.splitlines()) <= reports.CONSOLE_WIDTH
+    assert "lat m" in narrow and "lon<5m %" not in narrow
+    # a model whose prior differs (other frames) gets its own init row
+    mixed = {"Test1 a": _summary(1)[0], "Test1 b": _summary(1, offset_seed=3)[0]}
+    labels = [line.split()[1] for line in reports.format_summary_table(mixed).splitlines()[3:]]
+    assert labels == ["init", "init", "a", "b"]  # "init" and "init (b)" (split on spaces)
+    assert "init (b)" in reports.format_summary_table(mixed)
+
+
+def test_spread_picks_best_median_worst():
+    err = np.array([5.0, 0.1, 3.0, 9.0, 1.0])
+    assert reports.spread_picks(err, 3) == [(1, "best"), (2, "median"), (3, "worst")]
+    assert reports.spread_picks(err, 2) == [(1, "best"), (3, "worst")]
+    assert reports.spread_picks(err, 1) == [(1, "best")]
+    assert [i for i, _ in reports.spread_picks(err, 9)] == [1, 4, 2, 0, 3]  # all, by error
+    assert reports.spread_picks(err[:1], 3) == [(0, "best")]
+    with pytest.raises(ValueError, match="non-empty"):
+        reports.spread_picks(np.zeros(0), 3)
+
+
+def _samples(n=3):
+    reader = FakeReader(n)
+    return [
+        figures.LocalizationSample(
+            sat=reader.sat[i],
+            grd=reader.grd[i],
+            K=reader.K,
+            gt_pose=reader.pose[i],
+            init_pose=np.zeros(3),
+            poses=np.linspace(0.2, 0.9, 3)[:, None] * reader.pose[i],
+            name=f"s{i}",
+        )
+        for i in range(n)
+    ]
+
+
+def test_localization_figure_panels_titles_scale_bar_and_markers():
+    import matplotlib.pyplot as plt
+    from matplotlib.offsetbox import AnchoredOffsetbox
+
+    samples = _samples(3)
+    fig = figures.localization_figure(samples, TINY_MODEL, title="t")
+    try:
+        main = fig.axes
+        insets = [child for ax in main for child in ax.child_axes]
+        assert len(main) == 6 and len(insets) == 3  # [satellite | ground] per sample, a zoom each
+        assert all(main[2 * k].child_axes == [insets[k]] for k in range(3))
+        scale = PoseScale.of(TINY_MODEL.lm)
+        for k, s in enumerate(samples):
+            ax = main[2 * k]
+            err = metrics.per_sample_errors(s.poses[-1:], s.gt_pose[None], scale)
+            title = ax.get_title()
+            assert title.startswith(f"s{k}\n")
+            assert f"lateral {err['lateral_m'][0]:.2f} m" in title
+            assert f"longitudinal {err['longitudinal_m'][0]:.2f} m" in title
+            assert f"heading {err['angle_deg'][0]:.2f}°" in title
+            assert f"{err['init_lateral_m'][0]:.2f} m" in title  # the prior's
+            bars = [a for a in ax.artists if isinstance(a, AnchoredOffsetbox)]
+            assert len(bars) == 1  # the scale bar
+            shapes = {
+                line.get_label(): line.get_marker()
+                for line in ax.get_lines()
+                if not line.get_label().startswith("_")
+            }
+            assert shapes == {"iterate": ".", "init": "o", "truth": "*", "final": "X"}
+            # the zoom is centred on the truth and smaller than the tile
+            tu = figures.pose_arrows_px(s.gt_pose[None], s.sat.shape[0], TINY_MODEL)[0][0, 0]
+            x0, x1 = insets[k].get_xlim()
+            assert x0 < tu < x1 and (x1 - x0) < s.sat.shape[0] / 2
+    finally:
+        plt.close(fig)
+
+
+def test_error_cdf_figure_prior_against_model():
+    import matplotlib.pyplot as plt
+
+    _, errors = _summary(1, n=30)
+    fig = figures.error_cdf_figure(errors, title="run Test1")
+    try:
+        assert len(fig.axes) == 3
+        for ax, key in zip(fig.axes, ("lateral_m", "longitudinal_m", "angle_deg"), strict=True):
+            lines = ax.get_lines()
+            assert [line.get_label().split(",")[0] for line in lines] == [
+                "prior (zero motion)",
+                "model",
+            ]
+            x, y = lines[1].get_data()
+            np.testing.assert_allclose(np.sort(x), np.sort(errors[key]))
+            assert y[-1] == pytest.approx(100.0)
+            assert f"median {np.median(errors[key]):.2f}" in lines[1].get_label()
+        assert "30 frames" in fig._suptitle.get_text()
+    finally:
+        plt.close(fig)
+    with pytest.raises(KeyError, match="init_lateral_m"):
+        figures.error_cdf_figure({"lateral_m": np.zeros(2)})

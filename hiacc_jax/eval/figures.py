@@ -202,10 +202,10 @@ def localization_figure(
         _draw_scale_bar(ax, mpp, model_config.sat_extent_m)
 
         # The zoom around the truth: wide enough for the final estimate when it is near.
-        (tu, tv), _ = pose_arrows_px(np.asarray(s.gt_pose)[None], side, model_config)
-        tu, tv = float(tu[0]), float(tv[0])
-        (fu, fv), _ = pose_arrows_px(poses[-1:], side, model_config)
-        miss_px = float(np.hypot(fu[0] - tu, fv[0] - tv))
+        tu, tv = pose_arrows_px(np.asarray(s.gt_pose)[None], side, model_config)[0][0]
+        fu, fv = pose_arrows_px(poses[-1:], side, model_config)[0][0]
+        tu, tv = float(tu), float(tv)
+        miss_px = float(np.hypot(fu - tu, fv - tv))
         half = float(np.clip(1.3 * miss_px, 5.0 / mpp, side / 6))
         inset = ax.inset_axes([0.60, 0.60, 0.39, 0.39])
         inset.imshow(np.clip(s.sat, 0, 1))
