@@ -172,7 +172,7 @@ def localization_figure(
         raise ValueError("plot_localization needs at least one sample")
     n = len(samples)
     fig, axes = plt.subplots(
-        n, 2, figsize=(11, 4.6 * n), squeeze=False, gridspec_kw={"width_ratios": [1, 1.6]}
+        n, 2, figsize=(11, 5.2 * n), squeeze=False, gridspec_kw={"width_ratios": [1, 1.6]}
     )
     for row, s in enumerate(samples):
         if s.sat.ndim != 3 or s.sat.shape[0] != s.sat.shape[1]:
@@ -214,7 +214,15 @@ def localization_figure(
         inset.set_ylim(tv + half, tv - half)
         inset.set_xticks([])
         inset.set_yticks([])
-        inset.set_title(f"zoom: {2 * half * mpp:.0f} m across", fontsize=6, pad=2)
+        inset.text(
+            0.03,
+            0.04,
+            f"zoom: {2 * half * mpp:.0f} m across",
+            transform=inset.transAxes,
+            fontsize=6,
+            color="white",
+            bbox=dict(facecolor="black", alpha=0.5, edgecolor="none", pad=1),
+        )
         ax.indicate_inset_zoom(inset, edgecolor="white")
 
         warped, valid = warp_satellite_to_ground(s, poses[-1], model_config)
