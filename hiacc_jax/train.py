@@ -482,6 +482,7 @@ def _train_loop(
         f"{len(train_ds)} samples, batch {cfg.batch_size}); validation on {len(val_ds)} samples "
         f"{every} and at the last step"
         + (f"; stops after {cfg.max_train_seconds:g} s" if cfg.max_train_seconds else "")
+        + ("; the bar starts after the first (compiling) step" if progress else "")
     )
     if pending_validation:
         validate_and_save(replace=True)

@@ -302,10 +302,11 @@ def test_cli_train_then_eval(tree, tmp_path, capsys):
     text = capsys.readouterr().out
     name = "2017-08-04-V2-Log1"
     assert f"{name} trained" in out["summaries"]
-    assert re.search(
-        r"lat<1m\s+lat<3m\s+lat<5m\s+lon<1m\s+lon<3m\s+lon<5m\s+az<1°\s+az<3°\s+az<5°", text
-    )
-    assert re.search(rf"{name} trained\s+init\s", text) and "median lat" in text
+    # the console's compact table (one init row per log; the wide tables are in table.txt)
+    assert re.search(r"split\s+model\s+n\s+lat m\s+lon m\s+head °\s+lat<1m %", text)
+    assert re.search(rf"^{name}\s+init\s", text, re.M)
+    assert re.search(rf"^{name}\s+trained\s", text, re.M)
+    assert max(len(line) for line in text.splitlines() if line.startswith(name)) <= 100
     assert "1.65 m above the road (assumed" in text
     record = json.loads((run_dir / "config.json").read_text())
     assert record["ford"]["train_logs"] == [TRAIN_LOG] and record["ford"]["test_logs"] == [TEST_LOG]
@@ -314,6 +315,9 @@ def test_cli_train_then_eval(tree, tmp_path, capsys):
     assert (run_dir / "splits" / "val.txt").read_text() == f"{TRAIN_LOG} 2\n"
     ev_dir = out["out_dir"]
     assert ev_dir == run_dir / "eval"
+    wide = (ev_dir / "table.txt").read_text()
+    assert re.search(r"lat<1m %\s+lat<3m %\s+lat<5m %\s+lon<1m %", wide) and "head<5° %" in wide
+    assert re.search(rf"^{name}\s+trained\s", wide, re.M) and "lat median m" in wide
     for f in (
         "results.json",
         "results.csv",
