@@ -80,7 +80,7 @@ class PlainProgress:
         self.lines += 1
 
     def close(self) -> None:
-        if self._printed_n != self.n and self.n > self._start_n:
+        if self._printed_n != self.n and self.n > 0:
             self._line()
 
     def __enter__(self):

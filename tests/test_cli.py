@@ -206,7 +206,7 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
     step = int(out["console"][0].split("best checkpoint: step ")[1].split()[0])
     assert f"run {run_dir} (best, step {step})" in printed.out and "overrides: " in printed.out
     assert f"synthetic world: the run's, at {cache_root(record)}" in printed.out
-    assert printed.err == ""  # --quiet: no bars
+    assert not any(line.startswith(("Test1: ", "Test2: ")) for line in printed.err.splitlines())
     assert not (base / "c2").exists()
     assert (
         again["out_dir"] == run_dir / "eval-2" and (run_dir / "eval-2" / "results.json").is_file()

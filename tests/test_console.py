@@ -52,6 +52,9 @@ def test_plain_progress_resumed_short_and_interrupted(capsys):
     cut.update(5)
     cut.close()  # stopped early: one last line says where
     assert capsys.readouterr().err.startswith("eval: 5/100 sample (5 %)")
+    one = progress.PlainProgress(1, "train", "step", initial=1)  # opened after its only step
+    one.close()
+    assert capsys.readouterr().err.startswith("train: 1/1 step (100 %)")
     idle = progress.PlainProgress(100, "eval", "sample")
     idle.close()  # nothing done: nothing printed
     assert capsys.readouterr().err == ""
