@@ -295,7 +295,6 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
     """``(params, title, out_dir)`` for exactly one of ``weights`` (the authors' ``.pth`` or an
     ``.npz``), ``run_dir`` (its best checkpoint) and ``untrained`` (the seeded initialisation);
     the output folder is ``out`` (must be new or empty) or a fresh default."""
-    from hiacc_jax import checkpoints
     from hiacc_jax import train as tr
 
     check_model_source(weights, run_dir, untrained)
@@ -307,9 +306,7 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
         params = params_from_reference_checkpoint(weights, exp.model)["params"]
         title = f"weights {Path(weights).name} ({exp.name})"
     elif run_dir:
-        params, _ = checkpoints.load_run_params(run_dir, "best")
-        step = best_step_of(Path(run_dir))
-        which = f"best, step {step}" if step is not None else "no best/: its latest checkpoint"
+        params, which = run_checkpoint(Path(run_dir), exp.eval.checkpoint)
         title = f"run {run_dir} ({which})"
     else:
         params = tr.init_train_state(
@@ -323,6 +320,22 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
     )
     out_dir = fresh_dir(Path(out) if out else default_out, bool(out))
     return params, title, out_dir
+
+
+def run_checkpoint(run_dir: Path, which: str):
+    """``(params, description)`` of a run's ``"best"`` or ``"latest"`` checkpoint
+    (``eval.checkpoint``), the description naming the step."""
+    from hiacc_jax import checkpoints
+
+    params, _ = checkpoints.load_run_params(run_dir, which)
+    if which == "best":
+        step = best_step_of(run_dir)
+        return params, (
+            f"best checkpoint, step {step}" if step is not None
+            else "no best/: its latest checkpoint"
+        )
+    steps = [int(p.name) for p in (run_dir / "checkpoints").glob("*") if p.name.isdigit()]
+    return params, f"latest checkpoint, step {max(steps) if steps else '?'}"
 
 
 def best_step_of(run_dir: Path) -> int | None:
@@ -364,7 +377,7 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
     ``<split> untrained``) and return ``(best params, title, out_dir)`` for the trained rows."""
     import jax
 
-    from hiacc_jax import checkpoints, parallel
+    from hiacc_jax import parallel
     from hiacc_jax import train as tr
     from hiacc_jax.eval import reports
 
@@ -393,8 +406,8 @@ def params_after_training(result, exp, run_dir: Path, splits, mesh, common, rows
             **common,
         )
         rows.update({f"{k} untrained": v for k, v in base.items()})
-    params, _ = checkpoints.load_run_params(run_dir, "best")
-    title = f"trained ({exp.name}, best checkpoint, step {result.best_step})"
+    params, which = run_checkpoint(run_dir, exp.eval.checkpoint)
+    title = f"trained ({exp.name}, {which})"
     return params, title, fresh_dir(run_dir / "eval", False)
 
 
@@ -454,6 +467,7 @@ __all__ = [
     "SYNTHETIC_NOTICE",
     "check_args_and_read_run",
     "best_step_of",
+    "run_checkpoint",
     "check_model_source",
     "config_overrides",
     "describe_overrides",

@@ -69,12 +69,26 @@ class SyntheticConfig:
 @dataclass(frozen=True)
 class EvalConfig:
     """Evaluation: splits (``<root>/<split>_files.txt``), batch, figure samples per split,
-    and whether ``train`` also evaluates the untrained model as a baseline."""
+    whether ``train`` also evaluates the untrained model as a baseline, and which checkpoint of a
+    run is evaluated (``train`` afterwards, ``eval --run-dir``): ``"best"`` (lowest validation
+    loss, ``<run>/best``) or ``"latest"`` (the run's last checkpoint; the ``cpu`` demo, whose
+    cosine schedule ends at a small learning rate and whose 40 validation frames could not tell
+    its checkpoints apart: README, Quick start)."""
 
     splits: tuple[str, ...] = ("test1", "test2")
     batch_size: int = 4
     figure_samples: int = 3
     untrained_baseline: bool = False
+    checkpoint: str = "best"
+
+    def __post_init__(self):
+        if self.checkpoint not in EVAL_CHECKPOINTS:
+            raise ValueError(
+                f"eval.checkpoint must be one of {EVAL_CHECKPOINTS}, got {self.checkpoint!r}"
+            )
+
+
+EVAL_CHECKPOINTS = ("best", "latest")
 
 
 INFER_SEARCH = ("none", "dense")
@@ -195,7 +209,7 @@ def cpu() -> ExperimentConfig:
             val_fraction=0.1,
             val_every_epochs=4,
         ),
-        eval=EvalConfig(batch_size=4, untrained_baseline=True),
+        eval=EvalConfig(batch_size=4, untrained_baseline=True, checkpoint="latest"),
         description="CPU scale: compact U-Nets, satellite 256², ground 128x512, 3 LM rounds, "
         f"{CPU_DEMO_STEPS} training steps (cosine decay)",
     )

@@ -60,14 +60,16 @@ SCALES = ("cpu", "paper")
 #: different amounts of training and make their rows depend on the machine's load; a fixed count
 #: gives each the same number of updates on the same batches (the ``paper`` scale is epoch-based
 #: already). 500 steps is about 45% of what the plain ``cpu`` config reaches in 12 minutes here.
-#: The schedule and validation cadence are pinned to those the ablation tables were measured with
-#: (the ``cpu`` demo itself moved to a cosine decay and validation every 4 epochs).
+#: The schedule, validation cadence and evaluated checkpoint are pinned to those the ablation
+#: tables were measured with (the ``cpu`` demo itself moved to a cosine decay, validation every 4
+#: epochs and its latest checkpoint).
 CPU_ABLATION_TRAINING: tuple[str, ...] = (
     "train.max_steps=500",
     "train.max_train_seconds=0",
     "train.lr_schedule=constant",
     "train.val_every_epochs=1",
     "train.epochs=40",
+    "eval.checkpoint=best",
 )
 
 #: Base overrides of each scale, applied before the family's.

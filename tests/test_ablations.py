@@ -60,7 +60,7 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
                 # rate, validated every epoch (as its tables were measured), not the demo's recipe
                 length = (
                     {"train.max_steps", "train.lr_schedule", "train.val_every_epochs",
-                     "train.epochs"}
+                     "train.epochs", "eval.checkpoint"}
                     if scale == "cpu"
                     else set()
                 )
@@ -69,6 +69,7 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
                     t = exp.train
                     assert (t.max_steps, t.max_train_seconds, t.lr_schedule, t.val_every_epochs,
                             t.epochs) == (500, 0.0, "constant", 1, 40)
+                    assert exp.eval.checkpoint == "best"
                 n += 1
     assert n == len(configs.ablation_configs()) == 2 * sum(map(len, FAMILIES.values()))
     assert configs.get_config("cpu-search-10m").model.lm.shift_range_lat_m == 5.0

@@ -154,7 +154,8 @@ def test_console_shows_each_phase_once_in_plain_lines(trained, cache):
     assert best_step in steps and f"validation at step {best_step} " in stdout
     evals = [
         once(f"evaluation of {who} on {split}: ")
-        for who in ("untrained (cpu, step 0)", f"trained (cpu, best checkpoint, step {best_step})")
+        # the cpu demo evaluates its latest checkpoint (eval.checkpoint="latest")
+        for who in ("untrained (cpu, step 0)", f"trained (cpu, latest checkpoint, step {total})")
         for split in ("Test1", "Test2")
     ]
     assert world < run < start < best < min(evals)
@@ -169,8 +170,8 @@ def test_console_shows_each_phase_once_in_plain_lines(trained, cache):
     for split in ("Test1", "Test2"):
         labels = [line.split()[1] for line in table if line.startswith(split + " ")]
         assert labels == ["init", "untrained", "trained"], (split, labels)
-    title = next(line for line in lines if line.startswith("trained (cpu, best checkpoint"))
-    assert f"step {best_step})" in title and "overrides: " in stdout
+    title = next(line for line in lines if line.startswith("trained (cpu, latest checkpoint"))
+    assert f"step {total})" in title and "overrides: " in stdout
     assert "synthetic.frames=10" in stdout and "zero-motion prior" in stdout
 
 
@@ -203,8 +204,9 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
     again = cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "--cache-dir", str(base / "c2")])
     printed = capsys.readouterr()
     assert "SYNTHETIC" in printed.out and "lat<1m" in printed.out
-    step = int(out["console"][0].split("best checkpoint: step ")[1].split()[0])
-    assert f"run {run_dir} (best, step {step})" in printed.out and "overrides: " in printed.out
+    step = int(out["console"][0].split("training: steps 0..")[1].split()[0])
+    assert f"run {run_dir} (latest checkpoint, step {step})" in printed.out, printed.out
+    assert "overrides:" in printed.out, printed.out
     assert f"synthetic world: the run's, at {cache_root(record)}" in printed.out
     assert not any(line.startswith(("Test1: ", "Test2: ")) for line in printed.err.splitlines())
     assert not (base / "c2").exists()
@@ -226,6 +228,20 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
 
 def cache_root(record):
     return record["data"]["root"]
+
+
+def test_eval_of_the_best_checkpoint_on_request(trained, capsys, tmp_path):
+    """``eval.checkpoint=best`` evaluates ``<run>/best`` (named with its step in the title) instead
+    of the demo's latest checkpoint; another value is refused with the choices."""
+    base, run_dir, _, out = trained
+    step = int(out["console"][0].split("best checkpoint: step ")[1].split()[0])
+    capsys.readouterr()
+    got = cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "--out", str(tmp_path / "b"),
+                   "eval.checkpoint=best"])
+    assert f"run {run_dir} (best checkpoint, step {step})" in capsys.readouterr().out
+    assert set(got["summaries"]) == {"Test1 model", "Test2 model"}
+    with pytest.raises(ValueError, match="eval.checkpoint must be one of"):
+        cli.run(["eval", "--run-dir", str(run_dir), "--quiet", "eval.checkpoint=final"])
 
 
 def test_resume_with_no_steps_left_does_nothing_again(trained, capsys):
@@ -268,7 +284,7 @@ def test_cli_eval_imported_weights(trained, cache, tmp_path):
     from hiacc_jax.models.weights import export_reference_state_dict
 
     base, run_dir, _, out = trained
-    params, _ = checkpoints.load_run_params(run_dir, "best")
+    params, _ = checkpoints.load_run_params(run_dir, "latest")  # what the demo evaluated
     sd = export_reference_state_dict(params["features"])
     path = tmp_path / "model.npz"
     np.savez(path, **sd)
