@@ -283,8 +283,9 @@ def evaluate_splits(
             out / f"per_sample_{tag}.csv", errors, pred.pred_pose, pred.gt_pose, names=pred.names
         )
         write_predictions_npz(out / f"predictions_{tag}.npz", pred)
+        figure_title = f"{name}: {title}" if title else name
         if not zero_motion:
-            png = figures.plot_error_cdf(errors, title=f"{title} {name}".strip())
+            png = figures.plot_error_cdf(errors, title=figure_title)
             atomic_write_bytes(out / f"errors_{tag}.png", png)
         if figure_samples > 0 and not zero_motion:
             samples = []
@@ -301,7 +302,7 @@ def evaluate_splits(
                         name=f"{rank}: {pred.names[i]}",
                     )
                 )
-            png = figures.plot_localization(samples, model_config, title=f"{title} {name}".strip())
+            png = figures.plot_localization(samples, model_config, title=figure_title)
             atomic_write_bytes(out / f"figure_{tag}.png", png)
     metrics.write_results_json(
         out / "results.json", {"splits": summaries, "config": dict(config_record or {})}
