@@ -323,6 +323,59 @@ def cut_tile(
     return np.clip(np.rint(vals), 0, 255).astype(np.uint8)
 
 
+def cut_aligned_tile(
+    ortho: Orthophoto,
+    x_m: float,
+    y_m: float,
+    heading_rad: float,
+    side_px: int = KITTI_SAT_SIDE_PX,
+    tile_pixel_m: float = TILE_PIXEL_MERCATOR_M,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut a tile centred on Mercator point (x_m, y_m) and rotated so that ``heading_rad`` points
+    along +u: the aligned tile of the KITTI reader (:func:`hiacc_jax.data.kitti.align_satellite`)
+    for a prior camera at that point with that heading, sampled straight from the orthophoto.
+
+    Tile pixel (u, v) (pixel-centre integers, centre ``c = (side-1)/2``) shows the Mercator point
+    ``p + (u - c)·m·f + (v - c)·m·r`` with ``m = tile_pixel_m``, ``f = (cos h, sin h)`` (forward,
+    +u) and ``r = (sin h, -cos h)`` (the heading's right, +v); heading 0 = east, CCW positive
+    (oxts yaw). Bilinear, in one interpolation; no anti-aliasing, so ``tile_pixel_m`` should be
+    about the orthophoto's pixel (resize the result, as the readers' inputs are resized).
+
+    Returns: ``(tile (side, side, 3) float32 in [0, 1], valid (side, side) bool)``; pixels whose
+    point lies outside the orthophoto are 0 and not valid (the reader's black corners).
+    """
+    if side_px < 2 or not (math.isfinite(tile_pixel_m) and tile_pixel_m > 0):
+        raise ValueError(f"need side_px >= 2 and tile_pixel_m > 0, got {side_px}, {tile_pixel_m}")
+    if not all(math.isfinite(float(v)) for v in (x_m, y_m, heading_rad)):
+        raise ValueError(f"tile centre/heading must be finite, got {x_m}, {y_m}, {heading_rad}")
+    half = (side_px - 1) / 2.0
+    d = (np.arange(side_px, dtype=np.float64) - half) * tile_pixel_m
+    du, dv = d[None, :], d[:, None]
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    xs = x_m + du * c + dv * s
+    ys = y_m + du * s - dv * c
+    rows, cols = ortho.georef.pixel_of(xs, ys)
+    vals, valid = bilinear_sample(ortho.image, rows, cols)
+    return vals / np.float32(255.0), valid
+
+
+def frame_tile_orthophoto(
+    tile_rgb_u8: np.ndarray, lat_deg: float, lon_deg: float, path: str = "<memory>"
+) -> Orthophoto:
+    """A benchmark frame's north-up tile (A, A, 3) uint8 (centred on its GPS fix at the geometric
+    centre, :data:`TILE_PIXEL_MERCATOR_M` per pixel) as a small orthophoto, so that
+    :func:`cut_aligned_tile` can cut a rotated window of it around another pose (KITTI, where no
+    larger map exists). Scaled like :func:`cut_tile` at the benchmark latitude."""
+    img = np.asarray(tile_rgb_u8)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"{path}: need an (A, A, 3) uint8 tile, got {img.dtype} {img.shape}")
+    x, y = latlon_to_mercator_m(lat_deg, lon_deg)
+    half_r, half_c = (img.shape[0] - 1) / 2.0, (img.shape[1] - 1) / 2.0
+    m = TILE_PIXEL_MERCATOR_M
+    g = Georef(x0_m=float(x) - half_c * m, y0_m=float(y) + half_r * m, pixel_x_m=m, pixel_y_m=m)
+    return Orthophoto(image=img, georef=g, path=path)
+
+
 def read_oxts_latlon(path: str | os.PathLike) -> tuple[float, float]:
     """(lat_deg, lon_deg) of a KITTI oxts file, read and checked as the KITTI reader reads it
     (:func:`~hiacc_jax.data.kitti_layout.read_oxts`)."""

@@ -7,6 +7,7 @@ import json
 
 from hiacc_jax.data.synthetic.dataset import write_dataset
 from hiacc_jax.data.synthetic.town import TownConfig
+from hiacc_jax.data.synthetic.world import OdometryNoise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,6 +34,17 @@ def main(argv: list[str] | None = None) -> int:
         "--no-objects", action="store_true", help="flat world: nothing above the ground"
     )
     ap.add_argument("--no-photometric", action="store_true", help="no domain gap (raw albedo)")
+    ap.add_argument(
+        "--long-test-drives",
+        action="store_true",
+        help="test drives routed through the network with turns and a stop (--frames-per-drive "
+        "frames each, e.g. 300)",
+    )
+    ap.add_argument(
+        "--odometry-noise",
+        action="store_true",
+        help="write noisy oxts speed / yaw rate (OdometryNoise defaults: dead reckoning drifts)",
+    )
     ap.add_argument("--overwrite", action="store_true", help="replace a dataset already in OUT")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -49,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         objects=not args.no_objects,
         photometric=not args.no_photometric,
         overwrite=args.overwrite,
+        long_test_drives=args.long_test_drives,
+        odometry_noise=OdometryNoise() if args.odometry_noise else None,
     )
     print(json.dumps({k: summary[k] for k in ("frames", "ground_hw", "seconds")}))
     return 0

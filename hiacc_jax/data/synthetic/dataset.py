@@ -36,7 +36,9 @@ from hiacc_jax.data.synthetic.world import (
     DEFAULT_TOWN,
     FRAME_DT_S,
     LATLON_MAPPING,
+    OdometryNoise,
     SyntheticWorld,
+    apply_odometry_noise,
     camera_pose_from_gps,
 )
 
@@ -138,6 +140,8 @@ def write_dataset(
     objects: bool = True,
     photometric: bool = True,
     overwrite: bool = False,
+    long_test_drives: bool = False,
+    odometry_noise: OdometryNoise | None = None,
 ) -> dict:
     """Write a KITTI-layout synthetic dataset (see the module docstring). Returns a summary dict.
 
@@ -147,6 +151,11 @@ def write_dataset(
     objects=False / photometric=False write the flat world / no domain gap (for geometry checks).
     An existing dataset in `out_dir` is refused unless overwrite=True, which first deletes the
     generator's outputs there (raw_data/, satmap/, orthophoto/, the lists, the json).
+    long_test_drives=True: the test1/test2 drives (``frames_per_drive`` frames each, e.g. 300)
+    are routed through the road network with turns and a stop (`SyntheticWorld.sample_long_drive`);
+    the training drives stay as they are. odometry_noise: errors written into the oxts speed and
+    yaw-rate fields of every drive (`OdometryNoise`; GPS fix and yaw exact), seeded per drive.
+    Both off (the default) leave every file as before.
     """
     if frames < 3:
         raise ValueError(f"frames={frames}: need at least 3 (train, test1, test2)")
@@ -187,7 +196,11 @@ def write_dataset(
     ):
         for k, cnt in enumerate(counts):
             name = f"{day}_drive_{first + k:04d}_sync"
-            plan.append((split, day, name, worlds[day].sample_drive(drive_rng, cnt)))
+            if long_test_drives and split != "train":
+                drv = worlds[day].sample_long_drive(drive_rng, cnt)
+            else:
+                drv = worlds[day].sample_drive(drive_rng, cnt)
+            plan.append((split, day, name, drv))
 
     for day, w in worlds.items():
         d = out / "raw_data" / day
@@ -204,6 +217,10 @@ def write_dataset(
     for split, day, name, drv in plan:
         w = worlds[day]
         lat, lon = w.en_to_latlon(drv.gps_en_m[:, 0], drv.gps_en_m[:, 1])
+        speed, yaw_rate = drv.speed_mps, drv.yaw_rate_radps
+        if odometry_noise is not None:
+            odo_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 4, len(jobs)]))
+            speed, yaw_rate = apply_odometry_noise(speed, yaw_rate, odometry_noise, odo_rng)
         ddir = out / "raw_data" / day / name
         stamps = [_timestamp(day, i * FRAME_DT_S) for i in range(len(drv.yaw_rad))]
         for sub in ("oxts", "image_02"):
@@ -216,8 +233,8 @@ def write_dataset(
                     lat[i],
                     lon[i],
                     drv.yaw_rad[i],
-                    drv.speed_mps[i],
-                    drv.yaw_rate_radps[i],
+                    speed[i],
+                    yaw_rate[i],
                     drv.accel_fwd_mps2[i],
                     drv.accel_left_mps2[i],
                 )
@@ -283,6 +300,10 @@ def write_dataset(
         },
         "seconds": round(time.time() - t_start, 1),
     }
+    if long_test_drives:
+        summary["long_test_drives"] = True
+    if odometry_noise is not None:
+        summary["odometry_noise"] = asdict(odometry_noise)
     (out / "synthetic_world.json").write_text(json.dumps(summary, indent=1))
     return summary
 

@@ -270,6 +270,174 @@ class SyntheticWorld:
             f"could not place a {n_frames}-frame drive in the town (seed {self.seed})"
         )
 
+    def sample_long_drive(
+        self,
+        rng: np.random.Generator,
+        n_frames: int,
+        dt_s: float = FRAME_DT_S,
+        stops: int = 1,
+        stop_s: tuple[float, float] = (2.0, 4.0),
+    ) -> Drive:
+        """A long drive (e.g. 300 frames, 30 s) through the road network in a right-hand lane:
+        turns onto crossing roads at junctions and ``stops`` full stops (brake at 2 m/s², wait
+        ``stop_s`` seconds, accelerate at 1.5 m/s²) at random times, cruising at 6–10 m/s."""
+        t = self.town
+        lim = self.config.side_m / 2 - 3.0
+        for _attempt in range(200):
+            v_cruise = rng.uniform(6.0, 10.0)
+            tt = np.arange(n_frames) * dt_s
+            v = np.full(n_frames, v_cruise)
+            v[: int(v_cruise / 1.5 / dt_s)] = np.minimum(
+                v[: int(v_cruise / 1.5 / dt_s)], 1.0 + 1.5 * tt[: int(v_cruise / 1.5 / dt_s)]
+            )
+            for _ in range(stops):
+                t_stop = rng.uniform(0.25, 0.7) * tt[-1]
+                wait = rng.uniform(*stop_s)
+                profile = np.where(
+                    tt < t_stop,
+                    np.minimum(v_cruise, 2.0 * (t_stop - tt)),
+                    np.where(
+                        tt < t_stop + wait, 0.0, np.minimum(v_cruise, 1.5 * (tt - t_stop - wait))
+                    ),
+                )
+                v = np.minimum(v, profile)
+            dist = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt_s)])
+            got = _route(t, rng, dist[-1] + 6.0, lim)
+            if got is None:
+                continue
+            route, s = got
+            off = 0.5 * 3.25 + rng.uniform(-0.2, 0.2)  # the first lane right of the centreline
+            pos, yaw = _along_polyline(route, s, 2.0 + dist, off)
+            vel = np.gradient(pos, dt_s, axis=0)
+            speed = np.linalg.norm(vel, axis=1)
+            yaw_rate = np.gradient(np.unwrap(yaw), dt_s)
+            a_f = np.gradient(speed, dt_s)
+            return Drive(pos, yaw, speed, yaw_rate, a_f, speed * yaw_rate)
+        raise RuntimeError(
+            f"could not route a {n_frames}-frame long drive in the town (seed {self.seed})"
+        )
+
+
+@dataclass(frozen=True)
+class OdometryNoise:
+    """Odometry errors written into the oxts velocities (forward speed ``vf`` and yaw rate
+    ``wu``/``wz``; the GPS fix and yaw, the ground truth, stay exact), so that dead reckoning
+    drifts: per frame white noise plus, per drive, a constant speed-scale error and yaw-rate
+    bias, each drawn once (Gaussian with the given σ).
+
+    With the defaults a 30-s drive at 8 m/s drifts by several metres: a yaw-rate bias of
+    0.1 deg/s turns the heading by 3 deg and moves the end point by about ½·v·t²·b ≈ 6 m.
+    """
+
+    sigma_speed_mps: float = 0.05
+    sigma_scale: float = 0.01
+    sigma_yaw_rate_radps: float = math.radians(0.2)
+    sigma_yaw_rate_bias_radps: float = math.radians(0.1)
+
+    def __post_init__(self):
+        for name, v in self.__dict__.items():
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"OdometryNoise.{name} must be finite and >= 0, got {v}")
+
+
+def apply_odometry_noise(speed_mps, yaw_rate_radps, noise: OdometryNoise, rng):
+    """``(speed (F,), yaw rate (F,))`` with the errors of ``noise`` (one drive), drawn from
+    ``rng``: ``v·(1 + s) + n_v`` and ``ω + b + n_ω``."""
+    v = np.asarray(speed_mps, np.float64)
+    w = np.asarray(yaw_rate_radps, np.float64)
+    scale = rng.normal(0.0, noise.sigma_scale)
+    bias = rng.normal(0.0, noise.sigma_yaw_rate_bias_radps)
+    v_n = v * (1.0 + scale) + rng.normal(0.0, noise.sigma_speed_mps, v.shape)
+    w_n = w + bias + rng.normal(0.0, noise.sigma_yaw_rate_radps, w.shape)
+    return v_n, w_n
+
+
+def _polyline_intersections(p: np.ndarray, q: np.ndarray):
+    """Arc lengths ``(s_p, s_q)`` of the crossings of polylines ``p`` (m, 2) and ``q`` (n, 2)."""
+    a, b = p[:-1, None], p[1:, None]
+    c, d = q[None, :-1], q[None, 1:]
+    r, s = b - a, d - c
+    den = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = ((c - a)[..., 0] * s[..., 1] - (c - a)[..., 1] * s[..., 0]) / den
+        u = ((c - a)[..., 0] * r[..., 1] - (c - a)[..., 1] * r[..., 0]) / den
+    i, j = np.nonzero((t >= 0) & (t < 1) & (u >= 0) & (u < 1) & (np.abs(den) > 1e-9))
+    sp = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    sq = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    lp = np.linalg.norm(r[:, 0], axis=-1)
+    lq = np.linalg.norm(s[0], axis=-1)
+    return sp[i] + t[i, j] * lp[i], sq[j] + u[i, j] * lq[j]
+
+
+def _resample(pts: np.ndarray, step_m: float = 0.5) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    pts, s = pts[keep], s[keep]
+    q = np.arange(0.0, s[-1], step_m)
+    return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], 1)
+
+
+def _sub(pts: np.ndarray, s0: float, s1: float, step_m: float = 0.5) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    q = np.arange(s0, s1, step_m) if s1 > s0 else np.arange(s0, s1, -step_m)
+    return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], 1)
+
+
+def _route(town, rng, length_m: float, lim: float, turn_radius_m: float = 8.0):
+    """A centreline route (m, 2) of at least ``length_m`` through the road network: along a road,
+    turning onto a crossing road (left or right, a quadratic arc of ``turn_radius_m`` across the
+    junction) at junctions ahead, inside ``|E|, |N| < lim``; None if the walk gets stuck."""
+    roads = [_resample(rd.centre_en) for rd in town.roads]
+    cur = roads[int(rng.integers(len(roads)))]
+    if rng.random() < 0.5:
+        cur = cur[::-1]
+    s_cur = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(cur, axis=0), axis=1))])
+    pos = float(rng.uniform(0.0, max(s_cur[-1] - 40.0, 1.0)))
+    pieces, total = [], 0.0
+    for _ in range(30):
+        s_cur = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(cur, axis=0), axis=1))])
+        jn = []  # junctions ahead: (s on cur, road index, s on that road)
+        for j, rd in enumerate(roads):
+            if rd is cur or np.shares_memory(rd, cur):
+                continue
+            for a, b in zip(*_polyline_intersections(cur, rd), strict=True):
+                if a > pos + turn_radius_m + 15.0 and a < s_cur[-1] - turn_radius_m:
+                    jn.append((a, j, b))
+        jn.sort()
+        end = s_cur[-1] - 1.0
+        if not jn:
+            pieces.append(_sub(cur, pos, end))
+            total += end - pos
+            break
+        a, j, b = jn[int(rng.integers(min(len(jn), 2)))]
+        nxt = roads[j]
+        s_n = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(nxt, axis=0), axis=1))])
+        d = 1.0 if rng.random() < 0.5 else -1.0
+        b1 = b + d * turn_radius_m
+        if not (1.0 < b1 < s_n[-1] - 1.0):
+            d, b1 = -d, b - d * turn_radius_m
+        pieces.append(_sub(cur, pos, a - turn_radius_m))
+        total += a - turn_radius_m - pos
+        p0 = _sub(cur, a - turn_radius_m, a - turn_radius_m + 0.01)[0]
+        pj = _sub(cur, a, a + 0.01)[0]
+        p2 = _sub(nxt, b1, b1 + 0.01 * d)[0]
+        t = np.linspace(0.0, 1.0, 24)[:, None]
+        arc = (1 - t) ** 2 * p0 + 2 * (1 - t) * t * pj + t**2 * p2
+        pieces.append(arc)
+        total += float(np.linalg.norm(np.diff(arc, axis=0), axis=1).sum())
+        cur = nxt if d > 0 else nxt[::-1]
+        pos = b1 if d > 0 else s_n[-1] - b1
+        if total >= length_m:
+            s_c = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(cur, axis=0), axis=1))])
+            pieces.append(_sub(cur, pos, s_c[-1] - 1.0))
+            break
+    route = _resample(np.concatenate(pieces))
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    inside = np.all(np.abs(route) < lim, axis=1)
+    if not inside.all():
+        route, s = route[: int(np.argmin(inside))], s[: int(np.argmin(inside))]
+    return (route, s) if len(s) > 1 and s[-1] >= length_m else None
+
 
 def _along_polyline(pts: np.ndarray, s: np.ndarray, q: np.ndarray, right_offset_m: float):
     """Points at arc lengths `q` of polyline `pts` (arc lengths `s`), moved `right_offset_m` to the

@@ -1,0 +1,372 @@
+"""Closed-loop tracking over a drive (issue 14): the filter's prediction is the localizer's prior.
+
+For every frame ``k``:
+
+1. predict the camera pose ``x⁻ = (E, N, ψ)`` and ``P⁻`` from frame ``k−1`` with the odometry
+   (:func:`hiacc_jax.sequence.kalman.predict`);
+2. cut the satellite tile around ``x⁻`` and rotate it so that ``ψ⁻`` points along ``+u``
+   (:class:`TileCutter`: one orthophoto per drive, or on the KITTI benchmark each frame's own 512²
+   north-up tile as a small map; :func:`hiacc_jax.data.satellite_tiles.cut_aligned_tile`); the
+   tile is then exactly the reader's aligned tile for a prior at ``x⁻``, so the localizer's
+   estimate is the camera's offset from ``x⁻`` in its heading frame;
+3. localize with a search region that follows ``P⁻`` (:func:`search_ranges`: ``n_sigma``·σ per
+   DoF in the tile frame, rounded up to one of a few levels so that few shapes compile, clipped
+   to the ranges the model was trained for). The inference API has no per-call region: the
+   region is the ``LMConfig``'s shift/rotation ranges, so each level is its own
+   :class:`~hiacc_jax.inference.Localizer` with those ranges (:func:`localizer_with_ranges`,
+   the same parameters);
+4. skip a measurement flagged degenerate, off the map, outside the region or (dense search)
+   ambiguous (:func:`measurement_flags`), else map it to the world frame with its covariance
+   scaled by κ (:func:`hiacc_jax.sequence.kalman.estimate_to_world`) and update the filter, which
+   gates it on the innovation's Mahalanobis distance (:func:`hiacc_jax.sequence.kalman.update`);
+5. the track is lost (:func:`is_lost`) after ``lost_after`` missed frames in a row or when the
+   position σ exceeds ``lost_sigma_m``; then (and at the first frame) a dense search over the
+   model's full region around ``x⁻`` (``InferenceOptions(search="dense")``) re-initialises the
+   state at its fix (``x = z``, ``P = R``) if that fix is neither flagged nor ambiguous.
+
+numpy only (the localizer is called through its public API). World poses are ``(E, N, ψ)``
+arrays (:mod:`hiacc_jax.sequence.kalman`); tile-frame poses :class:`~hiacc_jax.pose.Pose`,
+their bare arrays in :data:`~hiacc_jax.pose.POSE_ORDER` = (lon, lat, heading), m / m / deg.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from hiacc_jax import constants
+from hiacc_jax.data.satellite_tiles import (
+    MERCATOR_TO_GROUND_AT_BENCHMARK,
+    TILE_PIXEL_MERCATOR_M,
+    Orthophoto,
+    cut_aligned_tile,
+)
+from hiacc_jax.mercator import latlon_to_mercator_m
+from hiacc_jax.pose import Pose, PoseScale
+from hiacc_jax.sequence import kalman as kf
+
+_DEG = 180.0 / math.pi
+
+
+# ----------------------------------------------------------------------------------------------
+# The tile around a predicted pose
+
+
+class TileCutter:
+    """Aligned tiles around world camera poses from north-up georeferenced maps.
+
+    Args:
+      maps: one :class:`~hiacc_jax.data.satellite_tiles.Orthophoto` for the whole drive, or one
+        per frame (KITTI: each frame's north-up tile as a small map,
+        :func:`~hiacc_jax.data.satellite_tiles.frame_tile_orthophoto`).
+      origin_latlon: (lat, lon) degrees of the world frame's origin (E = N = 0): the frame of
+        :func:`hiacc_jax.sequence.kalman.local_en_from_latlon` (Web-Mercator metres × k).
+      sat_side_px: side of the tiles fed to the localizer; the tile is cut at the benchmark's
+        512 px over its 100.3 m and area-resized, as :class:`hiacc_jax.eval.prediction.
+        ModelInputs` resizes the reader's tiles.
+    """
+
+    def __init__(self, maps, origin_latlon, sat_side_px: int):
+        self.maps = [maps] if isinstance(maps, Orthophoto) else list(maps)
+        if not self.maps or not all(isinstance(m, Orthophoto) for m in self.maps):
+            raise TypeError("maps must be an Orthophoto or a non-empty sequence of them")
+        x0, y0 = latlon_to_mercator_m(*origin_latlon)
+        self.origin_mercator_m = (float(x0), float(y0))
+        self.sat_side_px = int(sat_side_px)
+
+    def cut(self, pose_world, frame: int = 0) -> tuple[np.ndarray, float]:
+        """``(tile (S, S, 3) float32 [0, 1], valid fraction)`` of the aligned tile whose centre is
+        the camera position of ``pose_world`` (3,) = (E, N, ψ) and whose ``+u`` is its heading;
+        ``frame`` picks the map when there is one per frame."""
+        m = self.maps[0] if len(self.maps) == 1 else self.maps[frame]
+        k = MERCATOR_TO_GROUND_AT_BENCHMARK
+        e, n, psi = (float(v) for v in pose_world)
+        x = self.origin_mercator_m[0] + e / k
+        y = self.origin_mercator_m[1] + n / k
+        side = constants.KITTI_SAT_SIDE_PX
+        tile, valid = cut_aligned_tile(m, x, y, psi, side, TILE_PIXEL_MERCATOR_M)
+        if self.sat_side_px != side:
+            interp = cv2.INTER_AREA if self.sat_side_px < side else cv2.INTER_LINEAR
+            tile = cv2.resize(tile, (self.sat_side_px, self.sat_side_px), interpolation=interp)
+        return tile, float(valid.mean())
+
+
+# ----------------------------------------------------------------------------------------------
+# The search region, the flags, the lost track
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Closed-loop settings.
+
+    Attributes:
+      n_sigma: the search region is ``n_sigma``·σ of the prediction per DoF.
+      shift_levels_m, rotation_levels_deg: the allowed region half-sizes (each rounded up to the
+        next level, clipped to the model's trained ranges; each level compiles once).
+      lost_after: this many missed frames in a row (gated out or flagged) = lost track.
+      lost_sigma_m: a position σ (largest axis) above this = lost track.
+      max_ambiguity: a dense fix with ``ambiguity`` above this is not used.
+      min_valid_fraction: a cut tile with less of its area on the map is not localized.
+      kappa: covariance scale κ of the localizer's Laplace covariance (calibrated on a
+        validation split; :func:`hiacc_jax.sequence.drive.calibrate_covariance`).
+    """
+
+    n_sigma: float = 3.0
+    shift_levels_m: tuple[float, ...] = (2.5, 5.0, 10.0, 20.0)
+    rotation_levels_deg: tuple[float, ...] = (2.5, 5.0, 10.0)
+    lost_after: int = 5
+    lost_sigma_m: float = 8.0
+    max_ambiguity: float = 0.9
+    min_valid_fraction: float = 0.5
+    kappa: float = 1.0
+
+    def __post_init__(self):
+        for name in ("n_sigma", "lost_sigma_m", "kappa"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"TrackerConfig.{name} must be finite and > 0, got {v}")
+        for name in ("shift_levels_m", "rotation_levels_deg"):
+            v = tuple(getattr(self, name))
+            if not v or any(not (math.isfinite(x) and x > 0) for x in v) or list(v) != sorted(v):
+                raise ValueError(f"TrackerConfig.{name} must be increasing and > 0, got {v}")
+        if not (isinstance(self.lost_after, int) and self.lost_after >= 1):
+            raise ValueError(f"TrackerConfig.lost_after must be an int >= 1, got {self.lost_after}")
+        if not 0 <= self.max_ambiguity <= 1 or not 0 <= self.min_valid_fraction <= 1:
+            raise ValueError(
+                "TrackerConfig.max_ambiguity and min_valid_fraction must be in [0, 1], got "
+                f"{self.max_ambiguity}, {self.min_valid_fraction}"
+            )
+
+
+def covariance_in_tile_frame(P_world, heading_rad: float) -> np.ndarray:
+    """(3, 3) covariance in :data:`~hiacc_jax.pose.POSE_ORDER` (lon m, lat m, heading deg) of a
+    world covariance ``P_world`` (3, 3) over (E, N, ψ rad), in the frame of a tile aligned at
+    heading ``heading_rad`` (lon = forward, lat = left: ``(lon, lat) = R(ψ)ᵀ (dE, dN)``)."""
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    J = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, _DEG]])
+    return J @ np.asarray(P_world, np.float64) @ J.T
+
+
+def _level(want: float, levels: Sequence[float], top: float) -> float:
+    for lv in levels:
+        if lv >= want and lv <= top:
+            return float(lv)
+    return float(top)
+
+
+def search_ranges(P_world, heading_rad: float, trained: PoseScale, cfg: TrackerConfig):
+    """The search region (a :class:`~hiacc_jax.pose.PoseScale`) for a prediction with covariance
+    ``P_world`` (3, 3) (E, N, ψ) at heading ``heading_rad``: per DoF ``n_sigma``·σ in the tile
+    frame, rounded up to the next of ``cfg``'s levels, at most the ``trained`` range."""
+    S = covariance_in_tile_frame(P_world, heading_rad)
+    sd = np.sqrt(np.maximum(np.diag(S), 0.0)) * cfg.n_sigma
+    return PoseScale(
+        _level(sd[0], cfg.shift_levels_m, trained.lon_m),
+        _level(sd[1], cfg.shift_levels_m, trained.lat_m),
+        _level(sd[2], cfg.rotation_levels_deg, trained.heading_deg),
+    )
+
+
+def localizer_with_ranges(loc, ranges: PoseScale):
+    """The localizer ``loc`` with its search region (``LMConfig`` ranges) set to ``ranges``: the
+    same parameters (the inference API takes the region from the config only)."""
+    from hiacc_jax.inference import Localizer
+
+    lm = loc.config.lm.replace(
+        shift_range_lon_m=ranges.lon_m,
+        shift_range_lat_m=ranges.lat_m,
+        rotation_range_deg=ranges.heading_deg,
+    )
+    return Localizer(loc.params, dataclasses.replace(loc.config, lm=lm), loc.feature_mode)
+
+
+def measurement_flags(result, index: int = 0, max_ambiguity: float = 1.0) -> list[str]:
+    """Why sample ``index`` of a :class:`~hiacc_jax.inference.LocalizationResult` must not update
+    the filter (empty: usable): ``degenerate``, ``left_map``, ``left_region``, ``ambiguous``
+    (dense search: ambiguity above ``max_ambiguity``), ``non_finite``."""
+    out = []
+    for name in ("degenerate", "left_map", "left_region"):
+        if bool(np.asarray(getattr(result, name))[index]):
+            out.append(name)
+    amb = float(np.asarray(result.ambiguity)[index])
+    if math.isfinite(amb) and amb > max_ambiguity:
+        out.append("ambiguous")
+    pose = np.asarray(result.pose.as_array())[index]
+    cov = np.asarray(result.covariance)[index]
+    if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(cov))) and "degenerate" not in out:
+        out.append("non_finite")
+    return out
+
+
+def is_lost(missed_in_a_row: int, P_world, cfg: TrackerConfig) -> bool:
+    """Lost track: ``cfg.lost_after`` missed frames in a row, or a position σ (the covariance's
+    largest axis) above ``cfg.lost_sigma_m``."""
+    P2 = np.asarray(P_world, np.float64)[:2, :2]
+    sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (P2 + P2.T))[-1]), 0.0))
+    return missed_in_a_row >= cfg.lost_after or not sigma <= cfg.lost_sigma_m
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop
+
+
+@dataclass
+class TrackResult:
+    """One tracked drive. World arrays (E, N, ψ); per frame k of F:
+
+    x, P: the filtered state; x_pred, P_pred: the prediction (the tile's centre and heading);
+    z, R: the measurement in the world frame (NaN where none); d2: its innovation distance;
+    accepted: it updated the filter; reinit: the state was (re)initialised by a dense fix;
+    dense: a dense search ran; ranges (F, 3): the region used (lon m, lat m, heading deg);
+    flags: why a measurement was skipped ("gated" for a gate rejection).
+    """
+
+    x: np.ndarray
+    P: np.ndarray
+    x_pred: np.ndarray
+    P_pred: np.ndarray
+    z: np.ndarray
+    R: np.ndarray
+    d2: np.ndarray
+    accepted: np.ndarray
+    reinit: np.ndarray
+    dense: np.ndarray
+    ranges: np.ndarray
+    flags: list[list[str]]
+
+
+def _odometry_step(odo: kf.Odometry, k: int):
+    return (
+        0.5 * (odo.v_forward_mps[k - 1] + odo.v_forward_mps[k]),
+        0.5 * (odo.v_left_mps[k - 1] + odo.v_left_mps[k]),
+        0.5 * (odo.yaw_rate_radps[k - 1] + odo.yaw_rate_radps[k]),
+        odo.t_s[k] - odo.t_s[k - 1],
+    )
+
+
+def track(
+    loc,
+    ground: Callable[[int], tuple[np.ndarray, np.ndarray]],
+    cutter: TileCutter,
+    odometry: kf.Odometry,
+    x0,
+    P0,
+    kcfg: kf.KalmanConfig | None = None,
+    cfg: TrackerConfig | None = None,
+    options=None,
+    measure: Callable | None = None,
+    progress: bool = False,
+) -> TrackResult:
+    """Track a drive of F frames in closed loop (module docstring).
+
+    Args:
+      loc: a :class:`~hiacc_jax.inference.Localizer`; its ``LMConfig`` ranges are the largest
+        region (what it was trained for), used by the dense search.
+      ground: ``k -> (grd (H, W, 3) float32 [0, 1], K (3, 3))`` of frame k.
+      cutter: the :class:`TileCutter` of the drive.
+      odometry: the drive's camera-point odometry (F frames).
+      x0, P0: the coarse initial pose (3,) (E, N, ψ) and its covariance (3, 3): where frame 0's
+        dense search is centred.
+      kcfg: the filter's noise model and gate (``reinit_after`` is not used: :func:`is_lost`).
+      options: :class:`~hiacc_jax.inference.InferenceOptions` of the tracking (``search="none"``)
+        frames; the dense ones use ``options.replace(search="dense")`` minus the starts.
+      measure: test hook ``(k, result, mode) -> result`` applied to every localizer result.
+    """
+    from hiacc_jax import inference as inf
+
+    options = inf.InferenceOptions() if options is None else options
+    kcfg = kf.KalmanConfig() if kcfg is None else kcfg
+    cfg = TrackerConfig() if cfg is None else cfg
+    if options.search != "none":
+        raise ValueError("track: options.search must be 'none' (the dense search is the fallback)")
+    dense_options = options.replace(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
+    trained = PoseScale.of(loc.config.lm)
+    cache: dict[PoseScale, object] = {trained: loc}
+    F_ = len(odometry)
+    out = TrackResult(
+        x=np.zeros((F_, 3)),
+        P=np.zeros((F_, 3, 3)),
+        x_pred=np.zeros((F_, 3)),
+        P_pred=np.zeros((F_, 3, 3)),
+        z=np.full((F_, 3), np.nan),
+        R=np.full((F_, 3, 3), np.nan),
+        d2=np.full(F_, np.nan),
+        accepted=np.zeros(F_, bool),
+        reinit=np.zeros(F_, bool),
+        dense=np.zeros(F_, bool),
+        ranges=np.zeros((F_, 3)),
+        flags=[[] for _ in range(F_)],
+    )
+    x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
+    lost, missed = True, 0
+    it = range(F_)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="track", unit="frame")
+    for k in it:
+        if k > 0:
+            vf, vl, w, dt = _odometry_step(odometry, k)
+            x, P = kf.predict(x, P, vf, vl, w, dt, kcfg)
+        out.x_pred[k], out.P_pred[k] = x, P
+        grd, K = ground(k)
+        sat, valid = cutter.cut(x, k)
+        if valid < cfg.min_valid_fraction:
+            out.flags[k].append("tile_off_map")
+            lost = lost or is_lost(missed + 1, P, cfg)
+            missed += 1
+            out.x[k], out.P[k] = x, P
+            continue
+        if lost:
+            ranges, mode, opts = trained, "dense", dense_options
+        else:
+            ranges, mode, opts = search_ranges(P, x[2], trained, cfg), "track", options
+        if ranges not in cache:
+            cache[ranges] = localizer_with_ranges(loc, ranges)
+        out.ranges[k] = ranges
+        out.dense[k] = mode == "dense"
+        r = cache[ranges].localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
+        if measure is not None:
+            r = measure(k, r, mode)
+        flags = measurement_flags(r, 0, cfg.max_ambiguity)
+        out.flags[k].extend(flags)
+        if not flags:
+            z, R = kf.estimate_to_world(
+                x, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * cfg.kappa
+            )
+            out.z[k], out.R[k] = z, R
+            if mode == "dense":  # (re)initialise at the fix
+                x, P = z.copy(), R + np.eye(3) * 1e-9
+                out.reinit[k], out.accepted[k] = True, True
+                lost, missed = False, 0
+            else:
+                x, P, out.d2[k], out.accepted[k] = kf.update(x, P, z, R, kcfg)
+                if not out.accepted[k]:
+                    out.flags[k].append("gated")
+        if not out.accepted[k]:
+            missed += 1
+            lost = lost or is_lost(missed, P, cfg)
+        elif not out.reinit[k]:
+            missed = 0
+            lost = is_lost(0, P, cfg)
+        out.x[k], out.P[k] = x, P
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Odometry noise (a simulated drift for clean oxts, e.g. KITTI's RTK velocities)
+
+
+def noisy_odometry(odo: kf.Odometry, noise, seed: int) -> kf.Odometry:
+    """``odo`` with :class:`hiacc_jax.data.synthetic.world.OdometryNoise` applied to its forward
+    speed and yaw rate (lateral velocity kept), drawn from ``seed``."""
+    from hiacc_jax.data.synthetic.world import apply_odometry_noise
+
+    rng = np.random.default_rng(seed)
+    v, w = apply_odometry_noise(odo.v_forward_mps, odo.yaw_rate_radps, noise, rng)
+    return kf.Odometry(odo.t_s, v, odo.v_left_mps, w)

@@ -1,0 +1,218 @@
+"""Closed-loop tracking (issue 14): the tile cut around a predicted pose, the search region, the
+gate, the lost track and the loop itself on a textured-plane drive with raw RGB features."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from hiacc_jax import constants
+from hiacc_jax.data.kitti import align_satellite
+from hiacc_jax.data.satellite_tiles import (
+    MERCATOR_TO_GROUND_AT_BENCHMARK,
+    Georef,
+    Orthophoto,
+    cut_tile,
+    frame_tile_orthophoto,
+)
+from hiacc_jax.mercator import latlon_to_mercator_m
+from hiacc_jax.pose import Pose, PoseScale
+from hiacc_jax.sequence import kalman as kf
+from hiacc_jax.sequence import tracking as tr
+
+ORIGIN = (49.015, 8.43)
+MPP = constants.KITTI_SAT_METERS_PER_PIXEL
+K_M = MERCATOR_TO_GROUND_AT_BENCHMARK
+
+
+def _ortho(image_u8) -> Orthophoto:
+    """A north-up orthophoto of ``image_u8`` (n, n, 3) centred on the world origin (E = N = 0), at
+    the benchmark's ground resolution."""
+    n = image_u8.shape[0]
+    x0, y0 = latlon_to_mercator_m(*ORIGIN)
+    px = MPP / K_M
+    half = (n - 1) / 2
+    return Orthophoto(image_u8, Georef(float(x0) - half * px, float(y0) + half * px, px, px))
+
+
+def _dot_image(n, dots_en):
+    img = np.zeros((n, n, 3), np.uint8)
+    half = (n - 1) / 2
+    rr, cc = np.mgrid[0:n, 0:n]
+    for ch, (e, nn) in enumerate(dots_en):
+        r, c = half - nn / MPP, half + e / MPP
+        blob = 250 * np.exp(-((rr - r) ** 2 + (cc - c) ** 2) / (2 * 2.0**2))
+        img[..., ch] = np.maximum(img[..., ch], blob.astype(np.uint8))
+    return img
+
+
+def _centroid(img2d):
+    w = np.clip(img2d - 0.05, 0, None)
+    rr, cc = np.mgrid[0 : img2d.shape[0], 0 : img2d.shape[1]]
+    return np.array([(cc * w).sum() / w.sum(), (rr * w).sum() / w.sum()])  # (u, v)
+
+
+@pytest.mark.parametrize(
+    ("yaw_deg", "label"),
+    [(0.0, (0.3, -0.2, 0.4)), (37.0, (-0.45, 0.15, -0.7)), (200.0, (0.1, 0.5, 0.0))],
+)
+def test_tile_cut_at_the_prior_is_the_readers_aligned_tile(yaw_deg, label):
+    """Dot test: three dots (one per colour) on a map; the reader's aligned tile (north-up tile at
+    the GPS fix, aligned by the labels) and the tracker's cut at the prior the labels define show
+    each dot at the same pixel. Asymmetric offsets, several headings."""
+    dots = [(14.0, -6.0), (-9.0, 17.0), (21.0, 12.0)]
+    ortho = _ortho(_dot_image(1200, dots))
+    gps = np.array([3.0, -2.0])
+    yaw = math.radians(yaw_deg)
+    x, y = latlon_to_mercator_m(*ORIGIN)
+    north_up = cut_tile(ortho, float(x) + gps[0] / K_M, float(y) + gps[1] / K_M)
+    reader = align_satellite(north_up, yaw, label)  # (512, 512, 3), camera at the centre
+    cam = gps + kf.rot2(yaw) @ np.asarray(kf.CAMERA_FROM_IMU_FL_M)
+    lab = Pose.from_normalized(np.asarray(label), PoseScale(20.0, 20.0, 10.0))
+    prior = kf.tile_prior_from_truth(np.array([*cam, yaw]), lab)
+    cut, valid = tr.TileCutter(ortho, ORIGIN, 512).cut(prior)
+    assert valid == 1.0
+    for ch in range(3):
+        np.testing.assert_allclose(_centroid(cut[..., ch]), _centroid(reader[..., ch]), atol=0.15)
+
+
+def test_frame_tile_orthophoto_round_trip():
+    """A north-up tile taken as a map and cut again at its own centre, heading east, is itself."""
+    rng = np.random.default_rng(0)
+    tile = rng.integers(0, 255, (512, 512, 3)).astype(np.uint8)
+    m = frame_tile_orthophoto(tile, *ORIGIN)
+    cut, valid = tr.TileCutter(m, ORIGIN, 512).cut(np.zeros(3))
+    # (the outermost pixels sit on the map's edge: float rounding may put them just outside)
+    np.testing.assert_allclose(cut[1:-1, 1:-1] * 255, tile[1:-1, 1:-1], atol=2e-3)
+    assert valid > 0.99
+    # heading north (+90°): +u points north, so the cut is the tile turned clockwise by 90°
+    cut_n, _ = tr.TileCutter(m, ORIGIN, 512).cut(np.array([0.0, 0.0, math.pi / 2]))
+    np.testing.assert_allclose(cut_n[1:-1, 1:-1] * 255, np.rot90(tile, k=-1)[1:-1, 1:-1], atol=2e-3)
+
+
+def test_search_ranges_follow_the_covariance_in_the_tile_frame():
+    cfg = tr.TrackerConfig(shift_levels_m=(2.5, 5.0, 10.0, 20.0), rotation_levels_deg=(2.5, 10.0))
+    trained = PoseScale(20.0, 20.0, 10.0)
+    # uncertain along north (σ 2 m), sure east (σ 0.3 m), heading σ 0.5°
+    P = np.diag([0.3**2, 2.0**2, math.radians(0.5) ** 2])
+    # heading north: north is longitudinal; 3σ: lon 6 m -> 10, lat 0.9 m -> 2.5, 1.5° -> 2.5
+    assert tr.search_ranges(P, math.pi / 2, trained, cfg) == PoseScale(10.0, 2.5, 2.5)
+    # heading east: north is lateral
+    assert tr.search_ranges(P, 0.0, trained, cfg) == PoseScale(2.5, 10.0, 2.5)
+    # clipped to what the model was trained for
+    big = np.diag([30.0**2, 30.0**2, 1.0])
+    assert tr.search_ranges(big, 0.3, PoseScale(5.0, 5.0, 3.0), cfg) == PoseScale(5.0, 5.0, 3.0)
+    S = tr.covariance_in_tile_frame(P, math.pi / 2)
+    np.testing.assert_allclose(np.diag(S), [4.0, 0.09, 0.25], rtol=1e-9)
+
+
+def test_lost_track_rule():
+    cfg = tr.TrackerConfig(lost_after=3, lost_sigma_m=5.0)
+    small, big = np.eye(3) * 0.1, np.diag([36.0, 1.0, 0.01])
+    assert not tr.is_lost(2, small, cfg) and tr.is_lost(3, small, cfg) and tr.is_lost(0, big, cfg)
+    with pytest.raises(ValueError, match="lost_after"):
+        tr.TrackerConfig(lost_after=0)
+    with pytest.raises(ValueError, match="shift_levels_m"):
+        tr.TrackerConfig(shift_levels_m=(5.0, 2.0))
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop on a textured plane, raw RGB
+
+
+SAT_SIDE, GRD_HW = 256, (64, 256)
+
+
+@pytest.fixture(scope="module")
+def plane_drive():
+    """A 40-frame drive over a textured plane: a gentle left curve at 8 m/s, the ground views
+    rendered from the aligned tile at each true pose; odometry with a 4 % speed error and a
+    2 deg/s yaw-rate bias (dead reckoning drifts)."""
+    from hiacc_jax import project_sat_to_grd
+    from tests.lm_scenes import texture
+    from tests.search_scenes import kitti_K
+
+    tex = texture(1400, seed=3)
+    img = np.clip(np.rint((0.5 + 0.22 * tex) * 255), 0, 255).astype(np.uint8)
+    ortho = _ortho(img)
+    cutter = tr.TileCutter(ortho, ORIGIN, SAT_SIDE)
+    n, dt, v, w = 40, 0.1, 8.0, math.radians(6.0)
+    t = np.arange(n) * dt
+    psi = 0.4 + w * t
+    pos = np.stack([(np.sin(psi) - np.sin(0.4)) * v / w, -(np.cos(psi) - np.cos(0.4)) * v / w], 1)
+    truth = np.concatenate([pos - 15.0, psi[:, None]], 1)
+    K = kitti_K(GRD_HW)
+    mpp = constants.KITTI_SAT_EXTENT_M / SAT_SIDE
+    grds = []
+    for x in truth:
+        sat, _ = cutter.cut(x)
+        g, _ = project_sat_to_grd(sat, K, GRD_HW, (0.0, 0.0, 0.0), meters_per_pixel=mpp)
+        grds.append(np.clip(np.asarray(g), 0, 1).astype(np.float32))
+    odo_true = kf.Odometry(t, np.full(n, v), np.zeros(n), np.full(n, w))
+    odo = kf.Odometry(t, np.full(n, v * 1.04), np.zeros(n), np.full(n, w + math.radians(2.0)))
+    return cutter, truth, grds, K, odo_true, odo
+
+
+def _loc():
+    from hiacc_jax.config import LMConfig
+    from hiacc_jax.inference import Localizer
+
+    return Localizer.raw_rgb(LMConfig())
+
+
+CFG = tr.TrackerConfig(shift_levels_m=(5.0, 20.0), rotation_levels_deg=(5.0, 10.0), lost_after=3)
+
+
+def _run(plane_drive, measure=None, cfg=CFG):
+    cutter, truth, grds, K, _, odo = plane_drive
+    x0 = truth[0] + np.array([6.0, -4.0, math.radians(3.0)])  # a coarse start, 7 m / 3° off
+    P0 = np.diag([8.0**2, 8.0**2, math.radians(5.0) ** 2])
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(2.5))
+    res = tr.track(_loc(), lambda k: (grds[k], K), cutter, odo, x0, P0, kcfg, cfg,
+                   measure=measure)  # fmt: skip
+    err = kf.errors_in_camera_frame(res.x, truth)
+    return res, np.hypot(err.lon_m, err.lat_m), err
+
+
+def test_closed_loop_follows_the_truth_with_noisy_odometry(plane_drive):
+    cutter, truth, _, _, _, odo = plane_drive
+    res, dist, err = _run(plane_drive)
+    dead = kf.dead_reckoning(odo, truth[0])
+    drift = kf.errors_in_camera_frame(dead, truth)
+    assert np.hypot(drift.lon_m[-1], drift.lat_m[-1]) > 1.0  # odometry alone drifts
+    assert res.dense[0] and res.reinit[0] and res.dense.sum() == 1
+    assert dist[1:].max() <= 0.3, dist.round(2)
+    assert np.abs(err.heading_deg[1:]).max() < 1.0
+    assert res.accepted[1:].mean() > 0.9
+    # the tracking frames ran a region smaller than the model's (5 m levels)
+    assert np.all(res.ranges[1:, :2] == 5.0)
+
+
+def test_a_wrong_measurement_is_gated(plane_drive):
+    def shift(k, r, mode):
+        if k != 15:
+            return r
+        p = r.pose
+        return dataclasses.replace(r, pose=Pose(p.lon_m, p.lat_m + 4.0, p.heading_deg))
+
+    res, dist, _ = _run(plane_drive, shift)
+    assert not res.accepted[15] and "gated" in res.flags[15] and res.d2[15] > kf.CHI2_3_999
+    assert dist[1:].max() <= 0.3 and res.dense.sum() == 1
+
+
+def test_a_lost_track_is_recovered_by_the_dense_search(plane_drive):
+    def wrong(k, r, mode):  # frames 10..13 all 9 m off to the left: gated, then lost
+        if mode != "track" or not 10 <= k <= 13:
+            return r
+        p = r.pose
+        return dataclasses.replace(r, pose=Pose(p.lon_m, p.lat_m + 9.0, p.heading_deg))
+
+    res, dist, _ = _run(plane_drive, wrong)
+    assert not res.accepted[10:13].any()
+    k_dense = np.flatnonzero(res.dense[1:]) + 1
+    assert k_dense.size >= 1 and k_dense[0] == 13, k_dense  # lost after 3 misses: dense next
+    assert res.reinit[k_dense[0]]
+    assert dist[k_dense[0] :].max() <= 0.3, dist.round(2)
