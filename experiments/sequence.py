@@ -76,6 +76,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=3,
         help="re-initialise the filter after N consecutive gated-out frames (0: never)",
     )
+    ap.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="track each drive in closed loop (hiacc_jax.sequence.tracking) and compare with "
+        "dead reckoning and open-loop fusion",
+    )
+    ap.add_argument("--n-sigma", type=float, default=3.0, help="closed loop: region = n·σ")
+    ap.add_argument("--lost-after", type=int, default=5, help="closed loop: misses = lost")
+    ap.add_argument("--region-levels-m", type=float, nargs="+", default=None,
+                    help="closed loop: allowed shift ranges (default 2.5 5 10 20)")  # fmt: skip
+    ap.add_argument("--region-levels-deg", type=float, nargs="+", default=None,
+                    help="closed loop: allowed rotation ranges (default 2.5 5 10)")  # fmt: skip
+    ap.add_argument("--warmup", type=int, default=10, help="closed loop: frames not in the table")
+    ap.add_argument(
+        "--odometry-noise",
+        action="store_true",
+        help="closed loop: add OdometryNoise (synthetic world defaults) to the read odometry",
+    )
     ap.add_argument("--out", default=None, help="output directory (default runs/sequence-<time>)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
@@ -228,6 +246,9 @@ def run(argv: list[str] | None = None) -> dict:
         sigma_velocity_mps=args.sigma_velocity,
         sigma_yaw_rate_radps=math.radians(args.sigma_yaw_rate_deg),
     )
+    if args.closed_loop:
+        return run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs,
+                               by_drive, kcfg, options, kappa, out, t0)  # fmt: skip
     drives, est = sq.localize_and_fuse(
         root,
         ds,
@@ -290,6 +311,154 @@ def run(argv: list[str] | None = None) -> dict:
         "synthetic": synthetic,
         "calibration": calib,
     }
+
+
+def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, by_drive, kcfg,
+                    options, kappa, out, t0) -> dict:  # fmt: skip
+    """``--closed-loop``: every selected drive tracked (:func:`hiacc_jax.sequence.tracking.track`)
+    over its listed frames, next to dead reckoning from the true first pose and the open-loop
+    fusion of the same frames; table, plots and a per-frame JSON in ``out``."""
+    import numpy as np
+
+    from hiacc_jax import sequence as sq
+    from hiacc_jax.data.kitti_layout import OXTS_FIELDS
+    from hiacc_jax.data.synthetic.world import OdometryNoise
+    from hiacc_jax.pose import Pose, PoseScale
+    from hiacc_jax.sequence import figures
+    from hiacc_jax.sequence import tracking as tr
+
+    levels = {}
+    if args.region_levels_m:
+        levels["shift_levels_m"] = tuple(args.region_levels_m)
+    if args.region_levels_deg:
+        levels["rotation_levels_deg"] = tuple(args.region_levels_deg)
+    try:
+        tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after, kappa=kappa,
+                                **levels)  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    fused, est = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
+                                      batch_size=args.batch_size, kappa=kappa,
+                                      progress=not args.quiet)  # fmt: skip
+    scale = PoseScale.of(loc.config.lm)
+    i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
+    errors = {"dead reckoning": [], "open-loop fusion": [], "closed-loop tracking": []}
+    per_drive, fig_paths, cover = [], [], []
+    out.mkdir(parents=True, exist_ok=True)
+    for n_drive, ((day, drive), idx) in enumerate(by_drive.items()):
+        frames = [ds.entries[i].rel_path.split("/")[2][:-4] for i in idx]
+        names, oxts, t_s = sq.read_drive(root, day, drive, frames)
+        origin = (float(oxts[0, i_lat]), float(oxts[0, i_lon]))
+        truth = sq.camera_pose_from_oxts(oxts, origin)
+        odo = sq.odometry_from_oxts(oxts, t_s)
+        if args.odometry_noise:
+            odo = tr.noisy_odometry(odo, OdometryNoise(), seed=1000 + n_drive)
+        maps, map_kind = tr.drive_maps(root, day, drive, frames, oxts)
+        cutter = tr.TileCutter(maps, origin, sizes["sat_side_px"])
+        first = inputs.item(int(idx[0]))
+        label0 = Pose.from_normalized(np.asarray(first["pose"], np.float64), scale)
+        x0 = sq.tile_prior_from_truth(truth[0], label0)
+        c, s_ = np.cos(x0[2]), np.sin(x0[2])
+        rot = np.array([[c, -s_], [s_, c]])
+        P0 = np.zeros((3, 3))
+        P0[:2, :2] = rot @ np.diag([scale.lon_m**2 / 3, scale.lat_m**2 / 3]) @ rot.T
+        P0[2, 2] = np.radians(scale.heading_deg) ** 2 / 3
+
+        def ground(k, idx=idx):
+            it = inputs.item(int(idx[k]))
+            return it["grd"], it["K"]
+
+        res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
+                       progress=not args.quiet)  # fmt: skip
+        dead = sq.dead_reckoning(odo, truth[0])
+        fd = next(d for d in fused if d.drive == drive and d.day == day)
+        e_cl = sq.errors_in_camera_frame(res.x, truth)
+        e_dr = sq.errors_in_camera_frame(dead, truth)
+        # the open-loop track in this drive's frame (its own origin: the first listed frame too)
+        e_ol = sq.errors_in_camera_frame(fd.fused, fd.truth)
+        errors["dead reckoning"].append(e_dr)
+        errors["open-loop fusion"].append(e_ol)
+        errors["closed-loop tracking"].append(e_cl)
+        cover.append(tr.coverage_95(res.x, res.P, truth, args.warmup))
+        sig = tr.filter_sigmas(res.P, truth)
+        t_rel = t_s - t_s[0]
+        fig_paths.append(str(figures.plot_track_errors(
+            drive, t_rel, {"closed loop": e_cl, "open-loop fusion": e_ol, "dead reckoning": e_dr},
+            sig, out / f"tracking_errors_{drive}.png", args.warmup)))  # fmt: skip
+        lo, hi = truth[:, :2].min(0) - 30, truth[:, :2].max(0) + 30
+        side = float(max(hi - lo))
+        ctr = 0.5 * (lo + hi)
+        map_img = None
+        if map_kind == "orthophoto":
+            from hiacc_jax.data.satellite_tiles import cut_aligned_tile
+
+            k_ = tr.MERCATOR_TO_GROUND_AT_BENCHMARK
+            n_px = int(side / 0.5)
+            img, _ = cut_aligned_tile(
+                maps, cutter.origin_mercator_m[0] + ctr[0] / k_,
+                cutter.origin_mercator_m[1] + ctr[1] / k_, 0.0, n_px, 0.5 / k_)  # fmt: skip
+            map_img = img
+        extent = (ctr[0] - side / 2, ctr[0] + side / 2, ctr[1] - side / 2, ctr[1] + side / 2)
+        fig_paths.append(str(figures.plot_track_map(
+            drive, map_img, extent, {"truth": truth, "dead reckoning": dead,
+                                     "open-loop fusion": fd.fused, "closed loop": res.x},
+            out / f"tracking_map_{drive}.png")))  # fmt: skip
+        lost_runs = _lost_runs(res)
+        per_drive.append({
+            "day": day, "drive": drive, "frames": frames, "map": map_kind,
+            "t_s": t_rel.tolist(), "truth": truth.tolist(), "closed_loop": res.x.tolist(),
+            "closed_loop_sigma": {k: v.tolist() for k, v in sig.items()},
+            "prediction": res.x_pred.tolist(), "measurement": res.z.tolist(),
+            "d2": res.d2.tolist(), "accepted": res.accepted.tolist(),
+            "reinit": res.reinit.tolist(), "dense": res.dense.tolist(),
+            "ranges_lon_lat_heading": res.ranges.tolist(), "flags": res.flags,
+            "dead_reckoning": dead.tolist(), "open_loop": fd.fused.tolist(),
+            "errors": {n: sq.errors_record(e) for n, e in
+                       (("closed_loop", e_cl), ("open_loop", e_ol), ("dead_reckoning", e_dr))},
+            "coverage_95": cover[-1], "lost_runs_frames": lost_runs,
+        })  # fmt: skip
+    rows = tr.error_rows(errors, args.warmup)
+    text = [
+        f"closed loop: model {what}; data {root} split {args.split}, {len(per_drive)} drive(s), "
+        f"{sum(len(d['frames']) for d in per_drive)} frames; κ = {kappa:.4g}; odometry noise "
+        f"{'on' if args.odometry_noise else 'as read'}",
+        tr.format_error_rows(rows, args.warmup),
+        "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover),
+        "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
+        + "; longest lost stretch (frames) per drive: "
+        + ", ".join(str(max(d["lost_runs_frames"], default=0)) for d in per_drive),
+        f"figures: {', '.join(fig_paths)}",
+    ]
+    if synthetic:
+        text.append(cli.SYNTHETIC_NOTICE.format(root=root))
+    report = "\n".join(text)
+    print(report, flush=True)
+    record = {
+        "command": cli.command_line("experiments.sequence", argv), "model": what,
+        "data_root": str(root), "synthetic": synthetic, "split": args.split,
+        "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
+        "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
+        "odometry_noise": args.odometry_noise, "per_drive": per_drive, "figures": fig_paths,
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }  # fmt: skip
+    (out / "tracking_results.json").write_text(json.dumps(record, indent=1, default=float))
+    (out / "tracking_report.txt").write_text(report + "\n")
+    print(f"results in {out}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+    return {"table": rows, "coverage": cover, "per_drive": per_drive, "figures": fig_paths,
+            "out_dir": out, "synthetic": synthetic}  # fmt: skip
+
+
+def _lost_runs(res) -> list[int]:
+    """Lengths (frames) of the stretches without an accepted measurement."""
+    runs, n = [], 0
+    for a in res.accepted:
+        if a:
+            if n:
+                runs.append(n)
+            n = 0
+        else:
+            n += 1
+    return runs + ([n] if n else [])
 
 
 def main(argv: list[str] | None = None) -> int:

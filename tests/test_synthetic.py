@@ -529,3 +529,43 @@ def test_default_town_full_size_frames():
         tile = w.render_satellite(gps, objects=False, photometric=False)
         warped, inside = _homography_warp(tile, K, hw, yaw)
         assert np.abs(warped - flat)[inside].mean() < 6.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Long drives and odometry noise (issue 14)
+
+
+def test_long_drive_turns_stops_and_stays_in_town(world):
+    from hiacc_jax.data.synthetic.world import FRAME_DT_S
+
+    drv = world.sample_long_drive(np.random.default_rng(5), 150)
+    assert drv.gps_en_m.shape == (150, 2)
+    lim = world.config.side_m / 2
+    assert np.all(np.abs(drv.gps_en_m) < lim)
+    turned = np.degrees(abs(np.unwrap(drv.yaw_rad)[-1] - drv.yaw_rad[0]))
+    assert turned > 45.0, turned  # at least one turn onto a crossing road
+    assert (drv.speed_mps < 0.05).sum() >= 15  # a stop of >= 1.5 s
+    step = np.linalg.norm(np.diff(drv.gps_en_m, axis=0), axis=1)
+    assert step.max() < 12.0 * FRAME_DT_S  # no jumps
+    # the oxts yaw rate and speed describe the motion: integrating them follows the drive
+    yaw = drv.yaw_rad[0] + np.concatenate([[0.0], np.cumsum(
+        0.5 * (drv.yaw_rate_radps[1:] + drv.yaw_rate_radps[:-1]) * FRAME_DT_S)])  # fmt: skip
+    assert np.abs(np.unwrap(drv.yaw_rad) - yaw).max() < math.radians(3.0)
+
+
+def test_odometry_noise_drifts_dead_reckoning():
+    from hiacc_jax.data.synthetic.world import OdometryNoise, apply_odometry_noise
+
+    v, w = np.full(300, 8.0), np.zeros(300)
+    v0, w0 = apply_odometry_noise(v, w, OdometryNoise(0, 0, 0, 0), np.random.default_rng(0))
+    np.testing.assert_array_equal(v0, v)
+    np.testing.assert_array_equal(w0, w)
+    ends = []
+    for seed in range(20):
+        vn, wn = apply_odometry_noise(v, w, OdometryNoise(), np.random.default_rng(seed))
+        psi = np.cumsum(wn) * 0.1
+        p = np.cumsum(np.stack([vn * np.cos(psi), vn * np.sin(psi)], 1) * 0.1, 0)
+        ends.append(np.linalg.norm(p[-1] - [240.0, 0.0]))
+    assert np.median(ends) > 2.0, ends  # several metres over 30 s
+    with pytest.raises(ValueError, match="sigma_scale"):
+        OdometryNoise(sigma_scale=-1.0)

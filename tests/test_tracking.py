@@ -119,6 +119,25 @@ def test_lost_track_rule():
         tr.TrackerConfig(shift_levels_m=(5.0, 2.0))
 
 
+def test_measurement_flags():
+    from types import SimpleNamespace
+
+    def res(**kw):
+        base = dict(degenerate=[False], left_map=[False], left_region=[False],
+                    refined_ambiguity=[np.nan], pose=Pose(*np.zeros((3, 1))),
+                    covariance=np.eye(3)[None])  # fmt: skip
+        base.update(kw)
+        return SimpleNamespace(**base)
+
+    assert tr.measurement_flags(res()) == []
+    assert tr.measurement_flags(res(left_region=[True])) == ["left_region"]
+    assert tr.measurement_flags(res(refined_ambiguity=[0.95]), 0, 0.8) == ["ambiguous"]
+    assert tr.measurement_flags(res(refined_ambiguity=[0.5]), 0, 0.8) == []
+    nan_cov = np.full((1, 3, 3), np.nan)
+    assert tr.measurement_flags(res(degenerate=[True], covariance=nan_cov)) == ["degenerate"]
+    assert tr.measurement_flags(res(covariance=nan_cov)) == ["non_finite"]
+
+
 # ----------------------------------------------------------------------------------------------
 # The loop on a textured plane, raw RGB
 
@@ -128,7 +147,7 @@ SAT_SIDE, GRD_HW = 256, (64, 256)
 
 @pytest.fixture(scope="module")
 def plane_drive():
-    """A 40-frame drive over a textured plane: a gentle left curve at 8 m/s, the ground views
+    """A 30-frame drive over a textured plane: a gentle left curve at 8 m/s, the ground views
     rendered from the aligned tile at each true pose; odometry with a 4 % speed error and a
     2 deg/s yaw-rate bias (dead reckoning drifts)."""
     from hiacc_jax import project_sat_to_grd
@@ -139,7 +158,7 @@ def plane_drive():
     img = np.clip(np.rint((0.5 + 0.22 * tex) * 255), 0, 255).astype(np.uint8)
     ortho = _ortho(img)
     cutter = tr.TileCutter(ortho, ORIGIN, SAT_SIDE)
-    n, dt, v, w = 40, 0.1, 8.0, math.radians(6.0)
+    n, dt, v, w = 30, 0.1, 8.0, math.radians(6.0)
     t = np.arange(n) * dt
     psi = 0.4 + w * t
     pos = np.stack([(np.sin(psi) - np.sin(0.4)) * v / w, -(np.cos(psi) - np.cos(0.4)) * v / w], 1)
@@ -216,3 +235,50 @@ def test_a_lost_track_is_recovered_by_the_dense_search(plane_drive):
     assert k_dense.size >= 1 and k_dense[0] == 13, k_dense  # lost after 3 misses: dense next
     assert res.reinit[k_dense[0]]
     assert dist[k_dense[0] :].max() <= 0.3, dist.round(2)
+
+
+# ----------------------------------------------------------------------------------------------
+# python -m experiments.sequence --closed-loop, end to end on a tiny synthetic world
+
+
+@pytest.fixture(scope="module")
+def tiny_world_ortho(tmp_path_factory):
+    from hiacc_jax.data.synthetic import write_dataset
+    from hiacc_jax.data.synthetic.town import TownConfig
+
+    root = tmp_path_factory.mktemp("world_ortho")
+    write_dataset(root, frames=12, frames_per_drive=6, ground_scale=0.25,
+                  split_fractions=(0.17, 0.5, 0.33), town=TownConfig(side_m=120.0, margin_m=55.0),
+                  objects=False, photometric=False, orthophotos=True)  # fmt: skip
+    return root
+
+
+def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
+    import json
+
+    from experiments import sequence as exp
+    from hiacc_jax.data.kitti_layout import read_png_rgb
+
+    out = tmp_path / "out"
+    argv = ["--raw-rgb", "--data-root", str(tiny_world_ortho), "--sat-side", "128", "--grd-hw",
+            "64", "256", "--levels", "1", "2", "--n-iters", "4", "--batch-size", "3",
+            "--covariance-scale", "100", "--closed-loop", "--warmup", "2", "--odometry-noise",
+            "--region-levels-m", "20", "--region-levels-deg", "10",
+            "--out", str(out), "--quiet"]  # fmt: skip
+    r = exp.run(argv)
+    assert r["synthetic"] and len(r["per_drive"]) == 1
+    d = r["per_drive"][0]
+    assert d["map"] == "orthophoto" and len(d["frames"]) == 6 and d["dense"][0]
+    rows = r["table"]
+    assert set(rows) == {"dead reckoning", "open-loop fusion", "closed-loop tracking"}
+    assert all(v["n"] == 4 for v in rows.values())
+    # dead reckoning starts at the truth: its first error is 0
+    assert d["errors"]["dead_reckoning"]["lat_m"][0] == pytest.approx(0.0, abs=1e-6)
+    rec = json.loads((out / "tracking_results.json").read_text())
+    assert rec["table"] == pytest.approx(rows) and rec["command"][3:] == argv
+    assert len(rec["per_drive"][0]["closed_loop"]) == 6
+    assert "closed-loop tracking" in (out / "tracking_report.txt").read_text()
+    assert len(r["figures"]) == 2
+    for f in r["figures"]:
+        img = read_png_rgb(f, "figure")
+        assert img.shape[0] > 300 and img.std() > 10

@@ -64,3 +64,70 @@ def plot_drive(d, path: Path, mpp: float) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_track_errors(drive: str, t_s, errors: dict, sigma: dict, path, warmup: int = 10):
+    """Error over time of one drive: lateral, longitudinal (m) and heading (deg) of every method
+    in ``errors`` (``{name: Pose of (F,) fields}``, errors in the true camera's heading frame)
+    and the closed-loop filter's 95 % band ``±1.96σ`` (``sigma``: ``{"lat_m", "lon_m",
+    "heading_deg"}`` (F,)); the warm-up frames shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    t = np.asarray(t_s)
+    for ax, field, unit in zip(
+        axes, ("lat_m", "lon_m", "heading_deg"), ("m", "m", "deg"), strict=True
+    ):
+        band = 1.96 * np.asarray(sigma[field])
+        ax.fill_between(t, -band, band, color="deepskyblue", alpha=0.25, label="closed loop 95 %")
+        for name, err in errors.items():
+            ax.plot(t, getattr(err, field), lw=1.0, label=name)
+        ax.axhline(0, color="k", lw=0.5)
+        if warmup and len(t) > warmup:
+            ax.axvspan(t[0], t[warmup], color="0.85", zorder=0)
+        ax.set_ylabel(f"{field.split('_')[0]} error ({unit})")
+        allerr = np.concatenate([np.asarray(getattr(e, field)) for e in errors.values()])
+        lim = float(np.nanpercentile(np.abs(allerr), 98))
+        ax.set_ylim(-max(lim * 1.2, 0.5), max(lim * 1.2, 0.5))
+    axes[0].legend(fontsize=7, loc="upper right", ncol=2)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(f"{drive}: errors in the true camera frame (lateral positive left)")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_track_map(drive: str, map_rgb, extent_en, tracks: dict, path):
+    """The tracks ``{name: (F, 3) world poses (E, N, ψ)}`` over a north-up map image ``map_rgb``
+    (H, W, 3) covering ``extent_en`` = (E_min, E_max, N_min, N_max) metres."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    if map_rgb is not None:
+        ax.imshow(map_rgb, extent=extent_en, origin="upper")
+    styles = {"truth": ("k", 2.0), "dead reckoning": ("tab:red", 1.0)}
+    for name, x in tracks.items():
+        color, lw = styles.get(name, (None, 1.0))
+        ax.plot(x[:, 0], x[:, 1], "-", color=color, lw=lw, label=name)
+    ax.set_xlim(extent_en[0], extent_en[1])
+    ax.set_ylim(extent_en[2], extent_en[3])
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"{drive}: tracks over the map")
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

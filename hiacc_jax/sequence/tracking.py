@@ -110,7 +110,7 @@ class TrackerConfig:
         next level, clipped to the model's trained ranges; each level compiles once).
       lost_after: this many missed frames in a row (gated out or flagged) = lost track.
       lost_sigma_m: a position σ (largest axis) above this = lost track.
-      max_ambiguity: a dense fix with ``ambiguity`` above this is not used.
+      max_ambiguity: a dense fix with ``refined_ambiguity`` above this is not used.
       min_valid_fraction: a cut tile with less of its area on the map is not localized.
       kappa: covariance scale κ of the localizer's Laplace covariance (calibrated on a
         validation split; :func:`hiacc_jax.sequence.drive.calibrate_covariance`).
@@ -121,7 +121,7 @@ class TrackerConfig:
     rotation_levels_deg: tuple[float, ...] = (2.5, 5.0, 10.0)
     lost_after: int = 5
     lost_sigma_m: float = 8.0
-    max_ambiguity: float = 0.9
+    max_ambiguity: float = 0.8
     min_valid_fraction: float = 0.5
     kappa: float = 1.0
 
@@ -188,12 +188,16 @@ def localizer_with_ranges(loc, ranges: PoseScale):
 def measurement_flags(result, index: int = 0, max_ambiguity: float = 1.0) -> list[str]:
     """Why sample ``index`` of a :class:`~hiacc_jax.inference.LocalizationResult` must not update
     the filter (empty: usable): ``degenerate``, ``left_map``, ``left_region``, ``ambiguous``
-    (dense search: ambiguity above ``max_ambiguity``), ``non_finite``."""
+    (dense search: ``refined_ambiguity`` above ``max_ambiguity``), ``non_finite``.
+
+    The refined ratio, not the dense one: with raw RGB features the dense costs' c₁/c₂ was 0.95
+    on a correct, unique fix of the textured plane of tests/test_tracking.py (the refined ratio
+    0.11); a repeated texture drives both towards 1."""
     out = []
     for name in ("degenerate", "left_map", "left_region"):
         if bool(np.asarray(getattr(result, name))[index]):
             out.append(name)
-    amb = float(np.asarray(result.ambiguity)[index])
+    amb = float(np.asarray(result.refined_ambiguity)[index])
     if math.isfinite(amb) and amb > max_ambiguity:
         out.append("ambiguous")
     pose = np.asarray(result.pose.as_array())[index]
@@ -274,7 +278,8 @@ def track(
         dense search is centred.
       kcfg: the filter's noise model and gate (``reinit_after`` is not used: :func:`is_lost`).
       options: :class:`~hiacc_jax.inference.InferenceOptions` of the tracking (``search="none"``)
-        frames; the dense ones use ``options.replace(search="dense")`` minus the starts.
+        frames; the dense ones use ``options.replace(search="dense")`` minus the starts, on
+        the coarsest of the model's LM levels when ``search_config.level`` is not one of them.
       measure: test hook ``(k, result, mode) -> result`` applied to every localizer result.
     """
     from hiacc_jax import inference as inf
@@ -285,6 +290,10 @@ def track(
     if options.search != "none":
         raise ValueError("track: options.search must be 'none' (the dense search is the fallback)")
     dense_options = options.replace(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
+    levels = tuple(loc.config.lm.levels)
+    if dense_options.search_config.level not in levels:  # e.g. raw RGB on levels (1, 2)
+        sc = dataclasses.replace(dense_options.search_config, level=min(levels))
+        dense_options = dense_options.replace(search_config=sc)
     trained = PoseScale.of(loc.config.lm)
     cache: dict[PoseScale, object] = {trained: loc}
     F_ = len(odometry)
@@ -370,3 +379,81 @@ def noisy_odometry(odo: kf.Odometry, noise, seed: int) -> kf.Odometry:
     rng = np.random.default_rng(seed)
     v, w = apply_odometry_noise(odo.v_forward_mps, odo.yaw_rate_radps, noise, rng)
     return kf.Odometry(odo.t_s, v, odo.v_left_mps, w)
+
+
+# ----------------------------------------------------------------------------------------------
+# A benchmark drive (KITTI layout: the synthetic world or KITTI) in closed loop
+
+
+def drive_maps(root, day: str, drive: str, frames, oxts):
+    """The maps of a drive for :class:`TileCutter`: ``<root>/orthophoto/<day>.png`` (+ world
+    file; the synthetic world's ``--orthophotos``) if it exists, else each frame's own 512²
+    north-up tile ``satmap/<day>/<drive>/<frame>.png`` as a small map at its GPS fix (KITTI),
+    so a cut around a prediction a few metres from the fix has black (invalid) corners."""
+    from pathlib import Path
+
+    from hiacc_jax.data.kitti_layout import OXTS_FIELDS, read_png_rgb
+    from hiacc_jax.data.satellite_tiles import frame_tile_orthophoto, read_orthophoto
+
+    ortho = Path(root) / "orthophoto" / f"{day}.png"
+    if ortho.is_file():
+        return read_orthophoto(ortho), "orthophoto"
+    i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
+    maps = []
+    for f, o in zip(frames, oxts, strict=True):
+        p = Path(root) / "satmap" / day / drive / f"{f}.png"
+        maps.append(frame_tile_orthophoto(read_png_rgb(p, "satellite tile"), o[i_lat], o[i_lon],
+                                          str(p)))  # fmt: skip
+    return maps, "frame tiles"
+
+
+def error_rows(errors: dict, warmup: int) -> dict:
+    """``{name: {"n", "median_<f>", "p95_<f>", "within_1m"}}`` of absolute errors after
+    ``warmup`` frames per drive; ``errors``: ``{name: [Pose of (F_d,) fields per drive]}``;
+    ``within_1m``: the fraction with a position error (hypot of lat, lon) <= 1 m."""
+    rows = {}
+    for name, per_drive in errors.items():
+        cat = {f: np.concatenate([np.abs(np.asarray(getattr(e, f))[warmup:]) for e in per_drive])
+               for f in ("lat_m", "lon_m", "heading_deg")}  # fmt: skip
+        ok = np.all([np.isfinite(v) for v in cat.values()], axis=0)
+        r = {"n": int(ok.sum())}
+        for f, v in cat.items():
+            r[f"median_{f}"] = float(np.median(v[ok])) if ok.any() else math.nan
+            r[f"p95_{f}"] = float(np.percentile(v[ok], 95)) if ok.any() else math.nan
+        dist = np.hypot(cat["lat_m"], cat["lon_m"])[ok]
+        r["within_1m"] = float(np.mean(dist <= 1.0)) if ok.any() else math.nan
+        rows[name] = r
+    return rows
+
+
+def format_error_rows(rows: dict, warmup: int) -> str:
+    head = (f"{'':28s} {'n':>5s} | {'lat med':>7s} {'lat p95':>7s} | {'lon med':>7s} "
+            f"{'lon p95':>7s} | {'hd med':>6s} {'hd p95':>6s} | {'<=1 m':>5s}")  # fmt: skip
+    lines = [head, "-" * len(head)]
+    for name, r in rows.items():
+        lines.append(
+            f"{name:28s} {r['n']:5d} | {r['median_lat_m']:7.2f} {r['p95_lat_m']:7.2f} | "
+            f"{r['median_lon_m']:7.2f} {r['p95_lon_m']:7.2f} | {r['median_heading_deg']:6.2f} "
+            f"{r['p95_heading_deg']:6.2f} | {r['within_1m']:5.2f}"
+        )
+    lines.append(f"(metres / degrees, after the first {warmup} frames of each drive; errors in "
+                 "the true camera's heading frame; <=1 m: position error)")  # fmt: skip
+    return "\n".join(lines)
+
+
+def filter_sigmas(P_world, truth_world) -> dict:
+    """``{"lat_m", "lon_m", "heading_deg"}`` (F,) standard deviations of filter covariances
+    (F, 3, 3) (E, N, ψ) in the true camera's heading frame (the frame of the errors)."""
+    S = np.stack([covariance_in_tile_frame(P, t[2]) for P, t in zip(P_world, truth_world,
+                                                                   strict=True)])  # fmt: skip
+    sd = np.sqrt(np.maximum(np.diagonal(S, axis1=1, axis2=2), 0.0))
+    return {"lon_m": sd[:, 0], "lat_m": sd[:, 1], "heading_deg": sd[:, 2]}
+
+
+def coverage_95(x, P, truth, warmup: int = 0) -> float:
+    """Fraction of frames (after ``warmup``) whose 3-DoF error lies in the filter's 95 %
+    ellipsoid (χ²₃ 95 % = 7.815)."""
+    e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
+    e[:, 2] = kf.wrap_angle(e[:, 2])
+    d2 = np.array([float(v @ np.linalg.solve(p, v)) for v, p in zip(e, P, strict=True)])
+    return float(np.mean(d2[warmup:] <= 7.814727903251178))
