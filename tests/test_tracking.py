@@ -275,7 +275,9 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     # dead reckoning starts at the truth: its first error is 0
     assert d["errors"]["dead_reckoning"]["lat_m"][0] == pytest.approx(0.0, abs=1e-6)
     rec = json.loads((out / "tracking_results.json").read_text())
-    assert rec["table"] == pytest.approx(rows) and rec["command"][3:] == argv
+    for name, row in rows.items():
+        assert rec["table"][name] == pytest.approx(row)
+    assert rec["command"][3:] == argv
     assert len(rec["per_drive"][0]["closed_loop"]) == 6
     assert "closed-loop tracking" in (out / "tracking_report.txt").read_text()
     assert len(r["figures"]) == 2
