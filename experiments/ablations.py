@@ -133,6 +133,9 @@ def run_variant(
     found = find_record(out_root, resolved_key, scale) if reuse else None
     if found is not None:
         found.update(family=family, variant=variant, name=name, reused=True)
+        found.setdefault(
+            "steps", int(configs.ablation_config(scale, family, variant, overrides).train.max_steps)
+        )
         return found
     extra = [*overrides, "eval.untrained_baseline=false"]
     exp = configs.ablation_config(scale, family, variant, extra)
@@ -160,6 +163,13 @@ def run_variant(
         for key, value in result["summaries"].items()
         if key.endswith(suffix)
     }
+    # infer.compare_search: the same training also evaluated with dense search + refinement
+    dense_suffix = f"{suffix} dense"
+    summaries_dense = {
+        key[: -len(dense_suffix)]: value
+        for key, value in result["summaries"].items()
+        if key.endswith(dense_suffix)
+    }
     if not summaries:
         raise RuntimeError(
             f"{name}: experiments.kitti returned no rows ({list(result['summaries'])})"
@@ -172,6 +182,8 @@ def run_variant(
         "variant": variant,
         "run_dir": str(run_dir),
         "summaries": summaries,
+        **({"summaries_dense": summaries_dense} if summaries_dense else {}),
+        "steps": int(exp.train.max_steps),
         "command": command,
         "config": resolved_key,
         "synthetic": bool(result["synthetic"]),
@@ -272,13 +284,122 @@ def run_family(
     ]
 
 
+def run_seeds(
+    family: str,
+    out_root: str | Path,
+    seeds=(0, 1),
+    *,
+    scale: str = "cpu",
+    variants=None,
+    overrides=(),
+    **kw,
+) -> list[dict]:
+    """:func:`run_family` once per training seed (``train.seed=<s>`` after ``overrides``); each
+    record gains its ``seed``. Finished runs are reused as in :func:`run_variant`."""
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"seeds must be distinct integers >= 0, got {seeds}")
+    out = []
+    for seed in seeds:
+        recs = run_family(family, out_root, scale=scale, variants=variants,
+                          overrides=[*overrides, f"train.seed={seed}"], **kw)
+        out += [{**r, "seed": seed} for r in recs]
+    return out
+
+
+def seed_tables(records: list[dict], splits=("Test1", "Test2")) -> str:
+    """The markdown tables (one per split) of :func:`hiacc_jax.eval.ablation_tables.seed_rows`,
+    each headed with its split, the seeds and the training steps."""
+    from hiacc_jax.eval import ablation_tables as tables
+
+    seeds = sorted({r["seed"] for r in records})
+    steps = sorted({r.get("steps", 0) for r in records})
+    if len(steps) != 1:
+        raise ValueError(f"the records were trained for different numbers of steps: {steps}")
+    parts = []
+    for split in splits:
+        rows = tables.seed_rows(records, split)
+        parts.append(f"**{split}** (mean ± sample standard deviation over seeds {seeds}; "
+                     f"{steps[0]} training steps each)\n\n" + tables.format_rows(rows))
+    return "\n\n".join(parts)
+
+
+#: The README block :func:`main` rewrites (``--readme``): between these two lines.
+TABLE_BEGIN = "<!-- beyond-table:begin (written by python -m experiments.ablations) -->"
+TABLE_END = "<!-- beyond-table:end -->"
+
+
+def replace_block(text: str, block: str, begin: str = TABLE_BEGIN, end: str = TABLE_END) -> str:
+    """``text`` with what lies between the ``begin`` and ``end`` lines replaced by ``block``."""
+    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+        raise ValueError(f"expected one {begin!r} line followed by one {end!r} line")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{block}\n{end}{tail}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m experiments.ablations --family beyond --seeds 0 1 [--readme README.md]``:
+    train and evaluate every variant of a family for every seed (finished runs reused), print
+    the mean ± spread tables for test1 and test2, and write them to ``--table`` and/or into the
+    README's block between :data:`TABLE_BEGIN` and :data:`TABLE_END`."""
+    import argparse
+    import time
+
+    from experiments.variants import FAMILIES as _families
+
+    p = argparse.ArgumentParser(prog="python -m experiments.ablations", description=main.__doc__)
+    p.add_argument("--family", default="beyond", choices=sorted(_families))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--scale", default="cpu", choices=["cpu", "paper"])
+    p.add_argument("--variants", nargs="+", default=None)
+    p.add_argument("--out-root", default="runs/ablations")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--cache-dir", default=None)
+    p.add_argument("--untrained", action="store_true",
+                   help="evaluate the untrained initialisations only (a smoke run, not a result)")
+    p.add_argument("--table", default=None, help="write the markdown tables to this file")
+    p.add_argument("--readme", default=None, help="rewrite the README's beyond-table block")
+    p.add_argument("overrides", nargs="*", help="key=value overrides for every variant")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    records = run_seeds(
+        args.family, args.out_root, args.seeds, scale=args.scale, variants=args.variants,
+        overrides=args.overrides, data_root=args.data_root, cache_dir=args.cache_dir,
+        train=not args.untrained,
+    )
+    text = seed_tables(records)
+    wall = time.perf_counter() - t0
+    train_s = sum(r.get("train_seconds", 0.0) for r in records if not r.get("reused"))
+    cmd = " ".join(["python -m experiments.ablations", *(argv if argv is not None else [])])
+    block = (f"{text}\n\nCommand: `{cmd}`; {len(records)} runs, wall time {wall:.0f} s "
+             f"(training {train_s:.0f} s in this call; reused runs not counted)."
+             + (" UNTRAINED models: a smoke run, not a result." if args.untrained else ""))
+    print(block)
+    if args.table:
+        Path(args.table).write_text(block + "\n")
+    if args.readme:
+        path = Path(args.readme)
+        path.write_text(replace_block(path.read_text(), block))
+
+
 __all__ = [
     "DONE_FILE",
     "IMPLEMENTATION_ONLY",
+    "TABLE_BEGIN",
+    "TABLE_END",
     "find_record",
     "load_family",
+    "main",
+    "replace_block",
     "run_family",
     "run_retrieval",
+    "run_seeds",
     "run_variant",
+    "seed_tables",
     "variant_run_dir",
 ]
+
+
+if __name__ == "__main__":
+    main()

@@ -52,6 +52,9 @@ class SyntheticConfig:
 
     frames: total over train/test1/test2 (70/15/15 %); frames_per_drive: drive length;
     seed: world seed; town_side_m: built square side; workers: rendering processes.
+    street_poles, tree_jitter: longitudinal cues of :class:`~hiacc_jax.data.synthetic.town.
+    TownConfig` (lamp and sign poles at irregular gaps; street trees at jittered, not periodic,
+    spacing); off in the default world, on in :meth:`large`.
     Ground views are rendered at the real calibration's 1224×370 (the reader checks the image
     against ``S_rect_02``) and resized by the reader to ``data.grd_hw``.
     """
@@ -63,6 +66,30 @@ class SyntheticConfig:
     town_margin_m: float = 60.0
     road_spacing_m: tuple[float, float] = (55.0, 110.0)
     workers: int = 2
+    street_poles: bool = False
+    tree_jitter: float = 0.0
+
+    @classmethod
+    def large(cls) -> SyntheticConfig:
+        """The larger benchmark world (issue "Beyond the paper"): 1400 frames in drives of 20,
+        i.e. test1 and test2 210 frames over 11 drives each (train 980 over 49), a 600 m town,
+        with poles and jittered street trees. Selected by the overrides
+        :data:`experiments.variants.LARGE_WORLD` (the ``beyond`` family uses it)."""
+        return cls(frames=1400, frames_per_drive=20, town_side_m=600.0, street_poles=True,
+                   tree_jitter=0.35)
+
+    def split_frames(self) -> dict[str, list[int]]:
+        """``{split: [frames of each drive]}`` that :func:`hiacc_jax.data.synthetic.write_dataset`
+        writes for this world (its 70/15/15 rounding, drives of ``frames_per_drive``; tested
+        against a written world)."""
+        n2 = max(int(round(self.frames * 0.15)), 1)
+        n1 = max(int(round(self.frames * 0.15)), 1)
+        n0 = self.frames - n1 - n2
+        k = self.frames_per_drive
+        return {
+            split: [min(k, n - i) for i in range(0, n, k)]
+            for split, n in (("train", n0), ("test1", n1), ("test2", n2))
+        }
 
 
 @dataclass(frozen=True)
@@ -354,7 +381,14 @@ def default_cache_dir() -> Path:
 
 def synthetic_key(spec: SyntheticConfig) -> str:
     """Folder name of a synthetic world: the values that change its content (not ``workers``)."""
-    content = {k: v for k, v in dataclasses.asdict(spec).items() if k != "workers"}
+    # Fields added after the default world was cached count only when they differ from their
+    # default, so the worlds cached before them keep their folders.
+    later = {"street_poles": False, "tree_jitter": 0.0}
+    content = {
+        k: v
+        for k, v in dataclasses.asdict(spec).items()
+        if k != "workers" and not (k in later and v == later[k])
+    }
     digest = hashlib.sha1(json.dumps(content, sort_keys=True).encode()).hexdigest()[:10]
     return f"world-{spec.frames}f-seed{spec.seed}-{digest}"
 
@@ -386,6 +420,8 @@ def ensure_synthetic_dataset(
                 side_m=spec.town_side_m,
                 margin_m=spec.town_margin_m,
                 road_spacing_m=tuple(spec.road_spacing_m),
+                street_poles=bool(spec.street_poles),
+                tree_jitter=float(spec.tree_jitter),
             ),
             ground_scale=1.0,
             workers=spec.workers,

@@ -15,9 +15,31 @@ The families (paper table in brackets; the first variant of each is the method i
                  last is its learned "G2SP NN" row: the ground U-Net reshapes its maps into an
                  overhead grid, the pose moves it in-plane; :mod:`hiacc_jax.solvers.projections`.
                  It needs ground images W = 4H and satellite side 2H, as both scales have)
+``beyond``       beyond the paper (no paper table): paper (the method, trained with its loss and
+                 evaluated both plain and with dense search + refinement) / dense (the dense
+                 cross-entropy over the dense search's cost volume added to the loss,
+                 :class:`hiacc_jax.losses.DenseLoss`) / fullimage (every row of the ground view
+                 in the residual, the learned confidence weighting the pixels) /
+                 dense_fullimage (both). Every variant trains and is evaluated on the larger
+                 world :data:`LARGE_WORLD` and the beyond variants are evaluated with dense
+                 search + refinement (``infer.search=dense``)
 """
 
 from __future__ import annotations
+
+#: The larger synthetic benchmark world (:meth:`experiments.configs.SyntheticConfig.large`):
+#: test1 and test2 210 frames over 11 drives each, with irregular longitudinal cues.
+LARGE_WORLD: tuple[str, ...] = (
+    "synthetic.frames=1400",
+    "synthetic.frames_per_drive=20",
+    "synthetic.town_side_m=600",
+    "synthetic.street_poles=true",
+    "synthetic.tree_jitter=0.35",
+)
+#: The beyond variants' evaluation: dense search over the whole region, then refinement.
+DENSE_EVAL: tuple[str, ...] = ("infer.search=dense",)
+DENSE_LOSS: tuple[str, ...] = ("train.dense_loss_weight=1.0",)
+FULL_IMAGE: tuple[str, ...] = ("model.lm.residual_row_start=0", "model.lm.use_confidence=true")
 
 #: family -> variant -> overrides on top of the scale's base config.
 FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
@@ -49,6 +71,12 @@ FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
         "s2gp_polar": ("model.projection=s2gp_polar",),
         "g2sp_homography": ("model.projection=g2sp_homography",),
         "g2sp_learned": ("model.projection=g2sp_learned",),
+    },
+    "beyond": {
+        "paper": (*LARGE_WORLD, "infer.compare_search=true"),
+        "dense": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS),
+        "fullimage": (*LARGE_WORLD, *DENSE_EVAL, *FULL_IMAGE),
+        "dense_fullimage": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS, *FULL_IMAGE),
     },
 }
 
@@ -112,6 +140,10 @@ def description(base: str, scale: str, family: str, variant: str, max_steps: int
 __all__ = [
     "BASELINE",
     "CPU_ABLATION_TRAINING",
+    "DENSE_EVAL",
+    "DENSE_LOSS",
+    "FULL_IMAGE",
+    "LARGE_WORLD",
     "FAMILIES",
     "SCALES",
     "SCALE_OVERRIDES",

@@ -498,6 +498,12 @@ class TrainConfig:
         in this process (0 = no limit).
       eval_batch_size: batch of the validation passes.
       log_every_steps: cadence of ``train_log.jsonl`` lines.
+      dense_loss_weight: weight of the dense cross-entropy over the dense search's cost volume
+        (:class:`hiacc_jax.losses.DenseLoss`, beyond the paper) added to the iterate loss; 0 (the
+        default) is the paper's loss exactly.
+      dense_loss_temperature, dense_loss_sigma_m, dense_loss_sigma_deg, dense_loss_level,
+      dense_loss_heading_step_deg, dense_loss_subpixel: its softmax temperature, target spread
+        (m, degrees), feature level and search grid (:class:`hiacc_jax.losses.DenseLoss`).
     """
 
     seed: int = 0
@@ -521,11 +527,25 @@ class TrainConfig:
     max_train_seconds: float = 0.0
     eval_batch_size: int = 4
     log_every_steps: int = 10
+    dense_loss_weight: float = 0.0
+    dense_loss_temperature: float = 0.02
+    dense_loss_sigma_m: float = 1.0
+    dense_loss_sigma_deg: float = 1.0
+    dense_loss_level: int = 0
+    dense_loss_heading_step_deg: float = 1.0
+    dense_loss_subpixel: int = 1
 
     def __post_init__(self):
         check_numeric_fields(
             self,
             {
+                "dense_loss_weight": "[0, inf)",
+                "dense_loss_temperature": "(0, inf)",
+                "dense_loss_sigma_m": "[0, inf)",
+                "dense_loss_sigma_deg": "[0, inf)",
+                "dense_loss_level": "[0, inf)",
+                "dense_loss_heading_step_deg": "(0, inf)",
+                "dense_loss_subpixel": "[1, inf)",
                 "seed": "[0, inf)",
                 "learning_rate": "(0, inf)",
                 "beta1": "[0, 1)",

@@ -78,8 +78,9 @@ from hiacc_jax.eval.prediction import (
     predict,
     reset_draws_for,
 )
-from hiacc_jax.losses import pose_loss
+from hiacc_jax.losses import DenseLoss, dense_loss_batch, pose_loss
 from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
+from hiacc_jax.models.unet import FeatureExtractor
 from hiacc_jax.parallel import make_mesh, replicated, shard_batch
 from hiacc_jax.pose import PoseScale
 from hiacc_jax.train_data import epoch_batches, ford_training_datasets, training_datasets
@@ -175,31 +176,61 @@ def make_train_step(
     form, remat, Adam's β/ε and the mesh: steps for equal settings are shared (one compilation per
     process). A custom ``tx`` is never shared.
     """
+    dense = DenseLoss.from_train(cfg)
     if tx is not None:
-        return _build_train_step(model_config, cfg.remat, cfg.loss_form, tx, mesh)
+        return _build_train_step(model_config, cfg.remat, cfg.loss_form, tx, mesh, dense)
     return _cached_train_step(
-        model_config, cfg.remat, cfg.loss_form, cfg.beta1, cfg.beta2, cfg.eps, mesh
+        model_config, cfg.remat, cfg.loss_form, cfg.beta1, cfg.beta2, cfg.eps, mesh, dense
     )
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_train_step(model_config, remat, loss_form, beta1, beta2, eps, mesh):
+def _cached_train_step(model_config, remat, loss_form, beta1, beta2, eps, mesh, dense=None):
     tx = optax.inject_hyperparams(optax.adam)(learning_rate=0.0, b1=beta1, b2=beta2, eps=eps)
-    return _build_train_step(model_config, remat, loss_form, tx, mesh)
+    return _build_train_step(model_config, remat, loss_form, tx, mesh, dense)
 
 
-def _build_train_step(model_config: ModelConfig, remat: bool, loss_form: str, tx, mesh):
+def _is_feature_call(module, method_name: str) -> bool:
+    return isinstance(module, FeatureExtractor) and method_name == "__call__"
+
+
+def _build_train_step(
+    model_config: ModelConfig, remat: bool, loss_form: str, tx, mesh, dense: DenseLoss | None = None
+):
+    """The jitted step; ``dense`` (beyond the paper) adds ``dense.weight ×`` the dense
+    cross-entropy (:func:`hiacc_jax.losses.dense_loss_batch`) on the features of the forward
+    itself (captured from the U-Nets' call, not recomputed). ``dense=None``: the paper's loss,
+    the same computation as before the dense loss existed."""
     model = build_model(model_config, remat)
     lm = model_config.lm
     scale = PoseScale.of(lm).as_array(jnp.float32, xp=jnp)  # normalised -> m, m, deg
+    if dense is not None and dense.level not in model_config.unet.levels:
+        raise ValueError(
+            f"TrainConfig.dense_loss_level={dense.level} is not a feature level "
+            f"{model_config.unet.levels}"
+        )
 
     def loss_fn(params, batch, rng):
         B = batch["sat"].shape[0]
         draws = reset_draws_for(rng, B, model_config)
-        res = model.apply(
-            {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws
+        if dense is None:
+            res = model.apply(
+                {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws
+            )
+            loss = pose_loss(res.poses, batch["pose"], lm, form=loss_form)
+            return loss, res.pose
+        res, inter = model.apply(
+            {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws,
+            capture_intermediates=_is_feature_call, mutable=["intermediates"],
         )
-        loss = pose_loss(res.poses, batch["pose"], lm, form=loss_form)
+        sat_pyr, grd_pyr = inter["intermediates"]["features"]["__call__"][0]
+        k = model_config.unet.levels.index(dense.level)
+        d_loss, _ = dense_loss_batch(
+            sat_pyr.feats[k], grd_pyr.feats[k], batch["K"], batch["pose"],
+            tuple(batch["grd"].shape[1:3]), model_config.sat_extent_m, lm, dense,
+            grd_pyr.confs[k] if lm.use_confidence else None,
+        )
+        loss = pose_loss(res.poses, batch["pose"], lm, form=loss_form) + dense.weight * d_loss
         return loss, res.pose
 
     def step(state: TrainState, batch):

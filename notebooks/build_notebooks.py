@@ -125,6 +125,84 @@ fig = tables.plot_family(rows, title=f"{FAMILY} ({PARAMS['split']})")
 fig"""
 
 
+BEYOND = (
+    "Beyond the paper: a dense loss, the full image, dense search + refinement",
+    "The paper's loss only shapes the cost along the path the LM takes, and its residual uses "
+    "only the ground view's bottom half, whose flat-ground rows carry little longitudinal "
+    "information. Variants: the paper's method (evaluated plain and with dense search + "
+    "refinement), a dense cross-entropy over the dense search's cost volume added to the loss "
+    "(the truth's cell must win against every pose of the region, as CCVPE and HC-Net train), "
+    "the full image in the residual with the learned confidence, and both; every beyond variant "
+    "is evaluated with dense search + refinement, all on the larger synthetic world (test1 and "
+    "test2 210 frames, 11 drives each), every number the mean ± sample standard deviation over "
+    "the training seeds. The same table: `python -m experiments.ablations --family beyond "
+    "--seeds 0 1 --readme README.md`.",
+)
+
+BEYOND_RUN_CELL = """\
+from experiments.ablations import run_seeds, seed_tables
+from hiacc_jax.eval import ablation_tables as tables
+
+records = run_seeds(
+    FAMILY,
+    PARAMS["out_root"],
+    PARAMS["seeds"],
+    scale=PARAMS["scale"],
+    variants=PARAMS["variants"],
+    overrides=PARAMS["overrides"],
+    data_root=PARAMS["data_root"],
+    cache_dir=PARAMS["cache_dir"],
+    train=PARAMS["train"],
+)
+for r in records:
+    print(r["name"], "seed", r["seed"], "->", r["run_dir"], "(reused)" if r["reused"] else "")"""
+
+BEYOND_TABLE_CELL = """\
+from IPython.display import Markdown, display
+
+note = "" if PARAMS["train"] else " (UNTRAINED models: a smoke run, not a result)"
+data = "KITTI" if PARAMS["data_root"] else "the synthetic world"
+display(Markdown(f"**{FAMILY}: {data}, scale {PARAMS['scale']}{note}**"))
+display(Markdown(seed_tables(records)))
+print("ABLATION TABLE", FAMILY)
+for split in ("Test1", "Test2"):
+    print(split)
+    print(tables.format_rows(tables.seed_rows(records, split), style="text"))"""
+
+BEYOND_PLOT_CELL = """\
+first = [r for r in records if r["seed"] == PARAMS["seeds"][0]]
+fig = tables.plot_family(tables.ablation_rows(first, PARAMS["split"], with_prior=True),
+                         title=f"{FAMILY} ({PARAMS['split']}, seed {PARAMS['seeds'][0]})")
+fig"""
+
+
+def build_beyond() -> nbformat.NotebookNode:
+    title, text = BEYOND
+    nb = new_notebook()
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    params = new_code_cell(
+        PARAMS_CELL.replace(
+            '    "variants": None,  # None = every variant of the family\n',
+            '    "variants": None,  # None = every variant of the family\n'
+            '    "seeds": [0, 1],  # training seeds: every number is the mean ± spread over them\n',
+        ).replace("500 steps per variant", "500 steps per variant and seed")
+    )
+    params.metadata["tags"] = ["parameters"]
+    nb.cells = [
+        new_markdown_cell(f"# Ablation: {title}\n\n{text}"),
+        params,
+        new_code_cell('FAMILY = "beyond"\n%matplotlib inline'),
+        new_code_cell(BEYOND_RUN_CELL),
+        new_code_cell(BEYOND_TABLE_CELL),
+        new_code_cell(BEYOND_PLOT_CELL),
+    ]
+    return _stable_ids(nb, "ablation-beyond")
+
+
 RETRIEVAL = (
     "Fine-grained retrieval baseline vs the LM (the paper's Table 1 setting)",
     "The search region is split into a grid of candidate positions (4×4 as in the paper; 5×5 to "
@@ -215,6 +293,9 @@ def main() -> None:
         print("wrote", path)
     path = HERE / "ablation_retrieval.ipynb"
     nbformat.write(build_retrieval(), path)
+    print("wrote", path)
+    path = HERE / "ablation_beyond.ipynb"
+    nbformat.write(build_beyond(), path)
     print("wrote", path)
 
 

@@ -46,6 +46,15 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
         ("projection", "g2sp_homography"): {"model.projection"},
         ("projection", "g2sp_learned"): {"model.projection"},
     }
+    world = {"synthetic.frames", "synthetic.town_side_m", "synthetic.street_poles",
+             "synthetic.tree_jitter"}  # frames_per_drive 20 is the default's already
+    full = {"model.lm.residual_row_start", "model.lm.use_confidence"}
+    expected.update({
+        ("beyond", "paper"): world | {"infer.compare_search"},
+        ("beyond", "dense"): world | {"infer.search", "train.dense_loss_weight"},
+        ("beyond", "fullimage"): world | {"infer.search"} | full,
+        ("beyond", "dense_fullimage"): world | {"infer.search", "train.dense_loss_weight"} | full,
+    })
     n = 0
     for scale in SCALES:
         b = flat(base[scale])
@@ -165,7 +174,7 @@ def test_every_ablation_variant_has_the_papers_row():
     from hiacc_jax.eval.ablation_tables import PAPER_KITTI_TEST1, PCT_COLUMNS
 
     for family, variants in FAMILIES.items():
-        if family == "orientation":
+        if family in ("orientation", "beyond"):  # a figure only; not in the paper
             assert family not in PAPER_KITTI_TEST1
             continue
         for variant in variants:

@@ -8,6 +8,7 @@ A *record* is what :func:`experiments.ablations.run_variant` returns: ``{"varian
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 #: (column label, summary key) of the paper's ablation tables, then the mean errors.
@@ -26,6 +27,12 @@ MEAN_COLUMNS = (
     ("mean lat m", "mean_lateral_m"),
     ("mean lon m", "mean_longitudinal_m"),
     ("mean az °", "mean_angle_deg"),
+)
+
+MEDIAN_COLUMNS = (
+    ("med lat m", "median_lateral_m"),
+    ("med lon m", "median_longitudinal_m"),
+    ("med az °", "median_angle_deg"),
 )
 
 _OURS = (35.54, 70.77, 80.36, 5.22, 15.88, 26.13, 19.64, 51.76, 71.72)
@@ -96,6 +103,70 @@ def ablation_rows(
         for label, key in PCT_COLUMNS + MEAN_COLUMNS:
             row[label] = float(s[key])
         row["samples"] = int(s.get("num_samples", s.get("n", 0)) or 0)
+        rows.append(row)
+    return rows
+
+
+def _mean_spread(values: Sequence[float], decimals: int) -> str:
+    """``"m ± s"``: the mean and the sample standard deviation (n − 1) over seeds; one value:
+    ``"m"`` alone (no spread to give)."""
+    n = len(values)
+    m = sum(values) / n
+    if n == 1:
+        return f"{m:.{decimals}f}"
+    sd = math.sqrt(sum((v - m) ** 2 for v in values) / (n - 1))
+    return f"{m:.{decimals}f} ± {sd:.{decimals}f}"
+
+
+#: Row label of the evaluation with dense search + refinement of a record that has both.
+DENSE_SUFFIX = " + dense search"
+
+
+def seed_rows(
+    records: Sequence[Mapping], split: str = "Test1", with_prior: bool = True, decimals: int = 1
+) -> list[dict]:
+    """Rows of mean ± spread over training seeds (:func:`_mean_spread`: mean ± sample standard
+    deviation) of the percentage and median columns for ``split``.
+
+    A record is a :func:`experiments.ablations.run_variant` record with a ``seed``; its
+    ``summaries`` give the row ``variant`` and, when present, its ``summaries_dense`` (the same
+    training evaluated with dense search + refinement) the row ``variant + dense search``. Rows
+    keep the order in which their labels first appear; ``with_prior`` first adds the zero-motion
+    prior's row (the ``init_`` values of the first variant's records). Every row must have the
+    same seeds (a ValueError names the row and both seed sets). Columns: ``variant``,
+    :data:`PCT_COLUMNS`, :data:`MEDIAN_COLUMNS`, ``seeds`` (their number), ``samples``.
+    """
+    if not records:
+        raise ValueError("no records to tabulate")
+    groups: dict[str, list[tuple[int, Mapping]]] = {}
+    for rec in records:
+        for key, suffix in (("summaries", ""), ("summaries_dense", DENSE_SUFFIX)):
+            if key not in rec:
+                continue
+            if split not in rec[key]:
+                raise KeyError(
+                    f"variant {rec['variant']!r} (seed {rec.get('seed')}) has no split {split!r} "
+                    f"in {key} (has {sorted(rec[key])})"
+                )
+            label = f"{rec['variant']}{suffix}"
+            groups.setdefault(label, []).append((int(rec["seed"]), rec[key][split]))
+    cols = PCT_COLUMNS + MEDIAN_COLUMNS
+    if with_prior:
+        first = next(iter(groups.values()))
+        prior = [(seed, {k: s[f"init_{k}"] for _, k in cols} | {"num_samples":
+                 s.get("num_samples", 0)}) for seed, s in first]
+        groups = {"prior (no motion)": prior, **groups}
+    seeds0 = sorted(seed for seed, _ in next(iter(groups.values())))
+    rows = []
+    for label, items in groups.items():
+        seeds = sorted(seed for seed, _ in items)
+        if seeds != seeds0:
+            raise ValueError(f"row {label!r} has seeds {seeds}, the first row {seeds0}")
+        row = {"variant": label}
+        for col, key in cols:
+            row[col] = _mean_spread([float(s[key]) for _, s in items], decimals)
+        row["seeds"] = len(items)
+        row["samples"] = int(items[0][1].get("num_samples", 0) or 0)
         rows.append(row)
     return rows
 
@@ -188,7 +259,9 @@ def plot_family(rows: Sequence[Mapping], title: str = "", ax=None):
 
 
 __all__ = [
+    "DENSE_SUFFIX",
     "MEAN_COLUMNS",
+    "MEDIAN_COLUMNS",
     "PAPER_KITTI_TEST1",
     "PCT_COLUMNS",
     "ablation_rows",
@@ -196,4 +269,5 @@ __all__ = [
     "ordering_agreement",
     "paper_rows",
     "plot_family",
+    "seed_rows",
 ]

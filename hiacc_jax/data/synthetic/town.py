@@ -48,6 +48,10 @@ class TownConfig:
     curved_road: bool = True
     tree_density: float = 1.0  # multiplier on street/park trees
     car_density: float = 1.0  # multiplier on parked cars
+    # Longitudinal cues (off by default: the default world stays as it was). Their draws come
+    # from a generator of their own, so switching them on changes nothing else in the town.
+    street_poles: bool = False  # lamp / sign poles on the sidewalks at irregular gaps (9-35 m)
+    tree_jitter: float = 0.0  # street-tree positions jittered by ±this fraction of their spacing
 
 
 @dataclass
@@ -168,6 +172,7 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     texture, the blocks' contents, the markings, the street trees and parked cars, the canopies.
     """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7001]))
+    cue_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7002]))
     cfg = config
     extent = cfg.side_m / 2 + cfg.margin_m
     n = int(math.ceil(2 * extent / cfg.mpp))
@@ -184,12 +189,14 @@ def generate_town(seed: int, config: TownConfig = TownConfig()) -> Town:
     walk, road_mask = _paint_roads(r, canvas, grid.roads)
     _paint_markings(rng, r, canvas, grid, road_mask, ab_to_en)
     _raise_kerbs(r, walk & ~road_mask)
-    street_trees, parked_cars = _line_streets(rng, cfg, grid, ab_to_en)
+    street_trees, parked_cars = _line_streets(rng, cfg, grid, ab_to_en, cue_rng)
+    poles = _street_poles(cue_rng, cfg, grid) if cfg.street_poles else []
     r.sat_height = r.obj_height.copy()
     r.top = r.ground.copy()
     _raster_buildings(r, canvas, town, blocks.buildings, ~(walk | road_mask), ab_to_en)
     _raster_cars(r, canvas, blocks.cars + parked_cars)
     _raster_trees(rng, r, canvas, blocks.trees + street_trees, ab_to_en)
+    _raster_poles(r, canvas, poles, ab_to_en)
 
     np.clip(r.ground, 0, 1, out=r.ground)
     np.clip(r.top, 0, 1, out=r.top)
@@ -473,9 +480,10 @@ def _raise_kerbs(r: _Rasters, kerb: np.ndarray) -> None:
     r.obj_color[kerb] = np.array([0.62, 0.61, 0.58], np.float32)
 
 
-def _line_streets(rng, cfg: TownConfig, grid: _Grid, ab_to_en) -> tuple[list, list]:
+def _line_streets(rng, cfg: TownConfig, grid: _Grid, ab_to_en, cue_rng=None) -> tuple[list, list]:
     """Street trees along the sidewalks' outer edge of some straight roads and cars in the
-    parking strips, both kept away from the crossings. Returns (trees, cars) as in `_Blocks`."""
+    parking strips, both kept away from the crossings. Returns (trees, cars) as in `_Blocks`.
+    ``cfg.tree_jitter > 0`` moves each tree by a ``cue_rng`` draw (``rng``'s draws unchanged)."""
     trees, cars = [], []
     lo, hi = grid.lo, grid.hi
     a_roads, b_roads = grid.a_roads, grid.b_roads
@@ -491,6 +499,8 @@ def _line_streets(rng, cfg: TownConfig, grid: _Grid, ab_to_en) -> tuple[list, li
             spacing = rng.uniform(8, 13) / max(cfg.tree_density, 1e-3)
             for side in (-1, 1):
                 for t in np.arange(lo + rng.uniform(0, spacing), hi, spacing):
+                    if cfg.tree_jitter > 0:
+                        t = t + cue_rng.uniform(-cfg.tree_jitter, cfg.tree_jitter) * spacing
                     if min(abs(t - c) - h for c, h in zip(cross, cross_hw, strict=True)) < 10:
                         continue
                     off = side * (hw + SIDEWALK_WIDTH_M + 0.9)
@@ -509,6 +519,50 @@ def _line_streets(rng, cfg: TownConfig, grid: _Grid, ab_to_en) -> tuple[list, li
                     ab = (pos + off, t) if const_a else (t, pos + off)
                     cars.append(_car(rng, ab[0], ab[1], not const_a, ab_to_en, rng.random() < 0.75))
     return trees, cars
+
+
+def _street_poles(rng, cfg: TownConfig, grid: _Grid) -> list:
+    """Lamp and sign poles on both sidewalks of every straight road at irregular gaps
+    (U(9, 35) m: no period a matcher could lock onto), off the crossings' clear areas.
+    Returns [(a, b, height m, radius m, grey)] in the street frame."""
+    poles = []
+    for idx, rd in enumerate(grid.roads):
+        if not rd.straight:
+            continue
+        const_a = idx < len(grid.a_roads)
+        pos = grid.a_roads[idx] if const_a else grid.b_roads[idx - len(grid.a_roads)]
+        cross = grid.b_roads if const_a else grid.a_roads
+        cross_hw = grid.hw_b if const_a else grid.hw_a
+        for side in (-1, 1):
+            t = grid.lo + rng.uniform(0, 20)
+            while t < grid.hi:
+                if min(abs(t - c) - h for c, h in zip(cross, cross_hw, strict=True)) > 3:
+                    off = side * (rd.half_width_m + 0.4)
+                    ab = (pos + off, t) if const_a else (t, pos + off)
+                    poles.append((*ab, rng.uniform(3.5, 8.0), rng.uniform(0.1, 0.18),
+                                  rng.uniform(0.3, 0.6)))
+                t += rng.uniform(9.0, 35.0)
+    return poles
+
+
+def _raster_poles(r: _Rasters, canvas: _Canvas, poles: list, ab_to_en) -> None:
+    """Each pole: a thin solid column (type OBJ_TRUNK, grey) on the ground and on the satellite's
+    day (its top a dark dot; the satellite render casts its shadow)."""
+    for a, b, height, radius, grey in poles:
+        e, nn = ab_to_en([[a, b]])[0]
+        sl = canvas.disk(e, nn, radius)
+        if sl is None:
+            continue
+        rs, cs, d = sl
+        m = (d <= 1.0) & (r.obj_type[rs, cs] != OBJ_BUILDING)
+        if not m.any():
+            m = (d == d.min()) & (r.obj_type[rs, cs] != OBJ_BUILDING)
+        col = np.array([grey, grey, grey * 1.05], np.float32)
+        r.obj_height[rs, cs][m] = height
+        r.obj_type[rs, cs][m] = OBJ_TRUNK
+        r.obj_color[rs, cs][m] = col
+        r.sat_height[rs, cs][m] = height
+        r.top[rs, cs][m] = col * 0.6
 
 
 def _raster_buildings(

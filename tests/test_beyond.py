@@ -1,0 +1,207 @@
+"""Beyond the paper (issue 13): the dense loss through the dense search's cost volume, the full
+image in the residual, the larger benchmark world, the ``beyond`` configs and the results table
+over seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import ablations, configs, variants
+from hiacc_jax import lm
+from hiacc_jax.config import LMConfig
+from hiacc_jax.eval import ablation_tables as tables
+from hiacc_jax.losses import DenseLoss, dense_loss_batch
+from hiacc_jax.pose import Pose, PoseScale
+from tests.search_scenes import EXTENT_M, consistent_scene
+
+GRD_HW = (64, 256)
+LEVEL = 1  # a 32² map of the 128² scene: cells of 3.1 m
+
+
+@pytest.fixture(scope="module")
+def scene():
+    truth = (4.0, -2.0, 3.0)  # lon m, lat m, heading deg
+    sats, grds, K = consistent_scene(128, GRD_HW, truth, seed=0)
+    hw = grds[LEVEL].shape[:2]
+    K_l = jnp.asarray(K)
+    return sats[LEVEL][None], grds[LEVEL][None], K_l[None], truth, hw
+
+
+def test_dense_loss_gradient_is_finite_and_prefers_the_truth(scene):
+    """On a scene whose LM cost is 0 at the truth, the dense loss is lower with the true label
+    than with a wrong one, and its gradient w.r.t. both feature maps is finite and nonzero."""
+    sat, grd, K, truth, _ = scene
+    cfg = LMConfig()
+    dense = DenseLoss(level=LEVEL, heading_step_deg=3.0, temperature=0.05, sigma_m=1.5)
+    scale = PoseScale.of(cfg)
+
+    def loss(sat, grd, label):
+        xi = Pose(*label).to_normalized(scale)[None].astype(jnp.float32)
+        return dense_loss_batch(sat, grd, K, xi, GRD_HW, EXTENT_M, cfg, dense)
+
+    right, n_ok = jax.jit(lambda s, g: loss(s, g, truth))(sat, grd)
+    wrong, _ = loss(sat, grd, (-8.0, 6.0, -6.0))
+    assert int(n_ok) == 1 and float(right) < float(wrong)
+    g_sat, g_grd = jax.grad(lambda s, g: loss(s, g, truth)[0], argnums=(0, 1))(sat, grd)
+    for g in (g_sat, g_grd):
+        assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.max(jnp.abs(g))) > 0
+    # a descent step on the ground features lowers the loss (the gradient points somewhere useful)
+    lower, _ = loss(sat, grd - 1e-3 * g_grd / jnp.max(jnp.abs(g_grd)), truth)
+    assert float(lower) < float(right)
+
+
+def test_full_image_masks_rows_above_the_horizon(scene):
+    """residual_row_start=0 uses every row; rows at or above the horizon (no ground point) are
+    masked: zero weight and features, so the LM's cost, step and gradient stay finite."""
+    sat, grd, K, truth, hw = scene
+    cfg = LMConfig(residual_row_start=0.0, use_confidence=True)
+    conf = jnp.full(hw + (1,), 0.5, jnp.float32)
+    inp = lm.prepare_level(sat[0], grd[0], K[0], GRD_HW, EXTENT_M, cfg, conf)
+    assert inp.xyz_cam.shape[0] == hw[0]  # every row
+    above = inp.below_horizon == 0
+    assert bool(jnp.any(above)) and bool(jnp.any(~above))  # the horizon lies inside the view
+    assert float(jnp.max(jnp.abs(inp.grd_weight[above]))) == 0.0
+    assert float(jnp.max(jnp.abs(inp.grd_feat[above]))) == 0.0
+
+    def cost(g):
+        i = lm.prepare_level(sat[0], g, K[0], GRD_HW, EXTENT_M, cfg, conf)
+        H, gr, c, n = lm.normal_equations(jnp.asarray([0.1, -0.1, 0.2]), i, cfg)
+        return c + jnp.sum(gr**2) + jnp.sum(H**2) * 1e-6
+
+    val, grad = jax.value_and_grad(cost)(grd[0])
+    assert np.isfinite(float(val)) and bool(jnp.all(jnp.isfinite(grad)))
+    assert float(jnp.max(jnp.abs(grad))) > 0
+
+
+def test_the_large_world_has_200_frames_over_10_drives_per_test_split(tmp_path):
+    from hiacc_jax.data import synthetic as syn
+    from hiacc_jax.data.synthetic.town import TownConfig
+
+    large = configs.SyntheticConfig.large()
+    assert large == configs.apply_overrides(configs.cpu(), list(variants.LARGE_WORLD)).synthetic
+    split = large.split_frames()
+    for name in ("test1", "test2"):
+        assert sum(split[name]) >= 200 and len(split[name]) >= 10, (name, split[name])
+    assert sum(map(sum, split.values())) == large.frames
+    # the default world is untouched (its cache folder name too) and the large one is another
+    import hashlib
+    import json
+
+    old = {k: v for k, v in dataclasses.asdict(configs.SyntheticConfig()).items()
+           if k in ("frames", "seed", "frames_per_drive", "town_side_m", "town_margin_m",
+                    "road_spacing_m")}  # the fields the default world was cached by
+    digest = hashlib.sha1(json.dumps(old, sort_keys=True).encode()).hexdigest()[:10]
+    assert configs.synthetic_key(configs.SyntheticConfig()) == f"world-300f-seed0-{digest}"
+    assert configs.synthetic_key(large) != configs.synthetic_key(configs.SyntheticConfig())
+    # split_frames is what write_dataset writes: a tiny world with the large world's cues
+    tiny = dataclasses.replace(large, frames=10, frames_per_drive=3, town_side_m=80.0,
+                               town_margin_m=52.0, road_spacing_m=(35.0, 50.0))
+    syn.write_dataset(tmp_path, frames=tiny.frames, seed=tiny.seed,
+                      frames_per_drive=tiny.frames_per_drive,
+                      town=TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0),
+                                      street_poles=True, tree_jitter=0.35))
+    for name, drives in tiny.split_frames().items():
+        lines = (tmp_path / f"{name}_files.txt").read_text().split()
+        lines = [x for x in lines if x.endswith(".png")]
+        names = [x.split("/")[1] for x in lines]
+        assert len(lines) == sum(drives) and len(set(names)) == len(drives), name
+
+
+# ----------------------------------------------------------------------------------------------
+# Configs and the table over seeds
+
+
+def test_beyond_configs_resolve():
+    for scale in variants.SCALES:
+        for v in variants.FAMILIES["beyond"]:
+            exp = configs.get_config(f"{scale}-beyond-{v}")
+            assert exp.synthetic == configs.SyntheticConfig.large()
+            assert exp.train.max_steps == configs.get_config(f"{scale}-loss-full").train.max_steps
+            dense_eval = v != "paper"
+            assert (exp.infer.search == "dense") == dense_eval
+            assert exp.infer.compare_search == (v == "paper")
+            assert (exp.train.dense_loss_weight > 0) == ("dense" in v)
+            assert (exp.model.lm.residual_row_start == 0.0) == ("fullimage" in v)
+    # the paper's own configs are unchanged: no dense loss, bottom half
+    for name in ("paper", "reference", "cpu"):
+        exp = configs.get_config(name)
+        assert exp.train.dense_loss_weight == 0.0 and exp.model.lm.residual_row_start == 0.5
+
+
+def _summary(x, init=1.0):
+    s = {"num_samples": 210.0}
+    for _, key in tables.PCT_COLUMNS + tables.MEDIAN_COLUMNS:
+        s[key] = x
+        s[f"init_{key}"] = init
+    return s
+
+
+def _records():
+    out = []
+    for seed, d in ((0, 0.0), (1, 2.0)):
+        both = {"Test1": _summary(10.0 + d), "Test2": _summary(5.0 + d)}
+        out.append({"variant": "paper", "seed": seed, "steps": 500, "summaries": both,
+                    "summaries_dense": {"Test1": _summary(20.0 + d), "Test2": _summary(9.0)}})
+        out.append({"variant": "dense", "seed": seed, "steps": 500,
+                    "summaries": {"Test1": _summary(40.0 + 3 * d), "Test2": _summary(30.0)}})
+    return out
+
+
+def test_seed_table_layout_on_fake_summaries():
+    rows = tables.seed_rows(_records(), "Test1")
+    assert [r["variant"] for r in rows] == [
+        "prior (no motion)", "paper", "paper + dense search", "dense"]
+    # mean ± sample standard deviation: 10, 12 -> 11 ± 1.4; 40, 46 -> 43 ± 4.2
+    assert rows[1]["lat<1m"] == "11.0 ± 1.4" and rows[3]["med lon m"] == "43.0 ± 4.2"
+    assert rows[0]["lat<1m"] == "1.0 ± 0.0" and rows[2]["az<5°"] == "21.0 ± 1.4"
+    assert all(r["seeds"] == 2 for r in rows) and rows[0]["samples"] == 210
+    text = ablations.seed_tables(_records())
+    assert "**Test1**" in text and "**Test2**" in text and "seeds [0, 1]" in text
+    assert "500 training steps" in text and "| paper + dense search | 9.0 ± 0.0 |" in text
+    assert "| paper + dense search | 21.0 ± 1.4 |" in text
+    assert "| dense | 30.0 ± 0.0 |" in text  # Test2
+    with pytest.raises(ValueError, match="seeds"):
+        tables.seed_rows(_records()[:3], "Test1")  # dense has only seed 0
+    with pytest.raises(ValueError, match="steps"):
+        ablations.seed_tables([*_records()[:3], {**_records()[3], "steps": 400}])
+    with pytest.raises(KeyError, match="Test3"):
+        tables.seed_rows(_records(), "Test3")
+
+
+def test_readme_block_is_replaced(tmp_path):
+    text = f"a\n{ablations.TABLE_BEGIN}\nold\n{ablations.TABLE_END}\nb\n"
+    out = ablations.replace_block(text, "new")
+    assert out == f"a\n{ablations.TABLE_BEGIN}\nnew\n{ablations.TABLE_END}\nb\n"
+    with pytest.raises(ValueError, match="expected one"):
+        ablations.replace_block("no markers", "new")
+    with pytest.raises(ValueError, match="distinct"):
+        ablations.run_seeds("beyond", tmp_path, [0, 0])
+
+
+def test_named_beyond_config_takes_a_training_step(tiny_batch):
+    """cpu-beyond-dense_fullimage shrunk: one step with the dense loss and the full image is
+    finite and moves the ground network."""
+    from hiacc_jax import train as tr
+    from hiacc_jax.config import UNetConfig
+
+    exp = configs.get_config("cpu-beyond-dense_fullimage")
+    sat, grd, K = tiny_batch  # sat 32², ground 16×64
+    mc = exp.model.replace(unet=UNetConfig.compact(16),
+                           lm=exp.model.lm.replace(n_iters=1, levels=(2,)))
+    tc = dataclasses.replace(exp.train, vgg16_weights=None, remat=False, dense_loss_level=2,
+                             dense_loss_heading_step_deg=5.0)
+    batch = {"sat": sat, "grd": grd, "K": K, "pose": jnp.asarray([[0.2, -0.1, 0.3]] * 2)}
+    state = tr.init_train_state(mc, tc)
+    before = jax.tree.map(np.asarray, state.params)
+    state, metrics = tr.make_train_step(mc, tc)(state, batch)
+    assert int(metrics["nonfinite"]) == 0 and float(metrics["grad_norm"]) > 0
+    moved = [bool(np.any(np.asarray(a) != b)) for a, b in zip(
+        jax.tree.leaves(state.params["features"]["grd_net"]),
+        jax.tree.leaves(before["features"]["grd_net"]), strict=True)]
+    assert sum(moved) > len(moved) // 2
+    assert float(metrics["loss"]) > 0
