@@ -360,7 +360,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="evaluate the untrained initialisations only (a smoke run, not a result)")
     p.add_argument("--table", default=None, help="write the markdown tables to this file")
     p.add_argument("--readme", default=None, help="rewrite the README's beyond-table block")
-    p.add_argument("overrides", nargs="*", help="key=value overrides for every variant")
+    p.add_argument("overrides", nargs="*",
+                   help="key=value overrides for every variant (before the options, or after --)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     records = run_seeds(

@@ -314,7 +314,14 @@ def first_used_row(H: int, cfg: LMConfig) -> int:
 def prepare_level(
     sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, cfg: LMConfig, grd_conf=None
 ) -> LevelInputs:
-    """Ground-plane points, masks, row crop and satellite scale of one level (one sample)."""
+    """Ground-plane points, masks, row crop and satellite scale of one level (one sample).
+
+    The used rows are ``v ≥ H·cfg.residual_row_start`` (the bottom half by default). With
+    ``residual_row_start=0`` ("full image", the ``beyond`` family's ``fullimage``) every row is
+    used, but a pixel at or above the horizon has no ground point (its ray never meets the
+    plane): it stays masked (``below_horizon`` 0, feature and weight 0, so it adds nothing to the
+    cost, the normal equations or their gradients). "Full image" is therefore every pixel whose
+    ray meets the ground, weighted by the learned confidence when ``cfg.use_confidence``."""
     A = sat_feat.shape[0]
     if sat_feat.shape[1] != A:
         raise ValueError(f"satellite feature maps must be square, got {sat_feat.shape}")

@@ -40,18 +40,21 @@ def test_dense_loss_gradient_is_finite_and_prefers_the_truth(scene):
     dense = DenseLoss(level=LEVEL, heading_step_deg=3.0, temperature=0.05, sigma_m=1.5)
     scale = PoseScale.of(cfg)
 
-    def loss(sat, grd, label):
-        xi = Pose(*label).to_normalized(scale)[None].astype(jnp.float32)
+    def loss(sat, grd, xi):
         return dense_loss_batch(sat, grd, K, xi, GRD_HW, EXTENT_M, cfg, dense)
 
-    right, n_ok = jax.jit(lambda s, g: loss(s, g, truth))(sat, grd)
-    wrong, _ = loss(sat, grd, (-8.0, 6.0, -6.0))
+    f = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))  # one compilation
+
+    def label(lon, lat, hd):
+        return Pose(lon, lat, hd).to_normalized(scale)[None].astype(jnp.float32)
+
+    (right, n_ok), (g_sat, g_grd) = f(sat, grd, label(*truth))
+    (wrong, _), _ = f(sat, grd, label(-8.0, 6.0, -6.0))
     assert int(n_ok) == 1 and float(right) < float(wrong)
-    g_sat, g_grd = jax.grad(lambda s, g: loss(s, g, truth)[0], argnums=(0, 1))(sat, grd)
     for g in (g_sat, g_grd):
         assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.max(jnp.abs(g))) > 0
     # a descent step on the ground features lowers the loss (the gradient points somewhere useful)
-    lower, _ = loss(sat, grd - 1e-3 * g_grd / jnp.max(jnp.abs(g_grd)), truth)
+    (lower, _), _ = f(sat, grd - 1e-3 * g_grd / jnp.max(jnp.abs(g_grd)), label(*truth))
     assert float(lower) < float(right)
 
 
@@ -73,7 +76,7 @@ def test_full_image_masks_rows_above_the_horizon(scene):
         H, gr, c, n = lm.normal_equations(jnp.asarray([0.1, -0.1, 0.2]), i, cfg)
         return c + jnp.sum(gr**2) + jnp.sum(H**2) * 1e-6
 
-    val, grad = jax.value_and_grad(cost)(grd[0])
+    val, grad = jax.jit(jax.value_and_grad(cost))(grd[0])
     assert np.isfinite(float(val)) and bool(jnp.all(jnp.isfinite(grad)))
     assert float(jnp.max(jnp.abs(grad))) > 0
 
