@@ -186,6 +186,7 @@ def test_readme_block_is_replaced(tmp_path):
         ablations.run_seeds("beyond", tmp_path, [0, 0])
 
 
+@pytest.mark.slow  # one compile of the U-Nets + LM + dense cost step: 477 s on the loaded 2 cores
 def test_named_beyond_config_takes_a_training_step(tiny_batch):
     """cpu-beyond-dense_fullimage shrunk: one step with the dense loss and the full image is
     finite and moves the ground network."""
