@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -26,71 +25,31 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from common import memory_analysis_gib, model_config, peak_memory_gib, train_batch  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
-from hiacc_jax.config import ModelConfig, TrainConfig
-from hiacc_jax.train import init_train_state, make_train_step
-
-GIB = 1024**3
-
-
-def _model(name: str) -> ModelConfig:
-    if name == "default":
-        return ModelConfig()
-    if name == "reference":
-        return ModelConfig.reference()
-    if name.startswith("compact"):
-        return ModelConfig.compact(int(name[len("compact") :] or 8))
-    raise SystemExit(f"--model must be default, reference or compact<divisor>, got {name!r}")
-
-
-def _batch(batch: int, sat_side: int, grd_hw: tuple[int, int]) -> dict:
-    rng = np.random.default_rng(0)
-    K = np.array(constants.REFERENCE_K_256x1024, np.float32).copy()
-    K[0] *= grd_hw[1] / 1024.0
-    K[1] *= grd_hw[0] / 256.0
-    return {
-        "sat": jnp.asarray(rng.uniform(size=(batch, sat_side, sat_side, 3)).astype(np.float32)),
-        "grd": jnp.asarray(rng.uniform(size=(batch, *grd_hw, 3)).astype(np.float32)),
-        "K": jnp.asarray(np.broadcast_to(K, (batch, 3, 3)).copy()),
-        "pose": jnp.asarray(rng.uniform(-1, 1, size=(batch, 3)).astype(np.float32)),
-    }
+from hiacc_jax.config import TrainConfig  # noqa: E402
+from hiacc_jax.train import init_train_state, make_train_step  # noqa: E402
 
 
 def analyse(model: str, batch: int, remat: bool, sat_side: int, grd_hw) -> dict:
-    mcfg = _model(model)
+    mcfg = model_config(model)
     tcfg = TrainConfig(batch_size=batch, remat=remat)
     state = init_train_state(mcfg, tcfg)
     step = make_train_step(mcfg, tcfg)
     t0 = time.perf_counter()
-    compiled = step.lower(state, _batch(batch, sat_side, grd_hw)).compile()
+    compiled = step.lower(state, train_batch(batch, sat_side, grd_hw)).compile()
     compile_s = time.perf_counter() - t0
-    mem = compiled.memory_analysis()
-    out = {"remat": remat, "compile_s": round(compile_s, 1)}
-    if mem is None:
-        out["memory_analysis"] = "not reported by this backend"
-        return out
-    for field in (
-        "temp_size_in_bytes",
-        "argument_size_in_bytes",
-        "output_size_in_bytes",
-        "alias_size_in_bytes",
-        "generated_code_size_in_bytes",
-    ):
-        value = getattr(mem, field, None)
-        if value is not None:
-            out[field.replace("_size_in_bytes", "_GiB")] = round(value / GIB, 3)
-    return out
+    return {"remat": remat, "compile_s": round(compile_s, 1), **memory_analysis_gib(compiled)}
 
 
 def run_steps(model: str, batch: int, remat: bool, steps: int, sat_side: int, grd_hw) -> dict:
-    mcfg = _model(model)
+    mcfg = model_config(model)
     tcfg = TrainConfig(batch_size=batch, remat=remat)
     state = init_train_state(mcfg, tcfg)
     step = make_train_step(mcfg, tcfg)
-    data = _batch(batch, sat_side, grd_hw)
+    data = train_batch(batch, sat_side, grd_hw)
     t0 = time.perf_counter()
     state, metrics = step(state, data)
     jax.block_until_ready(metrics)
@@ -101,17 +60,13 @@ def run_steps(model: str, batch: int, remat: bool, steps: int, sat_side: int, gr
         state, metrics = step(state, data)
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t0)
-    out = {
+    return {
         "remat": remat,
         "first_call_s": round(first_s, 2),
         "step_s": [round(t, 2) for t in times],
         "loss_finite": bool(np.isfinite(float(metrics["loss"]))),
-        "peak_rss_GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2, 2),
+        **peak_memory_gib(),
     }
-    stats = jax.devices()[0].memory_stats() if hasattr(jax.devices()[0], "memory_stats") else None
-    if stats and "peak_bytes_in_use" in stats:
-        out["device_peak_GiB"] = round(stats["peak_bytes_in_use"] / GIB, 2)
-    return out
 
 
 def main(argv=None) -> None:

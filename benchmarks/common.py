@@ -46,3 +46,71 @@ def median_seconds(fn, *args, runs: int = 3) -> float:
         jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t)
     return statistics.median(ts)
+
+
+def model_config(name: str, compute_dtype: str = "float32"):
+    """``default`` | ``reference`` | ``compact<divisor>`` as a :class:`ModelConfig`."""
+    from hiacc_jax.config import ModelConfig
+
+    if name == "default":
+        cfg = ModelConfig()
+    elif name == "reference":
+        cfg = ModelConfig.reference()
+    elif name.startswith("compact"):
+        cfg = ModelConfig.compact(int(name[len("compact") :] or 8))
+    else:
+        raise SystemExit(f"--model must be default, reference or compact<divisor>, got {name!r}")
+    return cfg.replace(compute_dtype=compute_dtype)
+
+
+def train_batch(batch: int, sat_side: int, grd_hw: tuple[int, int], seed: int = 0) -> dict:
+    """A random training batch (``sat``, ``grd`` in [0, 1], the reference intrinsics scaled to
+    ``grd_hw``, normalised ``pose`` labels) as JAX arrays."""
+    import jax.numpy as jnp
+
+    from hiacc_jax import constants
+
+    rng = np.random.default_rng(seed)
+    K = np.array(constants.REFERENCE_K_256x1024, np.float32).copy()
+    K[0] *= grd_hw[1] / 1024.0
+    K[1] *= grd_hw[0] / 256.0
+    return {
+        "sat": jnp.asarray(rng.uniform(size=(batch, sat_side, sat_side, 3)).astype(np.float32)),
+        "grd": jnp.asarray(rng.uniform(size=(batch, *grd_hw, 3)).astype(np.float32)),
+        "K": jnp.asarray(np.broadcast_to(K, (batch, 3, 3)).copy()),
+        "pose": jnp.asarray(rng.uniform(-1, 1, size=(batch, 3)).astype(np.float32)),
+    }
+
+
+def memory_analysis_gib(compiled) -> dict:
+    """XLA's memory analysis of a compiled program in GiB (temporaries, arguments, outputs,
+    aliased, code), or ``{"memory_analysis": "not reported by this backend"}``."""
+    mem = compiled.memory_analysis()
+    if mem is None:
+        return {"memory_analysis": "not reported by this backend"}
+    out = {}
+    for field in (
+        "temp_size_in_bytes",
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "alias_size_in_bytes",
+        "generated_code_size_in_bytes",
+    ):
+        value = getattr(mem, field, None)
+        if value is not None:
+            out[field.replace("_size_in_bytes", "_GiB")] = round(value / 1024**3, 3)
+    return out
+
+
+def peak_memory_gib() -> dict:
+    """This process's peak RSS and, where the backend reports it, the device's peak bytes."""
+    import resource
+
+    import jax
+
+    out = {"peak_rss_GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2, 2)}
+    dev = jax.devices()[0]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if stats and "peak_bytes_in_use" in stats:
+        out["device_peak_GiB"] = round(stats["peak_bytes_in_use"] / 1024**3, 2)
+    return out

@@ -12,6 +12,12 @@ A checkpoint that cannot be read (a truncated TensorStore file, an emptied metad
 skipped with a warning naming it: the newest *intact* one is used (:func:`restore_checkpoint`,
 :func:`load_run_params`); a resume moves the broken ones to ``<run>/broken/`` so that the step can
 be saved again. No intact checkpoint at all is an error naming the run.
+
+Several processes (``jax.distributed``, one run directory on a shared file system): the orbax
+saves and restores are collective (every process calls them, orbax coordinates the writes);
+``config.json`` and ``train_log.jsonl`` are written by process 0 alone, and
+:func:`prepare_run_dir` has every process judge the directory as it was before any of them wrote
+to it (barriers around the write), so all of them take the same decision.
 """
 
 from __future__ import annotations
@@ -183,6 +189,18 @@ def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[An
 # Run directory
 
 
+def _primary() -> bool:
+    return jax.process_index() == 0
+
+
+def _barrier(name: str) -> None:
+    """Every process waits here until all have arrived (nothing with one process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
 def read_run_config(run_dir: Path) -> dict | None:
     path = Path(run_dir) / CONFIG_FILE
     if not path.is_file():
@@ -223,6 +241,7 @@ def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -
     checkpoint restored).
     """
     run = Path(run_dir)
+    _barrier(f"prepare_run_dir:{run}:before")  # (a previous run's writes are all seen)
     old = read_run_config(run)
     if old is None:
         if run.exists() and any(run.iterdir()):
@@ -230,8 +249,11 @@ def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -
                 f"run directory {run} exists, is not empty and has no {CONFIG_FILE}; "
                 "choose another --run-dir"
             )
-        run.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(run / CONFIG_FILE, json.dumps(record, indent=2) + "\n")
+        _barrier(f"prepare_run_dir:{run}:judged")  # every process has judged an empty one
+        if _primary():
+            run.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(run / CONFIG_FILE, json.dumps(record, indent=2) + "\n")
+        _barrier(f"prepare_run_dir:{run}:written")
         return False
     diff = _diff(_identity(old), _identity(record))
     if diff:
@@ -252,6 +274,9 @@ def mark_resumed(run_dir: str | os.PathLike, record: dict) -> None:
     counter of the run's old one plus one."""
     run = Path(run_dir)
     old = read_run_config(run) or {}
+    _barrier(f"mark_resumed:{run}:read")
+    if not _primary():
+        return
     merged = dict(record)
     merged["resumed"] = int(old.get("resumed", 0)) + 1
     atomic_write_text(run / CONFIG_FILE, json.dumps(merged, indent=2) + "\n")
@@ -260,7 +285,10 @@ def mark_resumed(run_dir: str | os.PathLike, record: dict) -> None:
 def remove_failed_start(run_dir: str | os.PathLike, created: bool) -> None:
     """Undo a first start that failed before its first checkpoint: remove ``config.json``,
     ``splits/``, the log and the (empty) checkpoint folders, and the run directory itself when
-    the start ``created`` it and it is now empty. Anything else found there is left alone."""
+    the start ``created`` it and it is now empty. Anything else found there is left alone.
+    (Process 0 alone, with several processes.)"""
+    if not _primary():
+        return
     run = Path(run_dir)
     for name in (CONFIG_FILE, LOG_FILE):
         if (run / name).is_file():
@@ -278,8 +306,8 @@ def truncate_log(path: Path, last_step: int, drop_validation: bool = False) -> N
     """Keep only the lines of ``train_log.jsonl`` up to ``last_step`` (a resume from the
     checkpoint of that step redoes the steps after it; their old lines would repeat), without the
     validation line of ``last_step`` itself when ``drop_validation`` (it is redone). A torn last
-    line (a kill mid-write) is dropped too."""
-    if not path.is_file():
+    line (a kill mid-write) is dropped too. (Process 0 alone, with several processes.)"""
+    if not _primary() or not path.is_file():
         return
     keep = []
     for line in path.read_text(encoding="utf-8").splitlines():
@@ -296,7 +324,10 @@ def truncate_log(path: Path, last_step: int, drop_validation: bool = False) -> N
 
 
 def append_log(path: Path, entry: dict) -> None:
-    """One JSON line appended to the run's log (``train_log.jsonl``)."""
+    """One JSON line appended to the run's log (``train_log.jsonl``; by process 0 alone, with
+    several processes: every process computes the same entry)."""
+    if not _primary():
+        return
     with open(path, "a", encoding="utf-8") as f:
         f.write(json.dumps(entry) + "\n")
         f.flush()

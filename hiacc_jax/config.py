@@ -368,6 +368,10 @@ class UNetConfig:
         return h, w
 
 
+#: ``ModelConfig.compute_dtype`` values (the U-Nets' arithmetic).
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """The networks and the optimizer (hashable: a jit static argument).
@@ -384,6 +388,10 @@ class ModelConfig:
         ``UNetConfig.overhead_reshape=True`` (set here, not in ``unet``, which stays the
         satellite branch's config): ground images must then be ``W = 4H`` with ``H % 8 == 0``
         and the satellite tile side ``2H`` (e.g. 256x1024 with 512, 128x512 with 256).
+      compute_dtype: the U-Nets' arithmetic, ``"float32"`` or ``"bfloat16"`` (mixed precision:
+        parameters and optimizer state stay float32, the convolutions run in bfloat16, the
+        features and confidences are cast back to float32 before the L2 normalisation, and
+        everything after them, projection, normal equations, solve and loss, is float32).
     """
 
     unet: UNetConfig = UNetConfig.default()
@@ -391,9 +399,14 @@ class ModelConfig:
     sat_extent_m: float = constants.KITTI_SAT_EXTENT_M
     optimizer: str = "lm"
     projection: str = "s2gp_homography"
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         check_numeric_fields(self, {"sat_extent_m": "(0, inf)"})
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"ModelConfig.compute_dtype={self.compute_dtype!r} is not one of {COMPUTE_DTYPES}"
+            )
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ModelConfig.optimizer={self.optimizer!r} is not one of {OPTIMIZERS}")
         if self.projection not in PROJECTIONS:

@@ -30,7 +30,9 @@ class CrossViewLocalizer(nn.Module):
     config: ModelConfig
 
     def setup(self):
-        self.features = FeatureExtractor(self.config.unet, grd_config=self.config.grd_unet)
+        self.features = FeatureExtractor(
+            self.config.unet, grd_config=self.config.grd_unet, dtype=self.config.compute_dtype
+        )
         if self.config.lm.damping == "trainable":
             self.damping = self.param("damping", nn.initializers.zeros, (3,), jnp.float32)
         if self.config.optimizer == "net":

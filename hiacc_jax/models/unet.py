@@ -171,6 +171,9 @@ def overhead_reshape(x: jax.Array, layout: str) -> jax.Array:
     return x.reshape(shape)
 
 
+_COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
 def global_l2_normalize(x: jax.Array) -> jax.Array:
     """Divide each sample by its L2 norm over all non-batch axes: `x / max(||x||, 1e-12)`."""
     norm = jnp.sqrt(jnp.sum(jnp.square(x), axis=tuple(range(1, x.ndim)), keepdims=True))
@@ -217,10 +220,14 @@ class UNet(nn.Module):
     """
 
     config: UNetConfig
+    #: the arithmetic of the convolutions (``"float32"`` or ``"bfloat16"``); parameters are
+    #: float32 either way (cast per use), the outputs float32 (cast before the normalisation).
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, images: jax.Array) -> FeaturePyramid:
-        """images: (B, H, W, 3) float32 RGB in [0, 1], NHWC. Returns a `FeaturePyramid`."""
+        """images: (B, H, W, 3) float32 RGB in [0, 1], NHWC. Returns a `FeaturePyramid`
+        (float32 whatever ``dtype``)."""
         cfg = self.config
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"UNet expects images of shape (B, H, W, 3), got {images.shape}")
@@ -233,6 +240,8 @@ class UNet(nn.Module):
                     "UNetConfig.overhead_reshape needs images with W == 4*H and H a multiple of 8 "
                     f"(every level then a square of side 2*H_l), got H, W = {H}, {W}"
                 )
+        if self.dtype not in _COMPUTE_DTYPES:
+            raise ValueError(f"UNet.dtype={self.dtype!r} is not one of {tuple(_COMPUTE_DTYPES)}")
         layout = resolve_layout(cfg.layout)
         cax = _channel_axis(layout)
         conv = lambda name, ch, bias: Conv3x3(  # noqa: E731
@@ -242,6 +251,7 @@ class UNet(nn.Module):
         x = images.astype(jnp.float32)
         if cfg.variant == "default":
             x = (x - jnp.asarray(IMAGENET_MEAN_RGB)) / jnp.asarray(IMAGENET_STD_RGB)
+        x = x.astype(_COMPUTE_DTYPES[self.dtype])
         if layout == "NCHW":
             x = jnp.transpose(x, (0, 3, 1, 2))
         relu = nn.relu
@@ -272,7 +282,8 @@ class UNet(nn.Module):
         feats, confs = [], []
         for level in cfg.levels:
             f = by_level[level]
-            logit = conv(f"conf{level}", 1, False)(relu(f))
+            logit = conv(f"conf{level}", 1, False)(relu(f)).astype(jnp.float32)
+            f = f.astype(jnp.float32)
             if cfg.variant == "reference":
                 c = jax.nn.sigmoid(-jax.nn.sigmoid(logit))
             else:
@@ -300,6 +311,7 @@ class FeatureExtractor(nn.Module):
 
     config: UNetConfig
     grd_config: UNetConfig | None = None
+    dtype: str = "float32"  # (see `UNet.dtype`)
 
     def setup(self):
         grd = self.config if self.grd_config is None else self.grd_config
@@ -308,8 +320,8 @@ class FeatureExtractor(nn.Module):
                 "FeatureExtractor.grd_config may differ from config only in overhead_reshape; "
                 f"got config={self.config!r}, grd_config={grd!r}"
             )
-        self.sat_net = UNet(self.config)
-        self.grd_net = UNet(grd)
+        self.sat_net = UNet(self.config, dtype=self.dtype)
+        self.grd_net = UNet(grd, dtype=self.dtype)
 
     def __call__(
         self, sat_images: jax.Array, grd_images: jax.Array

@@ -1,0 +1,86 @@
+"""Mixed precision (``ModelConfig.compute_dtype="bfloat16"``): bfloat16 U-Nets, float32
+parameters, optimizer state, features and everything after them."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hiacc_jax import train as tr
+from hiacc_jax.config import LMConfig, ModelConfig, TrainConfig
+from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
+from hiacc_jax.models.unet import FeatureExtractor
+
+#: The tiny model (compact width, 2 LM steps per level) at 64 px / 32x128.
+F32 = ModelConfig.compact(16, lm=LMConfig(n_iters=2))
+BF16 = F32.replace(compute_dtype="bfloat16")
+#: bfloat16 keeps 8 significant bits (relative 2^-8 = 0.4 %); the features after the
+#: normalisation and the pose after 6 LM steps agree to these bounds (measured: see the report).
+FEAT_ATOL = 0.02  # on L2-normalised feature maps (entries ~ 1/sqrt(N))
+POSE_ATOL = 0.02  # normalised pose units (shift / half-extent; heading / max heading)
+LOSS_RTOL = 0.05
+
+
+def _batch(seed=0, B=2):
+    rng = np.random.default_rng(seed)
+    sat = rng.uniform(0, 1, (B, 64, 64, 3)).astype(np.float32)
+    grd = rng.uniform(0, 1, (B, 32, 128, 3)).astype(np.float32)
+    K = np.tile(np.array([[60.0, 0, 64], [0, 60.0, 16], [0, 0, 1]], np.float32), (B, 1, 1))
+    pose = rng.uniform(-0.5, 0.5, (B, 3)).astype(np.float32)
+    return {"sat": sat, "grd": grd, "K": K, "pose": pose}
+
+
+def test_compute_dtype_is_validated_and_overridable():
+    with pytest.raises(ValueError, match="compute_dtype='float16'"):
+        F32.replace(compute_dtype="float16")
+    from experiments import configs
+
+    exp = configs.apply_overrides(configs.get_config("cpu"), ["model.compute_dtype=bfloat16"])
+    assert exp.model.compute_dtype == "bfloat16"
+    # the presets compute in float32 (parity with the reference)
+    assert ModelConfig.reference().compute_dtype == "float32"
+    assert configs.get_config("paper").model.compute_dtype == "float32"
+
+
+def test_bf16_features_poses_and_loss_agree_with_float32():
+    params = init_model(F32, jax.random.PRNGKey(0))["params"]
+    b = _batch()
+    out = {}
+    for name, cfg in (("f32", F32), ("bf16", BF16)):
+        model = CrossViewLocalizer(cfg)
+        res = model.apply({"params": params}, b["sat"], b["grd"], b["K"])
+        feats = FeatureExtractor(cfg.unet, dtype=cfg.compute_dtype).apply(
+            {"params": params["features"]}, b["sat"], b["grd"]
+        )
+        loss = tr.pose_loss(res.poses, b["pose"], cfg.lm, form="reference")
+        out[name] = (res, feats, loss)
+    (r32, f32, l32), (r16, f16, l16) = out["f32"], out["bf16"]
+    for pyr32, pyr16 in zip(f32, f16, strict=True):
+        for a, c in zip(pyr32.feats + pyr32.confs, pyr16.feats + pyr16.confs, strict=True):
+            assert c.dtype == jnp.float32  # cast back before the normalisation
+            np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=FEAT_ATOL)
+            assert not np.array_equal(np.asarray(c), np.asarray(a))  # really computed in bf16
+    assert r16.pose.dtype == jnp.float32 and l16.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(r16.pose), np.asarray(r32.pose), atol=POSE_ATOL)
+    np.testing.assert_allclose(float(l16), float(l32), rtol=LOSS_RTOL)
+
+
+def test_bf16_training_step_moves_every_parameter_and_stays_float32():
+    cfg = TrainConfig(batch_size=2, learning_rate=1e-3)
+    state = tr.init_train_state(BF16, cfg)
+    before = jax.tree.map(np.asarray, state.params)
+    step = tr.make_train_step(BF16, cfg)
+    state, m = step(state, {k: jnp.asarray(v) for k, v in _batch(1).items()})
+    assert int(m["nonfinite"]) == 0 and np.isfinite(float(m["loss"]))
+    after = jax.tree.map(np.asarray, state.params)
+    for path, a in jax.tree_util.tree_flatten_with_path(after)[0]:
+        assert a.dtype == np.float32, path
+    for (path, a), b in zip(
+        jax.tree_util.tree_flatten_with_path(after)[0], jax.tree.leaves(before), strict=True
+    ):
+        assert np.any(a != b), f"parameter {jax.tree_util.keystr(path)} did not move"
+    for leaf in jax.tree.leaves(state.opt_state):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert jnp.asarray(leaf).dtype == jnp.float32
