@@ -1,0 +1,175 @@
+"""The prepared accelerator check: query, training and input-pipeline throughput, one JSON summary.
+
+Within ~8 minutes on one GPU (no downloads, nothing outside the machine):
+
+1. the query benchmark (``bench_query.py``, the default model, full resolution) at batch 1, 8, 32;
+2. the training benchmark (``bench_train.py``) at batch 3 and 8, float32 and bfloat16 (remat
+   off);
+3. the data loader: a synthetic world in the KITTI layout written here (``hiacc_jax.data.
+   synthetic``), the training inputs at full resolution (sat 512², ground 256×1024) through
+   :class:`~hiacc_jax.data.loader.BatchLoader` with 1, 2, 4, 8 worker threads, items/s against the
+   training step's demand (samples/s of the fastest batch-3 step of 2.).
+
+``--small`` (or ``HIACC_GPU_CHECK_SMALL=1``) runs the same at reduced sizes (CPU test: compact
+model, sat 64², ground 32×128, batches 1,2 / 2, workers 1,2), unchanged otherwise. The last line
+of stdout is the JSON summary (``--json`` writes it to a file too).
+
+    bash benchmarks/gpu_check.sh [--small] [--json gpu_check.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(REPO))
+
+FULL = {
+    "query_batches": (1, 8, 32),
+    "query_sizes": ["--sat", "512", "--grd", "256x1024", "--runs", "5"],
+    "train_batches": (3, 8),
+    "train_steps": 3,
+    "workers": (1, 2, 4, 8),
+    "loader_frames": 24,
+    "loader_items": 48,
+    "sat_side": 512,
+    "grd_hw": (256, 1024),
+}
+SMALL = {
+    "query_batches": (1, 2),
+    "query_sizes": ["--sat", "64", "--grd", "32x128", "--runs", "1"],
+    "train_batches": (2,),
+    "train_steps": 1,
+    "workers": (1, 2),
+    "loader_frames": 6,
+    "loader_items": 6,
+    "sat_side": 512,  # the loader always at full resolution (its cost is the point)
+    "grd_hw": (256, 1024),
+}
+
+
+def _run_json(cmd: list[str], what: str, timeout: float) -> dict:
+    t0 = time.perf_counter()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HIACC_REF_")}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
+    if proc.returncode != 0:
+        raise SystemExit(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n"
+                         f"{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
+    print(f"[gpu_check] {what}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def query(sizes: dict, out_dir: Path) -> dict:
+    path = out_dir / "query.json"
+    batches = ",".join(str(b) for b in sizes["query_batches"])
+    cmd = [sys.executable, str(HERE / "bench_query.py"), "--batches", batches]
+    _run_json(cmd + sizes["query_sizes"] + ["--json", str(path)], "query benchmark", 300)
+    rows = json.loads(path.read_text())["rows"]
+    return {
+        str(r["batch"]): {k: r[k] for k in ("query_median_s", "per_query_s", "queries_per_s")}
+        for r in rows
+    }
+
+
+def train(sizes: dict, small: bool, out_dir: Path) -> dict:
+    path = out_dir / "train.json"
+    cmd = [sys.executable, str(HERE / "bench_train.py"), "--remat", "off", "--json", str(path)]
+    cmd += ["--batches", ",".join(str(b) for b in sizes["train_batches"])]
+    cmd += ["--steps", str(sizes["train_steps"])] + (["--small"] if small else [])
+    _run_json(cmd, "training benchmark", 400)  # (no reference here: HIACC_REF_* dropped)
+    summary = json.loads(path.read_text())
+    out = {}
+    for r in summary["rows"]:
+        key = f"batch{r['batch']}_{r['compute_dtype']}"
+        out[key] = {
+            k: r[k] for k in ("step_s", "steps_per_s", "samples_per_s", "compile_s") if k in r
+        }
+        for k in ("temp_GiB", "device_peak_GiB", "peak_rss_GiB"):
+            if k in r:
+                out[key][k] = r[k]
+    return out
+
+
+def loader(sizes: dict, demand_samples_per_s: float, out_dir: Path) -> dict:
+    """Items/s of the training inputs through BatchLoader with each worker count."""
+    from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig
+    from hiacc_jax.data import synthetic as syn
+    from hiacc_jax.data.loader import BatchLoader
+    from hiacc_jax.data.synthetic.town import TownConfig
+    from hiacc_jax.train_data import training_datasets
+
+    world = out_dir / "world"
+    t0 = time.perf_counter()
+    syn.write_dataset(
+        world,
+        frames=sizes["loader_frames"],
+        seed=1,
+        frames_per_drive=max(2, sizes["loader_frames"] // 3),
+        town=TownConfig(side_m=120.0, margin_m=52.0, road_spacing_m=(35.0, 50.0)),
+        split_fractions=(0.8, 0.1, 0.1),
+    )
+    write_s = time.perf_counter() - t0
+    data = DataConfig(root=str(world), sat_side_px=sizes["sat_side"], grd_hw=sizes["grd_hw"])
+    cfg = TrainConfig(batch_size=1, val_fraction=0.0)
+    train_ds, _ = training_datasets(ModelConfig(), data, cfg, out_dir / "splits")
+    n = len(train_ds)
+    out = {"world_frames": sizes["loader_frames"], "train_items": n, "write_world_s": write_s}
+    for workers in sizes["workers"]:
+        ld = BatchLoader(train_ds, 1, shuffle=True, seed=0, num_workers=workers)
+        got, epoch = 0, 0
+        t0 = time.perf_counter()
+        while got < sizes["loader_items"]:
+            for batch in ld.epoch(epoch):
+                got += len(batch["sat"])
+                if got >= sizes["loader_items"]:
+                    break
+            epoch += 1
+        rate = got / (time.perf_counter() - t0)
+        out[f"workers{workers}_items_per_s"] = round(rate, 2)
+        out[f"workers{workers}_keeps_up"] = bool(rate >= demand_samples_per_s)
+    out["demand_samples_per_s"] = round(demand_samples_per_s, 3)
+    return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--small", action="store_true", help="reduced sizes (CPU test)")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    small = args.small or os.environ.get("HIACC_GPU_CHECK_SMALL", "") not in ("", "0")
+    sizes = SMALL if small else FULL
+    import jax
+
+    t_start = time.perf_counter()
+    summary = {
+        "device": f"{jax.devices()[0].device_kind} ({jax.default_backend()})",
+        "jax": jax.__version__,
+        "small": small,
+        "loadavg_before": list(os.getloadavg()),
+    }
+    with tempfile.TemporaryDirectory(prefix="gpu_check-") as tmp:
+        tmp = Path(tmp)
+        summary["query"] = query(sizes, tmp)
+        summary["train"] = train(sizes, small, tmp)
+        b3 = [v["samples_per_s"] for k, v in summary["train"].items()
+              if k.startswith(f"batch{sizes['train_batches'][0]}_")]
+        summary["loader"] = loader(sizes, max(b3), tmp)
+    summary["total_s"] = round(time.perf_counter() - t_start, 1)
+    summary["loadavg_after"] = list(os.getloadavg())
+    text = json.dumps(summary)
+    if args.json:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    print(text, flush=True)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
