@@ -42,6 +42,7 @@ FULL = {
     "loader_items": 48,
     "sat_side": 512,
     "grd_hw": (256, 1024),
+    "timeout_s": {"query": 300, "train": 400},  # (the 8-minute budget on a GPU)
 }
 SMALL = {
     "query_batches": (1, 2),
@@ -53,6 +54,7 @@ SMALL = {
     "loader_items": 6,
     "sat_side": 512,  # the loader always at full resolution (its cost is the point)
     "grd_hw": (256, 1024),
+    "timeout_s": {"query": 1500, "train": 1500},  # (a loaded 2-core CPU)
 }
 
 
@@ -71,7 +73,8 @@ def query(sizes: dict, out_dir: Path) -> dict:
     path = out_dir / "query.json"
     batches = ",".join(str(b) for b in sizes["query_batches"])
     cmd = [sys.executable, str(HERE / "bench_query.py"), "--batches", batches]
-    _run_json(cmd + sizes["query_sizes"] + ["--json", str(path)], "query benchmark", 300)
+    cmd += sizes["query_sizes"] + ["--json", str(path)]
+    _run_json(cmd, "query benchmark", sizes["timeout_s"]["query"])
     rows = json.loads(path.read_text())["rows"]
     return {
         str(r["batch"]): {k: r[k] for k in ("query_median_s", "per_query_s", "queries_per_s")}
@@ -84,7 +87,8 @@ def train(sizes: dict, small: bool, out_dir: Path) -> dict:
     cmd = [sys.executable, str(HERE / "bench_train.py"), "--remat", "off", "--json", str(path)]
     cmd += ["--batches", ",".join(str(b) for b in sizes["train_batches"])]
     cmd += ["--steps", str(sizes["train_steps"])] + (["--small"] if small else [])
-    _run_json(cmd, "training benchmark", 400)  # (no reference here: HIACC_REF_* dropped)
+    # (no reference timing here: _run_json drops HIACC_REF_*)
+    _run_json(cmd, "training benchmark", sizes["timeout_s"]["train"])
     summary = json.loads(path.read_text())
     out = {}
     for r in summary["rows"]:
