@@ -148,7 +148,8 @@ def run(batches, steps: int, small: bool, dtypes=("float32", "bfloat16"), remats
             if ref is None:
                 break
             ours = next(
-                r for r in rows
+                r
+                for r in rows
                 if r["batch"] == batch and r["compute_dtype"] == "float32" and not r["remat"]
             )
             refs[str(batch)] = {

@@ -63,8 +63,10 @@ def _run_json(cmd: list[str], what: str, timeout: float) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("HIACC_REF_")}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
     if proc.returncode != 0:
-        raise SystemExit(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n"
-                         f"{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
+        raise SystemExit(
+            f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n"
+            f"{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
+        )
     print(f"[gpu_check] {what}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -163,8 +165,11 @@ def main(argv=None) -> dict:
         tmp = Path(tmp)
         summary["query"] = query(sizes, tmp)
         summary["train"] = train(sizes, small, tmp)
-        b3 = [v["samples_per_s"] for k, v in summary["train"].items()
-              if k.startswith(f"batch{sizes['train_batches'][0]}_")]
+        b3 = [
+            v["samples_per_s"]
+            for k, v in summary["train"].items()
+            if k.startswith(f"batch{sizes['train_batches'][0]}_")
+        ]
         summary["loader"] = loader(sizes, max(b3), tmp)
     summary["total_s"] = round(time.perf_counter() - t_start, 1)
     summary["loadavg_after"] = list(os.getloadavg())

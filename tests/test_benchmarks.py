@@ -22,11 +22,19 @@ def _positive(x) -> bool:
 
 @pytest.mark.slow  # compiles the query and two training steps (minutes on 2 cores)
 def test_gpu_check_small_prints_one_json_summary(tmp_path):
-    env = {**os.environ, "PYTHON": sys.executable, "HIACC_GPU_CHECK_SMALL": "1",
-           "JAX_PLATFORMS": "cpu"}
+    env = {
+        **os.environ,
+        "PYTHON": sys.executable,
+        "HIACC_GPU_CHECK_SMALL": "1",
+        "JAX_PLATFORMS": "cpu",
+    }
     proc = subprocess.run(
         ["bash", str(REPO / "benchmarks" / "gpu_check.sh"), "--json", str(tmp_path / "s.json")],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=3000,
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=3000,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -89,9 +89,7 @@ def _free_port() -> int:
 
 
 def _env() -> dict:
-    env = {
-        k: v for k, v in os.environ.items() if k.lower() not in ("http_proxy", "https_proxy")
-    }
+    env = {k: v for k, v in os.environ.items() if k.lower() not in ("http_proxy", "https_proxy")}
     env.update(
         JAX_PLATFORMS="cpu",
         XLA_FLAGS="--xla_force_host_platform_device_count=1",
@@ -104,9 +102,22 @@ def _launch(world: Path, run_dir: Path, out: Path, n_proc: int) -> list[dict]:
     port = _free_port()
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", _WORKER, str(world), str(run_dir), f"{out}-{i}.npz",
-             str(n_proc), str(i), str(port)],
-            cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            [
+                sys.executable,
+                "-c",
+                _WORKER,
+                str(world),
+                str(run_dir),
+                f"{out}-{i}.npz",
+                str(n_proc),
+                str(i),
+                str(port),
+            ],
+            cwd=REPO,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
         for i in range(n_proc)
     ]
@@ -132,7 +143,10 @@ def test_two_processes_train_like_one(tmp_path):
     # 10 frames: 6 in the training list, of which the validation carve leaves 2 or more
     # (1 step of the global batch 2 per epoch, 2 epochs)
     syn.write_dataset(
-        world, frames=10, seed=5, frames_per_drive=3,
+        world,
+        frames=10,
+        seed=5,
+        frames_per_drive=3,
         town=TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0)),
     )
     multi = _launch(world, tmp_path / "run2", tmp_path / "p2", 2)
@@ -160,4 +174,3 @@ def test_two_processes_train_like_one(tmp_path):
     lines = [json.loads(x) for x in (run / "train_log.jsonl").read_text().splitlines()]
     steps = [x["step"] for x in lines if "loss" in x]
     assert steps == sorted(set(steps)) and len(steps) == multi[0]["step"]
-
