@@ -98,9 +98,9 @@ def _env() -> dict:
     return env
 
 
-def _launch(world: Path, run_dir: Path, out: Path, n_proc: int) -> list[dict]:
+def _start(world: Path, run_dir: Path, out: Path, n_proc: int) -> list:
     port = _free_port()
-    procs = [
+    return [
         subprocess.Popen(
             [
                 sys.executable,
@@ -121,14 +121,18 @@ def _launch(world: Path, run_dir: Path, out: Path, n_proc: int) -> list[dict]:
         )
         for i in range(n_proc)
     ]
+
+
+def _wait(procs: list, out: Path) -> list[dict]:
     logs = []
     try:
         for p in procs:
-            logs.append(p.communicate(timeout=1200)[0])
+            logs.append(p.communicate(timeout=1800)[0])
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
+    n_proc = len(procs)
     for i, (p, log) in enumerate(zip(procs, logs, strict=True)):
         assert p.returncode == 0, f"process {i} of {n_proc} failed:\n{log[-6000:]}"
     return [json.loads(Path(f"{out}-{i}.npz.json").read_text()) for i in range(n_proc)]
@@ -149,8 +153,16 @@ def test_two_processes_train_like_one(tmp_path):
         frames_per_drive=3,
         town=TownConfig(side_m=80.0, margin_m=52.0, road_spacing_m=(35.0, 50.0)),
     )
-    multi = _launch(world, tmp_path / "run2", tmp_path / "p2", 2)
-    single = _launch(world, tmp_path / "run1", tmp_path / "p1", 1)
+    # the 2-process run and the 1-process one side by side (3 processes)
+    multi_procs = _start(world, tmp_path / "run2", tmp_path / "p2", 2)
+    single_procs = _start(world, tmp_path / "run1", tmp_path / "p1", 1)
+    try:
+        multi = _wait(multi_procs, tmp_path / "p2")
+        single = _wait(single_procs, tmp_path / "p1")
+    finally:
+        for p in multi_procs + single_procs:
+            if p.poll() is None:
+                p.kill()
 
     for info in multi:
         assert info["devices"] == 2 and info["step"] == info["restored_step"] >= 2
