@@ -25,7 +25,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 #: |a - b| <= ATOL + RTOL |b| for every parameter after the run (float32; the 2-process gradient
-#: is the all-reduced sum of 2 per-device halves, the 1-process one a single reduction).
+#: is the all-reduced sum of 2 per-device halves, the 1-process one a single reduction). Adam's
+#: eps is 1 here: with the default 1e-8 its update m / sqrt(v) turns the summation-order noise
+#: of near-zero gradients into +-lr steps (measured with eps 1e-8: losses equal to 1.2e-5, but
+#: 9 % of the parameter entries off by up to 1.8e-3 = 1.8 lr after 2 steps).
 RTOL, ATOL = 1e-4, 1e-6
 
 _WORKER = textwrap.dedent(
@@ -53,7 +56,7 @@ _WORKER = textwrap.dedent(
     data = DataConfig(root=world, sat_side_px=64, grd_hw=(32, 128), num_workers=0)
     cfg = TrainConfig(
         batch_size=2, epochs=2, learning_rate=1e-3, val_fraction=0.3, eval_batch_size=2,
-        log_every_steps=1, checkpoint_every_steps=1, keep_checkpoints=3, seed=3,
+        log_every_steps=1, checkpoint_every_steps=1, keep_checkpoints=3, seed=3, eps=1.0,
     )
     mesh = parallel.make_mesh()
     assert mesh.devices.size == n_proc, mesh
