@@ -76,8 +76,8 @@ def test_bf16_features_poses_and_loss_agree_with_float32():
 def test_bf16_training_step_moves_every_parameter_and_stays_float32():
     """One bf16 step moves every parameter that float32's gradient reaches on this batch (a
     parameter whose float32 gradient is exactly 0 here, e.g. a confidence head of a level whose
-    projections all fall out of view on random intrinsics, cannot move in either); there are
-    such reached parameters in every U-Net layer; params and Adam state stay float32."""
+    projections all fall out of view on random intrinsics, cannot move in either); every
+    convolution but the confidence heads is reached; params and Adam state stay float32."""
     cfg = TrainConfig(batch_size=2, learning_rate=1e-3)
     batch = {k: jnp.asarray(v) for k, v in _batch(1).items()}
     state = tr.init_train_state(BF16, cfg)
@@ -94,7 +94,7 @@ def test_bf16_training_step_moves_every_parameter_and_stays_float32():
     state, m = step(state, batch)
     assert int(m["nonfinite"]) == 0 and np.isfinite(float(m["loss"]))
     after = jax.tree.map(np.asarray, state.params)
-    reached = 0
+    unreached = []
     for (path, a), b, g in zip(
         jax.tree_util.tree_flatten_with_path(after)[0],
         jax.tree.leaves(before),
@@ -103,10 +103,11 @@ def test_bf16_training_step_moves_every_parameter_and_stays_float32():
     ):
         assert a.dtype == np.float32, path
         if np.any(g != 0):
-            reached += 1
             assert np.any(a != b), f"parameter {jax.tree_util.keystr(path)} did not move"
-    n_leaves = len(jax.tree.leaves(after))
-    assert reached >= n_leaves - 4, (reached, n_leaves)  # at most the 4 confidence heads idle
+        else:
+            unreached.append(jax.tree_util.keystr(path))
+    # every convolution but the confidence heads is reached
+    assert all("conf" in name for name in unreached), unreached
     for leaf in jax.tree.leaves(state.opt_state):
         if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
             assert jnp.asarray(leaf).dtype == jnp.float32
