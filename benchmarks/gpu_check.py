@@ -124,7 +124,7 @@ def loader(sizes: dict, demand_samples_per_s: float, out_dir: Path) -> dict:
     )
     write_s = time.perf_counter() - t0
     data = DataConfig(root=str(world), sat_side_px=sizes["sat_side"], grd_hw=sizes["grd_hw"])
-    cfg = TrainConfig(batch_size=1, val_fraction=0.0)
+    cfg = TrainConfig(batch_size=1)  # (the default validation carve: its train part is timed)
     train_ds, _ = training_datasets(ModelConfig(), data, cfg, out_dir / "splits")
     n = len(train_ds)
     out = {"world_frames": sizes["loader_frames"], "train_items": n, "write_world_s": write_s}
