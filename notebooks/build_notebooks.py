@@ -189,7 +189,7 @@ def build_beyond() -> nbformat.NotebookNode:
             '    "variants": None,  # None = every variant of the family\n',
             '    "variants": None,  # None = every variant of the family\n'
             '    "seeds": [0, 1],  # training seeds: every number is the mean ± spread over them\n',
-        ).replace("500 steps per variant", "500 steps per variant and seed")
+        ).replace("500 steps per variant", "500 steps per variant, seed")
     )
     params.metadata["tags"] = ["parameters"]
     nb.cells = [
