@@ -307,10 +307,24 @@ def run_seeds(
     return out
 
 
-def seed_tables(records: list[dict], splits=("Test1", "Test2")) -> str:
-    """The markdown tables (one per split) of :func:`hiacc_jax.eval.ablation_tables.seed_rows`,
-    each headed with its split, the seeds and the training steps."""
+def record_splits(records: list[dict]) -> list[str]:
+    """The splits every record was evaluated on, in the first record's order (the runs'
+    ``eval.splits``: a run evaluated on test1 only has no Test2 row)."""
+    if not records:
+        raise ValueError("no records")
+    names = [s for s in records[0]["summaries"] if all(s in r["summaries"] for r in records)]
+    if not names:
+        raise ValueError("the records share no evaluated split")
+    return names
+
+
+def seed_tables(records: list[dict], splits=None) -> str:
+    """The markdown tables (one per split; default :func:`record_splits`) of
+    :func:`hiacc_jax.eval.ablation_tables.seed_rows`, each headed with its split, the seeds and
+    the training steps."""
     from hiacc_jax.eval import ablation_tables as tables
+
+    splits = record_splits(records) if splits is None else splits
 
     seeds = sorted({r["seed"] for r in records})
     steps = sorted({r.get("steps", 0) for r in records})
@@ -397,6 +411,7 @@ __all__ = [
     "run_retrieval",
     "run_seeds",
     "run_variant",
+    "record_splits",
     "seed_tables",
     "variant_run_dir",
 ]

@@ -140,7 +140,7 @@ BEYOND = (
 )
 
 BEYOND_RUN_CELL = """\
-from experiments.ablations import run_seeds, seed_tables
+from experiments.ablations import record_splits, run_seeds, seed_tables
 from hiacc_jax.eval import ablation_tables as tables
 
 records = run_seeds(
@@ -165,7 +165,7 @@ data = "KITTI" if PARAMS["data_root"] else "the synthetic world"
 display(Markdown(f"**{FAMILY}: {data}, scale {PARAMS['scale']}{note}**"))
 display(Markdown(seed_tables(records)))
 print("ABLATION TABLE", FAMILY)
-for split in ("Test1", "Test2"):
+for split in record_splits(records):
     print(split)
     print(tables.format_rows(tables.seed_rows(records, split), style="text"))"""
 

@@ -187,3 +187,14 @@ def test_every_ablation_variant_has_the_papers_row():
     paper = PAPER_KITTI_TEST1["projection"]
     nn, ours = paper["g2sp_learned"], paper["s2gp_homography"]
     assert nn[0] < ours[0] and nn[6] > ours[6]
+
+
+def test_seed_tables_take_the_splits_every_run_was_evaluated_on():
+    from experiments import ablations
+
+    a = {"summaries": {"Test1": {}, "Test2": {}}}
+    b = {"summaries": {"Test1": {}}}
+    assert ablations.record_splits([a, a]) == ["Test1", "Test2"]
+    assert ablations.record_splits([a, b]) == ["Test1"]
+    with pytest.raises(ValueError, match="share no evaluated split"):
+        ablations.record_splits([{"summaries": {"Test2": {}}}, b])
