@@ -73,6 +73,7 @@ def test_bf16_features_poses_and_loss_agree_with_float32():
     np.testing.assert_allclose(float(l16), float(l32), rtol=LOSS_RTOL)
 
 
+@pytest.mark.slow  # ~40 s (compiles a bf16 and a float32 training step)
 def test_bf16_training_step_moves_every_parameter_and_stays_float32():
     """One bf16 step moves every parameter that float32's gradient reaches on this batch (a
     parameter whose float32 gradient is exactly 0 here, e.g. a confidence head of a level whose

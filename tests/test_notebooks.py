@@ -87,7 +87,15 @@ def _check(nb, family: str):
     assert any(_outputs(nb, "image/png")), f"{family}: no plot"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+# The beyond family's notebook (two seeds, four variants, dense-search evaluation: ~60 s) runs
+# with the slow tests; the others in the default suite.
+UNTRAINED = [
+    pytest.param(p, marks=pytest.mark.slow) if p.stem == "ablation_beyond" else p
+    for p in NOTEBOOKS
+]
+
+
+@pytest.mark.parametrize("path", UNTRAINED, ids=lambda p: p.stem)
 def test_notebook_runs_untrained_tiny(path, shared, monkeypatch):
     nb = _execute(path, shared, False, monkeypatch)
     _check(nb, path.stem[len("ablation_") :])

@@ -253,6 +253,7 @@ def tiny_world_ortho(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # ~30 s: the whole command on a tiny world
 def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     import json
 
