@@ -176,31 +176,44 @@ fig = tables.plot_family(tables.ablation_rows(first, PARAMS["split"], with_prior
 fig"""
 
 
-def build_beyond() -> nbformat.NotebookNode:
-    title, text = BEYOND
+def _stable_ids(nb: nbformat.NotebookNode, name: str) -> nbformat.NotebookNode:
+    """Cell ids from the notebook's name and the cell's index, so that rebuilding a notebook
+    changes only what its cells say (nbformat's default ids are random)."""
+    for i, cell in enumerate(nb.cells):
+        cell["id"] = f"{name}-{i}"
+    return nb
+
+
+def _notebook(name: str, title: str, text: str, params_source: str, family: str,
+              cells: list[str]) -> nbformat.NotebookNode:
+    """An ablation notebook: title and text, the tagged parameters cell, the family line, then
+    ``cells``; cell ids from ``name`` (:func:`_stable_ids`)."""
     nb = new_notebook()
     nb.metadata["kernelspec"] = {
         "name": "python3",
         "display_name": "Python 3",
         "language": "python",
     }
-    params = new_code_cell(
-        PARAMS_CELL.replace(
-            '    "variants": None,  # None = every variant of the family\n',
-            '    "variants": None,  # None = every variant of the family\n'
-            '    "seeds": [0, 1],  # training seeds: every number is the mean ± spread over them\n',
-        ).replace("500 steps per variant", "500 steps per variant, seed")
-    )
+    params = new_code_cell(params_source)
     params.metadata["tags"] = ["parameters"]
     nb.cells = [
         new_markdown_cell(f"# Ablation: {title}\n\n{text}"),
         params,
-        new_code_cell('FAMILY = "beyond"\n%matplotlib inline'),
-        new_code_cell(BEYOND_RUN_CELL),
-        new_code_cell(BEYOND_TABLE_CELL),
-        new_code_cell(BEYOND_PLOT_CELL),
+        new_code_cell(f'FAMILY = "{family}"\n%matplotlib inline'),
+        *(new_code_cell(c) for c in cells),
     ]
-    return _stable_ids(nb, "ablation-beyond")
+    return _stable_ids(nb, name)
+
+
+def build_beyond() -> nbformat.NotebookNode:
+    title, text = BEYOND
+    params = PARAMS_CELL.replace(
+        '    "variants": None,  # None = every variant of the family\n',
+        '    "variants": None,  # None = every variant of the family\n'
+        '    "seeds": [0, 1],  # training seeds: every number is the mean ± spread over them\n',
+    ).replace("500 steps per variant", "500 steps per variant, seed")
+    return _notebook("ablation-beyond", title, text, params, "beyond",
+                     [BEYOND_RUN_CELL, BEYOND_TABLE_CELL, BEYOND_PLOT_CELL])
 
 
 RETRIEVAL = (
@@ -229,61 +242,20 @@ for r in records:
     print(r["name"], "->", r["run_dir"], "(reused)" if r["reused"] else "")"""
 
 
-def _stable_ids(nb: nbformat.NotebookNode, name: str) -> nbformat.NotebookNode:
-    """Cell ids from the notebook's name and the cell's index, so that rebuilding a notebook
-    changes only what its cells say (nbformat's default ids are random)."""
-    for i, cell in enumerate(nb.cells):
-        cell["id"] = f"{name}-{i}"
-    return nb
-
-
 def build_retrieval() -> nbformat.NotebookNode:
     title, text = RETRIEVAL
-    nb = new_notebook()
-    nb.metadata["kernelspec"] = {
-        "name": "python3",
-        "display_name": "Python 3",
-        "language": "python",
-    }
-    params = new_code_cell(
-        PARAMS_CELL.replace(
-            '    "variants": None,  # None = every variant of the family\n',
-            '    "grids": [4],  # candidate grids, e.g. [4, 5, 6, 7]\n',
-        )
+    params = PARAMS_CELL.replace(
+        '    "variants": None,  # None = every variant of the family\n',
+        '    "grids": [4],  # candidate grids, e.g. [4, 5, 6, 7]\n',
     )
-    params.metadata["tags"] = ["parameters"]
-    nb.cells = [
-        new_markdown_cell(f"# Ablation: {title}\n\n{text}"),
-        params,
-        new_code_cell('FAMILY = "retrieval"\n%matplotlib inline'),
-        new_code_cell(RETRIEVAL_RUN_CELL),
-        new_code_cell(TABLE_CELL),
-        new_code_cell(PAPER_CELL),
-        new_code_cell(PLOT_CELL),
-    ]
-    return _stable_ids(nb, "ablation-retrieval")
+    return _notebook("ablation-retrieval", title, text, params, "retrieval",
+                     [RETRIEVAL_RUN_CELL, TABLE_CELL, PAPER_CELL, PLOT_CELL])
 
 
 def build(family: str) -> nbformat.NotebookNode:
     title, text = FAMILIES[family]
-    nb = new_notebook()
-    nb.metadata["kernelspec"] = {
-        "name": "python3",
-        "display_name": "Python 3",
-        "language": "python",
-    }
-    params = new_code_cell(PARAMS_CELL)
-    params.metadata["tags"] = ["parameters"]
-    nb.cells = [
-        new_markdown_cell(f"# Ablation: {title}\n\n{text}"),
-        params,
-        new_code_cell(f'FAMILY = "{family}"\n%matplotlib inline'),
-        new_code_cell(RUN_CELL),
-        new_code_cell(TABLE_CELL),
-        new_code_cell(PAPER_CELL),
-        new_code_cell(PLOT_CELL),
-    ]
-    return _stable_ids(nb, f"ablation-{family}")
+    return _notebook(f"ablation-{family}", title, text, PARAMS_CELL, family,
+                     [RUN_CELL, TABLE_CELL, PAPER_CELL, PLOT_CELL])
 
 
 def main() -> None:
