@@ -488,6 +488,18 @@ def _train_loop(
             latest.delete(int(state.step))  # the same state, now recorded as validated
         save_latest(validated=True)
 
+    def result(stopped: str, seconds: float) -> TrainResult:
+        return TrainResult(
+            state=state,
+            run_dir=run,
+            steps_per_epoch=steps_per_epoch,
+            best_val_loss=best_val,
+            best_step=best_step,
+            history=history,
+            stopped=stopped,
+            train_seconds=seconds,
+        )
+
     if step >= total and validated_at_start:
         # Nothing to add (a resume at or past its target): no validation is redone and no
         # record appended.
@@ -497,16 +509,7 @@ def _train_loop(
             f"training: nothing to do, the run is at step {step} of {total} "
             "(raise train.max_steps or train.epochs to continue it)"
         )
-        return TrainResult(
-            state=state,
-            run_dir=run,
-            steps_per_epoch=steps_per_epoch,
-            best_val_loss=best_val,
-            best_step=best_step,
-            history=history,
-            stopped="nothing_to_do",
-            train_seconds=0.0,
-        )
+        return result("nothing_to_do", 0.0)
     every = f"every {cfg.val_every_epochs} epochs" if cfg.val_every_epochs > 1 else "every epoch"
     echo(
         f"training: steps {step}..{total} of {total} ({steps_per_epoch} steps per epoch of "
@@ -613,16 +616,7 @@ def _train_loop(
     finally:
         if bar is not None:
             bar.close()
-    return TrainResult(
-        state=state,
-        run_dir=run,
-        steps_per_epoch=steps_per_epoch,
-        best_val_loss=best_val,
-        best_step=best_step,
-        history=history,
-        stopped=stopped,
-        train_seconds=time.perf_counter() - t_start,
-    )
+    return result(stopped, time.perf_counter() - t_start)
 
 
 def train_ford(
