@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from hiacc_jax import search
-from hiacc_jax.config import LOSS_FORMS, LMConfig
+from hiacc_jax.config import LOSS_FORMS, LMConfig, check_numeric_fields
 from hiacc_jax.pose import Pose, PoseScale
 
 
@@ -101,13 +101,18 @@ class DenseLoss:
     subpixel: int = 1
 
     def __post_init__(self):
-        if not self.weight > 0 or not self.temperature > 0:
-            raise ValueError(
-                f"DenseLoss needs weight > 0 and temperature > 0, got {self.weight}, "
-                f"{self.temperature}"
-            )
-        if self.sigma_m < 0 or self.sigma_deg < 0:
-            raise ValueError(f"DenseLoss sigmas must be >= 0, got {self.sigma_m}, {self.sigma_deg}")
+        check_numeric_fields(
+            self,
+            {
+                "weight": "(0, inf)",
+                "temperature": "(0, inf)",
+                "sigma_m": "[0, inf)",
+                "sigma_deg": "[0, inf)",
+                "level": "[0, inf)",
+                "heading_step_deg": "(0, inf)",
+                "subpixel": "[1, inf)",
+            },
+        )
 
     @classmethod
     def from_train(cls, cfg) -> DenseLoss | None:

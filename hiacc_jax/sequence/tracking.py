@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from hiacc_jax import constants
+from hiacc_jax.config import check_numeric_fields
 from hiacc_jax.data.satellite_tiles import (
     MERCATOR_TO_GROUND_AT_BENCHMARK,
     TILE_PIXEL_MERCATOR_M,
@@ -126,21 +127,23 @@ class TrackerConfig:
     kappa: float = 1.0
 
     def __post_init__(self):
-        for name in ("n_sigma", "lost_sigma_m", "kappa"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"TrackerConfig.{name} must be finite and > 0, got {v}")
+        check_numeric_fields(
+            self,
+            {
+                "n_sigma": "(0, inf)",
+                "lost_sigma_m": "(0, inf)",
+                "kappa": "(0, inf)",
+                "lost_after": "[1, inf)",
+                "max_ambiguity": "[0, 1]",
+                "min_valid_fraction": "[0, 1]",
+            },
+        )
+        if not isinstance(self.lost_after, int):
+            raise ValueError(f"TrackerConfig.lost_after must be an int >= 1, got {self.lost_after}")
         for name in ("shift_levels_m", "rotation_levels_deg"):
             v = tuple(getattr(self, name))
             if not v or any(not (math.isfinite(x) and x > 0) for x in v) or list(v) != sorted(v):
                 raise ValueError(f"TrackerConfig.{name} must be increasing and > 0, got {v}")
-        if not (isinstance(self.lost_after, int) and self.lost_after >= 1):
-            raise ValueError(f"TrackerConfig.lost_after must be an int >= 1, got {self.lost_after}")
-        if not 0 <= self.max_ambiguity <= 1 or not 0 <= self.min_valid_fraction <= 1:
-            raise ValueError(
-                "TrackerConfig.max_ambiguity and min_valid_fraction must be in [0, 1], got "
-                f"{self.max_ambiguity}, {self.min_valid_fraction}"
-            )
 
 
 def covariance_in_tile_frame(P_world, heading_rad: float) -> np.ndarray:
