@@ -334,15 +334,20 @@ def run_checkpoint(run_dir: Path, which: str):
             f"best checkpoint, step {step}" if step is not None
             else "no best/: its latest checkpoint"
         )
-    steps = [int(p.name) for p in (run_dir / "checkpoints").glob("*") if p.name.isdigit()]
-    return params, f"latest checkpoint, step {max(steps) if steps else '?'}"
+    step = _newest_step(run_dir / "checkpoints")
+    return params, f"latest checkpoint, step {'?' if step is None else step}"
+
+
+def _newest_step(folder: Path) -> int | None:
+    """The newest of orbax's step folders ``<folder>/<step>``; None when there is none."""
+    steps = [int(p.name) for p in folder.glob("*") if p.name.isdigit()]
+    return max(steps) if steps else None
 
 
 def best_step_of(run_dir: Path) -> int | None:
     """The step of a run's best checkpoint (``best/<step>``, orbax's step folders); None when
     ``best/`` holds none (:func:`hiacc_jax.checkpoints.load_run_params` then reads the latest)."""
-    steps = [int(p.name) for p in (run_dir / "best").glob("*") if p.name.isdigit()]
-    return max(steps) if steps else None
+    return _newest_step(run_dir / "best")
 
 
 def print_run_dir(run_dir: Path, resume: bool) -> None:
