@@ -588,7 +588,6 @@ class TrainConfig:
             "keep_checkpoints",
             "eval_batch_size",
             "log_every_steps",
-            "val_every_epochs",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -607,13 +606,14 @@ class TrainConfig:
             return self.learning_rate * 0.5 * (1.0 + math.cos(math.pi * min(epoch, n) / n))
         return self.learning_rate
 
-    def run_epochs(self, steps_per_epoch: int) -> int:
-        """The epochs a run takes (the last may be partial): ``epochs``, or fewer with
-        ``max_steps``."""
+    def run_steps(self, steps_per_epoch: int) -> int:
+        """The steps a run takes in all: ``epochs`` of them, or fewer with ``max_steps``."""
         total = self.epochs * steps_per_epoch
-        if self.max_steps:
-            total = min(total, self.max_steps)
-        return -(-total // steps_per_epoch)
+        return min(total, self.max_steps) if self.max_steps else total
+
+    def run_epochs(self, steps_per_epoch: int) -> int:
+        """The epochs a run takes (the last may be partial)."""
+        return -(-self.run_steps(steps_per_epoch) // steps_per_epoch)
 
 
 def to_dict(obj) -> Any:

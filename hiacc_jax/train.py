@@ -399,9 +399,7 @@ def _train_loop(
     steps_per_epoch = len(train_ds) // cfg.batch_size
     if steps_per_epoch < 1:
         raise ValueError(f"{len(train_ds)} training samples < batch_size {cfg.batch_size}")
-    total = cfg.epochs * steps_per_epoch
-    if cfg.max_steps:
-        total = min(total, cfg.max_steps)
+    total = cfg.run_steps(steps_per_epoch)
     n_epochs = cfg.run_epochs(steps_per_epoch)  # (the cosine schedule's length)
 
     def validation_point(s: int) -> bool:
