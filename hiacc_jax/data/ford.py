@@ -83,6 +83,7 @@ from hiacc_jax.data.ford_layout import (
     read_pose_file,
     sat_tile_path,
 )
+from hiacc_jax.data.image_warp import warp_affine
 from hiacc_jax.data.kitti import resize_ground, scale_intrinsics
 from hiacc_jax.data.kitti_layout import read_png_rgb
 from hiacc_jax.mercator import latlon_to_world_pixel, web_mercator_meters_per_pixel
@@ -367,13 +368,12 @@ class FordMultiAV:
         spath = self.sat_path(index)
         tile = read_png_rgb(spath, "satellite tile").astype(np.float32) / np.float32(255.0)
         M = self.sat_affine(index, tile.shape[:2], pose)
-        sat = cv2.warpAffine(
+        sat = warp_affine(
             tile,
             M,
             (self.sat_side_px, self.sat_side_px),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=(0.0, 0.0, 0.0),
+            border_mode=cv2.BORDER_CONSTANT,
+            border_value=(0.0, 0.0, 0.0),
         )
         psi = yaw_from_body_quat(unit_quat(fr.q_body_world_wxyz, self.describe(index)))
         yaw_kitti = math.atan2(math.cos(psi), math.sin(psi))  # pi/2 - psi, wrapped

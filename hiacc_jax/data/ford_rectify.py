@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from hiacc_jax.constants import CAMERA_HEIGHT_M
+from hiacc_jax.data.image_warp import warp_perspective
 
 #: Below this horizontal norm of the optical axis (|cos pitch|) the camera looks (nearly)
 #: straight up or down and has no heading to keep.
@@ -133,16 +134,11 @@ def rectify_image(image: np.ndarray, H: np.ndarray, out_hw: Sequence[int] | None
         raise ValueError(f"image must be (h, w, C), got shape {img.shape}")
     oh, ow = (img.shape[0], img.shape[1]) if out_hw is None else (int(out_hw[0]), int(out_hw[1]))
     H = np.asarray(H, np.float64)
-    flags = cv2.INTER_LINEAR
-    out = cv2.warpPerspective(
-        img, H, (ow, oh), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-    )
+    out = warp_perspective(img, H, (ow, oh), border_mode=cv2.BORDER_CONSTANT, border_value=0)
     if out.ndim == 2:
         out = out[..., None]
     ones = np.ones(img.shape[:2], np.float32)
-    cover = cv2.warpPerspective(
-        ones, H, (ow, oh), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-    )
+    cover = warp_perspective(ones, H, (ow, oh), border_mode=cv2.BORDER_CONSTANT, border_value=0)
     return out, cover > 0.999
 
 

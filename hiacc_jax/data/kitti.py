@@ -48,6 +48,7 @@ import numpy as np
 
 from hiacc_jax import constants
 from hiacc_jax.data.errors import CorruptFileError, DataError
+from hiacc_jax.data.image_warp import affine_source_maps, warp_affine
 from hiacc_jax.data.kitti_layout import (
     OXTS_YAW_INDEX,
     FramePaths,
@@ -135,22 +136,16 @@ def _warp(
     """
     height, width = image.shape[:2]
     inverse = cv2.invertAffineTransform(forward)
-    flags = interpolation | cv2.WARP_INVERSE_MAP
     if not pil_border:
-        return cv2.warpAffine(
-            image,
-            inverse,
-            (width, height),
-            flags=flags,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0,
+        return warp_affine(
+            image, inverse, (width, height), interpolation=interpolation,
+            border_mode=cv2.BORDER_CONSTANT, border_value=0,
         )
-    out = cv2.warpAffine(
-        image, inverse, (width, height), flags=flags, borderMode=cv2.BORDER_REPLICATE
+    out = warp_affine(
+        image, inverse, (width, height), interpolation=interpolation,
+        border_mode=cv2.BORDER_REPLICATE,
     )
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    src_u = inverse[0, 0] * u + inverse[0, 1] * v + inverse[0, 2]
-    src_v = inverse[1, 0] * u + inverse[1, 1] * v + inverse[1, 2]
+    src_u, src_v = affine_source_maps(inverse, (width, height))
     outside = (src_u < -0.5) | (src_u >= width - 0.5) | (src_v < -0.5) | (src_v >= height - 0.5)
     out[outside] = 0
     return out
