@@ -324,30 +324,14 @@ def params_to_evaluate(exp, *, weights=None, run_dir=None, untrained=False, out=
 
 def run_checkpoint(run_dir: Path, which: str):
     """``(params, description)`` of a run's ``"best"`` or ``"latest"`` checkpoint
-    (``eval.checkpoint``), the description naming the step."""
+    (``eval.checkpoint``), the description naming the step that was read (after any fall-back
+    past a broken checkpoint, or from a missing ``best/`` to the latest)."""
     from hiacc_jax import checkpoints
 
-    params, _ = checkpoints.load_run_params(run_dir, which)
-    if which == "best":
-        step = best_step_of(run_dir)
-        return params, (
-            f"best checkpoint, step {step}" if step is not None
-            else "no best/: its latest checkpoint"
-        )
-    step = _newest_step(run_dir / "checkpoints")
-    return params, f"latest checkpoint, step {'?' if step is None else step}"
-
-
-def _newest_step(folder: Path) -> int | None:
-    """The newest of orbax's step folders ``<folder>/<step>``; None when there is none."""
-    steps = [int(p.name) for p in folder.glob("*") if p.name.isdigit()]
-    return max(steps) if steps else None
-
-
-def best_step_of(run_dir: Path) -> int | None:
-    """The step of a run's best checkpoint (``best/<step>``, orbax's step folders); None when
-    ``best/`` holds none (:func:`hiacc_jax.checkpoints.load_run_params` then reads the latest)."""
-    return _newest_step(run_dir / "best")
+    got = checkpoints.load_run_checkpoint(run_dir, which)
+    if which == "best" and got.source == "latest":
+        return got.params, f"no best/: its latest checkpoint, step {got.step}"
+    return got.params, f"{got.source} checkpoint, step {got.step}"
 
 
 def print_run_dir(run_dir: Path, resume: bool) -> None:
@@ -471,7 +455,6 @@ def run_cli(run_fn, argv: list[str] | None = None) -> int:
 __all__ = [
     "SYNTHETIC_NOTICE",
     "check_args_and_read_run",
-    "best_step_of",
     "run_checkpoint",
     "check_model_source",
     "config_overrides",

@@ -22,6 +22,7 @@ to it (barriers around the write), so all of them take the same decision.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -148,10 +149,31 @@ def restore_checkpoint(mngr, template: Any, step: int | None = None, *, quaranti
 
 
 def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[Any, dict]:
-    """Parameters of a run's ``"best"`` or ``"latest"`` checkpoint and the run's config dict.
+    """Parameters of a run's ``"best"`` or ``"latest"`` checkpoint and the run's config dict
+    (:func:`load_run_checkpoint` without the step it read)."""
+    got = load_run_checkpoint(run_dir, which)
+    return got.params, got.record
+
+
+@dataclasses.dataclass(frozen=True)
+class RunCheckpoint:
+    """What :func:`load_run_checkpoint` read: the parameters, the run's config dict, and which
+    checkpoint they came from (``source`` ``"best"`` or ``"latest"``, ``step``) — after any
+    fall-back, so a title built from it names the checkpoint really evaluated."""
+
+    params: Any
+    record: dict
+    source: str
+    step: int
+
+
+def load_run_checkpoint(run_dir: str | os.PathLike, which: str = "best") -> RunCheckpoint:
+    """The parameters of a run's ``"best"`` or ``"latest"`` checkpoint, with the step read.
 
     Only the ``params`` of the saved state are read (into the structure, dtypes and placement of
-    a freshly initialised model of the run's config); the optimizer state is not needed."""
+    a freshly initialised model of the run's config); the optimizer state is not needed. A broken
+    newest checkpoint is skipped for the next older one (with a warning); ``"best"`` with no
+    intact best checkpoint reads the latest one."""
     import orbax.checkpoint as ocp
 
     run = Path(run_dir)
@@ -178,10 +200,11 @@ def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[An
             s, args=ocp.args.Composite(state=restore, meta=ocp.args.JsonRestore())
         )
 
-    for mngr in [{"best": best, "latest": latest}[name] for name in order]:
+    for name in order:
+        mngr = {"best": best, "latest": latest}[name]
         got = _newest_intact(mngr, read(mngr), f"run {run} ({which!r})")
         if got is not None:
-            return got[1]["state"]["params"], record
+            return RunCheckpoint(got[1]["state"]["params"], record, name, int(got[0]))
     raise FileNotFoundError(f"{run}: no checkpoint under checkpoints/ or best/")
 
 
@@ -338,7 +361,9 @@ __all__ = [
     "LOG_FILE",
     "RUNTIME_KEYS",
     "BrokenCheckpointWarning",
+    "RunCheckpoint",
     "append_log",
+    "load_run_checkpoint",
     "load_run_params",
     "managers",
     "mark_resumed",

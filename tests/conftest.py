@@ -125,6 +125,8 @@ def checkout_entries(root: Path = REPO_ROOT) -> set[str]:
 
 
 def pytest_sessionstart(session):
+    if hasattr(session.config, "workerinput"):
+        return  # a pytest-xdist worker: the controller checks the whole session
     session.config._checkout_before = checkout_entries()
 
 

@@ -203,6 +203,15 @@ def test_resume_falls_back_past_a_broken_newest_checkpoint(data_cfg, full, tmp_p
     with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4"):
         params, _ = checkpoints.load_run_params(run, "latest")
     assert (run / "checkpoints" / "4").is_dir()  # loading never moves anything
+    from experiments.cli import run_checkpoint
+
+    with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4"):
+        got = checkpoints.load_run_checkpoint(run, "latest")
+    assert (got.source, got.step) == ("latest", 3)  # the step really read, not the newest folder
+    _assert_same(got.params, params)
+    with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4"):
+        _, title = run_checkpoint(run, "latest")
+    assert title == "latest checkpoint, step 3"
     from hiacc_jax.inference import Localizer
 
     with pytest.warns(checkpoints.BrokenCheckpointWarning, match=r"checkpoints/4"):

@@ -79,6 +79,7 @@ def test_gradient_norms(reference_training_run):
     assert checked >= 30
 
 
+@pytest.mark.slow  # a second full training forward and backward (~45 s on 2 cores)
 def test_gradient_norms_match_without_ynnpack_convolutions(reference_training_run, tmp_path):
     """Every gradient norm the dump holds to 1e-3, in a fresh process with YNNPACK's fusions
     off (XLA reads its flags once per process)."""

@@ -87,10 +87,13 @@ def _check(nb, family: str):
     assert any(_outputs(nb, "image/png")), f"{family}: no plot"
 
 
-# The beyond family's notebook (two seeds, four variants, dense-search evaluation: ~60 s) runs
-# with the slow tests; the others in the default suite.
+# Every notebook but the beyond one is built by the same family builder, so the default suite
+# executes two of them (the cheapest) and the retrieval one (its own builder); the others
+# (20-50 s each on 2 cores) and the beyond notebook (two seeds, four variants, dense-search
+# evaluation: ~60 s) run with the slow tests.
+DEFAULT_UNTRAINED = {"ablation_schedule", "ablation_orientation", "ablation_retrieval"}
 UNTRAINED = [
-    pytest.param(p, marks=pytest.mark.slow) if p.stem == "ablation_beyond" else p
+    p if p.stem in DEFAULT_UNTRAINED else pytest.param(p, marks=pytest.mark.slow)
     for p in NOTEBOOKS
 ]
 

@@ -14,8 +14,9 @@ depends only on those coordinates (measured: 0 of 200 calls differ, single-threa
 differs from OpenCV's float warps by at most 6e-5 (float32 maps: about 1e-5 pixel of coordinate
 rounding on a 512² tile; OpenCV's float warpAffine is within 2e-7 of exact bilinear, this within
 1e-5) and costs about twice their time (14 vs 7 ms for a 512² RGB tile). Images are uint8 or float32
-(OpenCV warps float64 through a 1/32-pixel table, so it is refused rather than silently coarse). uint8 images keep OpenCV's fixed-point warps, which
-are reproducible (measured the same way) and which the reference preset's parity is pinned to.
+(OpenCV warps float64 through a 1/32-pixel table, so it is refused rather than silently coarse).
+uint8 images keep OpenCV's fixed-point warps, which are reproducible (measured the same way) and
+which the reference preset's parity is pinned to.
 
 Conventions: ``src_from_dst`` maps output pixel ``(u, v)`` (integer = pixel centre) to the source
 pixel it samples; bilinear interpolation; outside the source the border rule of OpenCV applies.

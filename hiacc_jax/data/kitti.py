@@ -24,10 +24,12 @@ Presets:
   first rotation blacks out the tile's corners before the shifts); intrinsics from P_rect_02 scaled
   by their constants `W/1242`, `H/375` (`fx, cx` by the first, `fy, cy` by the second).
 * ``"default"`` composes the four steps into one bilinear warp of the float image (one
-  interpolation, no nearest-neighbour jitter, corners filled from the tile where it has content);
-  intrinsics scaled with the image's actual size, pixel-centre consistent:
-  `fx' = fx·sx`, `cx' = (cx + 0.5)·sx − 0.5` with `sx = W / W_image` (same for y); the image size
-  must equal the calibration's `S_rect_02` (otherwise P_rect_02 does not describe the image and
+  interpolation, no nearest-neighbour jitter, corners filled from the tile where it has content;
+  :func:`hiacc_jax.data.image_warp.warp_affine`, reproducible bit for bit, unlike OpenCV's float
+  ``warpAffine``, so two runs of one training command see the same batches); intrinsics scaled
+  with the image's actual size, pixel-centre consistent: `fx' = fx·sx`,
+  `cx' = (cx + 0.5)·sx − 0.5` with `sx = W / W_image` (same for y); the image size must equal the
+  calibration's `S_rect_02` (otherwise P_rect_02 does not describe the image and
   the reader raises).
 
 Both presets resize the ground image with OpenCV `INTER_AREA` when downscaling (the reference uses
