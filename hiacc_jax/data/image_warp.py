@@ -57,11 +57,24 @@ def _remap(image, map_u, map_v, interpolation, border_mode, border_value):
     )
 
 
-def affine_source_maps(src_from_dst: np.ndarray, out_wh: tuple[int, int]):
-    """(map_u, map_v) float64 (h, w): the source pixel each output pixel samples."""
+def _fixed_point(warp, img, M, out_wh, flags, border_mode, border_value):
+    """OpenCV's own warp of a uint8 image (fixed point: reproducible)."""
+    return warp(
+        img, M, (int(out_wh[0]), int(out_wh[1])), flags=flags, borderMode=border_mode,
+        borderValue=border_value,
+    )
+
+
+def _affine(src_from_dst) -> np.ndarray:
     A = np.asarray(src_from_dst, np.float64)
     if A.shape != (2, 3):
         raise ValueError(f"affine transform must be (2, 3), got {A.shape}")
+    return A
+
+
+def affine_source_maps(src_from_dst: np.ndarray, out_wh: tuple[int, int]):
+    """(map_u, map_v) float64 (h, w): the source pixel each output pixel samples."""
+    A = _affine(src_from_dst)
     u, v = _pixel_grid(out_wh)
     return A[0, 0] * u + A[0, 1] * v + A[0, 2], A[1, 0] * u + A[1, 1] * v + A[1, 2]
 
@@ -80,13 +93,10 @@ def warp_affine(
     img = np.asarray(image)
     _check_dtype(img)
     if img.dtype == np.uint8:
-        return cv2.warpAffine(
-            img,
-            np.asarray(src_from_dst, np.float64),
-            (int(out_wh[0]), int(out_wh[1])),
-            flags=interpolation | cv2.WARP_INVERSE_MAP,
-            borderMode=border_mode,
-            borderValue=border_value,
+        _pixel_grid(out_wh)  # (checks the size)
+        return _fixed_point(
+            cv2.warpAffine, img, _affine(src_from_dst), out_wh,
+            interpolation | cv2.WARP_INVERSE_MAP, border_mode, border_value,
         )
     map_u, map_v = affine_source_maps(src_from_dst, out_wh)
     return _remap(img, map_u, map_v, interpolation, border_mode, border_value)
@@ -108,17 +118,12 @@ def warp_perspective(
     if H.shape != (3, 3):
         raise ValueError(f"homography must be (3, 3), got {H.shape}")
     _check_dtype(img)
+    u, v = _pixel_grid(out_wh)  # (checks the size)
     if img.dtype == np.uint8:
-        return cv2.warpPerspective(
-            img,
-            H,
-            (int(out_wh[0]), int(out_wh[1])),
-            flags=interpolation,
-            borderMode=border_mode,
-            borderValue=border_value,
+        return _fixed_point(
+            cv2.warpPerspective, img, H, out_wh, interpolation, border_mode, border_value
         )
     Hi = np.linalg.inv(H)
-    u, v = _pixel_grid(out_wh)
     x = Hi[0, 0] * u + Hi[0, 1] * v + Hi[0, 2]
     y = Hi[1, 0] * u + Hi[1, 1] * v + Hi[1, 2]
     z = Hi[2, 0] * u + Hi[2, 1] * v + Hi[2, 2]
