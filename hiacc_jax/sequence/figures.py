@@ -9,6 +9,18 @@ from pathlib import Path
 import numpy as np
 
 
+def _save(fig, path, dpi: int) -> Path:
+    """Lay ``fig`` out, write it to ``path`` (PNG; folders made), close it; returns the path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def plot_drive(d, path: Path, mpp: float) -> Path:
     """Write the figure of ``d`` (a :class:`hiacc_jax.sequence.drive.DriveResult`) to ``path``
     (PNG); ``mpp``: the tiles' metres per pixel. Returns ``path``."""
@@ -59,11 +71,7 @@ def plot_drive(d, path: Path, mpp: float) -> Path:
     ax.set_title(f"{d.drive}: fused vs single-frame estimates")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_aspect("equal")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def plot_track_errors(drive: str, t_s, errors: dict, sigma: dict, path, warmup: int = 10):
@@ -95,12 +103,7 @@ def plot_track_errors(drive: str, t_s, errors: dict, sigma: dict, path, warmup: 
     axes[0].legend(fontsize=7, loc="upper right", ncol=2)
     axes[-1].set_xlabel("time (s)")
     axes[0].set_title(f"{drive}: errors in the true camera frame (lateral positive left)")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def plot_track_map(drive: str, map_rgb, extent_en, tracks: dict, path):
@@ -125,9 +128,4 @@ def plot_track_map(drive: str, map_rgb, extent_en, tracks: dict, path):
     ax.set_ylabel("north (m)")
     ax.set_title(f"{drive}: tracks over the map")
     ax.legend(fontsize=8, loc="upper right")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
