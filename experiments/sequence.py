@@ -281,27 +281,15 @@ def run(argv: list[str] | None = None) -> dict:
         f"{coverage['reinitialised']} re-initialisations",
         f"figures: {', '.join(figures)}",
     ]
-    if synthetic:
-        text.append(cli.SYNTHETIC_NOTICE.format(root=root))
-    report = "\n".join(text)
-    print(report, flush=True)
     record = {
-        "command": cli.command_line("experiments.sequence", argv),
-        "model": what,
-        "data_root": str(root),
-        "synthetic": synthetic,
-        "split": args.split,
         "summaries": rows,
         "coverage": coverage,
         "calibration": calib,
         "per_drive": sq.per_drive_record(drives),
         "kalman": kcfg.__dict__,
         "figures": figures,
-        "wall_s": round(time.perf_counter() - t0, 1),
     }
-    (out / "sequence_results.json").write_text(json.dumps(record, indent=1, default=float))
-    (out / "sequence_report.txt").write_text(report + "\n")
-    print(f"results in {out}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+    _write_results(out, "sequence", text, record, argv, what, root, synthetic, args.split, t0)
     return {
         "summaries": rows,
         "coverage": coverage,
@@ -429,23 +417,36 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         + ", ".join(str(max(d["lost_runs_frames"], default=0)) for d in per_drive),
         f"figures: {', '.join(fig_paths)}",
     ]
-    if synthetic:
-        text.append(cli.SYNTHETIC_NOTICE.format(root=root))
-    report = "\n".join(text)
-    print(report, flush=True)
     record = {
-        "command": cli.command_line("experiments.sequence", argv), "model": what,
-        "data_root": str(root), "synthetic": synthetic, "split": args.split,
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
         "odometry_noise": args.odometry_noise, "per_drive": per_drive, "figures": fig_paths,
-        "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
-    (out / "tracking_results.json").write_text(json.dumps(record, indent=1, default=float))
-    (out / "tracking_report.txt").write_text(report + "\n")
-    print(f"results in {out}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+    _write_results(out, "tracking", text, record, argv, what, root, synthetic, args.split, t0)
     return {"table": rows, "coverage": cover, "per_drive": per_drive, "figures": fig_paths,
             "out_dir": out, "synthetic": synthetic}  # fmt: skip
+
+
+def _write_results(out, stem, text, record, argv, what, root, synthetic, split, t0) -> None:
+    """Print the report ``text`` (lines; the synthetic notice added on the synthetic world), write
+    ``<stem>_report.txt`` and ``<stem>_results.json`` (the command, model, data and split first,
+    then ``record``, then the wall time) and the closing line."""
+    if synthetic:
+        text = [*text, cli.SYNTHETIC_NOTICE.format(root=root)]
+    report = "\n".join(text)
+    print(report, flush=True)
+    record = {
+        "command": cli.command_line("experiments.sequence", argv),
+        "model": what,
+        "data_root": str(root),
+        "synthetic": synthetic,
+        "split": split,
+        **record,
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    (out / f"{stem}_results.json").write_text(json.dumps(record, indent=1, default=float))
+    (out / f"{stem}_report.txt").write_text(report + "\n")
+    print(f"results in {out}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
 
 
 def _lost_runs(res) -> list[int]:
