@@ -30,10 +30,15 @@ import cv2
 import numpy as np
 
 
-def _pixel_grid(out_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _out_size(out_wh: tuple[int, int]) -> tuple[int, int]:
     w, h = int(out_wh[0]), int(out_wh[1])
     if w < 1 or h < 1:
         raise ValueError(f"output size must be positive, got {w}x{h}")
+    return w, h
+
+
+def _pixel_grid(out_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    w, h = _out_size(out_wh)
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     return u, v
 
@@ -60,8 +65,7 @@ def _remap(image, map_u, map_v, interpolation, border_mode, border_value):
 def _fixed_point(warp, img, M, out_wh, flags, border_mode, border_value):
     """OpenCV's own warp of a uint8 image (fixed point: reproducible)."""
     return warp(
-        img, M, (int(out_wh[0]), int(out_wh[1])), flags=flags, borderMode=border_mode,
-        borderValue=border_value,
+        img, M, _out_size(out_wh), flags=flags, borderMode=border_mode, borderValue=border_value
     )
 
 
@@ -93,7 +97,6 @@ def warp_affine(
     img = np.asarray(image)
     _check_dtype(img)
     if img.dtype == np.uint8:
-        _pixel_grid(out_wh)  # (checks the size)
         return _fixed_point(
             cv2.warpAffine, img, _affine(src_from_dst), out_wh,
             interpolation | cv2.WARP_INVERSE_MAP, border_mode, border_value,
@@ -118,12 +121,12 @@ def warp_perspective(
     if H.shape != (3, 3):
         raise ValueError(f"homography must be (3, 3), got {H.shape}")
     _check_dtype(img)
-    u, v = _pixel_grid(out_wh)  # (checks the size)
     if img.dtype == np.uint8:
         return _fixed_point(
             cv2.warpPerspective, img, H, out_wh, interpolation, border_mode, border_value
         )
     Hi = np.linalg.inv(H)
+    u, v = _pixel_grid(out_wh)
     x = Hi[0, 0] * u + Hi[0, 1] * v + Hi[0, 2]
     y = Hi[1, 0] * u + Hi[1, 1] * v + Hi[1, 2]
     z = Hi[2, 0] * u + Hi[2, 1] * v + Hi[2, 2]
