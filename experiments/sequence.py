@@ -84,6 +84,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument("--n-sigma", type=float, default=3.0, help="closed loop: region = n·σ")
     ap.add_argument("--lost-after", type=int, default=5, help="closed loop: misses = lost")
+    ap.add_argument("--confirm-fixes", type=int, default=2,
+                    help="closed loop: agreeing dense fixes that start the track")  # fmt: skip
     ap.add_argument("--region-levels-m", type=float, nargs="+", default=None,
                     help="closed loop: allowed shift ranges (default 2.5 5 10 20)")  # fmt: skip
     ap.add_argument("--region-levels-deg", type=float, nargs="+", default=None,
@@ -322,7 +324,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         levels["rotation_levels_deg"] = tuple(args.region_levels_deg)
     try:
         tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after, kappa=kappa,
-                                **levels)  # fmt: skip
+                                confirm_fixes=args.confirm_fixes, **levels)  # fmt: skip
     except ValueError as e:
         raise SystemExit(str(e)) from None
     fused, est = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,

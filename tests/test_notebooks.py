@@ -88,10 +88,12 @@ def _check(nb, family: str):
 
 
 # Every notebook but the beyond one is built by the same family builder, so the default suite
-# executes two of them (the cheapest) and the retrieval one (its own builder); the others
-# (20-50 s each on 2 cores) and the beyond notebook (two seeds, four variants, dense-search
-# evaluation: ~60 s) run with the slow tests.
-DEFAULT_UNTRAINED = {"ablation_schedule", "ablation_orientation", "ablation_retrieval"}
+# executes two of them (the cheapest), the retrieval one (its own builder) and the beyond one
+# (its own builder: two seeds, four variants, dense-search evaluation, ~60 s; issue 13 asks for it
+# in CI); the other family notebooks (20-50 s each on 2 cores) run with the slow tests.
+DEFAULT_UNTRAINED = {
+    "ablation_schedule", "ablation_orientation", "ablation_retrieval", "ablation_beyond"
+}
 UNTRAINED = [
     p if p.stem in DEFAULT_UNTRAINED else pytest.param(p, marks=pytest.mark.slow)
     for p in NOTEBOOKS

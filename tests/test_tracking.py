@@ -202,12 +202,14 @@ def test_closed_loop_follows_the_truth_with_noisy_odometry(plane_drive):
     dead = kf.dead_reckoning(odo, truth[0])
     drift = kf.errors_in_camera_frame(dead, truth)
     assert np.hypot(drift.lon_m[-1], drift.lat_m[-1]) > 1.0  # odometry alone drifts
-    assert res.dense[0] and res.reinit[0] and res.dense.sum() == 1
+    # frames 0 and 1 search densely; their fixes agree, so the track starts at frame 1
+    assert res.dense[:2].all() and res.dense.sum() == 2
+    assert not res.reinit[0] and "unconfirmed" in res.flags[0] and res.reinit[1]
     assert dist[1:].max() <= 0.3, dist.round(2)
     assert np.abs(err.heading_deg[1:]).max() < 1.0
     assert res.accepted[1:].mean() > 0.9
     # the tracking frames ran a region smaller than the model's (5 m levels)
-    assert np.all(res.ranges[1:, :2] == 5.0)
+    assert np.all(res.ranges[2:, :2] == 5.0)
 
 
 def test_a_wrong_measurement_is_gated(plane_drive):
@@ -219,7 +221,7 @@ def test_a_wrong_measurement_is_gated(plane_drive):
 
     res, dist, _ = _run(plane_drive, shift)
     assert not res.accepted[15] and "gated" in res.flags[15] and res.d2[15] > kf.CHI2_3_999
-    assert dist[1:].max() <= 0.3 and res.dense.sum() == 1
+    assert dist[1:].max() <= 0.3 and res.dense.sum() == 2
 
 
 def test_a_lost_track_is_recovered_by_the_dense_search(plane_drive):
@@ -232,9 +234,36 @@ def test_a_lost_track_is_recovered_by_the_dense_search(plane_drive):
     res, dist, _ = _run(plane_drive, wrong)
     assert not res.accepted[10:13].any()
     k_dense = np.flatnonzero(res.dense[1:]) + 1
-    assert k_dense.size >= 1 and k_dense[0] == 13, k_dense  # lost after 3 misses: dense next
-    assert res.reinit[k_dense[0]]
-    assert dist[k_dense[0] :].max() <= 0.3, dist.round(2)
+    # lost after 3 misses: dense from frame 13; the second agreeing fix re-initialises
+    assert list(k_dense) == [1, 13, 14], k_dense
+    assert not res.reinit[13] and res.reinit[14]
+    assert dist[14:].max() <= 0.3, dist.round(2)
+
+
+def test_a_wrong_first_dense_fix_does_not_start_the_track(plane_drive):
+    def wrong_first(k, r, mode):  # frame 0's dense fix 12 m off to the left
+        if k != 0:
+            return r
+        p = r.pose
+        return dataclasses.replace(r, pose=Pose(p.lon_m, p.lat_m + 12.0, p.heading_deg))
+
+    res, dist, _ = _run(plane_drive, wrong_first)
+    # frame 1's fix disagrees with frame 0's, frame 2's agrees with frame 1's: the track starts
+    # at frame 2, on the truth
+    assert list(np.flatnonzero(res.reinit)) == [2] and res.dense[:3].all()
+    assert dist[2:].max() <= 0.3, dist.round(2)
+    # trusting one fix (the rule before confirmation) starts the track 12 m off
+    res1, dist1, _ = _run(plane_drive, wrong_first, dataclasses.replace(CFG, confirm_fixes=1))
+    assert res1.reinit[0] and dist1[0] > 10.0, dist1.round(1)
+
+
+def test_tracker_config_checks_the_confirmation():
+    with pytest.raises(ValueError, match="confirm_fixes=4 cannot exceed confirm_window=3"):
+        tr.TrackerConfig(confirm_fixes=4, confirm_window=3)
+    with pytest.raises(ValueError, match="confirm_fixes must be an int"):
+        tr.TrackerConfig(confirm_fixes=2.0)
+    with pytest.raises(ValueError, match="confirm_radius_m"):
+        tr.TrackerConfig(confirm_radius_m=float("nan"))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -21,8 +21,15 @@ For every frame ``k``:
    gates it on the innovation's Mahalanobis distance (:func:`hiacc_jax.sequence.kalman.update`);
 5. the track is lost (:func:`is_lost`) after ``lost_after`` missed frames in a row or when the
    position σ exceeds ``lost_sigma_m``; then (and at the first frame) a dense search over the
-   model's full region around ``x⁻`` (``InferenceOptions(search="dense")``) re-initialises the
-   state at its fix (``x = z``, ``P = R``) if that fix is neither flagged nor ambiguous.
+   model's full region around ``x⁻`` (``InferenceOptions(search="dense")``) runs on every frame
+   until the track is confirmed: an unflagged dense fix is a candidate, carried forward by the
+   odometry, and the state re-initialises at the newest fix (``x = z``, ``P = R``) once
+   ``confirm_fixes`` candidates of the last ``confirm_window`` frames agree with each other
+   (within ``confirm_radius_m`` and ``confirm_heading_deg``: the M-of-N track initiation of
+   target tracking). One dense fix alone is not trusted: a wrong minimum of the cost is a
+   confident wrong fix, and a tracker initialised there follows it (measured on a long synthetic
+   drive: a first fix 22 m off, never recovered); independent frames rarely share a wrong
+   minimum. Until then the state is dead-reckoned from the last estimate.
 
 numpy only (the localizer is called through its public API). World poses are ``(E, N, ψ)``
 arrays (:mod:`hiacc_jax.sequence.kalman`); tile-frame poses :class:`~hiacc_jax.pose.Pose`,
@@ -112,6 +119,10 @@ class TrackerConfig:
       lost_after: this many missed frames in a row (gated out or flagged) = lost track.
       lost_sigma_m: a position σ (largest axis) above this = lost track.
       max_ambiguity: a dense fix with ``refined_ambiguity`` above this is not used.
+      confirm_fixes: this many mutually agreeing dense fixes (re)initialise the track (1: the
+        first unflagged fix does); confirm_window: over the last this many frames;
+        confirm_radius_m, confirm_heading_deg: what "agreeing" means, after carrying the older
+        fix forward by the odometry.
       min_valid_fraction: a cut tile with less of its area on the map is not localized.
       kappa: covariance scale κ of the localizer's Laplace covariance (calibrated on a
         validation split; :func:`hiacc_jax.sequence.drive.calibrate_covariance`).
@@ -125,6 +136,10 @@ class TrackerConfig:
     max_ambiguity: float = 0.8
     min_valid_fraction: float = 0.5
     kappa: float = 1.0
+    confirm_fixes: int = 2
+    confirm_window: int = 10
+    confirm_radius_m: float = 3.0
+    confirm_heading_deg: float = 3.0
 
     def __post_init__(self):
         check_numeric_fields(
@@ -136,10 +151,21 @@ class TrackerConfig:
                 "lost_after": "[1, inf)",
                 "max_ambiguity": "[0, 1]",
                 "min_valid_fraction": "[0, 1]",
+                "confirm_fixes": "[1, inf)",
+                "confirm_window": "[1, inf)",
+                "confirm_radius_m": "(0, inf)",
+                "confirm_heading_deg": "(0, inf)",
             },
         )
-        if not isinstance(self.lost_after, int):
-            raise ValueError(f"TrackerConfig.lost_after must be an int >= 1, got {self.lost_after}")
+        for name in ("lost_after", "confirm_fixes", "confirm_window"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ValueError(f"TrackerConfig.{name} must be an int >= 1, got {v!r}")
+        if self.confirm_fixes > self.confirm_window:
+            raise ValueError(
+                f"TrackerConfig.confirm_fixes={self.confirm_fixes} cannot exceed "
+                f"confirm_window={self.confirm_window} (the candidates are kept that long)"
+            )
         for name in ("shift_levels_m", "rotation_levels_deg"):
             v = tuple(getattr(self, name))
             if not v or any(not (math.isfinite(x) and x > 0) for x in v) or list(v) != sorted(v):
@@ -218,6 +244,37 @@ def is_lost(missed_in_a_row: int, P_world, cfg: TrackerConfig) -> bool:
     return missed_in_a_row >= cfg.lost_after or not sigma <= cfg.lost_sigma_m
 
 
+class _Candidates:
+    """The unconfirmed dense fixes of a lost track (world poses (E, N, ψ)), each carried forward
+    frame by frame by the odometry (mean only), with the frame it was taken at."""
+
+    def __init__(self, cfg: TrackerConfig):
+        self.cfg = cfg
+        self.items: list[tuple[int, np.ndarray]] = []
+
+    def predict(self, vf, vl, w, dt, kcfg) -> None:
+        zero = np.zeros((3, 3))
+        self.items = [(k, kf.predict(z, zero, vf, vl, w, dt, kcfg)[0]) for k, z in self.items]
+
+    def confirmed(self, k: int, z) -> bool:
+        """Add the fix ``z`` of frame ``k``; True when it and ``confirm_fixes − 1`` kept ones
+        agree (then the candidates are cleared)."""
+        c = self.cfg
+        self.items = [(j, y) for j, y in self.items if k - j < c.confirm_window]
+        z = np.asarray(z, np.float64)
+        agree = sum(
+            1
+            for _, y in self.items
+            if math.hypot(y[0] - z[0], y[1] - z[1]) <= c.confirm_radius_m
+            and abs(math.degrees(float(kf.wrap_angle(y[2] - z[2])))) <= c.confirm_heading_deg
+        )
+        if agree + 1 >= c.confirm_fixes:
+            self.items = []
+            return True
+        self.items.append((k, z.copy()))
+        return False
+
+
 # ----------------------------------------------------------------------------------------------
 # The loop
 
@@ -228,7 +285,8 @@ class TrackResult:
 
     x, P: the filtered state; x_pred, P_pred: the prediction (the tile's centre and heading);
     z, R: the measurement in the world frame (NaN where none); d2: its innovation distance;
-    accepted: it updated the filter; reinit: the state was (re)initialised by a dense fix;
+    accepted: it updated the filter; reinit: the state was (re)initialised by a dense fix
+    (confirmed by ``confirm_fixes`` agreeing ones; an unconfirmed one is flagged "unconfirmed");
     dense: a dense search ran; ranges (F, 3): the region used (lon m, lat m, heading deg);
     flags: why a measurement was skipped ("gated" for a gate rejection).
     """
@@ -316,6 +374,7 @@ def track(
     )
     x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
     lost, missed = True, 0
+    candidates = _Candidates(cfg)
     it = range(F_)
     if progress:
         from tqdm import tqdm
@@ -325,6 +384,7 @@ def track(
         if k > 0:
             vf, vl, w, dt = _odometry_step(odometry, k)
             x, P = kf.predict(x, P, vf, vl, w, dt, kcfg)
+            candidates.predict(vf, vl, w, dt, kcfg)
         out.x_pred[k], out.P_pred[k] = x, P
         grd, K = ground(k)
         sat, valid = cutter.cut(x, k)
@@ -352,10 +412,12 @@ def track(
                 x, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * cfg.kappa
             )
             out.z[k], out.R[k] = z, R
-            if mode == "dense":  # (re)initialise at the fix
+            if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
                 x, P = z.copy(), R + np.eye(3) * 1e-9
                 out.reinit[k], out.accepted[k] = True, True
                 lost, missed = False, 0
+            elif mode == "dense":
+                out.flags[k].append("unconfirmed")
             else:
                 x, P, out.d2[k], out.accepted[k] = kf.update(x, P, z, R, kcfg)
                 if not out.accepted[k]:
