@@ -358,10 +358,15 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             it = inputs.item(int(idx[k]))
             return it["grd"], it["K"]
 
-        res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
-                       progress=not args.quiet)  # fmt: skip
-        dead = sq.dead_reckoning(odo, truth[0])
         fd = next(d for d in fused if d.drive == drive and d.day == day)
+        if len(fd.prior) != len(idx):
+            raise AssertionError(f"{drive}: {len(fd.prior)} fused priors for {len(idx)} frames")
+        # a lost track searches around each frame's own tile prior (the benchmark's coarse
+        # prior, same origin: the drive's first listed frame), not the drifted prediction
+        res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
+                       progress=not args.quiet,
+                       coarse_prior=lambda k, p=fd.prior: p[k])  # fmt: skip
+        dead = sq.dead_reckoning(odo, truth[0])
         e_cl = sq.errors_in_camera_frame(res.x, truth)
         e_dr = sq.errors_in_camera_frame(dead, truth)
         # the open-loop track in this drive's frame (its own origin: the first listed frame too)

@@ -257,6 +257,28 @@ def test_a_wrong_first_dense_fix_does_not_start_the_track(plane_drive):
     assert res1.reinit[0] and dist1[0] > 10.0, dist1.round(1)
 
 
+def test_a_lost_track_searches_around_the_frames_coarse_prior(plane_drive):
+    cutter, truth, grds, K, _, odo = plane_drive
+    x0 = truth[0] + np.array([30.0, -25.0, 0.0])  # the start 39 m off: out of the region's reach
+    P0 = np.diag([8.0**2, 8.0**2, math.radians(5.0) ** 2])
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(2.5))
+    offset = np.array([5.0, 4.0, math.radians(2.0)])  # each frame's own prior, 6.4 m off
+
+    def run(coarse):
+        res = tr.track(_loc(), lambda k: (grds[k], K), cutter, odo, x0, P0, kcfg, CFG,
+                       coarse_prior=coarse)  # fmt: skip
+        err = kf.errors_in_camera_frame(res.x, truth)
+        return res, np.hypot(err.lon_m, err.lat_m)
+
+    res, dist = run(lambda k: truth[k] + offset)
+    np.testing.assert_allclose(res.search_centre[0], truth[0] + offset)
+    assert res.reinit[1] and dist[1:].max() <= 0.3, dist.round(2)
+    np.testing.assert_allclose(res.search_centre[2:], res.x_pred[2:])  # tracking: the prediction
+    res, dist = run(None)  # around the prediction, 39 m off: the truth is out of the region
+    np.testing.assert_allclose(res.search_centre[0], x0)
+    assert dist[:10].min() > 5.0, dist.round(1)
+
+
 def test_tracker_config_checks_the_confirmation():
     with pytest.raises(ValueError, match="confirm_fixes=4 cannot exceed confirm_window=3"):
         tr.TrackerConfig(confirm_fixes=4, confirm_window=3)

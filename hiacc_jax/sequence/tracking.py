@@ -21,7 +21,9 @@ For every frame ``k``:
    gates it on the innovation's Mahalanobis distance (:func:`hiacc_jax.sequence.kalman.update`);
 5. the track is lost (:func:`is_lost`) after ``lost_after`` missed frames in a row or when the
    position σ exceeds ``lost_sigma_m``; then (and at the first frame) a dense search over the
-   model's full region around ``x⁻`` (``InferenceOptions(search="dense")``) runs on every frame
+   model's full region around ``x⁻``, or around the frame's own coarse prior when the caller has
+   one (GNSS, the benchmark's tile: ``coarse_prior``), (``InferenceOptions(search="dense")``)
+   runs on every frame
    until the track is confirmed: an unflagged dense fix is a candidate, carried forward by the
    odometry, and the state re-initialises at the newest fix (``x = z``, ``P = R``) once
    ``confirm_fixes`` candidates of the last ``confirm_window`` frames agree with each other
@@ -283,7 +285,8 @@ class _Candidates:
 class TrackResult:
     """One tracked drive. World arrays (E, N, ψ); per frame k of F:
 
-    x, P: the filtered state; x_pred, P_pred: the prediction (the tile's centre and heading);
+    x, P: the filtered state; x_pred, P_pred: the prediction; search_centre: the pose the tile
+    was cut around (the prediction, or the frame's coarse prior for a lost track's dense search);
     z, R: the measurement in the world frame (NaN where none); d2: its innovation distance;
     accepted: it updated the filter; reinit: the state was (re)initialised by a dense fix
     (confirmed by ``confirm_fixes`` agreeing ones; an unconfirmed one is flagged "unconfirmed");
@@ -295,6 +298,7 @@ class TrackResult:
     P: np.ndarray
     x_pred: np.ndarray
     P_pred: np.ndarray
+    search_centre: np.ndarray
     z: np.ndarray
     R: np.ndarray
     d2: np.ndarray
@@ -326,6 +330,7 @@ def track(
     options=None,
     measure: Callable | None = None,
     progress: bool = False,
+    coarse_prior: Callable[[int], np.ndarray] | None = None,
 ) -> TrackResult:
     """Track a drive of F frames in closed loop (module docstring).
 
@@ -342,6 +347,11 @@ def track(
         frames; the dense ones use ``options.replace(search="dense")`` minus the starts, on
         the coarsest of the model's LM levels when ``search_config.level`` is not one of them.
       measure: test hook ``(k, result, mode) -> result`` applied to every localizer result.
+      coarse_prior: ``k -> (3,)`` world pose (E, N, ψ) of frame k's own coarse prior (what the
+        vehicle has without the tracker: GNSS, or on the benchmark the frame's tile centre),
+        where the dense search of a lost track is centred. None: at the prediction ``x⁻``,
+        which after a long loss may have drifted out of reach of the region (measured on a
+        long synthetic drive: a track lost for 18 s re-initialised 60 m off).
     """
     from hiacc_jax import inference as inf
 
@@ -363,6 +373,7 @@ def track(
         P=np.zeros((F_, 3, 3)),
         x_pred=np.zeros((F_, 3)),
         P_pred=np.zeros((F_, 3, 3)),
+        search_centre=np.zeros((F_, 3)),
         z=np.full((F_, 3), np.nan),
         R=np.full((F_, 3, 3), np.nan),
         d2=np.full(F_, np.nan),
@@ -387,7 +398,13 @@ def track(
             candidates.predict(vf, vl, w, dt, kcfg)
         out.x_pred[k], out.P_pred[k] = x, P
         grd, K = ground(k)
-        sat, valid = cutter.cut(x, k)
+        centre = x
+        if lost and coarse_prior is not None:
+            centre = np.asarray(coarse_prior(k), np.float64).reshape(3)
+            if not np.all(np.isfinite(centre)):
+                raise ValueError(f"track: coarse_prior({k}) = {centre} is not finite")
+        out.search_centre[k] = centre
+        sat, valid = cutter.cut(centre, k)
         if valid < cfg.min_valid_fraction:
             out.flags[k].append("tile_off_map")
             lost = lost or is_lost(missed + 1, P, cfg)
@@ -409,7 +426,7 @@ def track(
         out.flags[k].extend(flags)
         if not flags:
             z, R = kf.estimate_to_world(
-                x, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * cfg.kappa
+                centre, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * cfg.kappa
             )
             out.z[k], out.R[k] = z, R
             if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
