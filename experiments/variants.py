@@ -38,7 +38,11 @@ LARGE_WORLD: tuple[str, ...] = (
 )
 #: The beyond variants' evaluation: dense search over the whole region, then refinement.
 DENSE_EVAL: tuple[str, ...] = ("infer.search=dense",)
-DENSE_LOSS: tuple[str, ...] = ("train.dense_loss_weight=1.0",)
+#: The dense term's weight: 10, so that its gradient is about as large as the iterate loss's
+#: (measured on a cpu-beyond-dense checkpoint trained with weight 1, three training batches of
+#: the large world: parameter-gradient norms 132-164 for the iterate loss, 11-21 for the dense
+#: cross-entropy; at weight 1 it was a ~10 % perturbation of the paper's gradient).
+DENSE_LOSS: tuple[str, ...] = ("train.dense_loss_weight=10.0",)
 FULL_IMAGE: tuple[str, ...] = ("model.lm.residual_row_start=0", "model.lm.use_confidence=true")
 
 #: family -> variant -> overrides on top of the scale's base config.
