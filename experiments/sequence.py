@@ -82,6 +82,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="track each drive in closed loop (hiacc_jax.sequence.tracking) and compare with "
         "dead reckoning and open-loop fusion",
     )
+    ap.add_argument(
+        "--track-run-dir",
+        default=None,
+        help="closed loop: a second training run (best checkpoint) for the tracking frames, "
+        "e.g. one trained at ±5 m; the first model keeps the first fix and the lost-track search",
+    )
     ap.add_argument("--n-sigma", type=float, default=3.0, help="closed loop: region = n·σ")
     ap.add_argument("--lost-after", type=int, default=5, help="closed loop: misses = lost")
     ap.add_argument("--confirm-fixes", type=int, default=2,
@@ -160,6 +166,32 @@ def load_model(args):
     return loc, sizes, run_dir, what
 
 
+def load_track_model(run_dir, sizes: dict, what: str):
+    """``(Localizer, description)`` of ``--track-run-dir``: its best checkpoint; a SystemExit
+    naming both when its tile or ground size differs from the first model's (``sizes``)."""
+    from hiacc_jax import checkpoints
+    from hiacc_jax.inference import Localizer
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise SystemExit(f"--track-run-dir {run_dir}: no such directory")
+    rec = checkpoints.read_run_config(run_dir)
+    if rec is None:
+        raise SystemExit(f"--track-run-dir {run_dir}: no {checkpoints.CONFIG_FILE} (not a run)")
+    got = (int(rec["data"]["sat_side_px"]), tuple(rec["data"]["grd_hw"]))
+    want = (int(sizes["sat_side_px"]), tuple(sizes["grd_hw"]))
+    if got != want:
+        raise SystemExit(
+            f"--track-run-dir {run_dir}: satellite side / ground size {got} differ from the "
+            f"first model's {want}; the two models must take the same tiles and images"
+        )
+    loc = Localizer.from_checkpoint(run_dir, "best")
+    lm = loc.config.lm
+    region = (f"lon ±{lm.shift_range_lon_m:g} m, lat ±{lm.shift_range_lat_m:g} m, "
+              f"heading ±{lm.rotation_range_deg:g}°")
+    return loc, f"{what}; tracking frames: run {run_dir} (best checkpoint, trained {region})"
+
+
 def _data_root(args, run_root: str | None = None) -> tuple[Path, bool]:
     if args.data_root:
         root = Path(args.data_root)
@@ -206,6 +238,8 @@ def run(argv: list[str] | None = None) -> dict:
 
     args = parse_args(argv)
     t0 = time.perf_counter()
+    if args.track_run_dir and not args.closed_loop:
+        raise SystemExit("--track-run-dir is for --closed-loop")
     if args.batch_size < 1:
         raise SystemExit(f"--batch-size must be >= 1, got {args.batch_size}")
     loc, sizes, run_dir, what = load_model(args)
@@ -322,6 +356,9 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         levels["shift_levels_m"] = tuple(args.region_levels_m)
     if args.region_levels_deg:
         levels["rotation_levels_deg"] = tuple(args.region_levels_deg)
+    track_loc = None
+    if args.track_run_dir:
+        track_loc, what = load_track_model(args.track_run_dir, sizes, what)
     try:
         tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after, kappa=kappa,
                                 confirm_fixes=args.confirm_fixes, **levels)  # fmt: skip
@@ -365,7 +402,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # prior, same origin: the drive's first listed frame), not the drifted prediction
         res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
                        progress=not args.quiet,
-                       coarse_prior=lambda k, p=fd.prior: p[k])  # fmt: skip
+                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc)  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
         e_cl = sq.errors_in_camera_frame(res.x, truth)
         e_dr = sq.errors_in_camera_frame(dead, truth)

@@ -4,6 +4,7 @@ gate, the lost track and the loop itself on a textured-plane drive with raw RGB 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -277,6 +278,46 @@ def test_a_lost_track_searches_around_the_frames_coarse_prior(plane_drive):
     res, dist = run(None)  # around the prediction, 39 m off: the truth is out of the region
     np.testing.assert_allclose(res.search_centre[0], x0)
     assert dist[:10].min() > 5.0, dist.round(1)
+
+
+def test_a_second_model_takes_the_tracking_frames(plane_drive):
+    from hiacc_jax.config import LMConfig
+    from hiacc_jax.inference import Localizer
+
+    cutter, truth, grds, K, _, odo = plane_drive
+    small = Localizer.raw_rgb(
+        LMConfig(shift_range_lon_m=2.5, shift_range_lat_m=2.5, rotation_range_deg=5.0)
+    )
+    x0 = truth[0] + np.array([6.0, -4.0, math.radians(3.0)])
+    P0 = np.diag([8.0**2, 8.0**2, math.radians(5.0) ** 2])
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(2.5))
+    res = tr.track(_loc(), lambda k: (grds[k], K), cutter, odo, x0, P0, kcfg, CFG,
+                   track_loc=small)  # fmt: skip
+    err = kf.errors_in_camera_frame(res.x, truth)
+    # the first fix searches the full model's ±20 m; tracking runs the small model's ±2.5 m
+    # (below CFG's smallest level, 5 m: clipped to what that model was trained for)
+    np.testing.assert_array_equal(res.ranges[:2], [[20.0, 20.0, 10.0]] * 2)
+    np.testing.assert_array_equal(res.ranges[2:, :2], 2.5)
+    assert np.all(res.ranges[2:, 2] <= 5.0)
+    assert np.hypot(err.lon_m, err.lat_m)[1:].max() <= 0.3
+
+
+def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
+    from experiments import sequence as exp
+
+    (tmp_path / "config.json").write_text(
+        json.dumps({"data": {"sat_side_px": 128, "grd_hw": [32, 128]}})
+    )
+    sizes = {"sat_side_px": 256, "grd_hw": (64, 256)}
+    with pytest.raises(SystemExit, match=r"\(128, \(32, 128\)\) differ .* \(256, \(64, 256\)\)"):
+        exp.load_track_model(tmp_path, sizes, "m")
+    (tmp_path / "not_a_run").mkdir()
+    with pytest.raises(SystemExit, match="no config.json"):
+        exp.load_track_model(tmp_path / "not_a_run", sizes, "m")
+    with pytest.raises(SystemExit, match="no such directory"):
+        exp.load_track_model(tmp_path / "missing", sizes, "m")
+    with pytest.raises(SystemExit, match="--track-run-dir is for --closed-loop"):
+        exp.run(["--raw-rgb", "--track-run-dir", str(tmp_path)])
 
 
 def test_tracker_config_checks_the_confirmation():

@@ -331,6 +331,7 @@ def track(
     measure: Callable | None = None,
     progress: bool = False,
     coarse_prior: Callable[[int], np.ndarray] | None = None,
+    track_loc=None,
 ) -> TrackResult:
     """Track a drive of F frames in closed loop (module docstring).
 
@@ -352,6 +353,10 @@ def track(
         where the dense search of a lost track is centred. None: at the prediction ``x⁻``,
         which after a long loss may have drifted out of reach of the region (measured on a
         long synthetic drive: a track lost for 18 s re-initialised 60 m off).
+      track_loc: the localizer of the tracking frames (the pair-of-models option of issue 14: a
+        model trained for the small regions the tracker meets, e.g. ±5 m, next to ``loc`` trained
+        for the full region of the first fix and the lost-track search); its regions are clipped
+        to its own trained ranges. It must take the same tile and ground sizes. None: ``loc``.
     """
     from hiacc_jax import inference as inf
 
@@ -366,7 +371,14 @@ def track(
         sc = dataclasses.replace(dense_options.search_config, level=min(levels))
         dense_options = dense_options.replace(search_config=sc)
     trained = PoseScale.of(loc.config.lm)
-    cache: dict[PoseScale, object] = {trained: loc}
+    track_loc = loc if track_loc is None else track_loc
+    trained_track = PoseScale.of(track_loc.config.lm)
+    # (model, region) -> Localizer: "full" = loc (dense), "track" = track_loc (tracking frames)
+    cache: dict[tuple[str, PoseScale], object] = {("full", trained): loc}
+    if track_loc is loc:
+        cache[("track", trained)] = loc
+    else:
+        cache[("track", trained_track)] = track_loc
     F_ = len(odometry)
     out = TrackResult(
         x=np.zeros((F_, 3)),
@@ -414,12 +426,13 @@ def track(
         if lost:
             ranges, mode, opts = trained, "dense", dense_options
         else:
-            ranges, mode, opts = search_ranges(P, x[2], trained, cfg), "track", options
-        if ranges not in cache:
-            cache[ranges] = localizer_with_ranges(loc, ranges)
+            ranges, mode, opts = search_ranges(P, x[2], trained_track, cfg), "track", options
+        key = ("full" if mode == "dense" else "track", ranges)
+        if key not in cache:
+            cache[key] = localizer_with_ranges(loc if mode == "dense" else track_loc, ranges)
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
-        r = cache[ranges].localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
+        r = cache[key].localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
         if measure is not None:
             r = measure(k, r, mode)
         flags = measurement_flags(r, 0, cfg.max_ambiguity)
