@@ -171,7 +171,8 @@ def make_train_step(
     ``metrics``: ``loss``, ``grad_norm``, ``lr``, the final pose's mean absolute errors
     ``lat_m``, ``lon_m``, ``heading_deg`` (scalars) and ``nonfinite`` (int32 bits
     :data:`NONFINITE_LOSS` | :data:`NONFINITE_GRADS` | :data:`NONFINITE_PARAMS`: which of them is
-    not finite after the update; 0 normally).
+    not finite after the update; 0 normally); with the dense loss (``cfg.dense_loss_weight > 0``)
+    also ``dense_loss``, its unweighted cross-entropy (``loss`` includes ``weight ×`` it).
 
     The learning rate lives in the state, so the compiled step depends only on the model, the loss
     form, remat, Adam's β/ε and the mesh: steps for equal settings are shared (one compilation per
@@ -219,7 +220,7 @@ def _build_train_step(
                 {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws
             )
             loss = pose_loss(res.poses, batch["pose"], lm, form=loss_form)
-            return loss, res.pose
+            return loss, (res.pose, {})
         res, inter = model.apply(
             {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws,
             capture_intermediates=_is_feature_call, mutable=["intermediates"],
@@ -232,11 +233,13 @@ def _build_train_step(
             grd_pyr.confs[k] if lm.use_confidence else None,
         )
         loss = pose_loss(res.poses, batch["pose"], lm, form=loss_form) + dense.weight * d_loss
-        return loss, res.pose
+        return loss, (res.pose, {"dense_loss": d_loss})
 
     def step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
-        (loss, pose), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, rng)
+        (loss, (pose, terms)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, batch, rng
+        )
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         err = jnp.mean(jnp.abs(pose - batch["pose"]), axis=0) * scale
@@ -257,6 +260,7 @@ def _build_train_step(
             "lon_m": err[0],
             "lat_m": err[1],
             "heading_deg": err[2],
+            **terms,
         }
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), out
 

@@ -208,4 +208,6 @@ def test_named_beyond_config_takes_a_training_step(tiny_batch):
         jax.tree.leaves(state.params["features"]["grd_net"]),
         jax.tree.leaves(before["features"]["grd_net"]), strict=True)]
     assert sum(moved) > len(moved) // 2
-    assert float(metrics["loss"]) > 0
+    # the dense term is reported on its own, and the loss holds weight × it
+    d = float(metrics["dense_loss"])
+    assert d > 0 and float(metrics["loss"]) > tc.dense_loss_weight * d

@@ -132,6 +132,7 @@ def test_loss_forms_and_remat_in_the_step(data_cfg):
         state, m = tr.make_train_step(TINY_MODEL, cfg)(state, parallel.shard_batch(batch, None))
         expect = float(pose_loss(poses, jnp.asarray(batch["pose"]), TINY_MODEL.lm, form=form))
         assert float(m["loss"]) == pytest.approx(expect, rel=1e-4), (form, remat)
+        assert "dense_loss" not in m  # the paper's step: no dense term
         out[form, remat] = (float(m["loss"]), jax.device_get(state))
     assert out["sum", False][0] != pytest.approx(out["reference", False][0], rel=1e-2)
     a, b = out["sum", False][1], out["sum", True][1]
