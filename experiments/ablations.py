@@ -338,6 +338,24 @@ def seed_tables(records: list[dict], splits=None) -> str:
     return "\n\n".join(parts)
 
 
+def provenance(records: list[dict], argv: list[str] | None, wall_s: float) -> str:
+    """The line under the tables: the command as typed (``sys.argv`` when ``argv`` is None), the
+    runs, this call's wall time and the training time of every run (measured when it trained,
+    reused runs included: a table assembled from finished runs still says what they cost)."""
+    import shlex
+    import sys
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    cmd = " ".join(["python -m experiments.ablations", *map(shlex.quote, args)])
+    train_s = [float(r.get("train_seconds", 0.0)) for r in records]
+    reused = sum(bool(r.get("reused")) for r in records)
+    return (
+        f"Command: `{cmd}`; {len(records)} runs ({reused} reused from earlier calls), this call "
+        f"{wall_s:.0f} s; training {sum(train_s):.0f} s over the runs "
+        f"({min(train_s):.0f}–{max(train_s):.0f} s each)."
+    )
+
+
 #: The README block :func:`main` rewrites (``--readme``): between these two lines.
 TABLE_BEGIN = "<!-- beyond-table:begin (written by python -m experiments.ablations) -->"
 TABLE_END = "<!-- beyond-table:end -->"
@@ -385,11 +403,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     text = seed_tables(records)
     wall = time.perf_counter() - t0
-    train_s = sum(r.get("train_seconds", 0.0) for r in records if not r.get("reused"))
-    cmd = " ".join(["python -m experiments.ablations", *(argv if argv is not None else [])])
-    block = (f"{text}\n\nCommand: `{cmd}`; {len(records)} runs, wall time {wall:.0f} s "
-             f"(training {train_s:.0f} s in this call; reused runs not counted)."
-             + (" UNTRAINED models: a smoke run, not a result." if args.untrained else ""))
+    block = f"{text}\n\n{provenance(records, argv, wall)}" + (
+        " UNTRAINED models: a smoke run, not a result." if args.untrained else ""
+    )
     print(block)
     if args.table:
         Path(args.table).write_text(block + "\n")
@@ -406,6 +422,7 @@ __all__ = [
     "find_record",
     "load_family",
     "main",
+    "provenance",
     "replace_block",
     "run_family",
     "run_retrieval",

@@ -176,6 +176,17 @@ def test_seed_table_layout_on_fake_summaries():
         tables.seed_rows(_records(), "Test3")
 
 
+def test_provenance_line_names_the_command_and_every_runs_training_time(monkeypatch):
+    recs = [{"train_seconds": 600.4, "reused": True}, {"train_seconds": 800.0, "reused": False}]
+    monkeypatch.setattr("sys.argv", ["ablations.py", "--family", "beyond", "--seeds", "0", "1"])
+    line = ablations.provenance(recs, None, 3.2)
+    assert line == (
+        "Command: `python -m experiments.ablations --family beyond --seeds 0 1`; 2 runs (1 reused "
+        "from earlier calls), this call 3 s; training 1400 s over the runs (600–800 s each)."
+    )
+    assert "--out-root '/tmp/a b'" in ablations.provenance(recs, ["--out-root", "/tmp/a b"], 0)
+
+
 def test_readme_block_is_replaced(tmp_path):
     text = f"a\n{ablations.TABLE_BEGIN}\nold\n{ablations.TABLE_END}\nb\n"
     out = ablations.replace_block(text, "new")
