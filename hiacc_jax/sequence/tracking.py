@@ -20,18 +20,18 @@ For every frame ``k``:
    scaled by κ (:func:`hiacc_jax.sequence.kalman.estimate_to_world`) and update the filter, which
    gates it on the innovation's Mahalanobis distance (:func:`hiacc_jax.sequence.kalman.update`);
 5. the track is lost (:func:`is_lost`) after ``lost_after`` missed frames in a row or when the
-   position σ exceeds ``lost_sigma_m``; then (and at the first frame) a dense search over the
-   model's full region around ``x⁻``, or around the frame's own coarse prior when the caller has
-   one (GNSS, the benchmark's tile: ``coarse_prior``), (``InferenceOptions(search="dense")``)
-   runs on every frame
-   until the track is confirmed: an unflagged dense fix is a candidate, carried forward by the
-   odometry, and the state re-initialises at the newest fix (``x = z``, ``P = R``) once
-   ``confirm_fixes`` candidates of the last ``confirm_window`` frames agree with each other
-   (within ``confirm_radius_m`` and ``confirm_heading_deg``: the M-of-N track initiation of
-   target tracking). One dense fix alone is not trusted: a wrong minimum of the cost is a
-   confident wrong fix, and a tracker initialised there follows it (measured on a long synthetic
-   drive: a first fix 22 m off, never recovered); independent frames rarely share a wrong
-   minimum. Until then the state is dead-reckoned from the last estimate.
+   position σ exceeds ``lost_sigma_m``; then (and from the first frame) every frame runs a dense
+   search (``InferenceOptions(search="dense")``) over the model's full region around the frame's
+   own coarse prior when the caller has one (GNSS, the benchmark's tile: ``coarse_prior``), else
+   around ``x⁻``, until the track is confirmed: an unflagged dense fix is a candidate, carried
+   forward by the odometry, and the state re-initialises at the newest fix (``x = z``,
+   ``P = R``) once ``confirm_fixes`` candidates of the last ``confirm_window`` frames agree with
+   each other (within ``confirm_radius_m`` and ``confirm_heading_deg``: the M-of-N track
+   initiation of target tracking). One dense fix alone is not trusted: a wrong minimum of the
+   cost is a confident wrong fix, and a tracker initialised there follows it (measured on a long
+   synthetic drive: a first fix 22 m off, never recovered); frames apart rarely share a wrong
+   minimum, though neighbouring frames can (same drive: a pair of wrong fixes agreed). Until
+   then the state is dead-reckoned from the last estimate.
 
 numpy only (the localizer is called through its public API). World poses are ``(E, N, ψ)``
 arrays (:mod:`hiacc_jax.sequence.kalman`); tile-frame poses :class:`~hiacc_jax.pose.Pose`,
