@@ -372,6 +372,9 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
         assert rec["table"][name] == pytest.approx(row)
     assert rec["command"][3:] == argv
     assert len(rec["per_drive"][0]["closed_loop"]) == 6
+    # every frame's search centre and the tracker's settings are on record
+    assert len(rec["per_drive"][0]["search_centre"]) == 6
+    assert rec["tracker"]["confirm_fixes"] == 2
     assert "closed-loop tracking" in (out / "tracking_report.txt").read_text()
     assert len(r["figures"]) == 2
     for f in r["figures"]:
