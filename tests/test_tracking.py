@@ -113,9 +113,7 @@ def test_search_ranges_follow_the_covariance_in_the_tile_frame():
 def test_lost_track_rule():
     cfg = tr.TrackerConfig(lost_after=3, lost_sigma_m=5.0)
     small, big = np.eye(3) * 0.1, np.diag([36.0, 1.0, 0.01])
-    assert not tr.is_lost(2, small, cfg) and tr.is_lost(3, small, cfg) and tr.is_lost(1, big, cfg)
-    # right after an accepted measurement a wide σ is the measurement's own: not lost
-    assert not tr.is_lost(0, big, cfg)
+    assert not tr.is_lost(2, small, cfg) and tr.is_lost(3, small, cfg) and tr.is_lost(0, big, cfg)
     with pytest.raises(ValueError, match="lost_after"):
         tr.TrackerConfig(lost_after=0)
     with pytest.raises(ValueError, match="shift_levels_m"):
@@ -320,25 +318,6 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.load_track_model(tmp_path / "missing", sizes, "m")
     with pytest.raises(SystemExit, match="--track-run-dir is for --closed-loop"):
         exp.run(["--raw-rgb", "--track-run-dir", str(tmp_path)])
-
-
-def test_fixes_agree_within_the_radius_or_within_their_covariances():
-    cfg = tr.TrackerConfig()  # 2 fixes, 3 m / 3 deg, chi2_3 99 % = 11.34
-    tight, wide = np.eye(3) * 1e-4, np.diag([16.0, 16.0, 1e-3])  # sigma 1 cm / 4 m
-
-    def agree(dz, R):
-        cand = tr._Candidates(cfg)
-        assert not cand.confirmed(0, np.zeros(3), R)  # the first fix alone never confirms
-        return cand.confirmed(1, np.asarray(dz, float), R)
-
-    assert agree([2.0, 2.0, 0.0], tight)  # 2.8 m: within the radius
-    assert not agree([2.0, 2.0, math.radians(4.0)], tight)  # but 4 deg apart
-    assert not agree([5.0, 0.0, 0.0], tight)  # 5 m apart with 1 cm sigmas
-    assert agree([5.0, 4.0, 0.0], wide)  # 6.4 m apart with 4 m sigmas: d2 = 41/32 = 1.3
-    assert not agree([20.0, 0.0, 0.0], wide)  # 20 m apart: d2 = 400/32 = 12.5 > 11.34
-    cand = tr._Candidates(cfg)  # an old fix drops out of the window
-    assert not cand.confirmed(0, np.zeros(3), tight)
-    assert not cand.confirmed(cfg.confirm_window, np.zeros(3), tight)
 
 
 def test_tracker_config_checks_the_confirmation():

@@ -26,13 +26,12 @@ For every frame ``k``:
    around ``x⁻``, until the track is confirmed: an unflagged dense fix is a candidate, carried
    forward by the odometry, and the state re-initialises at the newest fix (``x = z``,
    ``P = R``) once ``confirm_fixes`` candidates of the last ``confirm_window`` frames agree with
-   each other (within ``confirm_radius_m`` and ``confirm_heading_deg``, or within their
-   covariances, ``confirm_chi2``: the M-of-N track initiation of target tracking). One dense
-   fix alone is not trusted: a wrong minimum of the cost is a confident wrong fix, and a tracker
-   initialised there follows it (measured on a long synthetic drive: a first fix 22 m off, never
-   recovered); frames apart rarely share a wrong minimum, though neighbouring frames can (same
-   drive: a pair of wrong fixes agreed). Until then the state is dead-reckoned from the last
-   estimate.
+   each other (within ``confirm_radius_m`` and ``confirm_heading_deg``: the M-of-N track
+   initiation of target tracking). One dense fix alone is not trusted: a wrong minimum of the
+   cost is a confident wrong fix, and a tracker initialised there follows it (measured on a long
+   synthetic drive: a first fix 22 m off, never recovered); frames apart rarely share a wrong
+   minimum, though neighbouring frames can (same drive: a pair of wrong fixes agreed). Until
+   then the state is dead-reckoned from the last estimate.
 
 numpy only (the localizer is called through its public API). World poses are ``(E, N, ψ)``
 arrays (:mod:`hiacc_jax.sequence.kalman`); tile-frame poses :class:`~hiacc_jax.pose.Pose`,
@@ -123,11 +122,9 @@ class TrackerConfig:
       lost_sigma_m: a position σ (largest axis) above this = lost track.
       max_ambiguity: a dense fix with ``refined_ambiguity`` above this is not used.
       confirm_fixes: this many mutually agreeing dense fixes (re)initialise the track (1: the
-        first unflagged fix does); confirm_window: over the last this many frames. Two fixes
-        agree, after carrying the older one forward by the odometry, when they lie within
-        confirm_radius_m and confirm_heading_deg of each other, or when their difference is
-        consistent with their covariances: ``Δᵀ(R₁ + R₂)⁻¹Δ ≤ confirm_chi2`` (default χ²₃ at
-        99 %; a model with metre-wide calibrated covariances agrees with itself at metres).
+        first unflagged fix does); confirm_window: over the last this many frames;
+        confirm_radius_m, confirm_heading_deg: what "agreeing" means, after carrying the older
+        fix forward by the odometry.
       min_valid_fraction: a cut tile with less of its area on the map is not localized.
       kappa: covariance scale κ of the localizer's Laplace covariance (calibrated on a
         validation split; :func:`hiacc_jax.sequence.drive.calibrate_covariance`).
@@ -145,7 +142,6 @@ class TrackerConfig:
     confirm_window: int = 10
     confirm_radius_m: float = 3.0
     confirm_heading_deg: float = 3.0
-    confirm_chi2: float = 11.344866730144373
 
     def __post_init__(self):
         check_numeric_fields(
@@ -161,7 +157,6 @@ class TrackerConfig:
                 "confirm_window": "[1, inf)",
                 "confirm_radius_m": "(0, inf)",
                 "confirm_heading_deg": "(0, inf)",
-                "confirm_chi2": "[0, inf)",
             },
         )
         for name in ("lost_after", "confirm_fixes", "confirm_window"):
@@ -244,19 +239,11 @@ def measurement_flags(result, index: int = 0, max_ambiguity: float = 1.0) -> lis
 
 
 def is_lost(missed_in_a_row: int, P_world, cfg: TrackerConfig) -> bool:
-    """Lost track: ``cfg.lost_after`` missed frames in a row, or, while frames are being missed
-    (``missed_in_a_row >= 1``), a position σ (the covariance's largest axis) above
-    ``cfg.lost_sigma_m``. Right after an accepted measurement a σ that large is the
-    measurement's own (a model whose calibrated covariance is metres wide): the track then goes on
-    with the widest region instead of being dropped the frame after it was confirmed (measured on
-    a long synthetic drive: κ = 1.6e4, a confirmed fix lost again at the next frame)."""
-    if missed_in_a_row >= cfg.lost_after:
-        return True
-    if missed_in_a_row < 1:
-        return False
+    """Lost track: ``cfg.lost_after`` missed frames in a row, or a position σ (the covariance's
+    largest axis) above ``cfg.lost_sigma_m``."""
     P2 = np.asarray(P_world, np.float64)[:2, :2]
     sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (P2 + P2.T))[-1]), 0.0))
-    return not sigma <= cfg.lost_sigma_m
+    return missed_in_a_row >= cfg.lost_after or not sigma <= cfg.lost_sigma_m
 
 
 class _Candidates:
@@ -265,36 +252,28 @@ class _Candidates:
 
     def __init__(self, cfg: TrackerConfig):
         self.cfg = cfg
-        self.items: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.items: list[tuple[int, np.ndarray]] = []
 
     def predict(self, vf, vl, w, dt, kcfg) -> None:
-        self.items = [(k, *kf.predict(z, R, vf, vl, w, dt, kcfg)) for k, z, R in self.items]
+        zero = np.zeros((3, 3))
+        self.items = [(k, kf.predict(z, zero, vf, vl, w, dt, kcfg)[0]) for k, z in self.items]
 
-    def _agree(self, y, Ry, z, Rz) -> bool:
+    def confirmed(self, k: int, z) -> bool:
+        """Add the fix ``z`` of frame ``k``; True when it and ``confirm_fixes − 1`` kept ones
+        agree (then the candidates are cleared)."""
         c = self.cfg
-        d = np.array([y[0] - z[0], y[1] - z[1], float(kf.wrap_angle(y[2] - z[2]))])
-        if math.hypot(d[0], d[1]) <= c.confirm_radius_m and (
-            abs(math.degrees(d[2])) <= c.confirm_heading_deg
-        ):
-            return True
-        S = np.asarray(Ry, np.float64) + np.asarray(Rz, np.float64)
-        try:
-            d2 = float(d @ np.linalg.solve(S, d))
-        except np.linalg.LinAlgError:
-            return False
-        return math.isfinite(d2) and d2 <= c.confirm_chi2
-
-    def confirmed(self, k: int, z, R) -> bool:
-        """Add the fix ``z`` (covariance ``R``) of frame ``k``; True when it and
-        ``confirm_fixes − 1`` kept ones agree (then the candidates are cleared)."""
-        c = self.cfg
-        self.items = [it for it in self.items if k - it[0] < c.confirm_window]
-        z, R = np.asarray(z, np.float64), np.asarray(R, np.float64)
-        agree = sum(self._agree(y, Ry, z, R) for _, y, Ry in self.items)
+        self.items = [(j, y) for j, y in self.items if k - j < c.confirm_window]
+        z = np.asarray(z, np.float64)
+        agree = sum(
+            1
+            for _, y in self.items
+            if math.hypot(y[0] - z[0], y[1] - z[1]) <= c.confirm_radius_m
+            and abs(math.degrees(float(kf.wrap_angle(y[2] - z[2])))) <= c.confirm_heading_deg
+        )
         if agree + 1 >= c.confirm_fixes:
             self.items = []
             return True
-        self.items.append((k, z.copy(), R.copy()))
+        self.items.append((k, z.copy()))
         return False
 
 
@@ -463,7 +442,7 @@ def track(
                 centre, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * cfg.kappa
             )
             out.z[k], out.R[k] = z, R
-            if mode == "dense" and candidates.confirmed(k, z, R):  # (re)initialise at the fix
+            if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
                 x, P = z.copy(), R + np.eye(3) * 1e-9
                 out.reinit[k], out.accepted[k] = True, True
                 lost, missed = False, 0
