@@ -373,12 +373,8 @@ def track(
     trained = PoseScale.of(loc.config.lm)
     track_loc = loc if track_loc is None else track_loc
     trained_track = PoseScale.of(track_loc.config.lm)
-    # (model, region) -> Localizer: "full" = loc (dense), "track" = track_loc (tracking frames)
-    cache: dict[tuple[str, PoseScale], object] = {("full", trained): loc}
-    if track_loc is loc:
-        cache[("track", trained)] = loc
-    else:
-        cache[("track", trained_track)] = track_loc
+    # the tracking frames' region -> track_loc with it (the dense search always runs ``loc``)
+    cache: dict[PoseScale, object] = {trained_track: track_loc}
     F_ = len(odometry)
     out = TrackResult(
         x=np.zeros((F_, 3)),
@@ -424,15 +420,15 @@ def track(
             out.x[k], out.P[k] = x, P
             continue
         if lost:
-            ranges, mode, opts = trained, "dense", dense_options
+            ranges, mode, opts, model = trained, "dense", dense_options, loc
         else:
             ranges, mode, opts = search_ranges(P, x[2], trained_track, cfg), "track", options
-        key = ("full" if mode == "dense" else "track", ranges)
-        if key not in cache:
-            cache[key] = localizer_with_ranges(loc if mode == "dense" else track_loc, ranges)
+            if ranges not in cache:
+                cache[ranges] = localizer_with_ranges(track_loc, ranges)
+            model = cache[ranges]
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
-        r = cache[key].localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
+        r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
         if measure is not None:
             r = measure(k, r, mode)
         flags = measurement_flags(r, 0, cfg.max_ambiguity)
