@@ -347,7 +347,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
-    from hiacc_jax.pose import Pose, PoseScale
+    from hiacc_jax.pose import PoseScale
     from hiacc_jax.sequence import figures
     from hiacc_jax.sequence import tracking as tr
 
@@ -382,9 +382,13 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             odo = tr.noisy_odometry(odo, OdometryNoise(), seed=1000 + n_drive)
         maps, map_kind = tr.drive_maps(root, day, drive, frames, oxts)
         cutter = tr.TileCutter(maps, origin, sizes["sat_side_px"])
-        first = inputs.item(int(idx[0]))
-        label0 = Pose.from_normalized(np.asarray(first["pose"], np.float64), scale)
-        x0 = sq.tile_prior_from_truth(truth[0], label0)
+        fd = next(d for d in fused if d.drive == drive and d.day == day)
+        if len(fd.prior) != len(idx):
+            raise AssertionError(f"{drive}: {len(fd.prior)} fused priors for {len(idx)} frames")
+        # the frames' tile priors (the benchmark's coarse priors) as the open-loop fusion mapped
+        # them, same origin (the drive's first listed frame): frame 0's is the start, and a lost
+        # track searches around each frame's own, not around the drifted prediction
+        x0 = fd.prior[0]
         c, s_ = np.cos(x0[2]), np.sin(x0[2])
         rot = np.array([[c, -s_], [s_, c]])
         P0 = np.zeros((3, 3))
@@ -395,11 +399,6 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             it = inputs.item(int(idx[k]))
             return it["grd"], it["K"]
 
-        fd = next(d for d in fused if d.drive == drive and d.day == day)
-        if len(fd.prior) != len(idx):
-            raise AssertionError(f"{drive}: {len(fd.prior)} fused priors for {len(idx)} frames")
-        # a lost track searches around each frame's own tile prior (the benchmark's coarse
-        # prior, same origin: the drive's first listed frame), not the drifted prediction
         res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
                        progress=not args.quiet,
                        coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc)  # fmt: skip
