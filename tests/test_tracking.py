@@ -186,13 +186,18 @@ def _loc():
 CFG = tr.TrackerConfig(shift_levels_m=(5.0, 20.0), rotation_levels_deg=(5.0, 10.0), lost_after=3)
 
 
-def _run(plane_drive, measure=None, cfg=CFG):
+START = np.array([6.0, -4.0, math.radians(3.0)])  # the coarse start of _run: 7 m / 3° off
+
+
+def _run(plane_drive, measure=None, cfg=CFG, start_offset=START, **kw):
+    """The tracker on the plane drive from ``truth[0] + start_offset``; ``kw`` go to
+    :func:`tracking.track`. Returns (result, position error per frame, errors)."""
     cutter, truth, grds, K, _, odo = plane_drive
-    x0 = truth[0] + np.array([6.0, -4.0, math.radians(3.0)])  # a coarse start, 7 m / 3° off
+    x0 = truth[0] + np.asarray(start_offset)
     P0 = np.diag([8.0**2, 8.0**2, math.radians(5.0) ** 2])
     kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(2.5))
     res = tr.track(_loc(), lambda k: (grds[k], K), cutter, odo, x0, P0, kcfg, cfg,
-                   measure=measure)  # fmt: skip
+                   measure=measure, **kw)  # fmt: skip
     err = kf.errors_in_camera_frame(res.x, truth)
     return res, np.hypot(err.lon_m, err.lat_m), err
 
@@ -259,17 +264,14 @@ def test_a_wrong_first_dense_fix_does_not_start_the_track(plane_drive):
 
 
 def test_a_lost_track_searches_around_the_frames_coarse_prior(plane_drive):
-    cutter, truth, grds, K, _, odo = plane_drive
-    x0 = truth[0] + np.array([30.0, -25.0, 0.0])  # the start 39 m off: out of the region's reach
-    P0 = np.diag([8.0**2, 8.0**2, math.radians(5.0) ** 2])
-    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(2.5))
+    truth = plane_drive[1]
+    start = np.array([30.0, -25.0, 0.0])  # the start 39 m off: out of the region's reach
+    x0 = truth[0] + start
     offset = np.array([5.0, 4.0, math.radians(2.0)])  # each frame's own prior, 6.4 m off
 
     def run(coarse):
-        res = tr.track(_loc(), lambda k: (grds[k], K), cutter, odo, x0, P0, kcfg, CFG,
-                       coarse_prior=coarse)  # fmt: skip
-        err = kf.errors_in_camera_frame(res.x, truth)
-        return res, np.hypot(err.lon_m, err.lat_m)
+        res, dist, _ = _run(plane_drive, start_offset=start, coarse_prior=coarse)
+        return res, dist
 
     res, dist = run(lambda k: truth[k] + offset)
     np.testing.assert_allclose(res.search_centre[0], truth[0] + offset)
@@ -284,22 +286,16 @@ def test_a_second_model_takes_the_tracking_frames(plane_drive):
     from hiacc_jax.config import LMConfig
     from hiacc_jax.inference import Localizer
 
-    cutter, truth, grds, K, _, odo = plane_drive
     small = Localizer.raw_rgb(
         LMConfig(shift_range_lon_m=2.5, shift_range_lat_m=2.5, rotation_range_deg=5.0)
     )
-    x0 = truth[0] + np.array([6.0, -4.0, math.radians(3.0)])
-    P0 = np.diag([8.0**2, 8.0**2, math.radians(5.0) ** 2])
-    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(2.5))
-    res = tr.track(_loc(), lambda k: (grds[k], K), cutter, odo, x0, P0, kcfg, CFG,
-                   track_loc=small)  # fmt: skip
-    err = kf.errors_in_camera_frame(res.x, truth)
+    res, dist, _ = _run(plane_drive, track_loc=small)
     # the first fix searches the full model's ±20 m; tracking runs the small model's ±2.5 m
     # (below CFG's smallest level, 5 m: clipped to what that model was trained for)
     np.testing.assert_array_equal(res.ranges[:2], [[20.0, 20.0, 10.0]] * 2)
     np.testing.assert_array_equal(res.ranges[2:, :2], 2.5)
     assert np.all(res.ranges[2:, 2] <= 5.0)
-    assert np.hypot(err.lon_m, err.lat_m)[1:].max() <= 0.3
+    assert dist[1:].max() <= 0.3
 
 
 def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
