@@ -32,6 +32,7 @@ LR_SCHEDULES = ("constant", "reference", "cosine")
 UNET_VARIANTS = ("reference", "default")
 UNET_LAYOUTS = ("auto", "NHWC", "NCHW")
 UNET_PRECISIONS = ("default", "high", "highest")
+UNET_CONV_WEIGHT_GRADS = ("auto", "xla", "blocked")
 
 
 def _parse_interval(spec: str):
@@ -266,6 +267,13 @@ class UNetConfig:
       overhead_reshape: reshape the encoder maps x2/x3/x8/x15 from (H, W) to (2H, W/2) before the
         decoder (:mod:`hiacc_jax.models.unet`; the ground branch of the ``"g2sp_learned"``
         projection). Needs images with ``W == 4 * H``, ``H % 8 == 0``. Default False.
+      conv_weight_grad: how the convolutions' weight gradient is computed
+        (:mod:`hiacc_jax.models.conv`): "xla" (XLA's transpose of the convolution), "blocked"
+        (row blocks as matrix products, 1.3-2.4x faster on XLA:CPU for the wide full-resolution
+        layers), or "auto" (default: "blocked" on CPUs for layers of at least 2048 channel
+        pairs, "xla" for narrower ones and on other backends). Values and input
+        gradients are the same either way; weight gradients equal up to float32 summation
+        order. Forward-mode differentiation through the network needs "xla".
     """
 
     variant: str = "default"
@@ -279,9 +287,15 @@ class UNetConfig:
     layout: str = "auto"
     precision: str = "default"
     overhead_reshape: bool = False
+    conv_weight_grad: str = "auto"
 
     def __post_init__(self):
         check_numeric_fields(self)
+        if self.conv_weight_grad not in UNET_CONV_WEIGHT_GRADS:
+            raise ValueError(
+                f"UNetConfig.conv_weight_grad must be one of {UNET_CONV_WEIGHT_GRADS}, "
+                f"got {self.conv_weight_grad!r}"
+            )
         if not isinstance(self.overhead_reshape, bool):
             raise ValueError(
                 f"UNetConfig.overhead_reshape must be a bool, got {self.overhead_reshape!r}"

@@ -16,6 +16,7 @@ from hiacc_jax.models.unet import (
     UNet,
     count_conv_flops,
     init_feature_extractor,
+    max_pool_2x2,
     nearest_indices,
     resize_nearest,
 )
@@ -193,6 +194,39 @@ def test_resize_nearest_both_layouts():
     np.testing.assert_array_equal(np.asarray(y), want)
     y2 = resize_nearest(jnp.transpose(x, (0, 3, 1, 2)), (7, 10), "NCHW")
     np.testing.assert_array_equal(np.asarray(y2).transpose(0, 2, 3, 1), want)
+
+
+def _reduce_window_pool(x, layout):
+    window = (1, 2, 2, 1) if layout == "NHWC" else (1, 1, 2, 2)
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, window, window, "VALID")
+
+
+@pytest.mark.parametrize("layout", ["NCHW", "NHWC"])
+@pytest.mark.parametrize("shape", [(2, 3, 7, 9), (1, 2, 8, 8), (3, 2, 5, 4), (1, 1, 2, 3)])
+def test_max_pool_values_and_derivatives_equal_reduce_window_with_ties(layout, shape):
+    """The pool's values, VJP and JVP are bit-equal to lax.reduce_window's (whose derivative
+    XLA routes through select_and_scatter), also where windows hold tied maxima (integer
+    inputs) and where odd trailing rows/columns are dropped."""
+    rng = np.random.default_rng(sum(shape))
+    x = rng.integers(-2, 3, size=shape).astype(np.float32)
+    x[0, 0, :2, :2] = 1.0  # one window entirely tied
+    x = jnp.asarray(x if layout == "NCHW" else x.transpose(0, 2, 3, 1))
+    y_ref = _reduce_window_pool(x, layout)
+    np.testing.assert_array_equal(np.asarray(max_pool_2x2(x, layout)), np.asarray(y_ref))
+    g = jnp.asarray(rng.standard_normal(y_ref.shape).astype(np.float32))
+    (dx,) = jax.vjp(lambda v: max_pool_2x2(v, layout), x)[1](g)
+    (dx_ref,) = jax.vjp(lambda v: _reduce_window_pool(v, layout), x)[1](g)
+    np.testing.assert_array_equal(np.asarray(dx), np.asarray(dx_ref))
+    assert np.count_nonzero(np.asarray(dx)) == g.size  # one element per window gets it
+    t = jnp.asarray(rng.standard_normal(x.shape).astype(np.float32))
+    jv = jax.jvp(lambda v: max_pool_2x2(v, layout), (x,), (t,))[1]
+    jv_ref = jax.jvp(lambda v: _reduce_window_pool(v, layout), (x,), (t,))[1]
+    np.testing.assert_array_equal(np.asarray(jv), np.asarray(jv_ref))
+
+
+def test_max_pool_rejects_maps_smaller_than_its_window():
+    with pytest.raises(ValueError, match="spatial sizes >= 2"):
+        max_pool_2x2(jnp.zeros((1, 3, 1, 4)), "NCHW")
 
 
 def test_count_conv_flops_matches_xla():

@@ -73,6 +73,7 @@ import numpy as np
 from jax import lax
 
 from hiacc_jax.config import UNetConfig
+from hiacc_jax.models.conv import conv3x3
 
 #: ImageNet RGB statistics used by torchvision's VGG16 (for the "default" variant's input).
 IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
@@ -81,11 +82,6 @@ IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
 #: VGG16 encoder conv names (torchvision `features` indices) per block.
 ENCODER_CONVS = (("conv0", "conv2"), ("conv5", "conv7"), ("conv10", "conv12", "conv14"))
 
-_PRECISIONS = {
-    "default": lax.Precision.DEFAULT,
-    "high": lax.Precision.HIGH,
-    "highest": lax.Precision.HIGHEST,
-}
 _NORM_EPS = 1e-12
 
 
@@ -119,9 +115,66 @@ def _spatial_axes(layout: str) -> tuple[int, int]:
 
 
 def max_pool_2x2(x: jax.Array, layout: str) -> jax.Array:
-    """2x2 / stride-2 max-pool, floor mode (odd trailing rows/columns dropped), as torch."""
-    window = (1, 2, 2, 1) if layout == "NHWC" else (1, 1, 2, 2)
-    return lax.reduce_window(x, -jnp.inf, lax.max, window, window, "VALID")
+    """2x2 / stride-2 max-pool, floor mode (odd trailing rows/columns dropped), as torch.
+
+    Values are those of ``lax.reduce_window(x, -inf, max, 2x2, 2x2, "VALID")``; the derivative
+    routes each window's tangent from its *first* maximal element in row-major window order
+    (the element XLA's ``select_and_scatter`` picks with ``ge``, and torch's choice), so
+    gradients are the same too. Written as four strided views and a ``custom_jvp`` because
+    XLA:CPU differentiates ``reduce_window`` through a variadic reduce-window with four index
+    arrays (iotas) and a scatter, about a fifth of the CPU-scale training step; here the
+    derivative is one elementwise fusion each way (``benchmarks/bench_train_profile.py``).
+    """
+    h_ax, w_ax = _spatial_axes(layout)
+    h2, w2 = x.shape[h_ax] // 2, x.shape[w_ax] // 2
+    if h2 < 1 or w2 < 1:
+        raise ValueError(f"max_pool_2x2 needs spatial sizes >= 2, got {x.shape} ({layout})")
+    with jax.named_scope("max_pool_2x2"):
+        return _max_pool_2x2(x, layout)
+
+
+def _pool_taps(x: jax.Array, layout: str) -> list[jax.Array]:
+    """The four pooled-size views ``x[2i + dy, 2j + dx]``, (dy, dx) in row-major window order."""
+    h_ax, w_ax = _spatial_axes(layout)
+    h2, w2 = x.shape[h_ax] // 2, x.shape[w_ax] // 2
+    taps = []
+    for dy in (0, 1):
+        for dx in (0, 1):
+            start = [0] * x.ndim
+            limit = list(x.shape)
+            strides = [1] * x.ndim
+            start[h_ax], limit[h_ax], strides[h_ax] = dy, dy + 2 * h2 - 1, 2
+            start[w_ax], limit[w_ax], strides[w_ax] = dx, dx + 2 * w2 - 1, 2
+            taps.append(lax.slice(x, start, limit, strides))
+    return taps
+
+
+def _first_max_masks(taps: list[jax.Array], y: jax.Array) -> list[jax.Array]:
+    """Per tap: it holds the window's maximum and no earlier tap does."""
+    masks, seen = [], None
+    for t in taps:
+        eq = t == y
+        masks.append(eq if seen is None else eq & ~seen)
+        seen = eq if seen is None else seen | eq
+    return masks
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _max_pool_2x2(x: jax.Array, layout: str) -> jax.Array:
+    a, b, c, d = _pool_taps(x, layout)
+    return jnp.maximum(jnp.maximum(a, b), jnp.maximum(c, d))
+
+
+@_max_pool_2x2.defjvp
+def _max_pool_2x2_jvp(layout, primals, tangents):
+    (x,), (tx,) = primals, tangents
+    y = _max_pool_2x2(x, layout)
+    masks = _first_max_masks(_pool_taps(x, layout), y)
+    ty = sum(
+        jnp.where(m, t, jnp.zeros((), t.dtype))
+        for m, t in zip(masks, _pool_taps(tx, layout), strict=True)
+    )
+    return y, ty
 
 
 def nearest_indices(in_size: int, out_size: int) -> np.ndarray:
@@ -181,12 +234,14 @@ def global_l2_normalize(x: jax.Array) -> jax.Array:
 
 
 class Conv3x3(nn.Module):
-    """3x3 / stride 1 / zero-pad 1 cross-correlation; kernel stored HWIO, any activation layout."""
+    """3x3 / stride 1 / zero-pad 1 cross-correlation; kernel stored HWIO, any activation layout
+    (:func:`hiacc_jax.models.conv.conv3x3`)."""
 
     features: int
     use_bias: bool
     layout: str = "NHWC"
     precision: str = "default"
+    weight_grad: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -197,14 +252,7 @@ class Conv3x3(nn.Module):
             (3, 3, in_ch, self.features),
             jnp.float32,
         )
-        y = lax.conv_general_dilated(
-            x,
-            kernel.astype(x.dtype),
-            window_strides=(1, 1),
-            padding=((1, 1), (1, 1)),
-            dimension_numbers=(self.layout, "HWIO", self.layout),
-            precision=_PRECISIONS[self.precision],
-        )
+        y = conv3x3(x, kernel.astype(x.dtype), self.layout, self.precision, self.weight_grad)
         if self.use_bias:
             bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
             shape = (1, 1, 1, -1) if self.layout == "NHWC" else (1, -1, 1, 1)
@@ -245,7 +293,12 @@ class UNet(nn.Module):
         layout = resolve_layout(cfg.layout)
         cax = _channel_axis(layout)
         conv = lambda name, ch, bias: Conv3x3(  # noqa: E731
-            ch, bias, layout=layout, precision=cfg.precision, name=name
+            ch,
+            bias,
+            layout=layout,
+            precision=cfg.precision,
+            weight_grad=cfg.conv_weight_grad,
+            name=name,
         )
 
         x = images.astype(jnp.float32)
