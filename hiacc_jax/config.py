@@ -259,9 +259,12 @@ class UNetConfig:
       levels: the feature levels to return, strictly increasing, from {0, 1, 2, 3}
         (0 = coarsest, stride 8).
       layout: the layout the convolutions run in ("NHWC" or "NCHW"; the interface is NHWC
-        either way). "auto" (default) picks NCHW on CPUs, where XLA's NHWC convolutions were
-        measured 1.5x slower on the 256x1024 ground image (benchmarks/bench_features.py), and
-        NHWC on GPUs/TPUs; resolved when the network is traced.
+        either way). "auto" (default) is NHWC on every backend: on the 2-core AMD EPYC
+        (Zen 5) development machine with jaxlib 0.10, whose convolutions run through YNNPACK,
+        NHWC was faster than NCHW for the full-resolution training step (4.6 s vs 5.1 s) and
+        for the U-Nets' forward pass (0.90 s vs 1.00 s), and equal at the CPU scale. (An
+        earlier 2-core Intel machine had measured NHWC 1.5x slower on the 256x1024 ground
+        image, so "auto" was NCHW on CPUs until then; set "NCHW" explicitly where that holds.)
       precision: lax precision of the convolutions ("default", "high", "highest"); matters on
         GPUs (TF32), not on CPUs.
       overhead_reshape: reshape the encoder maps x2/x3/x8/x15 from (H, W) to (2H, W/2) before the

@@ -291,18 +291,18 @@ def test_config_is_hashable_and_normalised():
     assert [UNetConfig.compact().level_channels(lv) for lv in (0, 1, 2)] == [32, 16, 8]
 
 
-def test_auto_layout_resolves_per_backend_and_matches_explicit_layouts():
+def test_auto_layout_resolves_to_nhwc_and_matches_explicit_layouts():
     from hiacc_jax.models.unet import resolve_layout
 
     assert UNetConfig().layout == "auto"
-    assert resolve_layout("auto") == ("NCHW" if jax.default_backend() == "cpu" else "NHWC")
+    assert resolve_layout("auto") == "NHWC"
     assert resolve_layout("NHWC") == "NHWC"
     cfg = UNetConfig.compact(divisor=8)
     variables = init_feature_extractor(cfg, jax.random.key(0))
     sat, grd = _images(1, (1, 32, 32, 3)), _images(2, (1, 16, 64, 3))
     outs = [
         _apply(dataclasses.replace(cfg, layout=lay), variables, sat, grd)
-        for lay in ("auto", "NHWC")
+        for lay in ("auto", "NCHW")
     ]
     for a, b in zip(
         outs[0][0].feats + outs[0][1].feats, outs[1][0].feats + outs[1][1].feats, strict=True

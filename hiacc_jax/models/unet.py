@@ -102,7 +102,7 @@ class FeaturePyramid(NamedTuple):
 def resolve_layout(layout: str) -> str:
     """The concrete layout of ``UNetConfig.layout`` on the current default backend."""
     if layout == "auto":
-        return "NCHW" if jax.default_backend() == "cpu" else "NHWC"
+        return "NHWC"
     return layout
 
 
