@@ -264,10 +264,29 @@ def _build_train_step(
         }
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), out
 
+    opts = train_compiler_options()
     if mesh is None:
-        return jax.jit(step, donate_argnums=(0,))
+        return jax.jit(step, donate_argnums=(0,), compiler_options=opts)
     rep = replicated(mesh)
-    return jax.jit(step, donate_argnums=(0,), out_shardings=(rep, rep))
+    return jax.jit(step, donate_argnums=(0,), out_shardings=(rep, rep), compiler_options=opts)
+
+
+#: XLA options of the compiled training step on CPUs: YNNPACK fusions for dots/convolutions and
+#: elementwise operations, but not for reductions. XLA:CPU (jaxlib 0.10) hands the transposed
+#: LM's per-pixel channel sums (the bilinear warp's gradient, ``f32[1, h*w]`` from
+#: ``(h*w, C)``) to YNNPACK's reduce, which ran them at ~20-40 ms each at full resolution
+#: (about 1 s of a 4.9 s step); XLA's own loop fusions do them in a few ms. Measured with
+#: ``benchmarks/profile_train.py`` and ``benchmarks/bench_train.py`` (README, "Training
+#: speed"). Inference is compiled without it (no gain measured there). Values are equal up to
+#: float32 summation order.
+CPU_TRAIN_COMPILER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_ELTWISE"
+}
+
+
+def train_compiler_options() -> dict | None:
+    """:data:`CPU_TRAIN_COMPILER_OPTIONS` on the CPU backend, None (XLA's defaults) elsewhere."""
+    return dict(CPU_TRAIN_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
 
 
 def replicate_state(state: TrainState, mesh: jax.sharding.Mesh | None) -> TrainState:

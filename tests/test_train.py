@@ -98,6 +98,33 @@ def test_one_step_smoke(data_cfg):
     assert {"sat_net", "grd_net"} <= set(state.params["features"])
 
 
+def _ynn_fusions_with_reductions(hlo_text: str) -> int:
+    import re
+
+    lines = [ln for ln in hlo_text.splitlines() if re.match(r"\s*%ynn_fusion[.\d]* = ", ln)]
+    return sum("reduce" in ln.split("op_name=", 1)[-1] for ln in lines)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="a CPU compiler option")
+def test_cpu_train_step_keeps_reductions_out_of_ynnpack(data_cfg):
+    """The step is compiled with tr.CPU_TRAIN_COMPILER_OPTIONS: no YNNPACK fusion of a
+    reduction, while XLA's default set (the option with the reduce type added back) makes
+    some; the loss agrees to float32 summation order."""
+    cfg = tiny_train_config()
+    state = tr.init_train_state(TINY_MODEL, cfg)
+    batch = jax.tree.map(jnp.asarray, _batch(data_cfg))
+    lowered = tr.make_train_step(TINY_MODEL, cfg).lower(state, batch)
+    ours = lowered.compile()
+    key = "xla_cpu_experimental_ynn_fusion_type"
+    with_reduce = tr.CPU_TRAIN_COMPILER_OPTIONS[key] + ",LIBRARY_FUSION_TYPE_REDUCE"
+    other = lowered.compile(compiler_options={key: with_reduce})
+    assert _ynn_fusions_with_reductions(ours.as_text()) == 0
+    assert _ynn_fusions_with_reductions(other.as_text()) > 0
+    loss_a = float(ours(tr.init_train_state(TINY_MODEL, cfg), batch)[1]["loss"])
+    loss_b = float(other(tr.init_train_state(TINY_MODEL, cfg), batch)[1]["loss"])
+    assert loss_a == pytest.approx(loss_b, rel=1e-5)
+
+
 def test_loss_decreases_on_a_fixed_batch(data_cfg):
     """A few dozen steps on one synthetic batch: the loss of spec §10 must go down (it cannot if
     the gradient through the unrolled LM has the wrong sign or does not reach the networks)."""
