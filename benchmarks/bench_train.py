@@ -12,9 +12,11 @@ Python with torch) and ``HIACC_REF_DIR`` (a checkout of the reference, the ``PEE
 ``/work/shared/reference_bench``) and ``HIACC_REF_TIMER`` (its ``time_train_step.py``) are set:
 its float32 step at each batch size, and the ratio ours / reference of the float32, remat-off
 step. ``--small`` runs everything at a reduced size (compact model, sat 64², ground 32×128) to
-test the script; no reference then.
+test the script; ``--cpu-scale`` at the ``cpu`` experiment's (compact U-Nets, 3 LM rounds, sat
+256², ground 128×512; use ``--batches 4``); no reference then.
 
-    python benchmarks/bench_train.py [--batches 1,3] [--steps 3] [--small] [--json out.json]
+    python benchmarks/bench_train.py [--batches 1,3] [--steps 3] [--small | --cpu-scale]
+                                     [--json out.json]
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ from hiacc_jax.train import init_train_state, make_train_step  # noqa: E402
 #: ``--small``: the sizes of the CPU-scale tests (compact model, one LM step per level).
 SMALL = {"model": "compact8", "sat_side": 64, "grd_hw": (32, 128)}
 FULL = {"model": "default", "sat_side": 512, "grd_hw": (256, 1024)}
+#: ``--cpu-scale``: the ``cpu`` experiment's model (compact U-Nets, 3 LM rounds) and sizes.
+CPU_SCALE = {"model": "cpu", "sat_side": 256, "grd_hw": (128, 512)}
 REF_ENV = ("HIACC_REF_PYTHON", "HIACC_REF_DIR", "HIACC_REF_TIMER")
 
 
@@ -47,7 +51,12 @@ def time_step(
     model: str, batch: int, dtype: str, remat: bool, steps: int, sat_side: int, grd_hw
 ) -> dict:
     """One setting in this process: compile, memory analysis, warm-up step, timed steps."""
-    mcfg = model_config(model, dtype)
+    if model == "cpu":
+        from experiments.configs import cpu
+
+        mcfg = cpu().model.replace(compute_dtype=dtype)
+    else:
+        mcfg = model_config(model, dtype)
     tcfg = TrainConfig(batch_size=batch, remat=remat)
     state = init_train_state(mcfg, tcfg)
     step = make_train_step(mcfg, tcfg)
@@ -116,9 +125,16 @@ def reference_step(batch: int, steps: int) -> dict | None:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def run(batches, steps: int, small: bool, dtypes=("float32", "bfloat16"), remats=(False, True)):
+def run(
+    batches,
+    steps: int,
+    small: bool,
+    dtypes=("float32", "bfloat16"),
+    remats=(False, True),
+    cpu_scale: bool = False,
+):
     """Every setting in its own process; returns the summary dict (also printed as JSON lines)."""
-    sizes = SMALL if small else FULL
+    sizes = SMALL if small else CPU_SCALE if cpu_scale else FULL
     rows = []
     for batch in batches:
         for dtype in dtypes:
@@ -126,6 +142,7 @@ def run(batches, steps: int, small: bool, dtypes=("float32", "bfloat16"), remats
                 cmd = [sys.executable, __file__, "--worker", "--batch", str(batch)]
                 cmd += ["--dtype", dtype, "--remat", "on" if remat else "off"]
                 cmd += ["--steps", str(steps)] + (["--small"] if small else [])
+                cmd += ["--cpu-scale"] if sizes is CPU_SCALE else []
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise SystemExit(
@@ -141,7 +158,7 @@ def run(batches, steps: int, small: bool, dtypes=("float32", "bfloat16"), remats
         "loadavg": list(os.getloadavg()),
         "rows": rows,
     }
-    if not small:
+    if not small and not cpu_scale:
         refs = {}
         for batch in batches:
             ref = reference_step(batch, steps)
@@ -168,6 +185,11 @@ def main(argv=None) -> None:
     p.add_argument("--batches", default="1,3", help="comma-separated global batch sizes")
     p.add_argument("--steps", type=int, default=3, help="timed steps per setting (median)")
     p.add_argument("--small", action="store_true", help="reduced sizes (tests)")
+    p.add_argument(
+        "--cpu-scale",
+        action="store_true",
+        help="the cpu experiment's model and sizes (compact U-Nets, sat 256², ground 128x512)",
+    )
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--remat", default="off,on", help="off,on | off | on")
     p.add_argument("--json", type=Path, help="write the summary here too")
@@ -175,7 +197,7 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, help=argparse.SUPPRESS)
     p.add_argument("--dtype", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    sizes = SMALL if args.small else FULL
+    sizes = SMALL if args.small else CPU_SCALE if args.cpu_scale else FULL
     if args.worker:
         print(json.dumps(_worker(args, sizes)))
         return
@@ -191,6 +213,7 @@ def main(argv=None) -> None:
         args.small,
         tuple(args.dtypes.split(",")),
         remats,
+        args.cpu_scale,
     )
     if args.json:
         args.json.write_text(json.dumps(summary, indent=2) + "\n")

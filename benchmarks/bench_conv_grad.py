@@ -1,0 +1,108 @@
+"""Benchmark: every U-Net convolution's forward, input gradient and weight gradient, per layer.
+
+For each 3x3 convolution of both branches (``conv_shapes``) at the chosen scale, in the layout
+the U-Nets run in on this backend: the forward pass, XLA's input gradient, XLA's weight gradient
+and the blocked weight gradient of :mod:`hiacc_jax.models.conv` (``--rows`` output rows per
+block), each jitted and timed alone (median of ``--runs`` after a warm-up), plus the blocked
+gradient's largest relative difference from XLA's. The totals show what the weight gradient costs
+the training step and what "blocked" saves.
+
+    python benchmarks/bench_conv_grad.py [--scale full|cpu|small] [--rows 8] [--runs 5]
+
+``full``: the default VGG16 U-Nets, satellite 512², ground 256×1024, batch 1; ``cpu``: the
+``cpu`` experiment's compact U-Nets, 256² / 128×512, batch 4; ``small``: tiny (tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from common import median_seconds  # noqa: E402
+
+from hiacc_jax.config import UNetConfig  # noqa: E402
+from hiacc_jax.models.conv import _conv, blocked_weight_grad  # noqa: E402
+from hiacc_jax.models.unet import conv_shapes, resolve_layout  # noqa: E402
+
+SCALES = {
+    "full": (UNetConfig(), 1, ((512, 512), (256, 1024))),
+    "cpu": (UNetConfig.compact(8), 4, ((256, 256), (128, 512))),
+    "small": (UNetConfig.compact(8), 1, ((32, 32), (16, 64))),
+}
+
+
+def layer_times(layout, n, h, w, ci, co, rows, runs) -> dict:
+    k = jax.random.split(jax.random.key(h * w + ci * co), 3)
+    xs = (n, ci, h, w) if layout == "NCHW" else (n, h, w, ci)
+    gs = (n, co, h, w) if layout == "NCHW" else (n, h, w, co)
+    x, g = jax.random.normal(k[0], xs), jax.random.normal(k[2], gs)
+    kernel = 0.05 * jax.random.normal(k[1], (3, 3, ci, co))
+    fwd = jax.jit(lambda a, b: _conv(a, b, layout, "default"))
+    dx = jax.jit(lambda a, b, c: jax.vjp(lambda t: _conv(t, b, layout, "default"), a)[1](c)[0])
+    dw = jax.jit(lambda a, b, c: jax.vjp(lambda t: _conv(a, t, layout, "default"), b)[1](c)[0])
+    blk = jax.jit(lambda a, c: blocked_weight_grad(a, c, layout, rows=rows))
+    ref, got = dw(x, kernel, g), blk(x, g)
+    rel = float(jnp.max(jnp.abs(ref - got)) / (jnp.max(jnp.abs(ref)) + 1e-30))
+    return {
+        "fwd_ms": 1e3 * median_seconds(fwd, x, kernel, runs=runs),
+        "dx_ms": 1e3 * median_seconds(dx, x, kernel, g, runs=runs),
+        "dw_xla_ms": 1e3 * median_seconds(dw, x, kernel, g, runs=runs),
+        "dw_blocked_ms": 1e3 * median_seconds(blk, x, g, runs=runs),
+        "dw_rel_diff": rel,
+    }
+
+
+def run(scale: str, rows: int, runs: int) -> dict:
+    cfg, n, sizes = SCALES[scale]
+    layout = resolve_layout(cfg.layout)
+    rows_out, totals = [], {}
+    for branch, hw in zip(("sat", "grd"), sizes, strict=True):
+        for name, h, w, ci, co in conv_shapes(cfg, hw):
+            t = layer_times(layout, n, h, w, ci, co, rows, runs)
+            row = {"branch": branch, "layer": name, "shape": [n, h, w, ci, co], **t}
+            rows_out.append(row)
+            for key in ("fwd_ms", "dx_ms", "dw_xla_ms", "dw_blocked_ms"):
+                totals[key] = totals.get(key, 0.0) + t[key]
+            print(
+                f"{branch} {name:12s} {n}x{h}x{w} {ci:>3d}->{co:<3d} fwd {t['fwd_ms']:7.1f}  "
+                f"dx {t['dx_ms']:7.1f}  dw xla {t['dw_xla_ms']:7.1f}  "
+                f"blocked {t['dw_blocked_ms']:7.1f} ms  (rel diff {t['dw_rel_diff']:.1e})",
+                flush=True,
+            )
+    print(
+        "total: "
+        + "  ".join(f"{k[:-3]} {v:.0f} ms" for k, v in totals.items())
+        + f"  -> weight gradient {totals['dw_xla_ms'] / totals['dw_blocked_ms']:.2f}x faster"
+    )
+    return {
+        "device": f"{jax.devices()[0].device_kind} ({jax.default_backend()})",
+        "scale": scale,
+        "layout": layout,
+        "rows": rows,
+        "loadavg": list(os.getloadavg()),
+        "totals_ms": {k: round(v, 1) for k, v in totals.items()},
+        "layers": rows_out,
+    }
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scale", choices=sorted(SCALES), default="full")
+    p.add_argument("--rows", type=int, default=8, help="output rows per block")
+    p.add_argument("--runs", type=int, default=5, help="timed runs per kernel (median)")
+    p.add_argument("--json", type=Path, help="write the results here too")
+    args = p.parse_args(argv)
+    summary = run(args.scale, args.rows, args.runs)
+    if args.json:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
