@@ -122,8 +122,8 @@ def max_pool_2x2(x: jax.Array, layout: str) -> jax.Array:
     (the element XLA's ``select_and_scatter`` picks with ``ge``, and torch's choice), so
     gradients are the same too. Written as four strided views and a ``custom_jvp`` because
     XLA:CPU differentiates ``reduce_window`` through a variadic reduce-window with four index
-    arrays (iotas) and a scatter, about a fifth of the CPU-scale training step; here the
-    derivative is one elementwise fusion each way (``benchmarks/bench_train_profile.py``).
+    arrays (iotas) and a scatter, about a quarter of the CPU-scale step's operation time; here the
+    derivative is one elementwise fusion each way (``benchmarks/profile_train.py``).
     """
     h_ax, w_ax = _spatial_axes(layout)
     h2, w2 = x.shape[h_ax] // 2, x.shape[w_ax] // 2
