@@ -271,17 +271,17 @@ def _build_train_step(
     return jax.jit(step, donate_argnums=(0,), out_shardings=(rep, rep), compiler_options=opts)
 
 
-#: XLA options of the compiled training step on CPUs: YNNPACK fusions for dots/convolutions and
-#: elementwise operations, but not for reductions. XLA:CPU (jaxlib 0.10) hands the transposed
-#: LM's per-pixel channel sums (the bilinear warp's gradient, ``f32[1, h*w]`` from
-#: ``(h*w, C)``) to YNNPACK's reduce, which ran them at ~20-40 ms each at full resolution
-#: (about 1 s of a 4.9 s step); XLA's own loop fusions do them in a few ms. Measured with
+#: XLA options of the compiled training step on CPUs: YNNPACK fusions for dots and
+#: convolutions only. XLA:CPU (jaxlib 0.10) otherwise also hands the transposed LM's per-pixel
+#: channel sums (the bilinear warp's gradient, ``f32[1, h*w]`` from ``(h*w, C)``) to YNNPACK's
+#: reduce, which ran them at ~20-40 ms each at full resolution (about 1 s of a 4.9 s step);
+#: XLA's own loop fusions do them in a few ms. Of the remaining types, elementwise YNN fusions
+#: cost the CPU-scale step 10 % (0.312 vs 0.281 s, both compiled in one process and stepped in
+#: turn) and were neutral at full resolution (4.77 vs 4.82 s). Measured with
 #: ``benchmarks/profile_train.py`` and ``benchmarks/bench_train.py`` (README, "Training
 #: speed"). Inference is compiled without it (no gain measured there). Values are equal up to
 #: float32 summation order.
-CPU_TRAIN_COMPILER_OPTIONS = {
-    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_ELTWISE"
-}
+CPU_TRAIN_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
 
 
 def train_compiler_options() -> dict | None:
