@@ -159,17 +159,22 @@ def _first_max_masks(taps: list[jax.Array], y: jax.Array) -> list[jax.Array]:
     return masks
 
 
+def _max_of_taps(taps: list[jax.Array]) -> jax.Array:
+    a, b, c, d = taps
+    return jnp.maximum(jnp.maximum(a, b), jnp.maximum(c, d))
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def _max_pool_2x2(x: jax.Array, layout: str) -> jax.Array:
-    a, b, c, d = _pool_taps(x, layout)
-    return jnp.maximum(jnp.maximum(a, b), jnp.maximum(c, d))
+    return _max_of_taps(_pool_taps(x, layout))
 
 
 @_max_pool_2x2.defjvp
 def _max_pool_2x2_jvp(layout, primals, tangents):
     (x,), (tx,) = primals, tangents
-    y = _max_pool_2x2(x, layout)
-    masks = _first_max_masks(_pool_taps(x, layout), y)
+    taps = _pool_taps(x, layout)
+    y = _max_of_taps(taps)
+    masks = _first_max_masks(taps, y)
     ty = sum(
         jnp.where(m, t, jnp.zeros((), t.dtype))
         for m, t in zip(masks, _pool_taps(tx, layout), strict=True)
