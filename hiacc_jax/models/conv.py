@@ -37,8 +37,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-#: The choices of `conv3x3`'s ``weight_grad`` (and of ``UNetConfig.conv_weight_grad``).
-WEIGHT_GRADS = ("auto", "xla", "blocked")
+from hiacc_jax.config import UNET_CONV_WEIGHT_GRADS
+
+#: The choices of `conv3x3`'s ``weight_grad``: those of ``UNetConfig.conv_weight_grad``.
+WEIGHT_GRADS = UNET_CONV_WEIGHT_GRADS
 
 #: Output rows per block of the blocked weight gradient: ~9 MB blocks for the widest layers at
 #: full resolution, ~0.6 MB at the CPU scale; the best or within 10 % of the best of 4/8/16/32
