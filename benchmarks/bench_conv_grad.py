@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 from common import median_seconds  # noqa: E402
 
 from hiacc_jax.config import UNetConfig  # noqa: E402
-from hiacc_jax.models.conv import _conv, blocked_weight_grad  # noqa: E402
+from hiacc_jax.models.conv import blocked_weight_grad, conv3x3  # noqa: E402
 from hiacc_jax.models.unet import conv_shapes, resolve_layout  # noqa: E402
 
 SCALES = {
@@ -44,9 +44,12 @@ def layer_times(layout, n, h, w, ci, co, rows, runs) -> dict:
     gs = (n, co, h, w) if layout == "NCHW" else (n, h, w, co)
     x, g = jax.random.normal(k[0], xs), jax.random.normal(k[2], gs)
     kernel = 0.05 * jax.random.normal(k[1], (3, 3, ci, co))
-    fwd = jax.jit(lambda a, b: _conv(a, b, layout, "default"))
-    dx = jax.jit(lambda a, b, c: jax.vjp(lambda t: _conv(t, b, layout, "default"), a)[1](c)[0])
-    dw = jax.jit(lambda a, b, c: jax.vjp(lambda t: _conv(a, t, layout, "default"), b)[1](c)[0])
+    def conv(a, b):  # XLA's convolution and XLA's own transposes
+        return conv3x3(a, b, layout, weight_grad="xla")
+
+    fwd = jax.jit(conv)
+    dx = jax.jit(lambda a, b, c: jax.vjp(lambda t: conv(t, b), a)[1](c)[0])
+    dw = jax.jit(lambda a, b, c: jax.vjp(lambda t: conv(a, t), b)[1](c)[0])
     blk = jax.jit(lambda a, c: blocked_weight_grad(a, c, layout, rows=rows))
     ref, got = dw(x, kernel, g), blk(x, g)
     rel = float(jnp.max(jnp.abs(ref - got)) / (jnp.max(jnp.abs(ref)) + 1e-30))
