@@ -400,3 +400,25 @@ def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path, monkeypatch
     assert not (tmp_path / "runs").exists()
     with pytest.raises(SystemExit, match="does not exist"):
         exp.run(argv + ["--split", "nope"])
+
+
+def test_error_correlation_time_of_independent_and_ar1_errors():
+    from hiacc_jax.sequence.drive import error_correlation_time
+
+    rng = np.random.default_rng(0)
+    n, phi = 6000, 0.8
+    white = rng.normal(size=(n, 3))
+    ar = np.zeros((n, 3))
+    for i in range(1, n):
+        ar[i] = phi * ar[i - 1] + white[i]
+    cov = np.broadcast_to(np.eye(3) * 4.0, (n, 3, 3))  # a common σ does not change τ
+    one_drive = np.zeros(n, int)
+    assert error_correlation_time(white, cov, one_drive) == pytest.approx(1.0, abs=0.1)
+    # AR(1): τ = (1 + φ) / (1 − φ) = 9
+    assert error_correlation_time(ar, cov, one_drive) == pytest.approx(9.0, rel=0.15)
+    # pairs across drives do not count: many 2-frame drives see no lag beyond 1
+    short = np.repeat(np.arange(n // 2), 2)
+    assert error_correlation_time(ar, cov, short) == pytest.approx(1 + 2 * phi, rel=0.1)
+    # only the active DoFs count: the correlated one inactive
+    mixed = np.concatenate([white[:, :2], ar[:, 2:]], 1)
+    assert error_correlation_time(mixed, cov, one_drive, (True, True, False)) < 1.2

@@ -98,21 +98,63 @@ def frame_errors(est: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def calibrate_covariance(loc, inputs, batch_size: int, options, progress: bool):
-    """``(κ, {"n", "kappa", "coverage_before"})``: the covariance scale that puts 95 % of the
-    errors of every item of ``inputs`` (a validation list, never the test set) inside their 95 %
-    ellipse (:func:`hiacc_jax.inference.calibrate_covariance_scale`)."""
+    """``(κ, {"n", "kappa", "coverage_before", "correlation_time"})``: the covariance scale that
+    puts 95 % of the errors of every item of ``inputs`` (a validation list, never the test set)
+    inside their 95 % ellipse (:func:`hiacc_jax.inference.calibrate_covariance_scale`), and the
+    errors' correlation time over consecutive frames (:func:`error_correlation_time`; NaN when
+    ``inputs`` has no reader drives)."""
     from hiacc_jax import inference as inf
 
     e = localize_items(loc, inputs, list(range(len(inputs))), batch_size, options, progress)
     err, ok = frame_errors(e)
-    err = err[ok]
-    kappa = inf.calibrate_covariance_scale(err, e["covariance"][ok], active_dofs(loc))
+    active = active_dofs(loc)
+    kappa = inf.calibrate_covariance_scale(err[ok], e["covariance"][ok], active)
+    ds = getattr(inputs, "dataset", None)
+    tau = math.nan
+    if ds is not None and hasattr(ds, "entries"):
+        drive_of = np.empty(len(inputs), np.int64)
+        for j, idx in enumerate(items_by_drive(ds).values()):
+            drive_of[idx] = j
+        tau = error_correlation_time(err[ok], e["covariance"][ok], drive_of[ok], active)
     info = {
         "n": int(ok.sum()),
         "kappa": kappa,
-        "coverage_before": inf.coverage_95(err, e["covariance"][ok], active_dofs(loc)),
+        "coverage_before": inf.coverage_95(err[ok], e["covariance"][ok], active),
+        "correlation_time": tau,
     }
     return kappa, info
+
+
+def error_correlation_time(errors, covariance, drive_ids, active=(True, True, True),
+                           max_lag: int = 50) -> float:  # fmt: skip
+    """Integrated correlation time τ (frames) of single-frame errors along their drives: per
+    active DoF, the errors whitened by their own σ (``covariance``'s diagonal), the pooled
+    autocorrelation ρ_k over pairs ``k`` items apart in the same drive (list order = frame
+    order; the mean is not removed, so a bias counts as correlation), ``τ = 1 + 2 Σ ρ_k`` summed
+    while ρ_k > 0 (k ≤ ``max_lag``); the largest over the DoFs. A filter fusing every frame's
+    fix as independent understates its variance by about τ: the tracker scales the fixes'
+    covariances by it. 1.0 for independent errors."""
+    errors = np.asarray(errors, np.float64)
+    sd = np.sqrt(np.maximum(np.diagonal(np.asarray(covariance, np.float64), axis1=1, axis2=2),
+                            1e-300))  # fmt: skip
+    u = errors / sd
+    drive_ids = np.asarray(drive_ids)
+    taus = []
+    for d in np.flatnonzero(np.asarray(active, bool)):
+        v = u[:, d]
+        if not np.all(np.isfinite(v)) or not np.any(v):
+            continue
+        tau = 1.0
+        for k in range(1, max_lag + 1):
+            same = drive_ids[k:] == drive_ids[:-k]
+            if not same.any():
+                break
+            rho = float(np.sum(v[k:][same] * v[:-k][same]) / np.sum(v**2) * len(v) / same.sum())
+            if not rho > 0:
+                break
+            tau += 2.0 * rho
+        taus.append(tau)
+    return max(taus) if taus else math.nan
 
 
 def items_by_drive(ds) -> dict[tuple[str, str], list[int]]:
@@ -182,14 +224,8 @@ def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, k
     z_all[k], R_all[k], valid[k] = z, R, usable
     # the initial state: the first frame's prior (the coarse position a system starts from),
     # uncertain over the search ranges (uniform: variance range²/3)
-    s_lon, s_lat = scale.lon_m, scale.lat_m
-    s_rot = math.radians(scale.heading_deg)
-    c, s = math.cos(prior[0, 2]), math.sin(prior[0, 2])
-    rot = np.array([[c, -s], [s, c]])  # the prior's (forward, left) axes in (E, N)
-    P0 = np.zeros((3, 3))
-    P0[:2, :2] = rot @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rot.T
-    P0[2, 2] = max(s_rot**2 / 3, 1e-8)
-    P0[:2, :2] += np.eye(2) * 1e-6
+    ranges = (scale.lon_m, scale.lat_m, scale.heading_deg)
+    P0 = sq.uniform_prior_covariance(prior[0, 2], *ranges)
     res = sq.run_filter(z_all, R_all, odo, prior[0], P0, kcfg, valid=valid)
     # Baseline: the benchmark's priors are independent per frame, so fusing them alone (each with
     # its uniform search-range covariance, heading-rotated) already averages their noise down.
@@ -197,12 +233,7 @@ def fuse_drive(root: Path, day: str, drive: str, frames: list[str], est: dict, k
     Rp_all = np.full((F_, 3, 3), np.nan)
     zp_all[k] = prior
     for j, kk in enumerate(k):
-        c_, s_ = math.cos(prior[j, 2]), math.sin(prior[j, 2])
-        rj = np.array([[c_, -s_], [s_, c_]])
-        Rp = np.zeros((3, 3))
-        Rp[:2, :2] = rj @ np.diag([s_lon**2 / 3, s_lat**2 / 3]) @ rj.T + np.eye(2) * 1e-6
-        Rp[2, 2] = P0[2, 2]
-        Rp_all[kk] = Rp
+        Rp_all[kk] = sq.uniform_prior_covariance(prior[j, 2], *ranges)
     base = sq.run_filter(zp_all, Rp_all, odo, prior[0], P0, kcfg, valid=np.isfinite(zp_all[:, 0]))
     sat_paths = [str(root / "satmap" / day / drive / f"{f}.png") for f in frames]
     return DriveResult(

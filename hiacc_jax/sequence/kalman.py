@@ -270,6 +270,20 @@ def errors_in_camera_frame(pose_world, truth_world) -> Pose:
     )
 
 
+
+def uniform_prior_covariance(heading_rad: float, lon_m: float, lat_m: float, heading_deg: float):
+    """(3, 3) world covariance (E, N, ψ) of a coarse prior whose error is uniform within
+    ``±lon_m`` forward, ``±lat_m`` left (in its own heading frame, ``heading_rad``) and
+    ``±heading_deg``: variance range²/3 per axis, the position part rotated into (E, N); with
+    a 1e-6 m² floor on the position axes and 1e-8 rad² on the heading (a zero range stays
+    invertible). The benchmark's tile priors are such priors over the model's search ranges."""
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    rot = np.array([[c, -s], [s, c]])  # the prior's (forward, left) axes in (E, N)
+    P = np.zeros((3, 3))
+    P[:2, :2] = rot @ np.diag([lon_m**2 / 3, lat_m**2 / 3]) @ rot.T + np.eye(2) * 1e-6
+    P[2, 2] = max(math.radians(heading_deg) ** 2 / 3, 1e-8)
+    return P
+
 # ----------------------------------------------------------------------------------------------
 # The filter
 
