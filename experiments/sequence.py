@@ -96,6 +96,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="closed loop: allowed shift ranges (default 2.5 5 10 20)")  # fmt: skip
     ap.add_argument("--region-levels-deg", type=float, nargs="+", default=None,
                     help="closed loop: allowed rotation ranges (default 2.5 5 10)")  # fmt: skip
+    ap.add_argument(
+        "--track-covariance-scale",
+        type=float,
+        default=None,
+        help="closed loop: κ of the --track-run-dir model (default: calibrated with "
+        "--calibrate-on on its own region, else the first model's κ)",
+    )
+    ap.add_argument(
+        "--fuse-coarse-prior",
+        action="store_true",
+        help="closed loop: fuse every frame's coarse prior (the benchmark's tile centre, uniform "
+        "over the model's search ranges) into the filter; a lost track is re-acquired from the "
+        "fused state once its region fits the tracking model",
+    )
     ap.add_argument("--warmup", type=int, default=10, help="closed loop: frames not in the table")
     ap.add_argument(
         "--odometry-noise",
@@ -240,6 +254,8 @@ def run(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     if args.track_run_dir and not args.closed_loop:
         raise SystemExit("--track-run-dir is for --closed-loop")
+    if args.track_covariance_scale is not None and not args.track_run_dir:
+        raise SystemExit("--track-covariance-scale is for a --track-run-dir model")
     if args.batch_size < 1:
         raise SystemExit(f"--batch-size must be >= 1, got {args.batch_size}")
     loc, sizes, run_dir, what = load_model(args)
@@ -252,19 +268,32 @@ def run(argv: list[str] | None = None) -> dict:
     options = inf.InferenceOptions(starts=starts)
     progress = not args.quiet
 
-    kappa, calib = 1.0, None
+    kappa, calib, calibrate = 1.0, None, None
     if args.covariance_scale is not None:
         kappa = float(args.covariance_scale)
     elif args.calibrate_on:
         cal_list = calibration_split(args.calibrate_on, run_dir)
-        _, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
-        kappa, fit = sq.calibrate_covariance(loc, cal_inputs, args.batch_size, options, progress)
-        calib = {"split": str(cal_list), **fit}
-        print(
-            f"calibrated covariance scale κ = {kappa:.4g} on {cal_list} ({fit['n']} frames; "
-            f"coverage before {calib['coverage_before']:.3f})",
-            flush=True,
-        )
+        fits = {}
+
+        def calibrate(model, name):
+            """``(κ, τ)`` of ``model`` fitted on the calibration list at the model's own region:
+            the single-frame covariance scale and its errors' correlation time (frames)."""
+            if name in fits:
+                return fits[name]["kappa"], fits[name]["correlation_time"]
+            _, cal_inputs = sq.open_split(root, cal_list, model, sizes)
+            k, fit = sq.calibrate_covariance(model, cal_inputs, args.batch_size, options,
+                                             progress)  # fmt: skip
+            fits[name] = {"split": str(cal_list), **fit}
+            print(
+                f"calibrated covariance scale κ = {k:.4g} ({name}) on {cal_list} ({fit['n']} "
+                f"frames; coverage before {fit['coverage_before']:.3f}; error correlation "
+                f"time τ = {fit['correlation_time']:.3g} frames)",
+                flush=True,
+            )
+            return k, fit["correlation_time"]
+
+        kappa, _ = calibrate(loc, "model")
+        calib = fits["model"]
 
     ds, inputs = sq.open_split(root, split_list, loc, sizes)
     by_drive = sq.items_by_drive(ds)
@@ -284,7 +313,7 @@ def run(argv: list[str] | None = None) -> dict:
     )
     if args.closed_loop:
         return run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs,
-                               by_drive, kcfg, options, kappa, out, t0)  # fmt: skip
+                               by_drive, kcfg, options, kappa, out, t0, calibrate)  # fmt: skip
     drives, est = sq.localize_and_fuse(
         root,
         ds,
@@ -338,12 +367,10 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, by_drive, kcfg,
-                    options, kappa, out, t0) -> dict:  # fmt: skip
+                    options, kappa, out, t0, calibrate=None) -> dict:  # fmt: skip
     """``--closed-loop``: every selected drive tracked (:func:`hiacc_jax.sequence.tracking.track`)
     over its listed frames, next to dead reckoning from the true first pose and the open-loop
     fusion of the same frames; table, plots and a per-frame JSON in ``out``."""
-    import numpy as np
-
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
@@ -356,12 +383,30 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         levels["shift_levels_m"] = tuple(args.region_levels_m)
     if args.region_levels_deg:
         levels["rotation_levels_deg"] = tuple(args.region_levels_deg)
-    track_loc = None
+    # Every frame's fix goes into the filter, and consecutive frames' errors are correlated (the
+    # same scene, the same wrong minimum), so a calibrated κ is scaled by the errors' correlation
+    # time τ on the calibration list (a filter treating them as independent would understate its
+    # variance by about τ); a κ given on the command line is used as it is.
+    tau = {"model": 1.0, "tracking model": 1.0}
+
+    def kappa_times_tau(model, name):
+        k, t = calibrate(model, name)
+        tau[name] = t if math.isfinite(t) else 1.0
+        return k * tau[name]
+
+    kappa_fixes = kappa if calibrate is None else kappa_times_tau(loc, "model")
+    track_loc, track_kappa = None, None
     if args.track_run_dir:
         track_loc, what = load_track_model(args.track_run_dir, sizes, what)
+        if args.track_covariance_scale is not None:
+            track_kappa = float(args.track_covariance_scale)
+        elif calibrate is not None:  # the tracking model's own κ, on its own (smaller) region
+            track_kappa = kappa_times_tau(track_loc, "tracking model")
     try:
-        tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after, kappa=kappa,
-                                confirm_fixes=args.confirm_fixes, **levels)  # fmt: skip
+        tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after,
+                                kappa=kappa_fixes,
+                                confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
+                                **levels)  # fmt: skip
     except ValueError as e:
         raise SystemExit(str(e)) from None
     fused, est = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
@@ -389,11 +434,12 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # them, same origin (the drive's first listed frame): frame 0's is the start, and a lost
         # track searches around each frame's own, not around the drifted prediction
         x0 = fd.prior[0]
-        c, s_ = np.cos(x0[2]), np.sin(x0[2])
-        rot = np.array([[c, -s_], [s_, c]])
-        P0 = np.zeros((3, 3))
-        P0[:2, :2] = rot @ np.diag([scale.lon_m**2 / 3, scale.lat_m**2 / 3]) @ rot.T
-        P0[2, 2] = np.radians(scale.heading_deg) ** 2 / 3
+        ranges = (scale.lon_m, scale.lat_m, scale.heading_deg)
+        P0 = sq.uniform_prior_covariance(x0[2], *ranges)
+        prior_cov = None
+        if args.fuse_coarse_prior:
+            def prior_cov(k, p=fd.prior, r=ranges):
+                return sq.uniform_prior_covariance(p[k][2], *r)
 
         def ground(k, idx=idx):
             it = inputs.item(int(idx[k]))
@@ -401,7 +447,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
 
         res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
                        progress=not args.quiet,
-                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc)  # fmt: skip
+                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc,
+                       coarse_prior_cov=prior_cov)  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
         e_cl = sq.errors_in_camera_frame(res.x, truth)
         e_dr = sq.errors_in_camera_frame(dead, truth)
@@ -443,6 +490,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "measurement": res.z.tolist(),
             "d2": res.d2.tolist(), "accepted": res.accepted.tolist(),
             "reinit": res.reinit.tolist(), "dense": res.dense.tolist(),
+            "prior_fused": res.prior_fused.tolist(), "reacquired": res.reacquired.tolist(),
             "ranges_lon_lat_heading": res.ranges.tolist(), "flags": res.flags,
             "dead_reckoning": dead.tolist(), "open_loop": fd.fused.tolist(),
             "errors": {n: sq.errors_record(e) for n, e in
@@ -452,8 +500,13 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     rows = tr.error_rows(errors, args.warmup)
     text = [
         f"closed loop: model {what}; data {root} split {args.split}, {len(per_drive)} drive(s), "
-        f"{sum(len(d['frames']) for d in per_drive)} frames; κ = {kappa:.4g}; odometry noise "
-        f"{'on' if args.odometry_noise else 'as read'}",
+        f"{sum(len(d['frames']) for d in per_drive)} frames; κ = {kappa:.4g} (open loop), "
+        f"{tcfg.kappa:.4g} (closed loop: κ·τ, τ = {tau['model']:.3g})"
+        + ("" if track_kappa is None else f", tracking model {track_kappa:.4g} "
+           f"(τ = {tau['tracking model']:.3g})")
+        + "; odometry noise "
+        f"{'on' if args.odometry_noise else 'as read'}; coarse priors "
+        f"{'fused' if args.fuse_coarse_prior else 'centre the lost-track search only'}",
         tr.format_error_rows(rows, args.warmup),
         "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover),
         "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
@@ -464,7 +517,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     record = {
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
-        "odometry_noise": args.odometry_noise, "per_drive": per_drive, "figures": fig_paths,
+        "odometry_noise": args.odometry_noise, "fuse_coarse_prior": args.fuse_coarse_prior,
+        "per_drive": per_drive, "figures": fig_paths,
     }  # fmt: skip
     _write_results(out, "tracking", text, record, argv, what, root, synthetic, args.split, t0)
     return {"table": rows, "coverage": cover, "per_drive": per_drive, "figures": fig_paths,

@@ -298,6 +298,86 @@ def test_a_second_model_takes_the_tracking_frames(plane_drive):
     assert dist[1:].max() <= 0.3
 
 
+def _noisy_priors(truth, half_m, half_deg, seed):
+    """Coarse priors: the truth plus an error uniform within ±half_m along each of the truth's
+    own (forward, left) axes and ±half_deg in heading (the benchmark's tile priors)."""
+    rng = np.random.default_rng(seed)
+    fwd_left = rng.uniform(-half_m, half_m, (len(truth), 2))
+    c, s = np.cos(truth[:, 2]), np.sin(truth[:, 2])
+    f, left = fwd_left[:, 0], fwd_left[:, 1]
+    d_en = np.stack([c * f - s * left, s * f + c * left], 1)
+    dpsi = np.radians(rng.uniform(-half_deg, half_deg, len(truth)))
+    return truth + np.concatenate([d_en, dpsi[:, None]], 1)
+
+
+def test_uniform_prior_covariance_is_the_uniform_variance_in_the_priors_frame():
+    P = kf.uniform_prior_covariance(math.radians(90.0), 6.0, 3.0, 10.0)
+    # heading +90 deg: forward = +N, left = -E
+    np.testing.assert_allclose(P[:2, :2], np.diag([3.0**2 / 3, 6.0**2 / 3]) + 1e-6 * np.eye(2),
+                               atol=1e-12)  # fmt: skip
+    assert P[2, 2] == pytest.approx(math.radians(10.0) ** 2 / 3)
+    assert np.all(np.linalg.eigvalsh(kf.uniform_prior_covariance(0.3, 0.0, 0.0, 0.0)) > 0)
+
+
+def test_fused_coarse_priors_average_down_without_any_fix(plane_drive):
+    """Every localizer result flagged: the filter lives on the odometry and the fused priors."""
+    truth = plane_drive[1]
+    priors = _noisy_priors(truth, 8.0, 5.0, seed=4)
+
+    def flagged(k, r, mode):
+        return dataclasses.replace(r, degenerate=np.ones_like(np.asarray(r.degenerate)))
+
+    def cov(k):
+        return kf.uniform_prior_covariance(priors[k][2], 8.0, 8.0, 5.0)
+
+    res, dist, _ = _run(plane_drive, flagged, coarse_prior=lambda k: priors[k],
+                        coarse_prior_cov=cov)  # fmt: skip
+    assert res.prior_fused.all() and not res.accepted.any()
+    prior_err = kf.errors_in_camera_frame(priors, truth)
+    prior_dist = np.hypot(prior_err.lon_m, prior_err.lat_m)
+    # 30 priors ~6 m off on average: the fused track ends at half that or better (the odometry's
+    # bias and the filter's process noise limit how many frames it averages)
+    assert dist[-10:].mean() < 0.5 * prior_dist.mean(), (dist[-10:].round(2), prior_dist.mean())
+    res0, dist0, _ = _run(plane_drive, flagged, coarse_prior=lambda k: priors[k])
+    assert not res0.prior_fused.any() and dist0[-10:].mean() > 2 * dist[-10:].mean()
+    with pytest.raises(ValueError, match="coarse_prior_cov needs coarse_prior"):
+        _run(plane_drive, flagged, coarse_prior_cov=cov)
+
+
+def test_a_lost_track_is_reacquired_from_the_fused_priors(plane_drive):
+    """Dense fixes all flagged ambiguous, so no fix can start the track; the first fused prior
+    already brings the state's region within the full model's reach: tracked on it from frame
+    0, then on the small model once the fixes have narrowed the region to its ±5 m."""
+    from hiacc_jax.config import LMConfig
+    from hiacc_jax.inference import Localizer
+
+    truth = plane_drive[1]
+    priors = _noisy_priors(truth, 6.0, 3.0, seed=5)
+    small = Localizer.raw_rgb(
+        LMConfig(shift_range_lon_m=5.0, shift_range_lat_m=5.0, rotation_range_deg=5.0)
+    )
+
+    def no_dense(k, r, mode):
+        if mode != "dense":
+            return r
+        return dataclasses.replace(r, degenerate=np.ones_like(np.asarray(r.degenerate)))
+
+    def cov(k):
+        return kf.uniform_prior_covariance(priors[k][2], 6.0, 6.0, 3.0)
+
+    kw = dict(coarse_prior=lambda k: priors[k], track_loc=small)
+    res, dist, _ = _run(plane_drive, no_dense, start_offset=priors[0] - truth[0],
+                        coarse_prior_cov=cov, **kw)  # fmt: skip
+    assert list(np.flatnonzero(res.reacquired)) == [0] and not res.dense.any()
+    assert not res.reinit.any() and res.prior_fused.all()
+    assert np.all(res.ranges[0, :2] > 5.0)  # 3σ of one ±6 m prior: the full model's region
+    k_small = int(np.argmax(np.all(res.ranges[:, :2] <= 5.0, axis=1)))
+    assert 1 <= k_small <= 3 and np.all(res.ranges[k_small:, :2] <= 5.0), res.ranges[:5]
+    assert dist[k_small + 2 :].max() <= 0.3, dist.round(2)
+    res0, _, _ = _run(plane_drive, no_dense, start_offset=priors[0] - truth[0], **kw)
+    assert res0.dense.all() and not res0.reacquired.any()  # without fusion: lost throughout
+
+
 def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
     from experiments import sequence as exp
 
@@ -314,6 +394,10 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.load_track_model(tmp_path / "missing", sizes, "m")
     with pytest.raises(SystemExit, match="--track-run-dir is for --closed-loop"):
         exp.run(["--raw-rgb", "--track-run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--track-covariance-scale is for a --track-run-dir"):
+        exp.run(["--raw-rgb", "--closed-loop", "--track-covariance-scale", "2"])
+    with pytest.raises(ValueError, match="track_kappa must be > 0"):
+        tr.TrackerConfig(track_kappa=0.0)
 
 
 def test_tracker_config_checks_the_confirmation():
@@ -376,3 +460,12 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     for f in r["figures"]:
         img = read_png_rgb(f, "figure")
         assert img.shape[0] > 300 and img.std() > 10
+    assert not any(rec["per_drive"][0]["prior_fused"]) and not rec["fuse_coarse_prior"]
+    # the same with every frame's coarse prior fused: on record per frame
+    out2 = tmp_path / "out_fused"
+    argv2 = [*argv[: argv.index("--out")], "--fuse-coarse-prior", "--out", str(out2), "--quiet"]
+    r2 = exp.run(argv2)
+    rec2 = json.loads((out2 / "tracking_results.json").read_text())
+    assert rec2["fuse_coarse_prior"] and all(rec2["per_drive"][0]["prior_fused"])
+    assert len(r2["per_drive"][0]["reacquired"]) == 6
+    assert "coarse priors fused" in (out2 / "tracking_report.txt").read_text()

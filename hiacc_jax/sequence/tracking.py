@@ -128,6 +128,8 @@ class TrackerConfig:
       min_valid_fraction: a cut tile with less of its area on the map is not localized.
       kappa: covariance scale κ of the localizer's Laplace covariance (calibrated on a
         validation split; :func:`hiacc_jax.sequence.drive.calibrate_covariance`).
+      track_kappa: κ of the tracking frames run on the tracking model (:func:`track`'s
+        ``track_loc``), calibrated on its own region; None: ``kappa``.
     """
 
     n_sigma: float = 3.0
@@ -142,8 +144,15 @@ class TrackerConfig:
     confirm_window: int = 10
     confirm_radius_m: float = 3.0
     confirm_heading_deg: float = 3.0
+    track_kappa: float | None = None
 
     def __post_init__(self):
+        if self.track_kappa is not None and not (
+            math.isfinite(self.track_kappa) and self.track_kappa > 0
+        ):
+            raise ValueError(
+                f"TrackerConfig.track_kappa must be > 0 or None, got {self.track_kappa}"
+            )
         check_numeric_fields(
             self,
             {
@@ -194,13 +203,24 @@ def search_ranges(P_world, heading_rad: float, trained: PoseScale, cfg: TrackerC
     """The search region (a :class:`~hiacc_jax.pose.PoseScale`) for a prediction with covariance
     ``P_world`` (3, 3) (E, N, ψ) at heading ``heading_rad``: per DoF ``n_sigma``·σ in the tile
     frame, rounded up to the next of ``cfg``'s levels, at most the ``trained`` range."""
-    S = covariance_in_tile_frame(P_world, heading_rad)
-    sd = np.sqrt(np.maximum(np.diag(S), 0.0)) * cfg.n_sigma
+    sd = _region_half_sizes(P_world, heading_rad, cfg)
     return PoseScale(
         _level(sd[0], cfg.shift_levels_m, trained.lon_m),
         _level(sd[1], cfg.shift_levels_m, trained.lat_m),
         _level(sd[2], cfg.rotation_levels_deg, trained.heading_deg),
     )
+
+
+def _region_half_sizes(P_world, heading_rad: float, cfg: TrackerConfig) -> np.ndarray:
+    """``n_sigma``·σ of ``P_world`` per DoF in the tile frame (lon m, lat m, heading deg)."""
+    S = covariance_in_tile_frame(P_world, heading_rad)
+    return np.sqrt(np.maximum(np.diag(S), 0.0)) * cfg.n_sigma
+
+
+def _fits(P_world, heading_rad: float, trained: PoseScale, cfg: TrackerConfig) -> bool:
+    """Whether the ``n_sigma``·σ region of ``P_world`` lies within the ``trained`` ranges."""
+    sd = _region_half_sizes(P_world, heading_rad, cfg)
+    return bool(sd[0] <= trained.lon_m and sd[1] <= trained.lat_m and sd[2] <= trained.heading_deg)
 
 
 def localizer_with_ranges(loc, ranges: PoseScale):
@@ -291,7 +311,9 @@ class TrackResult:
     accepted: it updated the filter; reinit: the state was (re)initialised by a dense fix
     (confirmed by ``confirm_fixes`` agreeing ones; an unconfirmed one is flagged "unconfirmed");
     dense: a dense search ran; ranges (F, 3): the region used (lon m, lat m, heading deg);
-    flags: why a measurement was skipped ("gated" for a gate rejection).
+    flags: why a measurement was skipped ("gated" for a gate rejection); prior_fused: the
+    frame's coarse prior updated the filter (``coarse_prior_cov``); reacquired: a lost track
+    resumed tracking from the fused state (no dense fix).
     """
 
     x: np.ndarray
@@ -307,6 +329,8 @@ class TrackResult:
     dense: np.ndarray
     ranges: np.ndarray
     flags: list[list[str]]
+    prior_fused: np.ndarray | None = None
+    reacquired: np.ndarray | None = None
 
 
 def _odometry_step(odo: kf.Odometry, k: int):
@@ -332,6 +356,7 @@ def track(
     progress: bool = False,
     coarse_prior: Callable[[int], np.ndarray] | None = None,
     track_loc=None,
+    coarse_prior_cov: Callable[[int], np.ndarray] | None = None,
 ) -> TrackResult:
     """Track a drive of F frames in closed loop (module docstring).
 
@@ -357,6 +382,18 @@ def track(
         model trained for the small regions the tracker meets, e.g. ±5 m, next to ``loc`` trained
         for the full region of the first fix and the lost-track search); its regions are clipped
         to its own trained ranges. It must take the same tile and ground sizes. None: ``loc``.
+        While the region the prediction needs (``n_sigma``·σ) exceeds its ranges, the tracking
+        frames run ``loc`` instead (with the region clipped to ``loc``'s ranges).
+      coarse_prior_cov: ``k -> (3, 3)`` world covariance of ``coarse_prior(k)`` (GNSS's, or the
+        benchmark's uniform one over the search ranges:
+        :func:`hiacc_jax.sequence.kalman.uniform_prior_covariance`). Given, every frame's coarse
+        prior is fused into the filter as a measurement (ungated: it is the anchor that a wrong
+        fix cannot talk the filter out of), after the prediction and before the localizer; a
+        lost track is then also re-acquired without a dense fix as soon as the fused state's
+        ``n_sigma`` region fits ``loc``'s trained ranges (``reacquired``), and tracked on
+        ``loc`` until its region fits ``track_loc``: the priors' independent errors average down
+        over the frames while the fixes narrow it. None: the coarse priors only centre a lost
+        track's dense search.
     """
     from hiacc_jax import inference as inf
 
@@ -365,6 +402,10 @@ def track(
     cfg = TrackerConfig() if cfg is None else cfg
     if options.search != "none":
         raise ValueError("track: options.search must be 'none' (the dense search is the fallback)")
+    if coarse_prior_cov is not None and coarse_prior is None:
+        raise ValueError("track: coarse_prior_cov needs coarse_prior (the poses it belongs to)")
+    prior_kcfg = dataclasses.replace(kcfg if kcfg is not None else kf.KalmanConfig(),
+                                     gate_chi2=None)  # fmt: skip
     dense_options = options.replace(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
     levels = tuple(loc.config.lm.levels)
     if dense_options.search_config.level not in levels:  # e.g. raw RGB on levels (1, 2)
@@ -374,7 +415,7 @@ def track(
     track_loc = loc if track_loc is None else track_loc
     trained_track = PoseScale.of(track_loc.config.lm)
     # the tracking frames' region -> track_loc with it (the dense search always runs ``loc``)
-    cache: dict[PoseScale, object] = {trained_track: track_loc}
+    cache: dict[tuple[PoseScale, bool], object] = {(trained_track, True): track_loc}
     F_ = len(odometry)
     out = TrackResult(
         x=np.zeros((F_, 3)),
@@ -390,6 +431,8 @@ def track(
         dense=np.zeros(F_, bool),
         ranges=np.zeros((F_, 3)),
         flags=[[] for _ in range(F_)],
+        prior_fused=np.zeros(F_, bool),
+        reacquired=np.zeros(F_, bool),
     )
     x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
     lost, missed = True, 0
@@ -406,11 +449,21 @@ def track(
             candidates.predict(vf, vl, w, dt, kcfg)
         out.x_pred[k], out.P_pred[k] = x, P
         grd, K = ground(k)
+        prior_k = None
+        if coarse_prior is not None:
+            prior_k = np.asarray(coarse_prior(k), np.float64).reshape(3)
+            if not np.all(np.isfinite(prior_k)):
+                raise ValueError(f"track: coarse_prior({k}) = {prior_k} is not finite")
+        if coarse_prior_cov is not None:
+            R_prior = np.asarray(coarse_prior_cov(k), np.float64).reshape(3, 3)
+            x, P, _, out.prior_fused[k] = kf.update(x, P, prior_k, R_prior, prior_kcfg)
+            if not out.prior_fused[k]:
+                raise ValueError(f"track: coarse_prior_cov({k}) is not a usable covariance")
+            if lost and _fits(P, x[2], trained, cfg):
+                lost, missed, out.reacquired[k] = False, 0, True
         centre = x
-        if lost and coarse_prior is not None:
-            centre = np.asarray(coarse_prior(k), np.float64).reshape(3)
-            if not np.all(np.isfinite(centre)):
-                raise ValueError(f"track: coarse_prior({k}) = {centre} is not finite")
+        if lost and prior_k is not None:
+            centre = prior_k
         out.search_centre[k] = centre
         sat, valid = cutter.cut(centre, k)
         if valid < cfg.min_valid_fraction:
@@ -419,13 +472,18 @@ def track(
             missed += 1
             out.x[k], out.P[k] = x, P
             continue
+        on_track_model = False
         if lost:
             ranges, mode, opts, model = trained, "dense", dense_options, loc
         else:
-            ranges, mode, opts = search_ranges(P, x[2], trained_track, cfg), "track", options
-            if ranges not in cache:
-                cache[ranges] = localizer_with_ranges(track_loc, ranges)
-            model = cache[ranges]
+            # the tracking model while the region fits it, else the full model
+            small = track_loc is loc or _fits(P, x[2], trained_track, cfg)
+            base, base_ranges = (track_loc, trained_track) if small else (loc, trained)
+            ranges, mode, opts = search_ranges(P, x[2], base_ranges, cfg), "track", options
+            if (ranges, small) not in cache:
+                cache[(ranges, small)] = localizer_with_ranges(base, ranges)
+            model = cache[(ranges, small)]
+            on_track_model = small
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
         r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
@@ -434,8 +492,11 @@ def track(
         flags = measurement_flags(r, 0, cfg.max_ambiguity)
         out.flags[k].extend(flags)
         if not flags:
+            kappa = cfg.kappa
+            if on_track_model and cfg.track_kappa is not None:
+                kappa = cfg.track_kappa
             z, R = kf.estimate_to_world(
-                centre, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * cfg.kappa
+                centre, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * kappa
             )
             out.z[k], out.R[k] = z, R
             if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
