@@ -104,6 +104,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--calibrate-on on its own region, else the first model's κ)",
     )
     ap.add_argument(
+        "--calibrate-closed-loop",
+        action="store_true",
+        help="closed loop: track the --calibrate-on drives once and scale the --track-run-dir "
+        "model's κ by its fixes' correlation time there (instead of at random priors)",
+    )
+    ap.add_argument(
+        "--track-fit-fraction",
+        type=float,
+        default=1.0,
+        help="closed loop: the --track-run-dir model takes a frame while the 3σ region is "
+        "within this fraction of its trained ranges (default 1)",
+    )
+    ap.add_argument(
         "--fuse-coarse-prior",
         action="store_true",
         help="closed loop: fuse every frame's coarse prior (the benchmark's tile centre, uniform "
@@ -268,7 +281,7 @@ def run(argv: list[str] | None = None) -> dict:
     options = inf.InferenceOptions(starts=starts)
     progress = not args.quiet
 
-    kappa, calib, calibrate = 1.0, None, None
+    kappa, calib, calibrate, cal_list = 1.0, None, None, None
     if args.covariance_scale is not None:
         kappa = float(args.covariance_scale)
     elif args.calibrate_on:
@@ -313,7 +326,8 @@ def run(argv: list[str] | None = None) -> dict:
     )
     if args.closed_loop:
         return run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs,
-                               by_drive, kcfg, options, kappa, out, t0, calibrate)  # fmt: skip
+                               by_drive, kcfg, options, kappa, out, t0, calibrate,
+                               cal_list)  # fmt: skip
     drives, est = sq.localize_and_fuse(
         root,
         ds,
@@ -367,14 +381,13 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, by_drive, kcfg,
-                    options, kappa, out, t0, calibrate=None) -> dict:  # fmt: skip
+                    options, kappa, out, t0, calibrate=None, cal_list=None) -> dict:  # fmt: skip
     """``--closed-loop``: every selected drive tracked (:func:`hiacc_jax.sequence.tracking.track`)
     over its listed frames, next to dead reckoning from the true first pose and the open-loop
     fusion of the same frames; table, plots and a per-frame JSON in ``out``."""
+    import numpy as np
+
     from hiacc_jax import sequence as sq
-    from hiacc_jax.data.kitti_layout import OXTS_FIELDS
-    from hiacc_jax.data.synthetic.world import OdometryNoise
-    from hiacc_jax.pose import PoseScale
     from hiacc_jax.sequence import figures
     from hiacc_jax.sequence import tracking as tr
 
@@ -406,49 +419,50 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after,
                                 kappa=kappa_fixes,
                                 confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
+                                track_fit_fraction=args.track_fit_fraction,
                                 **levels)  # fmt: skip
     except ValueError as e:
         raise SystemExit(str(e)) from None
-    fused, est = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
-                                      batch_size=args.batch_size, kappa=kappa,
-                                      progress=not args.quiet)  # fmt: skip
-    scale = PoseScale.of(loc.config.lm)
-    i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
+    if args.calibrate_closed_loop:
+        if calibrate is None or track_loc is None:
+            raise SystemExit("--calibrate-closed-loop needs --calibrate-on and --track-run-dir")
+        if args.track_covariance_scale is not None:
+            raise SystemExit("--calibrate-closed-loop replaces --track-covariance-scale")
+        # the tracking model's fixes in closed loop (tiles around the prediction) are far more
+        # correlated from frame to frame than at the calibration list's random priors: track the
+        # calibration drives once, and scale its single-frame κ by their correlation time
+        cal_ds, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
+        cal_drives = sq.items_by_drive(cal_ds)
+        errs, covs, ids = [], [], []
+        for j, (*_, truth_c, _, _, _, _, _, res_c) in enumerate(
+            _track_drives(args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg,
+                          options, kappa, sizes)):  # fmt: skip
+            sel = res_c.on_track_model & np.isfinite(res_c.z[:, 0])
+            e = res_c.z[sel] - truth_c[sel]
+            e[:, 2] = sq.wrap_angle(e[:, 2])
+            errs.append(e)
+            covs.append(res_c.R[sel] / track_kappa)
+            ids.append(np.full(int(sel.sum()), j))
+        n_fix = int(sum(len(e) for e in errs))
+        if n_fix < 20:
+            raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
+                             f"{cal_list}; need >= 20")  # fmt: skip
+        tau_cl = sq.error_correlation_time(np.concatenate(errs), np.concatenate(covs),
+                                           np.concatenate(ids))  # fmt: skip
+        tau_cl = max(tau_cl, tau["tracking model"]) if math.isfinite(tau_cl) else tau_cl
+        if math.isfinite(tau_cl):
+            track_kappa = track_kappa / tau["tracking model"] * tau_cl
+            tau["tracking model"] = tau_cl
+            tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
+        print(f"closed-loop calibration on {cal_list}: {n_fix} tracking-model fixes, correlation "
+              f"time τ = {tau_cl:.3g} frames -> tracking model κ = {track_kappa:.4g}",
+              flush=True)  # fmt: skip
     errors = {"dead reckoning": [], "open-loop fusion": [], "closed-loop tracking": []}
     per_drive, fig_paths, cover = [], [], []
     out.mkdir(parents=True, exist_ok=True)
-    for n_drive, ((day, drive), idx) in enumerate(by_drive.items()):
-        frames = [ds.entries[i].rel_path.split("/")[2][:-4] for i in idx]
-        names, oxts, t_s = sq.read_drive(root, day, drive, frames)
-        origin = (float(oxts[0, i_lat]), float(oxts[0, i_lon]))
-        truth = sq.camera_pose_from_oxts(oxts, origin)
-        odo = sq.odometry_from_oxts(oxts, t_s)
-        if args.odometry_noise:
-            odo = tr.noisy_odometry(odo, OdometryNoise(), seed=1000 + n_drive)
-        maps, map_kind = tr.drive_maps(root, day, drive, frames, oxts)
-        cutter = tr.TileCutter(maps, origin, sizes["sat_side_px"])
-        fd = next(d for d in fused if d.drive == drive and d.day == day)
-        if len(fd.prior) != len(idx):
-            raise AssertionError(f"{drive}: {len(fd.prior)} fused priors for {len(idx)} frames")
-        # the frames' tile priors (the benchmark's coarse priors) as the open-loop fusion mapped
-        # them, same origin (the drive's first listed frame): frame 0's is the start, and a lost
-        # track searches around each frame's own, not around the drifted prediction
-        x0 = fd.prior[0]
-        ranges = (scale.lon_m, scale.lat_m, scale.heading_deg)
-        P0 = sq.uniform_prior_covariance(x0[2], *ranges)
-        prior_cov = None
-        if args.fuse_coarse_prior:
-            def prior_cov(k, p=fd.prior, r=ranges):
-                return sq.uniform_prior_covariance(p[k][2], *r)
-
-        def ground(k, idx=idx):
-            it = inputs.item(int(idx[k]))
-            return it["grd"], it["K"]
-
-        res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
-                       progress=not args.quiet,
-                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc,
-                       coarse_prior_cov=prior_cov)  # fmt: skip
+    for (day, drive, frames, _, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
+            _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options,
+                          kappa, sizes)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
         e_cl = sq.errors_in_camera_frame(res.x, truth)
         e_dr = sq.errors_in_camera_frame(dead, truth)
@@ -491,6 +505,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "d2": res.d2.tolist(), "accepted": res.accepted.tolist(),
             "reinit": res.reinit.tolist(), "dense": res.dense.tolist(),
             "prior_fused": res.prior_fused.tolist(), "reacquired": res.reacquired.tolist(),
+            "on_track_model": res.on_track_model.tolist(),
             "ranges_lon_lat_heading": res.ranges.tolist(), "flags": res.flags,
             "dead_reckoning": dead.tolist(), "open_loop": fd.fused.tolist(),
             "errors": {n: sq.errors_record(e) for n, e in
@@ -517,12 +532,63 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     record = {
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
+        "kappa_open_loop": kappa, "correlation_time": tau,
         "odometry_noise": args.odometry_noise, "fuse_coarse_prior": args.fuse_coarse_prior,
         "per_drive": per_drive, "figures": fig_paths,
     }  # fmt: skip
     _write_results(out, "tracking", text, record, argv, what, root, synthetic, args.split, t0)
     return {"table": rows, "coverage": cover, "per_drive": per_drive, "figures": fig_paths,
             "out_dir": out, "synthetic": synthetic}  # fmt: skip
+
+
+def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options, kappa,
+                  sizes):  # fmt: skip
+    """Each drive of ``by_drive`` tracked in closed loop: yields ``(day, drive, frames, oxts,
+    t_s, truth, odo, maps, map kind, TileCutter, the open-loop DriveResult, TrackResult)``."""
+    from hiacc_jax import sequence as sq
+    from hiacc_jax.data.kitti_layout import OXTS_FIELDS
+    from hiacc_jax.data.synthetic.world import OdometryNoise
+    from hiacc_jax.pose import PoseScale
+    from hiacc_jax.sequence import tracking as tr
+
+    fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
+                                    batch_size=args.batch_size, kappa=kappa,
+                                    progress=not args.quiet)  # fmt: skip
+    scale = PoseScale.of(loc.config.lm)
+    i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
+    for n_drive, ((day, drive), idx) in enumerate(by_drive.items()):
+        frames = [ds.entries[i].rel_path.split("/")[2][:-4] for i in idx]
+        names, oxts, t_s = sq.read_drive(root, day, drive, frames)
+        origin = (float(oxts[0, i_lat]), float(oxts[0, i_lon]))
+        truth = sq.camera_pose_from_oxts(oxts, origin)
+        odo = sq.odometry_from_oxts(oxts, t_s)
+        if args.odometry_noise:
+            odo = tr.noisy_odometry(odo, OdometryNoise(), seed=1000 + n_drive)
+        maps, map_kind = tr.drive_maps(root, day, drive, frames, oxts)
+        cutter = tr.TileCutter(maps, origin, sizes["sat_side_px"])
+        fd = next(d for d in fused if d.drive == drive and d.day == day)
+        if len(fd.prior) != len(idx):
+            raise AssertionError(f"{drive}: {len(fd.prior)} fused priors for {len(idx)} frames")
+        # the frames' tile priors (the benchmark's coarse priors) as the open-loop fusion mapped
+        # them, same origin (the drive's first listed frame): frame 0's is the start, and a lost
+        # track searches around each frame's own, not around the drifted prediction
+        x0 = fd.prior[0]
+        ranges = (scale.lon_m, scale.lat_m, scale.heading_deg)
+        P0 = sq.uniform_prior_covariance(x0[2], *ranges)
+        prior_cov = None
+        if args.fuse_coarse_prior:
+            def prior_cov(k, p=fd.prior, r=ranges):
+                return sq.uniform_prior_covariance(p[k][2], *r)
+
+        def ground(k, idx=idx):
+            it = inputs.item(int(idx[k]))
+            return it["grd"], it["K"]
+
+        res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
+                       progress=not args.quiet,
+                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc,
+                       coarse_prior_cov=prior_cov)  # fmt: skip
+        yield day, drive, frames, oxts, t_s, truth, odo, maps, map_kind, cutter, fd, res
 
 
 def _write_results(out, stem, text, record, argv, what, root, synthetic, split, t0) -> None:

@@ -296,6 +296,14 @@ def test_a_second_model_takes_the_tracking_frames(plane_drive):
     np.testing.assert_array_equal(res.ranges[2:, :2], 2.5)
     assert np.all(res.ranges[2:, 2] <= 5.0)
     assert dist[1:].max() <= 0.3
+    # a region that must stay within 1 % of the small model's ranges never fits it: the full
+    # model keeps every tracking frame, at CFG's smallest level (5 m)
+    res, dist, _ = _run(plane_drive, track_loc=small,
+                        cfg=dataclasses.replace(CFG, track_fit_fraction=0.01))  # fmt: skip
+    np.testing.assert_array_equal(res.ranges[2:, :2], 5.0)
+    assert dist[1:].max() <= 0.3
+    with pytest.raises(ValueError, match="track_fit_fraction must be in"):
+        tr.TrackerConfig(track_fit_fraction=1.5)
 
 
 def _noisy_priors(truth, half_m, half_deg, seed):

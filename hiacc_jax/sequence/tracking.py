@@ -128,6 +128,10 @@ class TrackerConfig:
       min_valid_fraction: a cut tile with less of its area on the map is not localized.
       kappa: covariance scale κ of the localizer's Laplace covariance (calibrated on a
         validation split; :func:`hiacc_jax.sequence.drive.calibrate_covariance`).
+      track_fit_fraction: the tracking model (:func:`track`'s ``track_loc``) takes a frame
+        only while the ``n_sigma`` region is within this fraction of its trained ranges (1: up
+        to its edge; smaller keeps it away from the offsets at its range's edge, where a model
+        trained for that range can find a confident wrong minimum one lane over).
       track_kappa: κ of the tracking frames run on the tracking model (:func:`track`'s
         ``track_loc``), calibrated on its own region; None: ``kappa``.
     """
@@ -145,8 +149,13 @@ class TrackerConfig:
     confirm_radius_m: float = 3.0
     confirm_heading_deg: float = 3.0
     track_kappa: float | None = None
+    track_fit_fraction: float = 1.0
 
     def __post_init__(self):
+        if not (math.isfinite(self.track_fit_fraction) and 0 < self.track_fit_fraction <= 1):
+            raise ValueError(
+                f"TrackerConfig.track_fit_fraction must be in (0, 1], got {self.track_fit_fraction}"
+            )
         if self.track_kappa is not None and not (
             math.isfinite(self.track_kappa) and self.track_kappa > 0
         ):
@@ -217,9 +226,11 @@ def _region_half_sizes(P_world, heading_rad: float, cfg: TrackerConfig) -> np.nd
     return np.sqrt(np.maximum(np.diag(S), 0.0)) * cfg.n_sigma
 
 
-def _fits(P_world, heading_rad: float, trained: PoseScale, cfg: TrackerConfig) -> bool:
-    """Whether the ``n_sigma``·σ region of ``P_world`` lies within the ``trained`` ranges."""
-    sd = _region_half_sizes(P_world, heading_rad, cfg)
+def _fits(P_world, heading_rad: float, trained: PoseScale, cfg: TrackerConfig,
+          fraction: float = 1.0) -> bool:  # fmt: skip
+    """Whether the ``n_sigma``·σ region of ``P_world`` lies within ``fraction`` × the
+    ``trained`` ranges."""
+    sd = _region_half_sizes(P_world, heading_rad, cfg) / fraction
     return bool(sd[0] <= trained.lon_m and sd[1] <= trained.lat_m and sd[2] <= trained.heading_deg)
 
 
@@ -313,7 +324,8 @@ class TrackResult:
     dense: a dense search ran; ranges (F, 3): the region used (lon m, lat m, heading deg);
     flags: why a measurement was skipped ("gated" for a gate rejection); prior_fused: the
     frame's coarse prior updated the filter (``coarse_prior_cov``); reacquired: a lost track
-    resumed tracking from the fused state (no dense fix).
+    resumed tracking from the fused state (no dense fix); on_track_model: the frame ran on the
+    tracking model (``track_loc``, its region fitting).
     """
 
     x: np.ndarray
@@ -331,6 +343,7 @@ class TrackResult:
     flags: list[list[str]]
     prior_fused: np.ndarray | None = None
     reacquired: np.ndarray | None = None
+    on_track_model: np.ndarray | None = None
 
 
 def _odometry_step(odo: kf.Odometry, k: int):
@@ -433,6 +446,7 @@ def track(
         flags=[[] for _ in range(F_)],
         prior_fused=np.zeros(F_, bool),
         reacquired=np.zeros(F_, bool),
+        on_track_model=np.zeros(F_, bool),
     )
     x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
     lost, missed = True, 0
@@ -477,13 +491,13 @@ def track(
             ranges, mode, opts, model = trained, "dense", dense_options, loc
         else:
             # the tracking model while the region fits it, else the full model
-            small = track_loc is loc or _fits(P, x[2], trained_track, cfg)
+            small = track_loc is loc or _fits(P, x[2], trained_track, cfg, cfg.track_fit_fraction)
             base, base_ranges = (track_loc, trained_track) if small else (loc, trained)
             ranges, mode, opts = search_ranges(P, x[2], base_ranges, cfg), "track", options
             if (ranges, small) not in cache:
                 cache[(ranges, small)] = localizer_with_ranges(base, ranges)
             model = cache[(ranges, small)]
-            on_track_model = small
+            on_track_model = out.on_track_model[k] = small
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
         r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
