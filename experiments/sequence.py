@@ -269,6 +269,12 @@ def run(argv: list[str] | None = None) -> dict:
         raise SystemExit("--track-run-dir is for --closed-loop")
     if args.track_covariance_scale is not None and not args.track_run_dir:
         raise SystemExit("--track-covariance-scale is for a --track-run-dir model")
+    if args.calibrate_closed_loop and not (args.closed_loop and args.track_run_dir
+                                           and args.calibrate_on):  # fmt: skip
+        raise SystemExit("--calibrate-closed-loop needs --closed-loop, --track-run-dir and "
+                         "--calibrate-on")  # fmt: skip
+    if args.calibrate_closed_loop and args.track_covariance_scale is not None:
+        raise SystemExit("--calibrate-closed-loop replaces --track-covariance-scale")
     if args.batch_size < 1:
         raise SystemExit(f"--batch-size must be >= 1, got {args.batch_size}")
     loc, sizes, run_dir, what = load_model(args)
@@ -424,10 +430,6 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     except ValueError as e:
         raise SystemExit(str(e)) from None
     if args.calibrate_closed_loop:
-        if calibrate is None or track_loc is None:
-            raise SystemExit("--calibrate-closed-loop needs --calibrate-on and --track-run-dir")
-        if args.track_covariance_scale is not None:
-            raise SystemExit("--calibrate-closed-loop replaces --track-covariance-scale")
         # the tracking model's fixes in closed loop (tiles around the prediction) are far more
         # correlated from frame to frame than at the calibration list's random priors: track the
         # calibration drives once, and scale its single-frame κ by their correlation time

@@ -404,6 +404,11 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.run(["--raw-rgb", "--track-run-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="--track-covariance-scale is for a --track-run-dir"):
         exp.run(["--raw-rgb", "--closed-loop", "--track-covariance-scale", "2"])
+    with pytest.raises(SystemExit, match="--calibrate-closed-loop needs --closed-loop"):
+        exp.run(["--raw-rgb", "--closed-loop", "--calibrate-closed-loop", "--calibrate-on", "val"])
+    with pytest.raises(SystemExit, match="replaces --track-covariance-scale"):
+        exp.run(["--raw-rgb", "--closed-loop", "--calibrate-closed-loop", "--calibrate-on", "val",
+                 "--track-run-dir", str(tmp_path), "--track-covariance-scale", "2"])  # fmt: skip
     with pytest.raises(ValueError, match="track_kappa must be > 0"):
         tr.TrackerConfig(track_kappa=0.0)
 
