@@ -391,8 +391,6 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     """``--closed-loop``: every selected drive tracked (:func:`hiacc_jax.sequence.tracking.track`)
     over its listed frames, next to dead reckoning from the true first pose and the open-loop
     fusion of the same frames; table, plots and a per-frame JSON in ``out``."""
-    import numpy as np
-
     from hiacc_jax import sequence as sq
     from hiacc_jax.sequence import figures
     from hiacc_jax.sequence import tracking as tr
@@ -435,22 +433,13 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # calibration drives once, and scale its single-frame κ by their correlation time
         cal_ds, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
         cal_drives = sq.items_by_drive(cal_ds)
-        errs, covs, ids = [], [], []
-        for j, (*_, truth_c, _, _, _, _, _, res_c) in enumerate(
-            _track_drives(args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg,
-                          options, kappa, sizes)):  # fmt: skip
-            sel = res_c.on_track_model & np.isfinite(res_c.z[:, 0])
-            e = res_c.z[sel] - truth_c[sel]
-            e[:, 2] = sq.wrap_angle(e[:, 2])
-            errs.append(e)
-            covs.append(res_c.R[sel] / track_kappa)
-            ids.append(np.full(int(sel.sum()), j))
-        n_fix = int(sum(len(e) for e in errs))
+        tracked = [(r[-1], r[5]) for r in _track_drives(
+            args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
+            kappa, sizes)]  # fmt: skip
+        tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa)
         if n_fix < 20:
             raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
                              f"{cal_list}; need >= 20")  # fmt: skip
-        tau_cl = sq.error_correlation_time(np.concatenate(errs), np.concatenate(covs),
-                                           np.concatenate(ids))  # fmt: skip
         tau_cl = max(tau_cl, tau["tracking model"]) if math.isfinite(tau_cl) else tau_cl
         if math.isfinite(tau_cl):
             track_kappa = track_kappa / tau["tracking model"] * tau_cl

@@ -386,6 +386,29 @@ def test_a_lost_track_is_reacquired_from_the_fused_priors(plane_drive):
     assert res0.dense.all() and not res0.reacquired.any()  # without fusion: lost throughout
 
 
+def test_track_fix_correlation_time_counts_the_tracking_models_fixes_only():
+    rng = np.random.default_rng(1)
+    n, phi, kappa = 3000, 0.9, 50.0
+    e = np.zeros((n, 3))
+    for i in range(1, n):
+        e[i] = phi * e[i - 1] + rng.normal(size=3) * np.array([0.3, 0.3, 0.01])
+    truth = np.zeros((n, 3))
+    R = np.broadcast_to(np.diag([0.09, 0.09, 1e-4]) * kappa, (n, 3, 3)).copy()
+    on = np.ones(n, bool)
+    on[::2] = False  # every other frame on the full model: lag-1 pairs of track fixes are 2 apart
+    z = e.copy()
+    z[::7] = np.nan  # frames without a measurement
+    res = tr.TrackResult(*([None] * 13), on_track_model=on)
+    res = dataclasses.replace(res, z=z, R=R)
+    tau, count = tr.track_fix_correlation_time([(res, truth)], kappa)
+    keep = on & np.isfinite(z[:, 0])
+    assert count == int(keep.sum())
+    # the kept fixes are an AR(1) sampled at every other frame: about (1 + φ²) / (1 − φ²)
+    assert tau == pytest.approx((1 + phi**2) / (1 - phi**2), rel=0.3)
+    assert tr.track_fix_correlation_time([(dataclasses.replace(res, on_track_model=~on & False),
+                                           truth)], kappa)[1] == 0  # fmt: skip
+
+
 def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
     from experiments import sequence as exp
 

@@ -533,6 +533,33 @@ def track(
     return out
 
 
+def track_fix_correlation_time(tracked, kappa: float) -> tuple[float, int]:
+    """``(τ, n)``: the correlation time (in consecutive fixes, i.e. frames where every frame
+    has one; :func:`hiacc_jax.sequence.drive.error_correlation_time`) of the tracking model's
+    fixes over tracked drives, and their count.
+
+    ``tracked``: ``(TrackResult, truth (F, 3) world)`` per drive; the fixes are the frames that
+    ran on the tracking model (``on_track_model``) with a measurement, their errors ``z − truth``
+    whitened by ``R / kappa`` (the covariances before the tracker's κ). In closed loop the tiles
+    are cut around the prediction, so consecutive fixes share their offset and their errors far
+    more than at a calibration list's independent random priors."""
+    from hiacc_jax.sequence.drive import error_correlation_time
+
+    errs, covs, ids = [], [], []
+    for j, (res, truth) in enumerate(tracked):
+        sel = np.asarray(res.on_track_model, bool) & np.all(np.isfinite(res.z), axis=1)
+        e = res.z[sel] - np.asarray(truth, np.float64)[sel]
+        e[:, 2] = kf.wrap_angle(e[:, 2])
+        errs.append(e)
+        covs.append(res.R[sel] / kappa)
+        ids.append(np.full(int(sel.sum()), j))
+    n = int(sum(len(e) for e in errs))
+    if n == 0:
+        return math.nan, 0
+    tau = error_correlation_time(np.concatenate(errs), np.concatenate(covs), np.concatenate(ids))
+    return tau, n
+
+
 # ----------------------------------------------------------------------------------------------
 # Odometry noise (a simulated drift for clean oxts, e.g. KITTI's RTK velocities)
 
