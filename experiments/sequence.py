@@ -121,7 +121,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="closed loop: fuse every frame's coarse prior (the benchmark's tile centre, uniform "
         "over the model's search ranges) into the filter; a lost track is re-acquired from the "
-        "fused state once its region fits the tracking model",
+        "fused state once its 3σ region fits the model's ranges",
     )
     ap.add_argument("--warmup", type=int, default=10, help="closed loop: frames not in the table")
     ap.add_argument(

@@ -33,6 +33,15 @@ For every frame ``k``:
    minimum, though neighbouring frames can (same drive: a pair of wrong fixes agreed). Until
    then the state is dead-reckoned from the last estimate.
 
+With ``coarse_prior_cov`` (GNSS, or the benchmark's tile centres with their uniform error) every
+frame's coarse prior is also fused into the filter, ungated, right after step 1, and a lost track
+is re-acquired from the fused state as soon as its ``n_sigma`` region fits the full model:
+the priors' independent errors average down while the fixes narrow the region. With a second,
+small-range model (``track_loc``) the tracking frames run on it only while the region fits
+``track_fit_fraction`` of its ranges, on the full model before; its fixes get their own κ
+(``track_kappa``), which in closed loop must account for their frame-to-frame correlation
+(:func:`track_fix_correlation_time`).
+
 numpy only (the localizer is called through its public API). World poses are ``(E, N, ψ)``
 arrays (:mod:`hiacc_jax.sequence.kalman`); tile-frame poses :class:`~hiacc_jax.pose.Pose`,
 their bare arrays in :data:`~hiacc_jax.pose.POSE_ORDER` = (lon, lat, heading), m / m / deg.
@@ -395,8 +404,8 @@ def track(
         model trained for the small regions the tracker meets, e.g. ±5 m, next to ``loc`` trained
         for the full region of the first fix and the lost-track search); its regions are clipped
         to its own trained ranges. It must take the same tile and ground sizes. None: ``loc``.
-        While the region the prediction needs (``n_sigma``·σ) exceeds its ranges, the tracking
-        frames run ``loc`` instead (with the region clipped to ``loc``'s ranges).
+        While the region the prediction needs (``n_sigma``·σ) exceeds ``cfg.track_fit_fraction``
+        × its ranges, the tracking frames run ``loc`` instead (the region clipped to ``loc``'s).
       coarse_prior_cov: ``k -> (3, 3)`` world covariance of ``coarse_prior(k)`` (GNSS's, or the
         benchmark's uniform one over the search ranges:
         :func:`hiacc_jax.sequence.kalman.uniform_prior_covariance`). Given, every frame's coarse
