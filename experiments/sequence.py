@@ -18,7 +18,14 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   reference config) or ``--raw-rgb`` (no network: raw RGB features, a pipeline check);
 * the covariance scale κ: ``--covariance-scale`` (default 1, the plain Laplace value) or
   ``--calibrate-on val`` (fit κ on the run's validation split, ``<run>/splits/val.txt``, or any
-  test-format list given as a path) so that 95 % of that split's errors fall in the 95 % ellipse.
+  test-format list given as a path) so that 95 % of that split's errors fall in the 95 % ellipse;
+* ``--closed-loop``: track each drive with :func:`hiacc_jax.sequence.tracking.track` instead (the
+  tile cut around the filter's prediction), next to dead reckoning and the open-loop fusion;
+  ``--fuse-coarse-prior`` fuses every frame's tile prior into the filter, ``--track-run-dir``
+  adds a small-range model for the tracking frames (``--track-covariance-scale``, or its κ
+  calibrated at its own region, ``--calibrate-closed-loop`` scaling it by its fixes'
+  correlation time over a closed-loop pass on the ``--calibrate-on`` drives). In the closed loop
+  a calibrated κ is multiplied by the calibration errors' correlation time τ (printed).
 
 Errors are camera-position errors in the true camera's heading frame (lateral positive left),
 for the prior (the tile centre, "init"), the single frames and the fused track alike. The table
