@@ -426,8 +426,7 @@ def track(
         raise ValueError("track: options.search must be 'none' (the dense search is the fallback)")
     if coarse_prior_cov is not None and coarse_prior is None:
         raise ValueError("track: coarse_prior_cov needs coarse_prior (the poses it belongs to)")
-    prior_kcfg = dataclasses.replace(kcfg if kcfg is not None else kf.KalmanConfig(),
-                                     gate_chi2=None)  # fmt: skip
+    prior_kcfg = dataclasses.replace(kcfg, gate_chi2=None)
     dense_options = options.replace(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
     levels = tuple(loc.config.lm.levels)
     if dense_options.search_config.level not in levels:  # e.g. raw RGB on levels (1, 2)
@@ -495,7 +494,6 @@ def track(
             missed += 1
             out.x[k], out.P[k] = x, P
             continue
-        on_track_model = False
         if lost:
             ranges, mode, opts, model = trained, "dense", dense_options, loc
         else:
@@ -506,7 +504,7 @@ def track(
             if (ranges, small) not in cache:
                 cache[(ranges, small)] = localizer_with_ranges(base, ranges)
             model = cache[(ranges, small)]
-            on_track_model = out.on_track_model[k] = small
+            out.on_track_model[k] = small
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
         r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
@@ -516,7 +514,7 @@ def track(
         out.flags[k].extend(flags)
         if not flags:
             kappa = cfg.kappa
-            if on_track_model and cfg.track_kappa is not None:
+            if out.on_track_model[k] and cfg.track_kappa is not None:
                 kappa = cfg.track_kappa
             z, R = kf.estimate_to_world(
                 centre, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * kappa
