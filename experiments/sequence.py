@@ -45,6 +45,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from experiments import cli, configs
 
@@ -440,15 +441,15 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # calibration drives once, and scale its single-frame κ by their correlation time
         cal_ds, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
         cal_drives = sq.items_by_drive(cal_ds)
-        tracked = [(r[-1], r[5]) for r in _track_drives(
+        tracked = [(d.result, d.truth) for d in _track_drives(
             args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
             kappa, sizes)]  # fmt: skip
         tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa)
         if n_fix < 20:
             raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
                              f"{cal_list}; need >= 20")  # fmt: skip
-        tau_cl = max(tau_cl, tau["tracking model"]) if math.isfinite(tau_cl) else tau_cl
         if math.isfinite(tau_cl):
+            tau_cl = max(tau_cl, tau["tracking model"])
             track_kappa = track_kappa / tau["tracking model"] * tau_cl
             tau["tracking model"] = tau_cl
             tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
@@ -458,7 +459,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     errors = {"dead reckoning": [], "open-loop fusion": [], "closed-loop tracking": []}
     per_drive, fig_paths, cover = [], [], []
     out.mkdir(parents=True, exist_ok=True)
-    for (day, drive, frames, _, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
+    for (day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
             _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options,
                           kappa, sizes)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
@@ -539,10 +540,25 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "out_dir": out, "synthetic": synthetic}  # fmt: skip
 
 
+class _TrackedDrive(NamedTuple):
+    """One drive tracked in closed loop by :func:`_track_drives`."""
+
+    day: str
+    drive: str
+    frames: list
+    t_s: object  # (F,) timestamps, s
+    truth: object  # (F, 3) world camera poses
+    odometry: object
+    maps: object  # the TileCutter's maps
+    map_kind: str
+    cutter: object
+    fused: object  # the open-loop DriveResult (its priors: the coarse priors)
+    result: object  # the TrackResult
+
+
 def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options, kappa,
                   sizes):  # fmt: skip
-    """Each drive of ``by_drive`` tracked in closed loop: yields ``(day, drive, frames, oxts,
-    t_s, truth, odo, maps, map kind, TileCutter, the open-loop DriveResult, TrackResult)``."""
+    """Each drive of ``by_drive`` tracked in closed loop: yields a :class:`_TrackedDrive`."""
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
@@ -586,7 +602,7 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
                        progress=not args.quiet,
                        coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc,
                        coarse_prior_cov=prior_cov)  # fmt: skip
-        yield day, drive, frames, oxts, t_s, truth, odo, maps, map_kind, cutter, fd, res
+        yield _TrackedDrive(day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res)
 
 
 def _write_results(out, stem, text, record, argv, what, root, synthetic, split, t0) -> None:
