@@ -47,6 +47,8 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 from experiments import cli, configs
 
 
@@ -116,6 +118,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="closed loop: track the --calibrate-on drives once and scale the --track-run-dir "
         "model's κ by its fixes' correlation time there (instead of at random priors)",
+    )
+    ap.add_argument(
+        "--per-dof-correlation",
+        action="store_true",
+        help="with --calibrate-closed-loop: one correlation time per DoF (lon, lat, heading, "
+        "in the camera's heading frame) scales that DoF's variance, instead of the largest "
+        "scaling all three",
     )
     ap.add_argument(
         "--track-fit-fraction",
@@ -281,6 +290,8 @@ def run(argv: list[str] | None = None) -> dict:
                                            and args.calibrate_on):  # fmt: skip
         raise SystemExit("--calibrate-closed-loop needs --closed-loop, --track-run-dir and "
                          "--calibrate-on")  # fmt: skip
+    if args.per_dof_correlation and not args.calibrate_closed_loop:
+        raise SystemExit("--per-dof-correlation is for --calibrate-closed-loop")
     if args.calibrate_closed_loop and args.track_covariance_scale is not None:
         raise SystemExit("--calibrate-closed-loop replaces --track-covariance-scale")
     if args.batch_size < 1:
@@ -444,18 +455,26 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         tracked = [(d.result, d.truth) for d in _track_drives(
             args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
             kappa, sizes)]  # fmt: skip
-        tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa)
+        tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa,
+                                                      per_dof=args.per_dof_correlation)  # fmt: skip
         if n_fix < 20:
             raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
                              f"{cal_list}; need >= 20")  # fmt: skip
-        if math.isfinite(tau_cl):
+        kappa_1 = track_kappa / tau["tracking model"]  # the single-frame κ
+        if args.per_dof_correlation:
+            # per DoF (lon, lat, heading); an inactive or error-free DoF: independent (1)
+            tau_cl = np.where(np.isfinite(tau_cl), np.maximum(tau_cl, 1.0), 1.0)
+            track_kappa = tuple(float(v) for v in kappa_1 * tau_cl)
+            tau["tracking model"] = [float(v) for v in tau_cl]
+            tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
+        elif math.isfinite(tau_cl):
             tau_cl = max(tau_cl, tau["tracking model"])
-            track_kappa = track_kappa / tau["tracking model"] * tau_cl
+            track_kappa = kappa_1 * tau_cl
             tau["tracking model"] = tau_cl
             tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
         print(f"closed-loop calibration on {cal_list}: {n_fix} tracking-model fixes, correlation "
-              f"time τ = {tau_cl:.3g} frames -> tracking model κ = {track_kappa:.4g}",
-              flush=True)  # fmt: skip
+              f"time τ = {_fmt_scale(tau_cl, '.3g')} frames -> tracking model κ = "
+              f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
     errors = {"dead reckoning": [], "open-loop fusion": [], "closed-loop tracking": []}
     per_drive, fig_paths, cover = [], [], []
     out.mkdir(parents=True, exist_ok=True)
@@ -516,8 +535,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         f"closed loop: model {what}; data {root} split {args.split}, {len(per_drive)} drive(s), "
         f"{sum(len(d['frames']) for d in per_drive)} frames; κ = {kappa:.4g} (open loop), "
         f"{tcfg.kappa:.4g} (closed loop: κ·τ, τ = {tau['model']:.3g})"
-        + ("" if track_kappa is None else f", tracking model {track_kappa:.4g} "
-           f"(τ = {tau['tracking model']:.3g})")
+        + ("" if track_kappa is None else f", tracking model {_fmt_scale(track_kappa, '.4g')} "
+           f"(τ = {_fmt_scale(tau['tracking model'], '.3g')})")
         + "; odometry noise "
         f"{'on' if args.odometry_noise else 'as read'}; coarse priors "
         f"{'fused' if args.fuse_coarse_prior else 'centre the lost-track search only'}",
@@ -625,6 +644,14 @@ def _write_results(out, stem, text, record, argv, what, root, synthetic, split, 
     (out / f"{stem}_results.json").write_text(json.dumps(record, indent=1, default=float))
     (out / f"{stem}_report.txt").write_text(report + "\n")
     print(f"results in {out}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def _fmt_scale(v, spec: str) -> str:
+    """A scalar κ or τ, or one per DoF (lon, lat, heading) as ``(a, b, c)``."""
+    a = np.asarray(v, np.float64)
+    if a.ndim == 0:
+        return format(float(a), spec)
+    return "(" + ", ".join(format(float(x), spec) for x in a) + ") (lon, lat, heading)"
 
 
 def _lost_runs(res) -> list[int]:

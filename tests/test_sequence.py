@@ -403,7 +403,7 @@ def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path, monkeypatch
 
 
 def test_error_correlation_time_of_independent_and_ar1_errors():
-    from hiacc_jax.sequence.drive import error_correlation_time
+    from hiacc_jax.sequence.drive import error_correlation_time, error_correlation_times
 
     rng = np.random.default_rng(0)
     n, phi = 6000, 0.8
@@ -422,3 +422,10 @@ def test_error_correlation_time_of_independent_and_ar1_errors():
     # only the active DoFs count: the correlated one inactive
     mixed = np.concatenate([white[:, :2], ar[:, 2:]], 1)
     assert error_correlation_time(mixed, cov, one_drive, (True, True, False)) < 1.2
+    # per DoF: the AR(1) DoF alone is correlated; an inactive DoF is NaN
+    taus = error_correlation_times(mixed, cov, one_drive)
+    assert taus[:2] == pytest.approx([1.0, 1.0], abs=0.1)
+    assert taus[2] == pytest.approx(9.0, rel=0.15)
+    assert error_correlation_time(mixed, cov, one_drive) == taus[2]
+    assert np.isnan(error_correlation_times(mixed, cov, one_drive, (True, True, False))[2])
+    assert math.isnan(error_correlation_time(mixed, cov, one_drive, (False, False, False)))

@@ -409,6 +409,49 @@ def test_track_fix_correlation_time_counts_the_tracking_models_fixes_only():
                                            truth)], kappa)[1] == 0  # fmt: skip
 
 
+def test_per_dof_correlation_time_is_in_the_cameras_heading_frame():
+    # a drive heading north (ψ = 90°): a persistent error in E is a lateral one (left = −E),
+    # white errors in N (longitudinal) and heading
+    rng = np.random.default_rng(2)
+    n, phi = 4000, 0.9
+    ar = np.zeros(n)
+    for i in range(1, n):
+        ar[i] = phi * ar[i - 1] + rng.normal() * 0.3
+    truth = np.zeros((n, 3))
+    truth[:, 1] = np.arange(n) * 1.0
+    truth[:, 2] = math.pi / 2
+    z = truth + np.stack([ar, rng.normal(size=n) * 0.3, rng.normal(size=n) * 0.005], -1)
+    kappa = (2.0, 3.0, 4.0)
+    C = np.diag([0.09, 0.09, np.degrees(0.005) ** 2])  # POSE_ORDER (lon, lat, heading deg)
+    Ck = tr.scale_covariance(C, kappa)
+    R = np.stack([kf.estimate_to_world(t, Pose(0.0, 0.0, 0.0), Ck)[1] for t in truth[:3]])
+    R = np.broadcast_to(R[0], (n, 3, 3)).copy()
+    res = tr.TrackResult(*([None] * 13), on_track_model=np.ones(n, bool))
+    res = dataclasses.replace(res, z=z, R=R)
+    tau, count = tr.track_fix_correlation_time([(res, truth)], kappa, per_dof=True)
+    assert count == n and tau.shape == (3,)
+    assert tau[1] == pytest.approx((1 + phi) / (1 - phi), rel=0.25)  # lateral
+    assert tau[0] == pytest.approx(1.0, abs=0.15) and tau[2] == pytest.approx(1.0, abs=0.15)
+    # the scalar form: the largest over (E, N, ψ), here E's
+    tau_max, _ = tr.track_fix_correlation_time([(res, truth)], 2.0)
+    assert tau_max == pytest.approx(tau[1], rel=0.05)
+    with pytest.raises(ValueError, match="needs per_dof=True"):
+        tr.track_fix_correlation_time([(res, truth)], kappa)
+    none = dataclasses.replace(res, on_track_model=np.zeros(n, bool))
+    tau0, count0 = tr.track_fix_correlation_time([(none, truth)], kappa, per_dof=True)
+    assert count0 == 0 and np.isnan(tau0).all()
+
+
+def test_scale_covariance_per_dof_keeps_the_correlations():
+    C = np.array([[4.0, 1.0, 0.2], [1.0, 1.0, 0.1], [0.2, 0.1, 0.25]])
+    assert np.allclose(tr.scale_covariance(C, 3.0), 3.0 * C)
+    S = tr.scale_covariance(C, (4.0, 9.0, 1.0))
+    assert np.allclose(np.diag(S), np.diag(C) * (4.0, 9.0, 1.0))
+    corr = lambda M: M / np.sqrt(np.outer(np.diag(M), np.diag(M)))  # noqa: E731
+    assert np.allclose(corr(S), corr(C))
+    assert np.allclose(tr.scale_covariance(np.stack([C, 2 * C]), (4.0, 9.0, 1.0))[1], 2 * S)
+
+
 def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
     from experiments import sequence as exp
 
@@ -432,8 +475,15 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
     with pytest.raises(SystemExit, match="replaces --track-covariance-scale"):
         exp.run(["--raw-rgb", "--closed-loop", "--calibrate-closed-loop", "--calibrate-on", "val",
                  "--track-run-dir", str(tmp_path), "--track-covariance-scale", "2"])  # fmt: skip
+    with pytest.raises(SystemExit, match="--per-dof-correlation is for --calibrate-closed-loop"):
+        exp.run(["--raw-rgb", "--closed-loop", "--per-dof-correlation"])
     with pytest.raises(ValueError, match="track_kappa must be > 0"):
         tr.TrackerConfig(track_kappa=0.0)
+    with pytest.raises(ValueError, match="three values > 0"):
+        tr.TrackerConfig(track_kappa=(1.0, 2.0))
+    with pytest.raises(ValueError, match="three values > 0"):
+        tr.TrackerConfig(track_kappa=(1.0, float("nan"), 2.0))
+    assert tr.TrackerConfig(track_kappa=np.array([1.0, 2.0, 3.0])).track_kappa == (1.0, 2.0, 3.0)
 
 
 def test_tracker_config_checks_the_confirmation():

@@ -125,21 +125,20 @@ def calibrate_covariance(loc, inputs, batch_size: int, options, progress: bool):
     return kappa, info
 
 
-def error_correlation_time(errors, covariance, drive_ids, active=(True, True, True),
-                           max_lag: int = 50) -> float:  # fmt: skip
-    """Integrated correlation time τ (frames) of single-frame errors along their drives: per
-    active DoF, the errors whitened by their own σ (``covariance``'s diagonal), the pooled
-    autocorrelation ρ_k over pairs ``k`` items apart in the same drive (list order = frame
+def error_correlation_times(errors, covariance, drive_ids, active=(True, True, True),
+                            max_lag: int = 50) -> np.ndarray:  # fmt: skip
+    """Integrated correlation time τ (frames) per DoF, (3,), of single-frame errors along their
+    drives: per active DoF, the errors whitened by their own σ (``covariance``'s diagonal), the
+    pooled autocorrelation ρ_k over pairs ``k`` items apart in the same drive (list order = frame
     order; the mean is not removed, so a bias counts as correlation), ``τ = 1 + 2 Σ ρ_k`` summed
-    while ρ_k > 0 (k ≤ ``max_lag``); the largest over the DoFs. A filter fusing every frame's
-    fix as independent understates its variance by about τ: the tracker scales the fixes'
-    covariances by it. 1.0 for independent errors."""
+    while ρ_k > 0 (k ≤ ``max_lag``). NaN for an inactive DoF (or one without finite, non-zero
+    errors). 1.0 for independent errors."""
     errors = np.asarray(errors, np.float64)
     sd = np.sqrt(np.maximum(np.diagonal(np.asarray(covariance, np.float64), axis1=1, axis2=2),
                             1e-300))  # fmt: skip
     u = errors / sd
     drive_ids = np.asarray(drive_ids)
-    taus = []
+    taus = np.full(3, np.nan)
     for d in np.flatnonzero(np.asarray(active, bool)):
         v = u[:, d]
         if not np.all(np.isfinite(v)) or not np.any(v):
@@ -153,8 +152,17 @@ def error_correlation_time(errors, covariance, drive_ids, active=(True, True, Tr
             if not rho > 0:
                 break
             tau += 2.0 * rho
-        taus.append(tau)
-    return max(taus) if taus else math.nan
+        taus[d] = tau
+    return taus
+
+
+def error_correlation_time(errors, covariance, drive_ids, active=(True, True, True),
+                           max_lag: int = 50) -> float:  # fmt: skip
+    """The largest over the DoFs of :func:`error_correlation_times` (NaN when none has one). A
+    filter fusing every frame's fix as independent understates its variance by about τ: the
+    tracker scales the fixes' covariances by it."""
+    taus = error_correlation_times(errors, covariance, drive_ids, active, max_lag)
+    return float(np.nanmax(taus)) if np.isfinite(taus).any() else math.nan
 
 
 def items_by_drive(ds) -> dict[tuple[str, str], list[int]]:

@@ -142,7 +142,10 @@ class TrackerConfig:
         to its edge; smaller keeps it away from the offsets at its range's edge, where a model
         trained for that range can find a confident wrong minimum one lane over).
       track_kappa: κ of the tracking frames run on the tracking model (:func:`track`'s
-        ``track_loc``), calibrated on its own region; None: ``kappa``.
+        ``track_loc``), calibrated on its own region; None: ``kappa``. A float scales the
+        Laplace covariance; three floats (lon, lat, heading: :data:`~hiacc_jax.pose.POSE_ORDER`)
+        scale each DoF's variance (``C_ij √(κ_i κ_j)``, the correlations kept): a per-DoF
+        correlation time (:func:`track_fix_correlation_time` with ``per_dof=True``).
     """
 
     n_sigma: float = 3.0
@@ -157,7 +160,7 @@ class TrackerConfig:
     confirm_window: int = 10
     confirm_radius_m: float = 3.0
     confirm_heading_deg: float = 3.0
-    track_kappa: float | None = None
+    track_kappa: float | tuple[float, float, float] | None = None
     track_fit_fraction: float = 1.0
 
     def __post_init__(self):
@@ -165,12 +168,15 @@ class TrackerConfig:
             raise ValueError(
                 f"TrackerConfig.track_fit_fraction must be in (0, 1], got {self.track_fit_fraction}"
             )
-        if self.track_kappa is not None and not (
-            math.isfinite(self.track_kappa) and self.track_kappa > 0
-        ):
-            raise ValueError(
-                f"TrackerConfig.track_kappa must be > 0 or None, got {self.track_kappa}"
-            )
+        if self.track_kappa is not None:
+            tk = np.asarray(self.track_kappa, np.float64)
+            if tk.shape not in ((), (3,)) or not (np.all(np.isfinite(tk)) and np.all(tk > 0)):
+                raise ValueError(
+                    "TrackerConfig.track_kappa must be > 0, three values > 0 (lon, lat, "
+                    f"heading) or None, got {self.track_kappa!r}"
+                )
+            if tk.shape == (3,):  # hashable and JSON-friendly
+                object.__setattr__(self, "track_kappa", tuple(float(v) for v in tk))
         check_numeric_fields(
             self,
             {
@@ -254,6 +260,17 @@ def localizer_with_ranges(loc, ranges: PoseScale):
         rotation_range_deg=ranges.heading_deg,
     )
     return Localizer(loc.params, dataclasses.replace(loc.config, lm=lm), loc.feature_mode)
+
+
+def scale_covariance(cov, kappa) -> np.ndarray:
+    """``cov`` (..., 3, 3) scaled by κ: a scalar multiplies it, three values (one per DoF, in
+    ``cov``'s order) scale each variance, ``C_ij √(κ_i κ_j)`` (the correlations kept)."""
+    cov = np.asarray(cov, np.float64)
+    k = np.asarray(kappa, np.float64)
+    if k.ndim == 0:
+        return cov * k
+    s = np.sqrt(k)
+    return cov * s[:, None] * s[None, :]
 
 
 def measurement_flags(result, index: int = 0, max_ambiguity: float = 1.0) -> list[str]:
@@ -517,7 +534,8 @@ def track(
             if out.on_track_model[k] and cfg.track_kappa is not None:
                 kappa = cfg.track_kappa
             z, R = kf.estimate_to_world(
-                centre, Pose.from_array(r.pose.as_array()[0]), r.covariance[0] * kappa
+                centre, Pose.from_array(r.pose.as_array()[0]),
+                scale_covariance(r.covariance[0], kappa),
             )
             out.z[k], out.R[k] = z, R
             if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
@@ -540,7 +558,7 @@ def track(
     return out
 
 
-def track_fix_correlation_time(tracked, kappa: float) -> tuple[float, int]:
+def track_fix_correlation_time(tracked, kappa, per_dof: bool = False):
     """``(τ, n)``: the correlation time (in consecutive fixes, i.e. frames where every frame
     has one; :func:`hiacc_jax.sequence.drive.error_correlation_time`) of the tracking model's
     fixes over tracked drives, and their count.
@@ -549,21 +567,42 @@ def track_fix_correlation_time(tracked, kappa: float) -> tuple[float, int]:
     ran on the tracking model (``on_track_model``) with a measurement, their errors ``z − truth``
     whitened by ``R / kappa`` (the covariances before the tracker's κ). In closed loop the tiles
     are cut around the prediction, so consecutive fixes share their offset and their errors far
-    more than at a calibration list's independent random priors."""
-    from hiacc_jax.sequence.drive import error_correlation_time
+    more than at a calibration list's independent random priors.
 
+    ``per_dof=False``: τ is the largest over the world frame's (E, N, ψ). ``per_dof=True``: τ is
+    (3,), one per DoF of :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading), the errors and
+    covariances in the true camera's heading frame (:func:`hiacc_jax.sequence.kalman.
+    errors_in_camera_frame`, :func:`covariance_in_tile_frame`): a lateral bias that persists
+    along a lane then does not inflate the longitudinal and heading fixes too. ``kappa``: a
+    float, or three values in that order (per-DoF κ, ``per_dof=True`` only)."""
+    from hiacc_jax.sequence.drive import error_correlation_time, error_correlation_times
+
+    k = np.asarray(kappa, np.float64)
+    if k.ndim and not per_dof:
+        raise ValueError("track_fix_correlation_time: a per-DoF kappa needs per_dof=True")
     errs, covs, ids = [], [], []
     for j, (res, truth) in enumerate(tracked):
         sel = np.asarray(res.on_track_model, bool) & np.all(np.isfinite(res.z), axis=1)
-        e = res.z[sel] - np.asarray(truth, np.float64)[sel]
-        e[:, 2] = kf.wrap_angle(e[:, 2])
-        errs.append(e)
-        covs.append(res.R[sel] / kappa)
+        t = np.asarray(truth, np.float64)[sel]
+        if per_dof:
+            ec = kf.errors_in_camera_frame(res.z[sel], t)
+            e = np.stack([np.asarray(ec.lon_m), np.asarray(ec.lat_m),
+                          np.asarray(ec.heading_deg)], axis=-1)  # fmt: skip
+            C = np.array([covariance_in_tile_frame(R, h) for R, h in zip(res.R[sel], t[:, 2],
+                                                                         strict=True)])  # fmt: skip
+            C = scale_covariance(C.reshape(-1, 3, 3), 1.0 / k)
+        else:
+            e = res.z[sel] - t
+            e[:, 2] = kf.wrap_angle(e[:, 2])
+            C = res.R[sel] / k
+        errs.append(e.reshape(-1, 3))
+        covs.append(C)
         ids.append(np.full(int(sel.sum()), j))
     n = int(sum(len(e) for e in errs))
     if n == 0:
-        return math.nan, 0
-    tau = error_correlation_time(np.concatenate(errs), np.concatenate(covs), np.concatenate(ids))
+        return (np.full(3, np.nan) if per_dof else math.nan), 0
+    fn = error_correlation_times if per_dof else error_correlation_time
+    tau = fn(np.concatenate(errs), np.concatenate(covs), np.concatenate(ids))
     return tau, n
 
 
