@@ -127,6 +127,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "scaling all three",
     )
     ap.add_argument(
+        "--closed-loop-kappa",
+        action="store_true",
+        help="with --calibrate-closed-loop: the tracking model's κ per DoF from its closed-loop "
+        "fixes on the calibration drives (95 %% of each DoF's errors inside its 95 %% interval), "
+        "times each DoF's correlation time (implies --per-dof-correlation)",
+    )
+    ap.add_argument(
+        "--coverage-passes",
+        type=int,
+        default=0,
+        help="with --calibrate-closed-loop: track the calibration drives this many more times, "
+        "each time scaling the tracking model's κ by the factor that would put 95 %% of the "
+        "filter's errors there inside its 95 %% ellipsoid (default 0)",
+    )
+    ap.add_argument(
         "--track-fit-fraction",
         type=float,
         default=1.0,
@@ -290,8 +305,12 @@ def run(argv: list[str] | None = None) -> dict:
                                            and args.calibrate_on):  # fmt: skip
         raise SystemExit("--calibrate-closed-loop needs --closed-loop, --track-run-dir and "
                          "--calibrate-on")  # fmt: skip
-    if args.per_dof_correlation and not args.calibrate_closed_loop:
-        raise SystemExit("--per-dof-correlation is for --calibrate-closed-loop")
+    if (args.per_dof_correlation or args.closed_loop_kappa) and not args.calibrate_closed_loop:
+        raise SystemExit("--per-dof-correlation and --closed-loop-kappa are for "
+                         "--calibrate-closed-loop")  # fmt: skip
+    args.per_dof_correlation = args.per_dof_correlation or args.closed_loop_kappa
+    if args.coverage_passes < 0 or (args.coverage_passes and not args.calibrate_closed_loop):
+        raise SystemExit("--coverage-passes must be >= 0 and is for --calibrate-closed-loop")
     if args.calibrate_closed_loop and args.track_covariance_scale is not None:
         raise SystemExit("--calibrate-closed-loop replaces --track-covariance-scale")
     if args.batch_size < 1:
@@ -424,6 +443,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     # time τ on the calibration list (a filter treating them as independent would understate its
     # variance by about τ); a κ given on the command line is used as it is.
     tau = {"model": 1.0, "tracking model": 1.0}
+    coverage_scales = []
 
     def kappa_times_tau(model, name):
         k, t = calibrate(model, name)
@@ -452,15 +472,21 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # calibration drives once, and scale its single-frame κ by their correlation time
         cal_ds, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
         cal_drives = sq.items_by_drive(cal_ds)
-        tracked = [(d.result, d.truth) for d in _track_drives(
-            args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
-            kappa, sizes)]  # fmt: skip
+        cal_tracked = list(_track_drives(args, root, cal_ds, cal_inputs, cal_drives, loc,
+                                         track_loc, kcfg, tcfg, options, kappa, sizes))  # fmt: skip
+        tracked = [(d.result, d.truth) for d in cal_tracked]
         tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa,
                                                       per_dof=args.per_dof_correlation)  # fmt: skip
         if n_fix < 20:
             raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
                              f"{cal_list}; need >= 20")  # fmt: skip
         kappa_1 = track_kappa / tau["tracking model"]  # the single-frame κ
+        if args.closed_loop_kappa:  # κ per DoF from the same closed-loop fixes
+            k_cl = tr.track_fix_variance_scale(tracked, track_kappa)
+            kappa_1 = np.where(np.isfinite(k_cl), k_cl, kappa_1)
+            print(f"closed-loop κ per DoF (lon, lat, heading) on {cal_list}: "
+                  f"{_fmt_scale(kappa_1, '.4g')} (single-frame κ "
+                  f"{track_kappa / tau['tracking model']:.4g})", flush=True)  # fmt: skip
         if args.per_dof_correlation:
             # per DoF (lon, lat, heading); an inactive or error-free DoF: independent (1)
             tau_cl = np.where(np.isfinite(tau_cl), np.maximum(tau_cl, 1.0), 1.0)
@@ -475,6 +501,27 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         print(f"closed-loop calibration on {cal_list}: {n_fix} tracking-model fixes, correlation "
               f"time τ = {_fmt_scale(tau_cl, '.3g')} frames -> tracking model κ = "
               f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
+        # the filter's own consistency on the calibration drives: its fixes' κ·τ ignores how the
+        # closed loop feeds a fix's error back into the next tile (measured: 95 % coverage 0.67
+        # with κ per DoF from the closed-loop fixes, 1.00 with the single-frame κ); track them
+        # with the κ so far, and scale it by the factor that puts 95 % of the filter's errors
+        # inside its 95 % ellipsoid there
+        fused_cal = [d.fused for d in cal_tracked]
+        for i in range(args.coverage_passes):
+            tracked = [(d.result, d.truth) for d in _track_drives(
+                args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
+                kappa, sizes, fused=fused_cal)]  # fmt: skip
+            cov_cal = [tr.coverage_95(r.x, r.P, t, args.warmup) for r, t in tracked]
+            q = tr.coverage_scale(tracked, args.warmup)
+            if not (math.isfinite(q) and q > 0):
+                raise SystemExit(f"--coverage-passes: no usable filter errors on {cal_list}")
+            scaled = [float(v) * q for v in np.atleast_1d(track_kappa)]
+            track_kappa = tuple(scaled) if len(scaled) == 3 else scaled[0]
+            tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
+            coverage_scales.append({"coverage_before": cov_cal, "scale": q})
+            print(f"coverage pass {i + 1} on {cal_list}: 95 % coverage "
+                  f"{', '.join(f'{c:.2f}' for c in cov_cal)} -> κ scaled by {q:.3g}: tracking "
+                  f"model κ = {_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
     errors = {"dead reckoning": [], "open-loop fusion": [], "closed-loop tracking": []}
     per_drive, fig_paths, cover = [], [], []
     out.mkdir(parents=True, exist_ok=True)
@@ -550,7 +597,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     record = {
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
-        "kappa_open_loop": kappa, "correlation_time": tau,
+        "kappa_open_loop": kappa, "correlation_time": tau, "coverage_scales": coverage_scales,
         "odometry_noise": args.odometry_noise, "fuse_coarse_prior": args.fuse_coarse_prior,
         "per_drive": per_drive, "figures": fig_paths,
     }  # fmt: skip
@@ -576,17 +623,21 @@ class _TrackedDrive(NamedTuple):
 
 
 def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options, kappa,
-                  sizes):  # fmt: skip
-    """Each drive of ``by_drive`` tracked in closed loop: yields a :class:`_TrackedDrive`."""
+                  sizes, fused=None):  # fmt: skip
+    """Each drive of ``by_drive`` tracked in closed loop: yields a :class:`_TrackedDrive`.
+    ``fused``: the open-loop :class:`~hiacc_jax.sequence.DriveResult` of these drives from an
+    earlier call (the same model and κ; their coarse priors are what the tracker needs), else
+    they are localized and fused here."""
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
     from hiacc_jax.pose import PoseScale
     from hiacc_jax.sequence import tracking as tr
 
-    fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
-                                    batch_size=args.batch_size, kappa=kappa,
-                                    progress=not args.quiet)  # fmt: skip
+    if fused is None:
+        fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
+                                        batch_size=args.batch_size, kappa=kappa,
+                                        progress=not args.quiet)  # fmt: skip
     scale = PoseScale.of(loc.config.lm)
     i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
     for n_drive, ((day, drive), idx) in enumerate(by_drive.items()):

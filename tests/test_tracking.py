@@ -442,6 +442,52 @@ def test_per_dof_correlation_time_is_in_the_cameras_heading_frame():
     assert count0 == 0 and np.isnan(tau0).all()
 
 
+def test_track_fix_variance_scale_makes_each_dof_consistent():
+    # fixes on a drive heading east (ψ = 0: lon = E, lat = N) whose errors are 2× / 0.5× / 1×
+    # the Laplace covariance's σ in (lon, lat, heading)
+    rng = np.random.default_rng(3)
+    n = 5000
+    truth = np.zeros((n, 3))
+    truth[:, 0] = np.arange(n) * 1.0
+    sd = np.array([0.4, 0.2, math.radians(0.5)])  # the Laplace σ (lon m, lat m, heading rad)
+    z = truth + rng.normal(size=(n, 3)) * sd * np.array([2.0, 0.5, 1.0])
+    C = np.diag([sd[0] ** 2, sd[1] ** 2, math.degrees(sd[2]) ** 2])
+    kappa = 7.0
+    R = kf.estimate_to_world(truth[0], Pose(0.0, 0.0, 0.0), C * kappa)[1]
+    res = tr.TrackResult(*([None] * 13), on_track_model=np.ones(n, bool))
+    res = dataclasses.replace(res, z=z, R=np.broadcast_to(R, (n, 3, 3)).copy())
+    k = tr.track_fix_variance_scale([(res, truth)], kappa)
+    assert k == pytest.approx([4.0, 0.25, 1.0], rel=0.1)
+    few = dataclasses.replace(res, on_track_model=np.arange(n) < 10)
+    assert np.isnan(tr.track_fix_variance_scale([(few, truth)], kappa)).all()
+
+
+def test_coverage_scale_is_the_factor_that_makes_the_filter_consistent():
+    rng = np.random.default_rng(4)
+    n = 4000
+    P = np.diag([0.25, 0.04, 1e-4])
+    truth = np.zeros((n, 3))
+    truth[:, 2] = 3.1  # errors across ±π wrap
+    x = truth + rng.normal(size=(n, 3)) * np.sqrt(np.diag(P)) * 2.0  # 4× the filter's variance
+    res = tr.TrackResult(*([None] * 13))
+    res = dataclasses.replace(res, x=x, P=np.broadcast_to(P, (n, 3, 3)).copy())
+    assert tr.coverage_scale([(res, truth)]) == pytest.approx(4.0, rel=0.08)
+    u = 7.814727903251178 / 4.0  # χ²₃'s cdf there: erf(√(u/2)) − √(2u/π) e^(−u/2) = 0.418
+    cdf = math.erf(math.sqrt(u / 2)) - math.sqrt(2 * u / math.pi) * math.exp(-u / 2)
+    assert tr.coverage_95(x, res.P, truth) == pytest.approx(cdf, abs=0.025)
+    scaled = dataclasses.replace(res, P=res.P * 4.0)
+    assert tr.coverage_95(x, scaled.P, truth) == pytest.approx(0.95, abs=0.01)
+    assert tr.coverage_scale([(scaled, truth)]) == pytest.approx(1.0, rel=0.08)
+    # the warm-up is left out: wild first frames do not count
+    wild = x.copy()
+    wild[:100] += 50.0
+    assert tr.coverage_scale([(dataclasses.replace(scaled, x=wild), truth)], warmup=100) == (
+        pytest.approx(tr.coverage_scale([(dataclasses.replace(scaled, x=wild[100:],
+                                                               P=scaled.P[100:]),
+                                          truth[100:])])))  # fmt: skip
+    assert math.isnan(tr.coverage_scale([]))
+
+
 def test_scale_covariance_per_dof_keeps_the_correlations():
     C = np.array([[4.0, 1.0, 0.2], [1.0, 1.0, 0.1], [0.2, 0.1, 0.25]])
     assert np.allclose(tr.scale_covariance(C, 3.0), 3.0 * C)
@@ -475,8 +521,11 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
     with pytest.raises(SystemExit, match="replaces --track-covariance-scale"):
         exp.run(["--raw-rgb", "--closed-loop", "--calibrate-closed-loop", "--calibrate-on", "val",
                  "--track-run-dir", str(tmp_path), "--track-covariance-scale", "2"])  # fmt: skip
-    with pytest.raises(SystemExit, match="--per-dof-correlation is for --calibrate-closed-loop"):
-        exp.run(["--raw-rgb", "--closed-loop", "--per-dof-correlation"])
+    with pytest.raises(SystemExit, match="--coverage-passes must be >= 0"):
+        exp.run(["--raw-rgb", "--closed-loop", "--coverage-passes", "1"])
+    for flag in ("--per-dof-correlation", "--closed-loop-kappa"):
+        with pytest.raises(SystemExit, match="--closed-loop-kappa are for --calibrate-closed-loop"):
+            exp.run(["--raw-rgb", "--closed-loop", flag])
     with pytest.raises(ValueError, match="track_kappa must be > 0"):
         tr.TrackerConfig(track_kappa=0.0)
     with pytest.raises(ValueError, match="three values > 0"):
@@ -555,3 +604,47 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     assert rec2["fuse_coarse_prior"] and all(rec2["per_drive"][0]["prior_fused"])
     assert len(r2["per_drive"][0]["reacquired"]) == 6
     assert "coarse priors fused" in (out2 / "tracking_report.txt").read_text()
+
+
+@pytest.mark.slow  # ~1-2 min: a 1-step model, a 90-frame world, the calibrated closed loop
+def test_calibrated_closed_loop_command_end_to_end(tmp_path):
+    """``--calibrate-closed-loop --closed-loop-kappa --coverage-passes 1`` with a second model:
+    the calibration passes run on the calibration list's drives, their κ, τ and coverage scale
+    are on record, and the tracking model's κ per DoF is the one the report prints."""
+    from conftest import TINY_WORLD_AND_MODEL
+
+    from experiments import kitti as kitti_cli
+    from experiments import sequence as exp
+    from hiacc_jax.data.synthetic import write_dataset
+    from hiacc_jax.data.synthetic.town import TownConfig
+
+    run = tmp_path / "run"
+    kitti_cli.run(["train", "--cache-dir", str(tmp_path / "cache"), "--run-dir", str(run),
+                   "--quiet", *TINY_WORLD_AND_MODEL, "train.batch_size=1", "train.max_steps=1",
+                   "train.eval_batch_size=2", "train.val_fraction=0.3", "eval.batch_size=2",
+                   "eval.untrained_baseline=false", 'eval.splits=["test1"]'])  # fmt: skip
+    root = tmp_path / "world"
+    write_dataset(root, frames=90, frames_per_drive=30, ground_scale=0.25,
+                  split_fractions=(0.34, 0.33, 0.33), town=TownConfig(side_m=160.0, margin_m=55.0),
+                  objects=False, photometric=False, orthophotos=True)  # fmt: skip
+    out = tmp_path / "out"
+    argv = ["--run-dir", str(run), "--track-run-dir", str(run), "--data-root", str(root),
+            "--split", "test2", "--calibrate-on", str(root / "test1_files.txt"),
+            "--closed-loop", "--fuse-coarse-prior", "--calibrate-closed-loop",
+            "--closed-loop-kappa", "--coverage-passes", "1", "--warmup", "2",
+            "--batch-size", "3", "--out", str(out), "--quiet"]  # fmt: skip
+    r = exp.run(argv)
+    rec = json.loads((out / "tracking_results.json").read_text())
+    assert len(r["per_drive"]) == 1 and len(rec["per_drive"][0]["closed_loop"]) == 30
+    # one coverage pass: the coverage it saw on the calibration drive and its scale
+    (cs,) = rec["coverage_scales"]
+    assert len(cs["coverage_before"]) == 1 and 0.0 <= cs["coverage_before"][0] <= 1.0
+    assert math.isfinite(cs["scale"]) and cs["scale"] > 0
+    # the tracking model's κ: three values (lon, lat, heading), each its DoF's closed-loop κ
+    # times its correlation time, times the coverage scale
+    tk = rec["tracker"]["track_kappa"]
+    tau = rec["correlation_time"]["tracking model"]
+    assert len(tk) == 3 and len(tau) == 3 and all(t >= 1.0 for t in tau)
+    assert all(math.isfinite(v) and v > 0 for v in tk)
+    report = (out / "tracking_report.txt").read_text()
+    assert "(lon, lat, heading)" in report and "closed-loop tracking" in report

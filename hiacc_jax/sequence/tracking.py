@@ -558,25 +558,10 @@ def track(
     return out
 
 
-def track_fix_correlation_time(tracked, kappa, per_dof: bool = False):
-    """``(τ, n)``: the correlation time (in consecutive fixes, i.e. frames where every frame
-    has one; :func:`hiacc_jax.sequence.drive.error_correlation_time`) of the tracking model's
-    fixes over tracked drives, and their count.
-
-    ``tracked``: ``(TrackResult, truth (F, 3) world)`` per drive; the fixes are the frames that
-    ran on the tracking model (``on_track_model``) with a measurement, their errors ``z − truth``
-    whitened by ``R / kappa`` (the covariances before the tracker's κ). In closed loop the tiles
-    are cut around the prediction, so consecutive fixes share their offset and their errors far
-    more than at a calibration list's independent random priors.
-
-    ``per_dof=False``: τ is the largest over the world frame's (E, N, ψ). ``per_dof=True``: τ is
-    (3,), one per DoF of :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading), the errors and
-    covariances in the true camera's heading frame (:func:`hiacc_jax.sequence.kalman.
-    errors_in_camera_frame`, :func:`covariance_in_tile_frame`): a lateral bias that persists
-    along a lane then does not inflate the longitudinal and heading fixes too. ``kappa``: a
-    float, or three values in that order (per-DoF κ, ``per_dof=True`` only)."""
-    from hiacc_jax.sequence.drive import error_correlation_time, error_correlation_times
-
+def _track_fixes(tracked, kappa, per_dof: bool):
+    """``(errors (n, 3), covariances (n, 3, 3), drive ids (n,))`` of the tracking model's fixes
+    (:func:`track_fix_correlation_time`): world frame (E, N, ψ) or, ``per_dof``, the true
+    camera's heading frame in POSE_ORDER (lon m, lat m, heading deg); covariances without κ."""
     k = np.asarray(kappa, np.float64)
     if k.ndim and not per_dof:
         raise ValueError("track_fix_correlation_time: a per-DoF kappa needs per_dof=True")
@@ -596,14 +581,57 @@ def track_fix_correlation_time(tracked, kappa, per_dof: bool = False):
             e[:, 2] = kf.wrap_angle(e[:, 2])
             C = res.R[sel] / k
         errs.append(e.reshape(-1, 3))
-        covs.append(C)
+        covs.append(C.reshape(-1, 3, 3))
         ids.append(np.full(int(sel.sum()), j))
-    n = int(sum(len(e) for e in errs))
-    if n == 0:
+    return np.concatenate(errs), np.concatenate(covs), np.concatenate(ids)
+
+
+def track_fix_correlation_time(tracked, kappa, per_dof: bool = False):
+    """``(τ, n)``: the correlation time (in consecutive fixes, i.e. frames where every frame
+    has one; :func:`hiacc_jax.sequence.drive.error_correlation_time`) of the tracking model's
+    fixes over tracked drives, and their count.
+
+    ``tracked``: ``(TrackResult, truth (F, 3) world)`` per drive; the fixes are the frames that
+    ran on the tracking model (``on_track_model``) with a measurement, their errors ``z − truth``
+    whitened by ``R / kappa`` (the covariances before the tracker's κ). In closed loop the tiles
+    are cut around the prediction, so consecutive fixes share their offset and their errors far
+    more than at a calibration list's independent random priors.
+
+    ``per_dof=False``: τ is the largest over the world frame's (E, N, ψ). ``per_dof=True``: τ is
+    (3,), one per DoF of :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading), the errors and
+    covariances in the true camera's heading frame (:func:`hiacc_jax.sequence.kalman.
+    errors_in_camera_frame`, :func:`covariance_in_tile_frame`): a lateral bias that persists
+    along a lane then does not inflate the longitudinal and heading fixes too. ``kappa``: a
+    float, or three values in that order (per-DoF κ, ``per_dof=True`` only)."""
+    from hiacc_jax.sequence.drive import error_correlation_time, error_correlation_times
+
+    e, C, ids = _track_fixes(tracked, kappa, per_dof)
+    if len(e) == 0:
         return (np.full(3, np.nan) if per_dof else math.nan), 0
     fn = error_correlation_times if per_dof else error_correlation_time
-    tau = fn(np.concatenate(errs), np.concatenate(covs), np.concatenate(ids))
-    return tau, n
+    return fn(e, C, ids), len(e)
+
+
+def track_fix_variance_scale(tracked, kappa) -> np.ndarray:
+    """Per-DoF κ (3,) in :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading) that makes the
+    tracking model's closed-loop fixes consistent one DoF at a time: κ_i = quantile₀.₉₅(e_i² /
+    C_ii) / χ²₁(95 %) (3.841), the errors and covariances (before the tracker's ``kappa``) in the
+    true camera's heading frame, as :func:`track_fix_correlation_time` with ``per_dof=True``.
+    The single-frame κ (one scale for the 3-DoF ellipsoid, at a calibration list's random
+    priors) cannot correct a Laplace covariance whose DoFs are off by different factors. NaN
+    for a DoF without fixes (or fewer than 20)."""
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    e, C, _ = _track_fixes(tracked, kappa, True)
+    out = np.full(3, np.nan)
+    if len(e) < 20:
+        return out
+    for d in range(3):
+        v = e[:, d] ** 2 / np.maximum(C[:, d, d], 1e-300)
+        v = v[np.isfinite(v)]
+        if len(v) >= 20 and np.any(v > 0):
+            out[d] = float(np.quantile(v, 0.95) / CHI2_95[1])
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -689,10 +717,30 @@ def filter_sigmas(P_world, truth_world) -> dict:
     return {"lon_m": sd[:, 0], "lat_m": sd[:, 1], "heading_deg": sd[:, 2]}
 
 
+def filter_nees(x, P, truth) -> np.ndarray:
+    """(F,) squared Mahalanobis distances of the filter's 3-DoF errors ``x − truth`` (heading
+    wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared."""
+    e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
+    e[:, 2] = kf.wrap_angle(e[:, 2])
+    return np.array([float(v @ np.linalg.solve(p, v)) for v, p in zip(e, P, strict=True)])
+
+
 def coverage_95(x, P, truth, warmup: int = 0) -> float:
     """Fraction of frames (after ``warmup``) whose 3-DoF error lies in the filter's 95 %
     ellipsoid (χ²₃ 95 % = 7.815)."""
-    e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
-    e[:, 2] = kf.wrap_angle(e[:, 2])
-    d2 = np.array([float(v @ np.linalg.solve(p, v)) for v, p in zip(e, P, strict=True)])
-    return float(np.mean(d2[warmup:] <= 7.814727903251178))
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    return float(np.mean(filter_nees(x, P, truth)[warmup:] <= CHI2_95[3]))
+
+
+def coverage_scale(tracked, warmup: int = 0) -> float:
+    """The factor by which the filter's covariances would have to be scaled for their 95 %
+    ellipsoid to hold 95 % of the errors, over tracked drives ``(TrackResult, truth)`` (frames
+    after ``warmup`` of each): quantile₀.₉₅(NEES) / χ²₃(95 %). Above 1: too narrow. NaN without
+    frames."""
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    d2 = [filter_nees(res.x, res.P, truth)[warmup:] for res, truth in tracked]
+    d2 = np.concatenate(d2) if d2 else np.zeros(0)
+    d2 = d2[np.isfinite(d2)]
+    return float(np.quantile(d2, 0.95) / CHI2_95[3]) if d2.size else math.nan
