@@ -134,6 +134,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "times each DoF's correlation time (implies --per-dof-correlation)",
     )
     ap.add_argument(
+        "--fix-response",
+        action="store_true",
+        help="with --calibrate-closed-loop: measure how far the tracking model's fixes follow "
+        "the truth's offset from the tile centre (slope α per DoF) on the calibration drives, "
+        "undo it (offset / α) and track them again before the κ and τ are measured",
+    )
+    ap.add_argument(
         "--coverage-passes",
         type=int,
         default=0,
@@ -305,8 +312,9 @@ def run(argv: list[str] | None = None) -> dict:
                                            and args.calibrate_on):  # fmt: skip
         raise SystemExit("--calibrate-closed-loop needs --closed-loop, --track-run-dir and "
                          "--calibrate-on")  # fmt: skip
-    if (args.per_dof_correlation or args.closed_loop_kappa) and not args.calibrate_closed_loop:
-        raise SystemExit("--per-dof-correlation and --closed-loop-kappa are for "
+    if (args.per_dof_correlation or args.closed_loop_kappa or args.fix_response) and not (
+            args.calibrate_closed_loop):  # fmt: skip
+        raise SystemExit("--per-dof-correlation, --closed-loop-kappa and --fix-response are for "
                          "--calibrate-closed-loop")  # fmt: skip
     args.per_dof_correlation = args.per_dof_correlation or args.closed_loop_kappa
     if args.coverage_passes < 0 or (args.coverage_passes and not args.calibrate_closed_loop):
@@ -443,7 +451,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     # time τ on the calibration list (a filter treating them as independent would understate its
     # variance by about τ); a κ given on the command line is used as it is.
     tau = {"model": 1.0, "tracking model": 1.0}
-    coverage_scales = []
+    coverage_scales, response = [], None
 
     def kappa_times_tau(model, name):
         k, t = calibrate(model, name)
@@ -475,6 +483,19 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         cal_tracked = list(_track_drives(args, root, cal_ds, cal_inputs, cal_drives, loc,
                                          track_loc, kcfg, tcfg, options, kappa, sizes))  # fmt: skip
         tracked = [(d.result, d.truth) for d in cal_tracked]
+        fused_cal = [d.fused for d in cal_tracked]
+        response = None
+        if args.fix_response:
+            # the fixes' response to the truth's offset from the tile centre; undone, and the
+            # calibration drives tracked again with it before their κ and τ are measured
+            alpha = tr.track_fix_response(tracked)
+            response = [float(v) for v in np.where(np.isfinite(alpha), alpha, 1.0)]
+            tcfg = dataclasses.replace(tcfg, track_response=tuple(response))
+            print(f"closed-loop fix response α on {cal_list}: {_fmt_scale(response, '.3g')}",
+                  flush=True)  # fmt: skip
+            tracked = [(d.result, d.truth) for d in _track_drives(
+                args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
+                kappa, sizes, fused=fused_cal)]  # fmt: skip
         tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa,
                                                       per_dof=args.per_dof_correlation)  # fmt: skip
         if n_fix < 20:
@@ -506,7 +527,6 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # with κ per DoF from the closed-loop fixes, 1.00 with the single-frame κ); track them
         # with the κ so far, and scale it by the factor that puts 95 % of the filter's errors
         # inside its 95 % ellipsoid there
-        fused_cal = [d.fused for d in cal_tracked]
         for i in range(args.coverage_passes):
             tracked = [(d.result, d.truth) for d in _track_drives(
                 args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
@@ -598,6 +618,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
         "kappa_open_loop": kappa, "correlation_time": tau, "coverage_scales": coverage_scales,
+        "fix_response": response,
         "odometry_noise": args.odometry_noise, "fuse_coarse_prior": args.fuse_coarse_prior,
         "per_drive": per_drive, "figures": fig_paths,
     }  # fmt: skip

@@ -230,6 +230,52 @@ def test_a_wrong_measurement_is_gated(plane_drive):
     assert dist[1:].max() <= 0.3 and res.dense.sum() == 2
 
 
+def test_a_partial_response_of_the_fixes_is_undone(plane_drive):
+    """Tracking fixes that move only half of the way to the truth (offset × 0.5, as a model
+    that stays near where its LM starts): with ``track_response`` = 0.5 each fix is corrected to
+    offset / 0.5 (covariance / 0.25) and the track follows the truth as with exact fixes."""
+    alpha = np.array([0.5, 0.5, 0.5])
+    seen = {}
+
+    def shrink(k, r, mode):
+        if mode != "track":
+            return r
+        p = Pose.from_array(np.asarray(r.pose.as_array()) * alpha)
+        seen[k] = np.asarray(p.as_array())[0]
+        return dataclasses.replace(r, pose=p)
+
+    cfg = dataclasses.replace(CFG, track_response=tuple(alpha))
+    res, dist, _ = _run(plane_drive, shrink, cfg=cfg)
+    ks = [k for k in seen if res.accepted[k]]
+    assert len(ks) > 20
+    for k in ks:
+        got = kf.world_to_estimate(res.search_centre[k], res.z[k])
+        assert np.asarray(got.as_array()) == pytest.approx(seen[k] / alpha, abs=1e-6)
+    assert dist[2:].max() <= 0.3, dist.round(2)
+    with pytest.raises(ValueError, match="track_response must be three values > 0"):
+        tr.TrackerConfig(track_response=(0.5, 0.0, 1.0))
+
+
+def test_track_fix_response_is_the_slope_of_fix_on_true_offset():
+    rng = np.random.default_rng(5)
+    n = 3000
+    centre = np.zeros((n, 3))
+    centre[:, 0] = np.arange(n) * 1.0
+    centre[:, 2] = 0.3
+    d = rng.normal(size=(n, 3)) * np.array([0.8, 0.6, 0.5])  # truth's offset (lon, lat, deg)
+    alpha = np.array([0.9, 0.2, 0.5])
+    b = d * alpha + rng.normal(size=(n, 3)) * 0.3 + np.array([0.2, -0.1, 0.05])  # fix's offset
+    truth = kf.estimate_to_world(centre, Pose.from_array(d))
+    z = kf.estimate_to_world(centre, Pose.from_array(b))
+    res = tr.TrackResult(*([None] * 13), on_track_model=np.ones(n, bool))
+    res = dataclasses.replace(res, z=z, search_centre=centre)
+    got = tr.track_fix_response([(res, truth)])
+    assert got == pytest.approx(alpha, abs=0.03)  # the intercept (a bias) does not count
+    assert tr.track_fix_response([(res, truth)], clip=(0.3, 2.0))[1] == 0.3
+    few = dataclasses.replace(res, on_track_model=np.arange(n) < 10)
+    assert np.isnan(tr.track_fix_response([(few, truth)])).all()
+
+
 def test_a_lost_track_is_recovered_by_the_dense_search(plane_drive):
     def wrong(k, r, mode):  # frames 10..13 all 9 m off to the left: gated, then lost
         if mode != "track" or not 10 <= k <= 13:
@@ -523,8 +569,8 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
                  "--track-run-dir", str(tmp_path), "--track-covariance-scale", "2"])  # fmt: skip
     with pytest.raises(SystemExit, match="--coverage-passes must be >= 0"):
         exp.run(["--raw-rgb", "--closed-loop", "--coverage-passes", "1"])
-    for flag in ("--per-dof-correlation", "--closed-loop-kappa"):
-        with pytest.raises(SystemExit, match="--closed-loop-kappa are for --calibrate-closed-loop"):
+    for flag in ("--per-dof-correlation", "--closed-loop-kappa", "--fix-response"):
+        with pytest.raises(SystemExit, match="--fix-response are for --calibrate-closed-loop"):
             exp.run(["--raw-rgb", "--closed-loop", flag])
     with pytest.raises(ValueError, match="track_kappa must be > 0"):
         tr.TrackerConfig(track_kappa=0.0)

@@ -146,6 +146,11 @@ class TrackerConfig:
         Laplace covariance; three floats (lon, lat, heading: :data:`~hiacc_jax.pose.POSE_ORDER`)
         scale each DoF's variance (``C_ij √(κ_i κ_j)``, the correlations kept): a per-DoF
         correlation time (:func:`track_fix_correlation_time` with ``per_dof=True``).
+      track_response: the tracking model's response α (lon, lat, heading) to the offset of the
+        truth from the tile centre (:func:`track_fix_response`); given, each of its fixes is
+        corrected to ``offset / α`` with covariance ``C_ij / (α_i α_j)`` before κ: a model whose
+        estimate moves only a fraction α of the true offset (it stays near where the LM
+        starts) otherwise reports the prediction back as a confident fix. None: α = 1.
     """
 
     n_sigma: float = 3.0
@@ -162,6 +167,7 @@ class TrackerConfig:
     confirm_heading_deg: float = 3.0
     track_kappa: float | tuple[float, float, float] | None = None
     track_fit_fraction: float = 1.0
+    track_response: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.track_fit_fraction) and 0 < self.track_fit_fraction <= 1):
@@ -177,6 +183,14 @@ class TrackerConfig:
                 )
             if tk.shape == (3,):  # hashable and JSON-friendly
                 object.__setattr__(self, "track_kappa", tuple(float(v) for v in tk))
+        if self.track_response is not None:
+            a = np.asarray(self.track_response, np.float64)
+            if a.shape != (3,) or not (np.all(np.isfinite(a)) and np.all(a > 0)):
+                raise ValueError(
+                    "TrackerConfig.track_response must be three values > 0 (lon, lat, heading) "
+                    f"or None, got {self.track_response!r}"
+                )
+            object.__setattr__(self, "track_response", tuple(float(v) for v in a))
         check_numeric_fields(
             self,
             {
@@ -531,11 +545,15 @@ def track(
         out.flags[k].extend(flags)
         if not flags:
             kappa = cfg.kappa
-            if out.on_track_model[k] and cfg.track_kappa is not None:
-                kappa = cfg.track_kappa
+            est, cov = np.asarray(r.pose.as_array()[0], np.float64), r.covariance[0]
+            if out.on_track_model[k]:
+                if cfg.track_kappa is not None:
+                    kappa = cfg.track_kappa
+                if cfg.track_response is not None:  # the model's partial response undone
+                    a = np.asarray(cfg.track_response)
+                    est, cov = est / a, np.asarray(cov, np.float64) / np.outer(a, a)
             z, R = kf.estimate_to_world(
-                centre, Pose.from_array(r.pose.as_array()[0]),
-                scale_covariance(r.covariance[0], kappa),
+                centre, Pose.from_array(est), scale_covariance(cov, kappa)
             )
             out.z[k], out.R[k] = z, R
             if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
@@ -631,6 +649,36 @@ def track_fix_variance_scale(tracked, kappa) -> np.ndarray:
         v = v[np.isfinite(v)]
         if len(v) >= 20 and np.any(v > 0):
             out[d] = float(np.quantile(v, 0.95) / CHI2_95[1])
+    return out
+
+
+def track_fix_response(tracked, clip=(0.1, 2.0)) -> np.ndarray:
+    """The tracking model's response α (3,) per DoF of :data:`~hiacc_jax.pose.POSE_ORDER` (lon,
+    lat, heading) in closed loop: the least-squares slope of its fixes' offsets from the tile
+    centre on the truth's offset from it (both in the centre's heading frame,
+    :func:`hiacc_jax.sequence.kalman.world_to_estimate`), over the frames that ran on the
+    tracking model with a measurement, clipped to ``clip``. α = 1: the fix follows the truth;
+    measured α ≈ 0.2 laterally for a ±5 m model, whose estimate stays near the tile centre where
+    the LM starts (its errors then copy the prediction's, and the filter believes them). NaN for
+    a DoF with fewer than 20 fixes or no spread of the offsets."""
+    b_all, d_all = [], []
+    for res, truth in tracked:
+        sel = np.asarray(res.on_track_model, bool) & np.all(np.isfinite(res.z), axis=1)
+        c = np.asarray(res.search_centre, np.float64)[sel]
+        b = kf.world_to_estimate(c, res.z[sel])
+        d = kf.world_to_estimate(c, np.asarray(truth, np.float64)[sel])
+        b_all.append(np.asarray(b.as_array(), np.float64).reshape(-1, 3))
+        d_all.append(np.asarray(d.as_array(), np.float64).reshape(-1, 3))
+    out = np.full(3, np.nan)
+    if not b_all:
+        return out
+    b, d = np.concatenate(b_all), np.concatenate(d_all)
+    for i in range(3):
+        x, y = d[:, i], b[:, i]
+        ok = np.isfinite(x) & np.isfinite(y)
+        x, y = x[ok] - x[ok].mean(), y[ok] - y[ok].mean()
+        if len(x) >= 20 and np.sum(x * x) > 0:
+            out[i] = float(np.clip(np.sum(x * y) / np.sum(x * x), *clip))
     return out
 
 
