@@ -24,8 +24,12 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   ``--fuse-coarse-prior`` fuses every frame's tile prior into the filter, ``--track-run-dir``
   adds a small-range model for the tracking frames (``--track-covariance-scale``, or its κ
   calibrated at its own region, ``--calibrate-closed-loop`` scaling it by its fixes'
-  correlation time over a closed-loop pass on the ``--calibrate-on`` drives). In the closed loop
-  a calibrated κ is multiplied by the calibration errors' correlation time τ (printed).
+  correlation time over a closed-loop pass on the ``--calibrate-on`` drives; with
+  ``--per-dof-correlation`` one τ per DoF, ``--closed-loop-kappa`` κ per DoF from those
+  closed-loop fixes, ``--fix-response`` their response to the truth's offset undone first, and
+  ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there). In the
+  closed loop a calibrated κ is multiplied by the calibration errors' correlation time τ
+  (printed).
 
 Errors are camera-position errors in the true camera's heading frame (lateral positive left),
 for the prior (the tile centre, "init"), the single frames and the fused track alike. The table
@@ -484,7 +488,6 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                          track_loc, kcfg, tcfg, options, kappa, sizes))  # fmt: skip
         tracked = [(d.result, d.truth) for d in cal_tracked]
         fused_cal = [d.fused for d in cal_tracked]
-        response = None
         if args.fix_response:
             # the fixes' response to the truth's offset from the tile centre; undone, and the
             # calibration drives tracked again with it before their κ and τ are measured
@@ -505,7 +508,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         if args.closed_loop_kappa:  # κ per DoF from the same closed-loop fixes
             k_cl = tr.track_fix_variance_scale(tracked, track_kappa)
             kappa_1 = np.where(np.isfinite(k_cl), k_cl, kappa_1)
-            print(f"closed-loop κ per DoF (lon, lat, heading) on {cal_list}: "
+            print(f"closed-loop κ per DoF on {cal_list}: "
                   f"{_fmt_scale(kappa_1, '.4g')} (single-frame κ "
                   f"{track_kappa / tau['tracking model']:.4g})", flush=True)  # fmt: skip
         if args.per_dof_correlation:
@@ -523,8 +526,9 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
               f"time τ = {_fmt_scale(tau_cl, '.3g')} frames -> tracking model κ = "
               f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
         # the filter's own consistency on the calibration drives: its fixes' κ·τ ignores how the
-        # closed loop feeds a fix's error back into the next tile (measured: 95 % coverage 0.67
-        # with κ per DoF from the closed-loop fixes, 1.00 with the single-frame κ); track them
+        # closed loop feeds a fix's error back into the next tile (measured on the development
+        # drive: 95 % coverage 0.67 with κ per DoF from the closed-loop fixes, 1.00 with the
+        # single-frame κ); track them
         # with the κ so far, and scale it by the factor that puts 95 % of the filter's errors
         # inside its 95 % ellipsoid there
         for i in range(args.coverage_passes):

@@ -486,6 +486,7 @@ def test_per_dof_correlation_time_is_in_the_cameras_heading_frame():
     none = dataclasses.replace(res, on_track_model=np.zeros(n, bool))
     tau0, count0 = tr.track_fix_correlation_time([(none, truth)], kappa, per_dof=True)
     assert count0 == 0 and np.isnan(tau0).all()
+    assert tr.track_fix_correlation_time([], 1.0) == (pytest.approx(math.nan, nan_ok=True), 0)
 
 
 def test_track_fix_variance_scale_makes_each_dof_consistent():

@@ -148,9 +148,9 @@ class TrackerConfig:
         correlation time (:func:`track_fix_correlation_time` with ``per_dof=True``).
       track_response: the tracking model's response α (lon, lat, heading) to the offset of the
         truth from the tile centre (:func:`track_fix_response`); given, each of its fixes is
-        corrected to ``offset / α`` with covariance ``C_ij / (α_i α_j)`` before κ: a model whose
-        estimate moves only a fraction α of the true offset (it stays near where the LM
-        starts) otherwise reports the prediction back as a confident fix. None: α = 1.
+        corrected to ``offset / α`` with covariance ``C_ij / (α_i α_j)`` before κ: for a model
+        whose estimate moves only a fraction α of the true offset, which would otherwise report
+        much of the prediction back as a confident fix. None: α = 1.
     """
 
     n_sigma: float = 3.0
@@ -601,6 +601,8 @@ def _track_fixes(tracked, kappa, per_dof: bool):
         errs.append(e.reshape(-1, 3))
         covs.append(C.reshape(-1, 3, 3))
         ids.append(np.full(int(sel.sum()), j))
+    if not errs:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64)
     return np.concatenate(errs), np.concatenate(covs), np.concatenate(ids)
 
 
@@ -658,9 +660,12 @@ def track_fix_response(tracked, clip=(0.1, 2.0)) -> np.ndarray:
     centre on the truth's offset from it (both in the centre's heading frame,
     :func:`hiacc_jax.sequence.kalman.world_to_estimate`), over the frames that ran on the
     tracking model with a measurement, clipped to ``clip``. α = 1: the fix follows the truth;
-    measured α ≈ 0.2 laterally for a ±5 m model, whose estimate stays near the tile centre where
-    the LM starts (its errors then copy the prediction's, and the filter believes them). NaN for
-    a DoF with fewer than 20 fixes or no spread of the offsets."""
+    α < 1: it stays nearer the tile centre (where the LM starts) than the truth is. In closed
+    loop the truth's offset is the prediction's error, which the earlier fixes' errors made, so
+    the slope is biased low where the filter follows correlated fixes closely: measured for ±5 m
+    models on tracked synthetic test drives 0.1–0.4 laterally, but 0.9–1.2 on the calibration
+    pass (the wider offsets of the single-frame κ·τ filter), which is what ``--fix-response``
+    uses. NaN for a DoF with fewer than 20 fixes or no spread of the offsets."""
     b_all, d_all = [], []
     for res, truth in tracked:
         sel = np.asarray(res.on_track_model, bool) & np.all(np.isfinite(res.z), axis=1)
