@@ -663,7 +663,7 @@ def track_fix_response(tracked, clip=(0.1, 2.0)) -> np.ndarray:
     α < 1: it stays nearer the tile centre (where the LM starts) than the truth is. In closed
     loop the truth's offset is the prediction's error, which the earlier fixes' errors made, so
     the slope is biased low where the filter follows correlated fixes closely: measured for ±5 m
-    models on tracked synthetic test drives 0.1–0.4 laterally, but 0.9–1.2 on the calibration
+    models on tracked synthetic test drives −0.05 to 0.22 laterally, but 0.9–1.2 on the calibration
     pass (the wider offsets of the single-frame κ·τ filter), which is what ``--fix-response``
     uses. NaN for a DoF with fewer than 20 fixes or no spread of the offsets."""
     b_all, d_all = [], []
