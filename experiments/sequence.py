@@ -337,12 +337,12 @@ def run(argv: list[str] | None = None) -> dict:
     options = inf.InferenceOptions(starts=starts)
     progress = not args.quiet
 
-    kappa, calib, calibrate, cal_list = 1.0, None, None, None
+    kappa, calib, calibrate, cal_list, cal_estimates = 1.0, None, None, None, None
     if args.covariance_scale is not None:
         kappa = float(args.covariance_scale)
     elif args.calibrate_on:
         cal_list = calibration_split(args.calibrate_on, run_dir)
-        fits = {}
+        fits, cal_estimates = {}, {}
 
         def calibrate(model, name):
             """``(κ, τ)`` of ``model`` fitted on the calibration list at the model's own region:
@@ -350,8 +350,8 @@ def run(argv: list[str] | None = None) -> dict:
             if name in fits:
                 return fits[name]["kappa"], fits[name]["correlation_time"]
             _, cal_inputs = sq.open_split(root, cal_list, model, sizes)
-            k, fit = sq.calibrate_covariance(model, cal_inputs, args.batch_size, options,
-                                             progress)  # fmt: skip
+            k, fit, cal_estimates[name] = sq.calibrate_covariance(
+                model, cal_inputs, args.batch_size, options, progress, return_estimates=True)
             fits[name] = {"split": str(cal_list), **fit}
             print(
                 f"calibrated covariance scale κ = {k:.4g} ({name}) on {cal_list} ({fit['n']} "
@@ -383,7 +383,7 @@ def run(argv: list[str] | None = None) -> dict:
     if args.closed_loop:
         return run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs,
                                by_drive, kcfg, options, kappa, out, t0, calibrate,
-                               cal_list)  # fmt: skip
+                               cal_list, cal_estimates)  # fmt: skip
     drives, est = sq.localize_and_fuse(
         root,
         ds,
@@ -437,10 +437,13 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, by_drive, kcfg,
-                    options, kappa, out, t0, calibrate=None, cal_list=None) -> dict:  # fmt: skip
+                    options, kappa, out, t0, calibrate=None, cal_list=None,
+                    cal_estimates=None) -> dict:  # fmt: skip
     """``--closed-loop``: every selected drive tracked (:func:`hiacc_jax.sequence.tracking.track`)
     over its listed frames, next to dead reckoning from the true first pose and the open-loop
-    fusion of the same frames; table, plots and a per-frame JSON in ``out``."""
+    fusion of the same frames; table, plots and a per-frame JSON in ``out``. ``cal_estimates``:
+    ``{name: estimates}`` of ``calibrate``'s localizations of ``cal_list`` (the first model's is
+    reused by the closed-loop calibration pass)."""
     from hiacc_jax import sequence as sq
     from hiacc_jax.sequence import figures
     from hiacc_jax.sequence import tracking as tr
@@ -484,8 +487,12 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # calibration drives once, and scale its single-frame κ by their correlation time
         cal_ds, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
         cal_drives = sq.items_by_drive(cal_ds)
+        # the first model's estimates of the calibration list (same inputs, same options) are
+        # the ones its κ was fitted on: the open-loop fusion of the pass reuses them
+        first = (cal_estimates or {}).get("model")
         cal_tracked = list(_track_drives(args, root, cal_ds, cal_inputs, cal_drives, loc,
-                                         track_loc, kcfg, tcfg, options, kappa, sizes))  # fmt: skip
+                                         track_loc, kcfg, tcfg, options, kappa, sizes,
+                                         estimates=first))  # fmt: skip
         tracked = [(d.result, d.truth) for d in cal_tracked]
         fused_cal = [d.fused for d in cal_tracked]
         if args.fix_response:
@@ -648,11 +655,12 @@ class _TrackedDrive(NamedTuple):
 
 
 def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options, kappa,
-                  sizes, fused=None):  # fmt: skip
+                  sizes, fused=None, estimates=None):  # fmt: skip
     """Each drive of ``by_drive`` tracked in closed loop: yields a :class:`_TrackedDrive`.
     ``fused``: the open-loop :class:`~hiacc_jax.sequence.DriveResult` of these drives from an
     earlier call (the same model and κ; their coarse priors are what the tracker needs), else
-    they are localized and fused here."""
+    they are fused here, from ``estimates`` (``localize_and_fuse``'s) when given, else
+    localized first."""
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
@@ -662,7 +670,8 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
     if fused is None:
         fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
                                         batch_size=args.batch_size, kappa=kappa,
-                                        progress=not args.quiet)  # fmt: skip
+                                        progress=not args.quiet,
+                                        estimates=estimates)  # fmt: skip
     scale = PoseScale.of(loc.config.lm)
     i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
     for n_drive, ((day, drive), idx) in enumerate(by_drive.items()):

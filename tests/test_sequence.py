@@ -350,6 +350,34 @@ def tiny_world(tmp_path_factory):
     return root
 
 
+def test_localize_and_fuse_takes_the_estimates_it_would_compute(tiny_world):
+    """The closed-loop calibration pass reuses the first model's estimates of the calibration
+    list (``estimates=``): the fused drives are those of localizing again."""
+    from experiments import sequence as exp
+    from hiacc_jax import inference as inf
+    from hiacc_jax import sequence as sq
+
+    args = exp.parse_args(["--raw-rgb", "--data-root", str(tiny_world), "--sat-side", "128",
+                           "--grd-hw", "64", "256", "--levels", "1", "2", "--n-iters", "4",
+                           "--batch-size", "3"])  # fmt: skip
+    loc, sizes, _, _ = exp.load_model(args)
+    ds, inputs = sq.open_split(tiny_world, tiny_world / "test1_files.txt", loc, sizes)
+    by_drive = sq.items_by_drive(ds)
+    options, kcfg = inf.InferenceOptions(), sq.KalmanConfig()
+    est = sq.localize_items(loc, inputs, list(range(len(inputs))), 3, options, False)
+    kw = dict(batch_size=3, kappa=50.0, progress=False)
+    a, ea = sq.localize_and_fuse(tiny_world, ds, inputs, by_drive, loc, kcfg, options, **kw)
+    b, eb = sq.localize_and_fuse(tiny_world, ds, inputs, by_drive, loc, kcfg, options, **kw,
+                                 estimates=est)  # fmt: skip
+    for k in ea:
+        np.testing.assert_array_equal(ea[k], eb[k])
+    np.testing.assert_array_equal(a[0].fused, b[0].fused)
+    np.testing.assert_array_equal(a[0].fused_P, b[0].fused_P)
+    with pytest.raises(ValueError, match="estimates of \\[5\\] items for 6 inputs"):
+        sq.localize_and_fuse(tiny_world, ds, inputs, by_drive, loc, kcfg, options, **kw,
+                             estimates={k: v[:5] for k, v in est.items()})  # fmt: skip
+
+
 def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path, monkeypatch):
     import json
 

@@ -97,12 +97,14 @@ def frame_errors(est: dict) -> tuple[np.ndarray, np.ndarray]:
     return err, ~est["degenerate"] & ~est["left_map"]
 
 
-def calibrate_covariance(loc, inputs, batch_size: int, options, progress: bool):
+def calibrate_covariance(loc, inputs, batch_size: int, options, progress: bool,
+                         return_estimates: bool = False):  # fmt: skip
     """``(κ, {"n", "kappa", "coverage_before", "correlation_time"})``: the covariance scale that
     puts 95 % of the errors of every item of ``inputs`` (a validation list, never the test set)
     inside their 95 % ellipse (:func:`hiacc_jax.inference.calibrate_covariance_scale`), and the
     errors' correlation time over consecutive frames (:func:`error_correlation_time`; NaN when
-    ``inputs`` has no reader drives)."""
+    ``inputs`` has no reader drives). ``return_estimates``: also the :func:`localize_items`
+    estimates of every item (covariances unscaled), third, for :func:`localize_and_fuse`."""
     from hiacc_jax import inference as inf
 
     e = localize_items(loc, inputs, list(range(len(inputs))), batch_size, options, progress)
@@ -122,7 +124,7 @@ def calibrate_covariance(loc, inputs, batch_size: int, options, progress: bool):
         "coverage_before": inf.coverage_95(err[ok], e["covariance"][ok], active),
         "correlation_time": tau,
     }
-    return kappa, info
+    return (kappa, info, e) if return_estimates else (kappa, info)
 
 
 def error_correlation_times(errors, covariance, drive_ids, active=(True, True, True),
@@ -275,14 +277,25 @@ def localize_and_fuse(
     batch_size: int,
     kappa: float = 1.0,
     progress: bool = True,
+    estimates: dict | None = None,
 ):
     """Localize every item of ``by_drive`` (:func:`items_by_drive`, possibly a subset), scale the
-    covariances by ``kappa`` and fuse each drive (:func:`fuse_drive`).
+    covariances by ``kappa`` and fuse each drive (:func:`fuse_drive`). ``estimates``: the
+    :func:`localize_items` estimates of every item of ``inputs`` (in item order, covariances
+    unscaled: :func:`calibrate_covariance` with ``return_estimates``) by the same model and
+    options, used instead of localizing again.
 
     Returns ``(drives, est)``: a :class:`DriveResult` per drive and the :func:`localize_items`
     estimates of every item, drive after drive (covariances scaled)."""
     all_idx = [i for v in by_drive.values() for i in v]
-    est = localize_items(loc, inputs, all_idx, batch_size, options, progress)
+    if estimates is None:
+        est = localize_items(loc, inputs, all_idx, batch_size, options, progress)
+    else:
+        n = {len(v) for v in estimates.values()}
+        if n != {len(inputs)}:
+            raise ValueError(f"localize_and_fuse: estimates of {sorted(n)} items for "
+                             f"{len(inputs)} inputs")  # fmt: skip
+        est = {k: np.asarray(v)[all_idx] for k, v in estimates.items()}
     est["covariance"] = est["covariance"] * kappa
     pos = {i: j for j, i in enumerate(all_idx)}
     drives = []
