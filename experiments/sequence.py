@@ -216,13 +216,9 @@ def load_model(args):
         loc = Localizer.from_checkpoint(run_dir, "best")
         from hiacc_jax import checkpoints
 
-        rec = checkpoints.read_run_config(run_dir)
-        sizes = {
-            "sat_side_px": int(rec["data"]["sat_side_px"]),
-            "grd_hw": tuple(rec["data"]["grd_hw"]),
-            "preset": rec["data"]["preset"],
-            "root": rec["data"].get("root") or None,
-        }
+        sizes = _run_sizes(checkpoints.read_run_config(run_dir))
+        if sizes["preset"] is None:
+            raise SystemExit(f"--run-dir {run_dir}: its config.json has no data.preset")
         what = f"run {run_dir} (best checkpoint)"
     if args.levels and not args.raw_rgb:
         raise SystemExit("--levels is for --raw-rgb (a network's levels are part of its config)")
@@ -234,6 +230,18 @@ def load_model(args):
     if args.grd_hw:
         sizes["grd_hw"] = tuple(args.grd_hw)
     return loc, sizes, run_dir, what
+
+
+def _run_sizes(rec: dict) -> dict:
+    """The data sizes of a training run's recorded config (``checkpoints.read_run_config``):
+    ``{"sat_side_px", "grd_hw", "preset", "root"}`` (root None when not recorded)."""
+    data = rec["data"]
+    return {
+        "sat_side_px": int(data["sat_side_px"]),
+        "grd_hw": tuple(data["grd_hw"]),
+        "preset": data.get("preset"),
+        "root": data.get("root") or None,
+    }
 
 
 def load_track_model(run_dir, sizes: dict, what: str):
@@ -248,7 +256,8 @@ def load_track_model(run_dir, sizes: dict, what: str):
     rec = checkpoints.read_run_config(run_dir)
     if rec is None:
         raise SystemExit(f"--track-run-dir {run_dir}: no {checkpoints.CONFIG_FILE} (not a run)")
-    got = (int(rec["data"]["sat_side_px"]), tuple(rec["data"]["grd_hw"]))
+    got_sizes = _run_sizes(rec)
+    got = (got_sizes["sat_side_px"], got_sizes["grd_hw"])
     want = (int(sizes["sat_side_px"]), tuple(sizes["grd_hw"]))
     if got != want:
         raise SystemExit(
