@@ -520,13 +520,14 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         if n_fix < 20:
             raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
                              f"{cal_list}; need >= 20")  # fmt: skip
-        kappa_1 = track_kappa / tau["tracking model"]  # the single-frame κ
+        kappa_single = calibrate(track_loc, "tracking model")[0]  # its fit, already made
+        kappa_1 = kappa_single
         if args.closed_loop_kappa:  # κ per DoF from the same closed-loop fixes
             k_cl = tr.track_fix_variance_scale(tracked, track_kappa)
-            kappa_1 = np.where(np.isfinite(k_cl), k_cl, kappa_1)
+            kappa_1 = np.where(np.isfinite(k_cl), k_cl, kappa_single)
             print(f"closed-loop κ per DoF on {cal_list}: "
-                  f"{_fmt_scale(kappa_1, '.4g')} (single-frame κ "
-                  f"{track_kappa / tau['tracking model']:.4g})", flush=True)  # fmt: skip
+                  f"{_fmt_scale(kappa_1, '.4g')} (single-frame κ {kappa_single:.4g})",
+                  flush=True)  # fmt: skip
         if args.per_dof_correlation:
             # per DoF (lon, lat, heading); an inactive or error-free DoF: independent (1)
             tau_cl = np.where(np.isfinite(tau_cl), np.maximum(tau_cl, 1.0), 1.0)

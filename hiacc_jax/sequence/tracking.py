@@ -772,10 +772,13 @@ def filter_sigmas(P_world, truth_world) -> dict:
 
 def filter_nees(x, P, truth) -> np.ndarray:
     """(F,) squared Mahalanobis distances of the filter's 3-DoF errors ``x − truth`` (heading
-    wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared."""
+    wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared
+    (:func:`hiacc_jax.inference.uncertainty.mahalanobis_sq`)."""
+    from hiacc_jax.inference.uncertainty import mahalanobis_sq
+
     e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
     e[:, 2] = kf.wrap_angle(e[:, 2])
-    return np.array([float(v @ np.linalg.solve(p, v)) for v, p in zip(e, P, strict=True)])
+    return mahalanobis_sq(e, P)
 
 
 def coverage_95(x, P, truth, warmup: int = 0) -> float:
