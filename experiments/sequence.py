@@ -145,6 +145,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "undo it (offset / α) and track them again before the κ and τ are measured",
     )
     ap.add_argument(
+        "--fix-bias",
+        action="store_true",
+        help="with --calibrate-closed-loop: model the tracking model's fix error as a slow "
+        "Gauss-Markov bias (three more filter states, lon/lat/heading) plus a faster "
+        "remainder, both fitted to its closed-loop fixes on the calibration drives, instead "
+        "of scaling its κ by their correlation time",
+    )
+    ap.add_argument(
         "--coverage-passes",
         type=int,
         default=0,
@@ -325,10 +333,13 @@ def run(argv: list[str] | None = None) -> dict:
                                            and args.calibrate_on):  # fmt: skip
         raise SystemExit("--calibrate-closed-loop needs --closed-loop, --track-run-dir and "
                          "--calibrate-on")  # fmt: skip
-    if (args.per_dof_correlation or args.closed_loop_kappa or args.fix_response) and not (
-            args.calibrate_closed_loop):  # fmt: skip
-        raise SystemExit("--per-dof-correlation, --closed-loop-kappa and --fix-response are for "
-                         "--calibrate-closed-loop")  # fmt: skip
+    if (args.per_dof_correlation or args.closed_loop_kappa or args.fix_response
+            or args.fix_bias) and not args.calibrate_closed_loop:  # fmt: skip
+        raise SystemExit("--per-dof-correlation, --closed-loop-kappa, --fix-response and "
+                         "--fix-bias are for --calibrate-closed-loop")  # fmt: skip
+    if args.fix_bias and (args.per_dof_correlation or args.closed_loop_kappa):
+        raise SystemExit("--fix-bias replaces --per-dof-correlation and --closed-loop-kappa "
+                         "(it fits the tracking model's κ per DoF itself)")  # fmt: skip
     args.per_dof_correlation = args.per_dof_correlation or args.closed_loop_kappa
     if args.coverage_passes < 0 or (args.coverage_passes and not args.calibrate_closed_loop):
         raise SystemExit("--coverage-passes must be >= 0 and is for --calibrate-closed-loop")
@@ -467,7 +478,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     # time τ on the calibration list (a filter treating them as independent would understate its
     # variance by about τ); a κ given on the command line is used as it is.
     tau = {"model": 1.0, "tracking model": 1.0}
-    coverage_scales, response = [], None
+    coverage_scales, response, fix_bias = [], None, None
 
     def kappa_times_tau(model, name):
         k, t = calibrate(model, name)
@@ -521,27 +532,26 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             raise SystemExit(f"--calibrate-closed-loop: only {n_fix} tracking-model fixes on "
                              f"{cal_list}; need >= 20")  # fmt: skip
         kappa_single = calibrate(track_loc, "tracking model")[0]  # its fit, already made
-        kappa_1 = kappa_single
-        if args.closed_loop_kappa:  # κ per DoF from the same closed-loop fixes
-            k_cl = tr.track_fix_variance_scale(tracked, track_kappa)
-            kappa_1 = np.where(np.isfinite(k_cl), k_cl, kappa_single)
-            print(f"closed-loop κ per DoF on {cal_list}: "
-                  f"{_fmt_scale(kappa_1, '.4g')} (single-frame κ {kappa_single:.4g})",
-                  flush=True)  # fmt: skip
-        if args.per_dof_correlation:
-            # per DoF (lon, lat, heading); an inactive or error-free DoF: independent (1)
-            tau_cl = np.where(np.isfinite(tau_cl), np.maximum(tau_cl, 1.0), 1.0)
-            track_kappa = tuple(float(v) for v in kappa_1 * tau_cl)
-            tau["tracking model"] = [float(v) for v in tau_cl]
+        if args.fix_bias:
+            # a slow bias state per DoF and the faster rest as the fixes' own noise
+            sig, frm, kw = tr.track_fix_bias(tracked, track_kappa)
+            fix_bias = {"sigma": [float(v) for v in np.where(np.isfinite(sig), sig, 0.0)],
+                        "frames": [float(v) for v in np.where(np.isfinite(frm), frm, 1.0)],
+                        "kappa_white": [float(v) for v in np.where(np.isfinite(kw), kw,
+                                                                   kappa_single)]}  # fmt: skip
+            track_kappa = tuple(fix_bias["kappa_white"])
+            tau["tracking model"] = fix_bias["frames"]
+            tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa,
+                                       track_bias_sigma=tuple(fix_bias["sigma"]),
+                                       track_bias_frames=tuple(fix_bias["frames"]))  # fmt: skip
+            print(f"closed-loop fix bias on {cal_list} ({n_fix} tracking-model fixes; lon, lat, "
+                  f"heading): σ {_fmt_scale(fix_bias['sigma'], '.3g')} (m, m, deg), "
+                  f"{_fmt_scale(fix_bias['frames'], '.3g')} frames; the rest κ "
+                  f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
+        else:
+            track_kappa = _kappa_times_closed_loop_tau(args, tracked, track_kappa, kappa_single,
+                                                       tau, tau_cl, n_fix, cal_list)  # fmt: skip
             tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
-        elif math.isfinite(tau_cl):
-            tau_cl = max(tau_cl, tau["tracking model"])
-            track_kappa = kappa_1 * tau_cl
-            tau["tracking model"] = tau_cl
-            tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
-        print(f"closed-loop calibration on {cal_list}: {n_fix} tracking-model fixes, correlation "
-              f"time τ = {_fmt_scale(tau_cl, '.3g')} frames -> tracking model κ = "
-              f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
         # the filter's own consistency on the calibration drives: its fixes' κ·τ ignores how the
         # closed loop feeds a fix's error back into the next tile (measured on the development
         # drive: 95 % coverage 0.67 with κ per DoF from the closed-loop fixes, 1.00 with the
@@ -612,6 +622,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "reinit": res.reinit.tolist(), "dense": res.dense.tolist(),
             "prior_fused": res.prior_fused.tolist(), "reacquired": res.reacquired.tolist(),
             "on_track_model": res.on_track_model.tolist(),
+            "fix_bias_lon_lat_heading": np.where(np.isfinite(res.bias), res.bias,
+                                                 None).tolist(),  # fmt: skip
             "ranges_lon_lat_heading": res.ranges.tolist(), "flags": res.flags,
             "dead_reckoning": dead.tolist(), "open_loop": fd.fused.tolist(),
             "errors": {n: sq.errors_record(e) for n, e in
@@ -639,13 +651,43 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
         "kappa_open_loop": kappa, "correlation_time": tau, "coverage_scales": coverage_scales,
-        "fix_response": response,
+        "fix_response": response, "fix_bias": fix_bias,
         "odometry_noise": args.odometry_noise, "fuse_coarse_prior": args.fuse_coarse_prior,
         "per_drive": per_drive, "figures": fig_paths,
     }  # fmt: skip
     _write_results(out, "tracking", text, record, argv, what, root, synthetic, args.split, t0)
     return {"table": rows, "coverage": cover, "per_drive": per_drive, "figures": fig_paths,
             "out_dir": out, "synthetic": synthetic}  # fmt: skip
+
+
+def _kappa_times_closed_loop_tau(args, tracked, track_kappa, kappa_single, tau, tau_cl, n_fix,
+                                 cal_list):  # fmt: skip
+    """The tracking model's κ from its closed-loop fixes on the calibration drives: the
+    single-frame κ (or with ``--closed-loop-kappa`` one per DoF from the fixes) times their
+    correlation time ``tau_cl`` (per DoF with ``--per-dof-correlation``); records τ in
+    ``tau``."""
+    from hiacc_jax.sequence import tracking as tr
+
+    kappa_1 = kappa_single
+    if args.closed_loop_kappa:  # κ per DoF from the same closed-loop fixes
+        k_cl = tr.track_fix_variance_scale(tracked, track_kappa)
+        kappa_1 = np.where(np.isfinite(k_cl), k_cl, kappa_single)
+        print(f"closed-loop κ per DoF on {cal_list}: "
+              f"{_fmt_scale(kappa_1, '.4g')} (single-frame κ {kappa_single:.4g})",
+              flush=True)  # fmt: skip
+    if args.per_dof_correlation:
+        # per DoF (lon, lat, heading); an inactive or error-free DoF: independent (1)
+        tau_cl = np.where(np.isfinite(tau_cl), np.maximum(tau_cl, 1.0), 1.0)
+        track_kappa = tuple(float(v) for v in kappa_1 * tau_cl)
+        tau["tracking model"] = [float(v) for v in tau_cl]
+    elif math.isfinite(tau_cl):
+        tau_cl = max(tau_cl, tau["tracking model"])
+        track_kappa = kappa_1 * tau_cl
+        tau["tracking model"] = tau_cl
+    print(f"closed-loop calibration on {cal_list}: {n_fix} tracking-model fixes, correlation "
+          f"time τ = {_fmt_scale(tau_cl, '.3g')} frames -> tracking model κ = "
+          f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
+    return track_kappa
 
 
 class _TrackedDrive(NamedTuple):

@@ -256,6 +256,19 @@ def test_a_partial_response_of_the_fixes_is_undone(plane_drive):
         tr.TrackerConfig(track_response=(0.5, 0.0, 1.0))
 
 
+def test_the_closed_loop_with_fix_bias_states_follows_the_truth(plane_drive):
+    # exact raw-RGB fixes and a slow, small bias model: the track as with the plain filter. (A
+    # fast one, σ 0.5 m over 20 frames, lets the bias take the odometry's drift instead: the
+    # track then drifted 0.7 m in 28 frames. The bias and the pose are told apart only by
+    # their dynamics.)
+    cfg = dataclasses.replace(CFG, track_bias_sigma=(0.2, 0.2, 0.2),
+                              track_bias_frames=(200.0, 200.0, 200.0))  # fmt: skip
+    res, dist, _ = _run(plane_drive, cfg=cfg)
+    assert dist[2:].max() <= 0.3, dist.round(2)
+    assert np.all(np.isfinite(res.bias)) and np.abs(res.bias).max() < 0.3
+    assert res.accepted[2:].mean() > 0.9
+
+
 def test_track_fix_response_is_the_slope_of_fix_on_true_offset():
     rng = np.random.default_rng(5)
     n = 3000
@@ -535,6 +548,131 @@ def test_coverage_scale_is_the_factor_that_makes_the_filter_consistent():
     assert math.isnan(tr.coverage_scale([]))
 
 
+def _drive_north(n, dt=0.1, v=8.0):
+    """A straight drive north (ψ = 90°: lateral left = −E) at ``v`` m/s: (truth (n, 3), exact
+    odometry)."""
+    t = np.arange(n) * dt
+    truth = np.stack([np.zeros(n), v * t, np.full(n, math.pi / 2)], -1)
+    return truth, kf.Odometry(t, np.full(n, v), np.zeros(n), np.zeros(n))
+
+
+def _filter_drive(filt, truth, odo, kcfg, fixes, R, bias_model: bool):
+    """Run ``filt`` over the drive with world fixes ``fixes`` (n, 3) of covariance ``R``;
+    returns the filtered poses (n, 3)."""
+    xs = [filt.x]
+    for k in range(1, len(truth)):
+        vf, vl, w, dt = tr._odometry_step(odo, k)
+        filt.predict(vf, vl, w, dt, kcfg)
+        J = kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0)) if bias_model else None
+        filt.update(fixes[k], R, kcfg, J)
+        xs.append(filt.x)
+    return np.stack(xs)
+
+
+def test_fix_bias_states_separate_a_persistent_fix_error_from_the_pose():
+    # fixes 3 m to the LEFT of the truth on a drive north (z_E = E − 3), with white noise; the
+    # odometry is exact, the start known to 0.3 m: the plain filter (fix covariance widened,
+    # as κ·τ does) is pulled over to the fixes, the bias states take the offset instead
+    rng = np.random.default_rng(7)
+    n = 200
+    truth, odo = _drive_north(n)
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.05, gate_chi2=None)
+    white = np.array([0.3, 0.3, math.radians(0.3)])
+    fixes = truth + rng.normal(size=(n, 3)) * white
+    fixes[:, 0] -= 3.0
+    P0 = np.diag([0.3**2, 0.3**2, math.radians(0.5) ** 2])
+    R = np.diag(white**2)
+    plain = tr._TrackFilter(truth[0], P0, tr.TrackerConfig())
+    x_plain = _filter_drive(plain, truth, odo, kcfg, fixes, R * 25.0, False)
+    cfg = tr.TrackerConfig(track_bias_sigma=(3.0, 3.0, 1.0), track_bias_frames=(1e3, 1e3, 1e3))
+    biased = tr._TrackFilter(truth[0], P0, cfg)
+    x_bias = _filter_drive(biased, truth, odo, kcfg, fixes, R, True)
+    e_plain = kf.errors_in_camera_frame(x_plain, truth)
+    e_bias = kf.errors_in_camera_frame(x_bias, truth)
+    assert np.median(e_plain.lat_m[100:]) > 2.0  # pulled over to the fixes (left, +lat)
+    assert np.abs(e_bias.lat_m[100:]).max() < 0.6
+    assert np.abs(e_bias.lon_m[100:]).max() < 0.6
+    # the bias is estimated in the tile frame: +3 m lateral (left), nothing along or in heading
+    assert biased.bias[1] == pytest.approx(3.0, abs=0.4)
+    assert abs(biased.bias[0]) < 0.4 and abs(biased.bias[2]) < 0.3
+    assert np.isnan(plain.bias).all()
+    with pytest.raises(ValueError, match="needs the bias model"):
+        plain.update(fixes[1], R, kcfg, np.eye(3))
+
+
+def test_zero_fix_bias_is_the_plain_filter():
+    # σ_b = 0: the six-state filter gives the three-state one's poses and covariances
+    rng = np.random.default_rng(8)
+    n = 60
+    truth, odo = _drive_north(n)
+    odo = kf.Odometry(odo.t_s, odo.v_forward_mps + rng.normal(size=n) * 0.3,
+                      rng.normal(size=n) * 0.1, rng.normal(size=n) * 0.02)  # fmt: skip
+    kcfg = kf.KalmanConfig()
+    fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
+    fixes[30] += np.array([20.0, 0.0, 0.0])  # one gated out
+    R = np.diag([0.25, 0.25, 1e-4])
+    P0 = np.diag([4.0, 4.0, 1e-3])
+    a = tr._TrackFilter(truth[0] + 1.0, P0, tr.TrackerConfig())
+    b = tr._TrackFilter(truth[0] + 1.0, P0, tr.TrackerConfig(track_bias_sigma=(0.0, 0.0, 0.0),
+                                                             track_bias_frames=(5.0, 5.0, 5.0)))
+    for k in range(1, n):
+        vf, vl, w, dt = tr._odometry_step(odo, k)
+        a.predict(vf, vl, w, dt, kcfg)
+        b.predict(vf, vl, w, dt, kcfg)
+        J = kf.estimate_jacobian(fixes[k], Pose(0.0, 0.0, 0.0))
+        ra, rb = a.update(fixes[k], R, kcfg), b.update(fixes[k], R, kcfg, J)
+        assert ra[1] == rb[1] and ra[0] == pytest.approx(rb[0], rel=1e-9)
+        assert np.allclose(a.x, b.x, atol=1e-9) and np.allclose(a.P, b.P, atol=1e-12)
+    assert not a.update(fixes[30] + 50.0, R, kcfg)[1]
+    assert np.all(b.bias == 0.0)
+    with pytest.raises(ValueError, match="go together"):
+        tr.TrackerConfig(track_bias_sigma=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="track_bias_frames must be three finite values > 0"):
+        tr.TrackerConfig(track_bias_sigma=(1.0, 1.0, 1.0), track_bias_frames=(1.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="track_bias_sigma must be three finite values >= 0"):
+        tr.TrackerConfig(track_bias_sigma=(1.0, -1.0, 1.0), track_bias_frames=(1.0, 1.0, 1.0))
+
+
+def test_track_fix_bias_recovers_a_slow_bias_and_its_white_rest():
+    # twelve drives north; lateral fix errors: an AR(1) bias (σ 1.5 m, τ 20 frames) plus white
+    # noise of the Laplace σ (0.5 m); longitudinal and heading errors white at their σ ×
+    # (2, 1): the fit finds the lateral bias, none elsewhere, and the white parts' κ. The
+    # lateral white part, a tenth of the variance, is the least determined: over seeds 9–14
+    # its κ came out 0.55–2.3 (σ 1.45–1.54 m, τ 15–21 frames)
+    rng = np.random.default_rng(9)
+    n, tau, sb = 600, 20.0, 1.5
+    phi = math.exp(-1.0 / tau)
+    sd = np.array([0.4, 0.5, 0.3])  # Laplace σ (lon m, lat m, heading deg)
+    C = np.diag(sd**2)
+    kappa = 3.0
+    tracked = []
+    for _ in range(12):
+        truth, _ = _drive_north(n)
+        b = np.zeros(n)
+        b[0] = rng.normal() * sb
+        for i in range(1, n):
+            b[i] = phi * b[i - 1] + rng.normal() * sb * math.sqrt(1 - phi**2)
+        lat = b + rng.normal(size=n) * sd[1]
+        lon = rng.normal(size=n) * sd[0] * 2.0
+        hd = rng.normal(size=n) * sd[2]
+        z = truth.copy()
+        z[:, 0] -= lat  # left of a drive north = −E
+        z[:, 1] += lon
+        z[:, 2] += np.radians(hd)
+        R = kf.estimate_to_world(truth[0], Pose(0.0, 0.0, 0.0), C * kappa)[1]
+        res = tr.TrackResult(*([None] * 13), on_track_model=np.ones(n, bool))
+        res = dataclasses.replace(res, z=z, R=np.broadcast_to(R, (n, 3, 3)).copy())
+        tracked.append((res, truth))
+    sigma, frames, kw = tr.track_fix_bias(tracked, kappa)
+    assert sigma[1] == pytest.approx(sb, rel=0.15)
+    assert frames[1] == pytest.approx(tau, rel=0.35)
+    assert 0.4 < kw[1] < 2.5  # not the whole error's κ (10)
+    assert sigma[0] < 0.2 * sd[0] * 2.0 and sigma[2] < 0.2 * sd[2]
+    assert kw[0] == pytest.approx(4.0, rel=0.1) and kw[2] == pytest.approx(1.0, rel=0.1)
+    few = [(dataclasses.replace(tracked[0][0], on_track_model=np.arange(n) < 10), tracked[0][1])]
+    assert all(np.isnan(v).all() for v in tr.track_fix_bias(few, kappa))
+
+
 def test_scale_covariance_per_dof_keeps_the_correlations():
     C = np.array([[4.0, 1.0, 0.2], [1.0, 1.0, 0.1], [0.2, 0.1, 0.25]])
     assert np.allclose(tr.scale_covariance(C, 3.0), 3.0 * C)
@@ -570,9 +708,13 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
                  "--track-run-dir", str(tmp_path), "--track-covariance-scale", "2"])  # fmt: skip
     with pytest.raises(SystemExit, match="--coverage-passes must be >= 0"):
         exp.run(["--raw-rgb", "--closed-loop", "--coverage-passes", "1"])
-    for flag in ("--per-dof-correlation", "--closed-loop-kappa", "--fix-response"):
-        with pytest.raises(SystemExit, match="--fix-response are for --calibrate-closed-loop"):
+    for flag in ("--per-dof-correlation", "--closed-loop-kappa", "--fix-response", "--fix-bias"):
+        with pytest.raises(SystemExit, match="--fix-bias are for --calibrate-closed-loop"):
             exp.run(["--raw-rgb", "--closed-loop", flag])
+    for flag in ("--per-dof-correlation", "--closed-loop-kappa"):
+        with pytest.raises(SystemExit, match="--fix-bias replaces --per-dof-correlation"):
+            exp.run(["--raw-rgb", "--closed-loop", "--calibrate-closed-loop", "--calibrate-on",
+                     "val", "--track-run-dir", str(tmp_path), "--fix-bias", flag])  # fmt: skip
     with pytest.raises(ValueError, match="track_kappa must be > 0"):
         tr.TrackerConfig(track_kappa=0.0)
     with pytest.raises(ValueError, match="three values > 0"):

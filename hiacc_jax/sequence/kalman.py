@@ -228,10 +228,23 @@ def estimate_to_world(prior_pose_world, estimate: Pose, covariance=None):
     z = np.stack([e, n, psi], axis=-1)
     if covariance is None:
         return z
+    J = estimate_jacobian(prior, estimate)
+    R = J @ np.asarray(covariance, np.float64) @ np.swapaxes(J, -1, -2)
+    return z, 0.5 * (R + np.swapaxes(R, -1, -2))
+
+
+def estimate_jacobian(prior_pose_world, estimate: Pose) -> np.ndarray:
+    """(..., 3, 3) Jacobian of :func:`estimate_to_world` at ``estimate``: rows (E, N, ψ rad),
+    columns in :data:`~hiacc_jax.pose.POSE_ORDER` (d/d lon_m, d/d lat_m, d/d heading_deg)."""
+    estimate = _require_pose(estimate, "estimate")
+    prior = np.asarray(prior_pose_world, np.float64)
+    su = np.asarray(estimate.lon_m, np.float64)
+    sv = np.asarray(estimate.lat_m, np.float64)
+    psi = prior[..., 2] + np.radians(np.asarray(estimate.heading_deg, np.float64))
+    c, s = np.cos(psi), np.sin(psi)
     d = math.pi / 180
     zero, one = np.zeros_like(psi), np.ones_like(psi)
-    # rows (E, N, ψ); columns in POSE_ORDER: d/d lon_m, d/d lat_m, d/d heading_deg
-    J = np.stack(
+    return np.stack(
         [
             np.stack([c, -s, (-s * su - c * sv) * d], -1),
             np.stack([s, c, (c * su - s * sv) * d], -1),
@@ -239,8 +252,6 @@ def estimate_to_world(prior_pose_world, estimate: Pose, covariance=None):
         ],
         -2,
     )
-    R = J @ np.asarray(covariance, np.float64) @ np.swapaxes(J, -1, -2)
-    return z, 0.5 * (R + np.swapaxes(R, -1, -2))
 
 
 def world_to_estimate(prior_pose_world, pose_world) -> Pose:
@@ -331,10 +342,11 @@ class KalmanConfig:
             )
 
 
-def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
-    """EKF prediction over ``dt`` seconds with camera-point body velocities (mid-point heading).
-
-    x (3,) (E, N, ψ), P (3, 3). Returns (x', P')."""
+def motion_model(x, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
+    """The motion model over ``dt`` seconds with camera-point body velocities (mid-point
+    heading): ``(x', F, Q)``, the predicted pose (3,) (E, N, ψ), its Jacobian ∂x'/∂x (3, 3)
+    and the process noise (3, 3) (the odometry noise through its Jacobian, plus the random
+    walk), so that ``P' = F P Fᵀ + Q``."""
     x = np.asarray(x, np.float64)
     psi_m = x[2] + 0.5 * yaw_rate * dt
     c, s = math.cos(psi_m), math.sin(psi_m)
@@ -353,7 +365,16 @@ def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
         [cfg.sigma_velocity_mps**2, cfg.sigma_velocity_mps**2, cfg.sigma_yaw_rate_radps**2]
     )
     Qw = np.diag([cfg.sigma_walk_m**2, cfg.sigma_walk_m**2, cfg.sigma_walk_rad**2]) * abs(dt)
-    P_new = F @ P @ F.T + G @ Qu @ G.T + Qw
+    return x_new, F, G @ Qu @ G.T + Qw
+
+
+def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
+    """EKF prediction over ``dt`` seconds with camera-point body velocities (mid-point heading;
+    :func:`motion_model`).
+
+    x (3,) (E, N, ψ), P (3, 3). Returns (x', P')."""
+    x_new, F, Q = motion_model(x, v_forward, v_left, yaw_rate, dt, cfg)
+    P_new = F @ P @ F.T + Q
     return x_new, 0.5 * (P_new + P_new.T)
 
 

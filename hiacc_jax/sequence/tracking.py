@@ -151,6 +151,17 @@ class TrackerConfig:
         corrected to ``offset / α`` with covariance ``C_ij / (α_i α_j)`` before κ: for a model
         whose estimate moves only a fraction α of the true offset, which would otherwise report
         much of the prediction back as a confident fix. None: α = 1.
+      track_bias_sigma, track_bias_frames: a Gauss–Markov model of the tracking model's fix
+        error bias (lon m, lat m, heading deg; :func:`track_fix_bias`): the filter carries the
+        bias ``b`` (tile frame, the same order and units) as three more states, ``b_k = φ b_{k−1}
+        + w`` with ``φ = exp(−1/track_bias_frames)`` per frame and stationary standard deviation
+        ``track_bias_sigma``, and a tracking-model fix measures ``x + J b`` (``J`` the Jacobian of
+        :func:`hiacc_jax.sequence.kalman.estimate_to_world`); its covariance (``track_kappa``)
+        is then the rest of the error, not the whole. In closed loop the tiles are cut around
+        predictions that the earlier fixes made, so a wrong minimum persists over tens of frames
+        (measured: fix errors correlated over 12–50 frames, means up to 4.6 m laterally on a
+        drive): white measurement noise, however scaled, is the wrong model for it. None (both):
+        no bias states.
     """
 
     n_sigma: float = 3.0
@@ -168,8 +179,27 @@ class TrackerConfig:
     track_kappa: float | tuple[float, float, float] | None = None
     track_fit_fraction: float = 1.0
     track_response: tuple[float, float, float] | None = None
+    track_bias_sigma: tuple[float, float, float] | None = None
+    track_bias_frames: tuple[float, float, float] | None = None
 
     def __post_init__(self):
+        if (self.track_bias_sigma is None) != (self.track_bias_frames is None):
+            raise ValueError(
+                "TrackerConfig.track_bias_sigma and track_bias_frames go together (both or None)"
+            )
+        for name, lo in (("track_bias_sigma", 0.0), ("track_bias_frames", None)):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            a = np.asarray(v, np.float64)
+            if a.shape != (3,) or not (
+                np.all(np.isfinite(a)) and np.all(a >= lo if lo is not None else a > 0)
+            ):
+                raise ValueError(
+                    f"TrackerConfig.{name} must be three finite values "
+                    f"{'>= 0' if lo is not None else '> 0'} (lon, lat, heading), got {v!r}"
+                )
+            object.__setattr__(self, name, tuple(float(x) for x in a))
         if not (math.isfinite(self.track_fit_fraction) and 0 < self.track_fit_fraction <= 1):
             raise ValueError(
                 f"TrackerConfig.track_fit_fraction must be in (0, 1], got {self.track_fit_fraction}"
@@ -365,7 +395,8 @@ class TrackResult:
     flags: why a measurement was skipped ("gated" for a gate rejection); prior_fused: the
     frame's coarse prior updated the filter (``coarse_prior_cov``); reacquired: a lost track
     resumed tracking from the fused state (no dense fix); on_track_model: the frame ran on the
-    tracking model (``track_loc``, its region fitting).
+    tracking model (``track_loc``, its region fitting); bias (F, 3): the filtered fix bias
+    (lon m, lat m, heading deg; NaN without ``TrackerConfig.track_bias_sigma``).
     """
 
     x: np.ndarray
@@ -384,6 +415,7 @@ class TrackResult:
     prior_fused: np.ndarray | None = None
     reacquired: np.ndarray | None = None
     on_track_model: np.ndarray | None = None
+    bias: np.ndarray | None = None
 
 
 def _odometry_step(odo: kf.Odometry, k: int):
@@ -393,6 +425,98 @@ def _odometry_step(odo: kf.Odometry, k: int):
         0.5 * (odo.yaw_rate_radps[k - 1] + odo.yaw_rate_radps[k]),
         odo.t_s[k] - odo.t_s[k - 1],
     )
+
+
+class _TrackFilter:
+    """The tracker's state: the camera pose ``x`` (E, N, ψ) with covariance ``P``, and with a
+    fix-bias model (``TrackerConfig.track_bias_*``) the tracking model's fix bias ``b`` (lon m,
+    lat m, heading deg, tile frame) estimated jointly with it (six states). Without it every
+    step is :func:`hiacc_jax.sequence.kalman.predict` / :func:`~hiacc_jax.sequence.kalman.update`
+    exactly."""
+
+    def __init__(self, x0, P0, cfg: TrackerConfig):
+        x0, P0 = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
+        self.biased = cfg.track_bias_sigma is not None
+        if not self.biased:
+            self.s, self.S = x0, P0
+            return
+        var = np.asarray(cfg.track_bias_sigma, np.float64) ** 2
+        self.phi = np.exp(-1.0 / np.asarray(cfg.track_bias_frames, np.float64))
+        self.q_bias = var * (1.0 - self.phi**2)  # the stationary variance kept
+        self.bias_var = var
+        self.s = np.concatenate([x0, np.zeros(3)])
+        self.S = np.zeros((6, 6))
+        self.S[:3, :3], self.S[3:, 3:] = P0, np.diag(var)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.s[:3].copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.S[:3, :3].copy()
+
+    @property
+    def bias(self) -> np.ndarray:
+        """(3,) the fix bias (lon m, lat m, heading deg); NaN without the bias model."""
+        return self.s[3:].copy() if self.biased else np.full(3, np.nan)
+
+    def predict(self, vf, vl, w, dt, kcfg: kf.KalmanConfig) -> None:
+        if not self.biased:
+            self.s, self.S = kf.predict(self.s, self.S, vf, vl, w, dt, kcfg)
+            return
+        x_new, F, Q = kf.motion_model(self.s[:3], vf, vl, w, dt, kcfg)
+        A = np.zeros((6, 6))
+        A[:3, :3], A[3:, 3:] = F, np.diag(self.phi)
+        S = A @ self.S @ A.T
+        S[:3, :3] += Q
+        S[3:, 3:] += np.diag(self.q_bias)
+        self.s = np.concatenate([x_new, self.phi * self.s[3:]])
+        self.S = 0.5 * (S + S.T)
+
+    def update(self, z, R, kcfg: kf.KalmanConfig, bias_jacobian=None):
+        """Update with a pose measurement ``z`` (E, N, ψ), covariance ``R``; ``bias_jacobian``
+        (3, 3): the fix measures ``x + J b`` (a tracking-model fix), None: ``x`` alone.
+        Returns ``(d², accepted)`` as :func:`hiacc_jax.sequence.kalman.update`."""
+        if not self.biased:
+            if bias_jacobian is not None:
+                raise ValueError("_TrackFilter.update: a bias Jacobian needs the bias model")
+            self.s, self.S, d2, ok = kf.update(self.s, self.S, z, R, kcfg)
+            return d2, ok
+        z, R = np.asarray(z, np.float64), np.asarray(R, np.float64)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+            return math.inf, False
+        H = np.zeros((3, 6))
+        H[:, :3] = np.eye(3)
+        if bias_jacobian is not None:
+            H[:, 3:] = bias_jacobian
+        y = z - H @ self.s
+        y[2] = kf.wrap_angle(y[2])
+        Sy = H @ self.S @ H.T + R
+        try:
+            d2 = float(y @ np.linalg.solve(Sy, y))
+            Kg = np.linalg.solve(Sy, H @ self.S).T  # S Hᵀ Sy⁻¹
+        except np.linalg.LinAlgError:
+            return math.inf, False
+        if kcfg.gate_chi2 is not None and d2 > kcfg.gate_chi2:
+            return d2, False
+        s = self.s + Kg @ y
+        s[2] = kf.wrap_angle(s[2])
+        I_KH = np.eye(6) - Kg @ H
+        S = I_KH @ self.S @ I_KH.T + Kg @ R @ Kg.T  # Joseph form
+        self.s, self.S = s, 0.5 * (S + S.T)
+        return d2, True
+
+    def reset(self, x, P) -> None:
+        """(Re)initialise the pose at ``x``, ``P`` (a confirmed dense fix); the bias keeps its
+        estimate, uncorrelated with the new pose."""
+        if not self.biased:
+            self.s, self.S = np.asarray(x, np.float64).copy(), np.asarray(P, np.float64).copy()
+            return
+        self.s[:3] = x
+        self.S[:3, :3] = P
+        self.S[:3, 3:] = 0.0
+        self.S[3:, :3] = 0.0
 
 
 def track(
@@ -486,8 +610,9 @@ def track(
         prior_fused=np.zeros(F_, bool),
         reacquired=np.zeros(F_, bool),
         on_track_model=np.zeros(F_, bool),
+        bias=np.full((F_, 3), np.nan),
     )
-    x, P = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
+    filt = _TrackFilter(x0, P0, cfg)
     lost, missed = True, 0
     candidates = _Candidates(cfg)
     it = range(F_)
@@ -498,9 +623,9 @@ def track(
     for k in it:
         if k > 0:
             vf, vl, w, dt = _odometry_step(odometry, k)
-            x, P = kf.predict(x, P, vf, vl, w, dt, kcfg)
+            filt.predict(vf, vl, w, dt, kcfg)
             candidates.predict(vf, vl, w, dt, kcfg)
-        out.x_pred[k], out.P_pred[k] = x, P
+        out.x_pred[k], out.P_pred[k] = filt.x, filt.P
         grd, K = ground(k)
         prior_k = None
         if coarse_prior is not None:
@@ -509,11 +634,12 @@ def track(
                 raise ValueError(f"track: coarse_prior({k}) = {prior_k} is not finite")
         if coarse_prior_cov is not None:
             R_prior = np.asarray(coarse_prior_cov(k), np.float64).reshape(3, 3)
-            x, P, _, out.prior_fused[k] = kf.update(x, P, prior_k, R_prior, prior_kcfg)
+            _, out.prior_fused[k] = filt.update(prior_k, R_prior, prior_kcfg)
             if not out.prior_fused[k]:
                 raise ValueError(f"track: coarse_prior_cov({k}) is not a usable covariance")
-            if lost and _fits(P, x[2], trained, cfg):
+            if lost and _fits(filt.P, filt.x[2], trained, cfg):
                 lost, missed, out.reacquired[k] = False, 0, True
+        x, P = filt.x, filt.P
         centre = x
         if lost and prior_k is not None:
             centre = prior_k
@@ -523,7 +649,7 @@ def track(
             out.flags[k].append("tile_off_map")
             lost = lost or is_lost(missed + 1, P, cfg)
             missed += 1
-            out.x[k], out.P[k] = x, P
+            out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
             continue
         if lost:
             ranges, mode, opts, model = trained, "dense", dense_options, loc
@@ -557,22 +683,26 @@ def track(
             )
             out.z[k], out.R[k] = z, R
             if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
-                x, P = z.copy(), R + np.eye(3) * 1e-9
+                filt.reset(z, R + np.eye(3) * 1e-9)
                 out.reinit[k], out.accepted[k] = True, True
                 lost, missed = False, 0
             elif mode == "dense":
                 out.flags[k].append("unconfirmed")
             else:
-                x, P, out.d2[k], out.accepted[k] = kf.update(x, P, z, R, kcfg)
+                J = None
+                if filt.biased and out.on_track_model[k]:  # its fix measures x + J b
+                    J = kf.estimate_jacobian(centre, Pose.from_array(est))
+                out.d2[k], out.accepted[k] = filt.update(z, R, kcfg, J)
                 if not out.accepted[k]:
                     out.flags[k].append("gated")
+        x, P = filt.x, filt.P
         if not out.accepted[k]:
             missed += 1
             lost = lost or is_lost(missed, P, cfg)
         elif not out.reinit[k]:
             missed = 0
             lost = is_lost(0, P, cfg)
-        out.x[k], out.P[k] = x, P
+        out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
     return out
 
 
@@ -685,6 +815,87 @@ def track_fix_response(tracked, clip=(0.1, 2.0)) -> np.ndarray:
         if len(x) >= 20 and np.sum(x * x) > 0:
             out[i] = float(np.clip(np.sum(x * y) / np.sum(x * x), *clip))
     return out
+
+
+def _lag_moments(e, ids, max_lag: int):
+    """``m[L]`` = mean of ``e_t e_{t+L}`` over the consecutive pairs of each drive (``ids``),
+    L = 0..max_lag (NaN where no pair): the raw (not demeaned) second moments, since a drive's
+    persistent offset is the bias itself."""
+    m = np.full(max_lag + 1, np.nan)
+    for L in range(max_lag + 1):
+        num, den = 0.0, 0
+        for j in np.unique(ids):
+            v = e[ids == j]
+            if len(v) > L:
+                num += float(np.sum(v[: len(v) - L] * v[L:]))
+                den += len(v) - L
+        if den:
+            m[L] = num / den
+    return m
+
+
+def track_fix_bias(tracked, kappa, max_lag: int = 30, frames_range=(1.0, 1000.0),
+                   max_rho: float = 0.8, separation: float = 3.0):  # fmt: skip
+    """A Gauss–Markov bias model of the tracking model's closed-loop fix errors, per DoF of
+    :data:`~hiacc_jax.pose.POSE_ORDER` (lon, lat, heading): ``(sigma (3,), frames (3,),
+    kappa_white (3,))`` for ``TrackerConfig.track_bias_sigma``, ``track_bias_frames`` and
+    ``track_kappa``.
+
+    The errors of the fixes (:func:`track_fix_correlation_time`'s, in the true camera's heading
+    frame; covariances ``C`` before the tracker's ``kappa``) are modelled as ``e_t = b_t + v_t``,
+    two independent AR(1) processes: the bias ``b`` (variance ``σ_b²``, lag factor ``φ``) and a
+    faster rest ``v`` (``σ_v²``, ``ρ ≤ max_rho``, its time constant at most 1/``separation`` of
+    the bias's), fitted to the raw lag moments ``m_L = σ_b² φ^L + σ_v² ρ^L`` at lags
+    0..``max_lag`` (least squares over a grid of ``φ`` and ``ρ``, the two variances
+    non-negative for each). The bias becomes filter states; the rest stays the fixes' own
+    noise, its variance inflated by ``(1 + ρ)/(1 − ρ)`` for its remaining correlation (what
+    correlated errors do to an average): ``kappa_white = σ_v² (1 + ρ)/(1 − ρ) / median(C_ii)``
+    (the median: the Laplace variances are heavy-tailed). ``frames`` = −1/ln φ, within
+    ``frames_range`` (1 where no bias is found). The split is weakly determined where the bias
+    dominates (the tests' synthetic errors: the rest's κ within a factor 2.5). NaN for a DoF
+    with fewer than 20 fixes."""
+    e, C, ids = _track_fixes(tracked, kappa, True)
+    sigma, frames, kw = np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan)
+    if len(e) < 20:
+        return sigma, frames, kw
+    taus = np.geomspace(frames_range[0], frames_range[1], 80)
+    rhos = np.linspace(0.0, max_rho, 33)
+    for d in range(3):
+        ok = np.isfinite(e[:, d]) & np.isfinite(C[:, d, d])
+        if ok.sum() < 20:
+            continue
+        m = _lag_moments(e[ok, d], ids[ok], max_lag)
+        L = np.arange(len(m))[np.isfinite(m)]
+        y = m[L]
+        best = (math.inf, 0.0, frames_range[0], float(y[0]), 0.0)
+        for tau in taus:
+            phi = math.exp(-1.0 / tau)
+            for rho in rhos[rhos <= math.exp(-separation / tau)]:  # τ_v ≤ τ / separation
+                A = np.stack([phi**L, rho**L], -1)
+                coef = _nonnegative_lstsq_2(A, y)
+                sse = float(np.sum((A @ coef - y) ** 2))
+                if sse < best[0]:
+                    best = (sse, float(coef[0]), float(tau), float(coef[1]), float(rho))
+        _, sb2, tau, sv2, rho = best
+        sigma[d], frames[d] = math.sqrt(sb2), tau if sb2 > 0 else 1.0
+        kw[d] = float(sv2 * (1 + rho) / (1 - rho) / max(np.median(C[ok, d, d]), 1e-300))
+    return sigma, frames, kw
+
+
+def _nonnegative_lstsq_2(A, y) -> np.ndarray:
+    """argmin ‖A c − y‖ over c ≥ 0 for a two-column ``A`` (the unconstrained solution, else
+    the best one-column one)."""
+    c = np.linalg.lstsq(A, y, rcond=None)[0]
+    if np.all(c >= 0):
+        return c
+    best, best_sse = np.zeros(2), float(np.sum(y**2))
+    for j in range(2):
+        a = A[:, j]
+        cj = max(float(a @ y) / max(float(a @ a), 1e-300), 0.0)
+        sse = float(np.sum((a * cj - y) ** 2))
+        if sse < best_sse:
+            best, best_sse = np.eye(2)[j] * cj, sse
+    return best
 
 
 # ----------------------------------------------------------------------------------------------
