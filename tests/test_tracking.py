@@ -837,3 +837,54 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     assert all(math.isfinite(v) and v > 0 for v in tk)
     report = (out / "tracking_report.txt").read_text()
     assert "(lon, lat, heading)" in report and "closed-loop tracking" in report
+
+
+def test_offset_response_measures_how_far_the_fixes_follow_the_truth():
+    rng = np.random.default_rng(11)
+    o = rng.uniform(-1.5, 1.5, (400, 3))
+    e = o * np.array([1.0, 0.2, 0.0]) + rng.normal(size=(400, 3)) * 0.05
+    e[3] = np.nan
+    st = tr.offset_response(o, e)
+    assert st["lon"]["slope"] == pytest.approx(1.0, abs=0.03)
+    assert st["lat"]["slope"] == pytest.approx(0.2, abs=0.03)
+    assert st["heading"]["slope"] == pytest.approx(0.0, abs=0.03)
+    assert st["lon"]["n"] == 399
+    # a fix that follows the truth beats "no offset" nearly always; one that stays at the
+    # centre is the no-offset answer (its error is the offset's own size)
+    assert st["lon"]["fix_better"] > 0.9 and st["heading"]["fix_better"] < 0.6
+    ok = np.isfinite(e[:, 2])
+    assert st["heading"]["zero_error_median"] == pytest.approx(np.median(np.abs(o[ok, 2])))
+    assert st["heading"]["fix_error_median"] == pytest.approx(
+        np.median(np.abs(e[ok, 2] - o[ok, 2])))  # fmt: skip
+    with pytest.raises(ValueError, match="differ"):
+        tr.offset_response(o, e[:10])
+
+
+@pytest.mark.slow  # ~30 s: raw RGB on the tiny world's test2 frames, LM and dense
+def test_fix_response_command_end_to_end(tiny_world_ortho, tmp_path):
+    import json
+
+    from experiments import fix_response as exp
+
+    out = tmp_path / "fr"
+    argv = ["--raw-rgb", "--data-root", str(tiny_world_ortho), "--sat-side", "128", "--grd-hw",
+            "64", "256", "--levels", "1", "2", "--n-iters", "2", "--split", "test2",
+            "--every", "1", "--offset-m", "1.0", "--out", str(out), "--quiet"]  # fmt: skip
+    with pytest.raises(SystemExit, match="need >= 10"):  # the tiny world's few test2 frames
+        exp.run(argv)
+    with pytest.raises(SystemExit, match="--offset-m must be > 0"):
+        exp.run([*argv, "--offset-m", "0"])
+    with pytest.raises(SystemExit, match="one of --run-dir and --raw-rgb"):
+        exp.run(argv[1:])
+    r = exp.run([*argv, "--draws", "4"])
+    assert r["n"] >= 10
+    rec = json.loads((out / "fix_response.json").read_text())
+    assert set(rec["stats"]) == {"lm", "dense"} and len(rec["offsets"]) == r["n"]
+    for mode, st in rec["stats"].items():
+        assert set(st) == {"lon", "lat", "heading"}
+        o, e = np.array(rec["offsets"]), np.array(rec["estimates"][mode])
+        assert np.abs(o[:, :2]).max() <= 1.0 and np.abs(o[:, 2]).max() <= 3.0
+        # the table is the statistic of the recorded offsets and estimates
+        assert st["lat"] == pytest.approx(tr.offset_response(o, e)["lat"])
+    assert rec["region"] == {"lon_m": 2.5, "lat_m": 2.5, "heading_deg": 5.0}
+    assert "fix better" in (out / "fix_response.txt").read_text()

@@ -898,6 +898,33 @@ def _nonnegative_lstsq_2(A, y) -> np.ndarray:
     return best
 
 
+def offset_response(offsets, estimates) -> dict:
+    """How estimates (n, 3) follow known offsets (n, 3) of the truth from the tile centre, both
+    in :data:`~hiacc_jax.pose.POSE_ORDER` (lon m, lat m, heading deg): per DoF ``{"slope"``
+    (least squares of estimate on offset; 1: the estimate follows the truth, 0: it stays at the
+    centre), ``"fix_error_median"`` (median |estimate − offset|), ``"zero_error_median"``
+    (median |offset|: the error of answering "no offset", the centre), ``"fix_better"``
+    (fraction of samples with |estimate − offset| < |offset|)``}``; non-finite rows dropped."""
+    o = np.asarray(offsets, np.float64).reshape(-1, 3)
+    e = np.asarray(estimates, np.float64).reshape(-1, 3)
+    if o.shape != e.shape:
+        raise ValueError(f"offset_response: offsets {o.shape} and estimates {e.shape} differ")
+    out = {}
+    for d, name in enumerate(("lon", "lat", "heading")):
+        ok = np.isfinite(o[:, d]) & np.isfinite(e[:, d])
+        x, y = o[ok, d], e[ok, d]
+        xc = x - x.mean() if len(x) else x
+        slope = float(np.sum(xc * (y - y.mean())) / np.sum(xc * xc)) if np.sum(xc * xc) > 0 else (
+            math.nan)  # fmt: skip
+        err = np.abs(y - x)
+        out[name] = {"slope": slope,
+                     "fix_error_median": float(np.median(err)) if len(x) else math.nan,
+                     "zero_error_median": float(np.median(np.abs(x))) if len(x) else math.nan,
+                     "fix_better": float(np.mean(err < np.abs(x))) if len(x) else math.nan,
+                     "n": int(ok.sum())}  # fmt: skip
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Odometry noise (a simulated drift for clean oxts, e.g. KITTI's RTK velocities)
 
