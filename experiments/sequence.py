@@ -82,6 +82,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     scale = ap.add_mutually_exclusive_group()
     scale.add_argument("--covariance-scale", type=float, default=None)
     scale.add_argument("--calibrate-on", default=None, help="'val' or a test-format split list")
+    ap.add_argument(
+        "--calibrate-root",
+        default=None,
+        help="the data root of the --calibrate-on list (default: --data-root), e.g. another "
+        "world's unseen town: a model's fixes in its training town (test1) are far better than "
+        "in an unseen one (test2), so a κ fitted there trusts them too much on test2",
+    )
     ap.add_argument("--sigma-velocity", type=float, default=0.1, help="odometry noise, m/s")
     ap.add_argument("--sigma-yaw-rate-deg", type=float, default=0.5, help="odometry noise, deg/s")
     ap.add_argument(
@@ -358,18 +365,24 @@ def run(argv: list[str] | None = None) -> dict:
     progress = not args.quiet
 
     kappa, calib, calibrate, cal_list, cal_estimates = 1.0, None, None, None, None
+    if args.calibrate_root and not args.calibrate_on:
+        raise SystemExit("--calibrate-root is for --calibrate-on")
+    cal_root = root
     if args.covariance_scale is not None:
         kappa = float(args.covariance_scale)
     elif args.calibrate_on:
         cal_list = calibration_split(args.calibrate_on, run_dir)
         fits, cal_estimates = {}, {}
+        if args.calibrate_root and not Path(args.calibrate_root).is_dir():
+            raise SystemExit(f"--calibrate-root {args.calibrate_root}: no such directory")
+        cal_root = Path(args.calibrate_root) if args.calibrate_root else root
 
         def calibrate(model, name):
             """``(κ, τ)`` of ``model`` fitted on the calibration list at the model's own region:
             the single-frame covariance scale and its errors' correlation time (frames)."""
             if name in fits:
                 return fits[name]["kappa"], fits[name]["correlation_time"]
-            _, cal_inputs = sq.open_split(root, cal_list, model, sizes)
+            _, cal_inputs = sq.open_split(cal_root, cal_list, model, sizes)
             k, fit, cal_estimates[name] = sq.calibrate_covariance(
                 model, cal_inputs, args.batch_size, options, progress, return_estimates=True)
             fits[name] = {"split": str(cal_list), **fit}
@@ -403,7 +416,7 @@ def run(argv: list[str] | None = None) -> dict:
     if args.closed_loop:
         return run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs,
                                by_drive, kcfg, options, kappa, out, t0, calibrate,
-                               cal_list, cal_estimates)  # fmt: skip
+                               cal_list, cal_estimates, cal_root)  # fmt: skip
     drives, est = sq.localize_and_fuse(
         root,
         ds,
@@ -458,12 +471,13 @@ def run(argv: list[str] | None = None) -> dict:
 
 def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, by_drive, kcfg,
                     options, kappa, out, t0, calibrate=None, cal_list=None,
-                    cal_estimates=None) -> dict:  # fmt: skip
+                    cal_estimates=None, cal_root=None) -> dict:  # fmt: skip
     """``--closed-loop``: every selected drive tracked (:func:`hiacc_jax.sequence.tracking.track`)
     over its listed frames, next to dead reckoning from the true first pose and the open-loop
     fusion of the same frames; table, plots and a per-frame JSON in ``out``. ``cal_estimates``:
     ``{name: estimates}`` of ``calibrate``'s localizations of ``cal_list`` (the first model's is
-    reused by the closed-loop calibration pass)."""
+    reused by the closed-loop calibration pass); ``cal_root``: their data root (default
+    ``root``)."""
     from hiacc_jax import sequence as sq
     from hiacc_jax.sequence import figures
     from hiacc_jax.sequence import tracking as tr
@@ -505,12 +519,13 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # the tracking model's fixes in closed loop (tiles around the prediction) are far more
         # correlated from frame to frame than at the calibration list's random priors: track the
         # calibration drives once, and scale its single-frame κ by their correlation time
-        cal_ds, cal_inputs = sq.open_split(root, cal_list, loc, sizes)
+        cal_root = root if cal_root is None else cal_root
+        cal_ds, cal_inputs = sq.open_split(cal_root, cal_list, loc, sizes)
         cal_drives = sq.items_by_drive(cal_ds)
         # the first model's estimates of the calibration list (same inputs, same options) are
         # the ones its κ was fitted on: the open-loop fusion of the pass reuses them
         first = (cal_estimates or {}).get("model")
-        cal_tracked = list(_track_drives(args, root, cal_ds, cal_inputs, cal_drives, loc,
+        cal_tracked = list(_track_drives(args, cal_root, cal_ds, cal_inputs, cal_drives, loc,
                                          track_loc, kcfg, tcfg, options, kappa, sizes,
                                          estimates=first))  # fmt: skip
         tracked = [(d.result, d.truth) for d in cal_tracked]
@@ -524,7 +539,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             print(f"closed-loop fix response α on {cal_list}: {_fmt_scale(response, '.3g')}",
                   flush=True)  # fmt: skip
             tracked = [(d.result, d.truth) for d in _track_drives(
-                args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
+                args, cal_root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
                 kappa, sizes, fused=fused_cal)]  # fmt: skip
         tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa,
                                                       per_dof=args.per_dof_correlation)  # fmt: skip
@@ -560,7 +575,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # inside its 95 % ellipsoid there
         for i in range(args.coverage_passes):
             tracked = [(d.result, d.truth) for d in _track_drives(
-                args, root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
+                args, cal_root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
                 kappa, sizes, fused=fused_cal)]  # fmt: skip
             cov_cal = [tr.coverage_95(r.x, r.P, t, args.warmup) for r, t in tracked]
             q = tr.coverage_scale(tracked, args.warmup)

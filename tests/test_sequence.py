@@ -457,3 +457,41 @@ def test_error_correlation_time_of_independent_and_ar1_errors():
     assert error_correlation_time(mixed, cov, one_drive) == taus[2]
     assert np.isnan(error_correlation_times(mixed, cov, one_drive, (True, True, False))[2])
     assert math.isnan(error_correlation_time(mixed, cov, one_drive, (False, False, False)))
+
+
+def test_calibrate_root_reads_the_calibration_list_from_another_world(tiny_world, tmp_path):
+    """``--calibrate-root``: the ``--calibrate-on`` list's frames come from that root (here a
+    copy of the world whose test1 satellite tiles the data root no longer has)."""
+    import shutil
+
+    from experiments import sequence as exp
+
+    cal_root = tmp_path / "cal_world"
+    shutil.copytree(tiny_world, cal_root)
+    data_root = tmp_path / "data_world"
+    shutil.copytree(tiny_world, data_root)
+    test1 = [line.split()[0] for line in (data_root / "test1_files.txt").read_text().split("\n")
+             if line.strip()]  # fmt: skip
+    gone = sorted(p for p in data_root.rglob("*.png") if any(
+        str(p.relative_to(data_root)).endswith(rel) or rel in str(p) for rel in test1))
+    assert gone
+    for p in gone:
+        p.unlink()
+    # the κ fit needs >= 20 frames: the calibration list is test1's 6 lines four times
+    cal_list = cal_root / "cal_files.txt"
+    cal_list.write_text((cal_root / "test1_files.txt").read_text() * 4)
+    base = ["--raw-rgb", "--sat-side", "128", "--grd-hw", "64", "256", "--levels", "1", "2",
+            "--n-iters", "4", "--batch-size", "3", "--split", "test2", "--quiet"]  # fmt: skip
+    argv = [*base, "--data-root", str(data_root), "--calibrate-on", str(cal_list),
+            "--out", str(tmp_path / "out")]  # fmt: skip
+    from hiacc_jax.data.errors import MissingFileError
+
+    with pytest.raises(MissingFileError, match=f"{data_root}.*does not exist"):  # the data root's
+        exp.run(argv)
+    r = exp.run([*argv, "--calibrate-root", str(cal_root)])
+    assert r["calibration"]["split"] == str(cal_list)
+    assert r["calibration"]["n"] == 24 and len(r["drives"]) == 1
+    with pytest.raises(SystemExit, match="--calibrate-root is for --calibrate-on"):
+        exp.run([*base, "--data-root", str(data_root), "--calibrate-root", str(cal_root)])
+    with pytest.raises(SystemExit, match="no such directory"):
+        exp.run([*argv, "--calibrate-root", str(tmp_path / "nope")])
