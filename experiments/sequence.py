@@ -588,18 +588,29 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             print(f"coverage pass {i + 1} on {cal_list}: 95 % coverage "
                   f"{', '.join(f'{c:.2f}' for c in cov_cal)} -> κ scaled by {q:.3g}: tracking "
                   f"model κ = {_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
-    errors = {"dead reckoning": [], "open-loop fusion": [], "closed-loop tracking": []}
+    # "coarse priors + odometry": the same filter fed every frame's coarse prior (ungated) and
+    # no fix at all, what the closed loop's fixes must beat (on the synthetic benchmark the
+    # priors' errors are independent from frame to frame, so they average down)
+    errors = {"dead reckoning": [], "coarse priors + odometry": [], "open-loop fusion": [],
+              "closed-loop tracking": []}  # fmt: skip
+    prior_cfg = dataclasses.replace(kcfg, gate_chi2=None, reinit_after=None)
+    ranges = _prior_ranges(loc)
     per_drive, fig_paths, cover = [], [], []
     out.mkdir(parents=True, exist_ok=True)
     for (day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
             _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options,
                           kappa, sizes)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
+        R_priors = np.stack([sq.uniform_prior_covariance(p[2], *ranges) for p in fd.prior])
+        priors_only = sq.run_filter(fd.prior, R_priors, odo, fd.prior[0], R_priors[0],
+                                    prior_cfg).x  # fmt: skip
+        e_po = sq.errors_in_camera_frame(priors_only, truth)
         e_cl = sq.errors_in_camera_frame(res.x, truth)
         e_dr = sq.errors_in_camera_frame(dead, truth)
         # the open-loop track in this drive's frame (its own origin: the first listed frame too)
         e_ol = sq.errors_in_camera_frame(fd.fused, fd.truth)
         errors["dead reckoning"].append(e_dr)
+        errors["coarse priors + odometry"].append(e_po)
         errors["open-loop fusion"].append(e_ol)
         errors["closed-loop tracking"].append(e_cl)
         cover.append(tr.coverage_95(res.x, res.P, truth, args.warmup))
@@ -641,8 +652,10 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                                  None).tolist(),  # fmt: skip
             "ranges_lon_lat_heading": res.ranges.tolist(), "flags": res.flags,
             "dead_reckoning": dead.tolist(), "open_loop": fd.fused.tolist(),
+            "priors_and_odometry": priors_only.tolist(),
             "errors": {n: sq.errors_record(e) for n, e in
-                       (("closed_loop", e_cl), ("open_loop", e_ol), ("dead_reckoning", e_dr))},
+                       (("closed_loop", e_cl), ("open_loop", e_ol), ("dead_reckoning", e_dr),
+                        ("priors_and_odometry", e_po))},
             "coverage_95": cover[-1], "lost_runs_frames": lost_runs,
         })  # fmt: skip
     rows = tr.error_rows(errors, args.warmup)
@@ -705,6 +718,15 @@ def _kappa_times_closed_loop_tau(args, tracked, track_kappa, kappa_single, tau, 
     return track_kappa
 
 
+def _prior_ranges(loc) -> tuple[float, float, float]:
+    """(lon m, lat m, heading deg): the model's search ranges, over which the benchmark's tile
+    priors are uniform (their covariance: ``sequence.uniform_prior_covariance``)."""
+    from hiacc_jax.pose import PoseScale
+
+    scale = PoseScale.of(loc.config.lm)
+    return (scale.lon_m, scale.lat_m, scale.heading_deg)
+
+
 class _TrackedDrive(NamedTuple):
     """One drive tracked in closed loop by :func:`_track_drives`."""
 
@@ -731,7 +753,6 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
-    from hiacc_jax.pose import PoseScale
     from hiacc_jax.sequence import tracking as tr
 
     if fused is None:
@@ -739,7 +760,7 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
                                         batch_size=args.batch_size, kappa=kappa,
                                         progress=not args.quiet,
                                         estimates=estimates)  # fmt: skip
-    scale = PoseScale.of(loc.config.lm)
+    ranges = _prior_ranges(loc)
     i_lat, i_lon = OXTS_FIELDS.index("lat"), OXTS_FIELDS.index("lon")
     for n_drive, ((day, drive), idx) in enumerate(by_drive.items()):
         frames = [ds.entries[i].rel_path.split("/")[2][:-4] for i in idx]
@@ -758,7 +779,6 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
         # them, same origin (the drive's first listed frame): frame 0's is the start, and a lost
         # track searches around each frame's own, not around the drifted prediction
         x0 = fd.prior[0]
-        ranges = (scale.lon_m, scale.lat_m, scale.heading_deg)
         P0 = sq.uniform_prior_covariance(x0[2], *ranges)
         prior_cov = None
         if args.fuse_coarse_prior:

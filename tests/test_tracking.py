@@ -767,7 +767,8 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     d = r["per_drive"][0]
     assert d["map"] == "orthophoto" and len(d["frames"]) == 6 and d["dense"][0]
     rows = r["table"]
-    assert set(rows) == {"dead reckoning", "open-loop fusion", "closed-loop tracking"}
+    assert set(rows) == {"dead reckoning", "coarse priors + odometry", "open-loop fusion",
+                         "closed-loop tracking"}  # fmt: skip
     assert all(v["n"] == 4 for v in rows.values())
     # dead reckoning starts at the truth: its first error is 0
     assert d["errors"]["dead_reckoning"]["lat_m"][0] == pytest.approx(0.0, abs=1e-6)
@@ -776,6 +777,10 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
         assert rec["table"][name] == pytest.approx(row)
     assert rec["command"][3:] == argv
     assert len(rec["per_drive"][0]["closed_loop"]) == 6
+    # the no-fix baseline starts at the first frame's coarse prior (the open-loop track's)
+    po = np.array(rec["per_drive"][0]["priors_and_odometry"])
+    assert po.shape == (6, 3) and np.all(np.isfinite(po))
+    assert po[0] == pytest.approx(rec["per_drive"][0]["search_centre"][0], abs=1e-9)  # lost at 0
     # every frame's search centre and the tracker's settings are on record
     assert len(rec["per_drive"][0]["search_centre"]) == 6
     assert rec["tracker"]["confirm_fixes"] == 2
