@@ -168,6 +168,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "filter's errors there inside its 95 %% ellipsoid (default 0)",
     )
     ap.add_argument(
+        "--no-full-model-tracking",
+        action="store_true",
+        help="closed loop with --track-run-dir: a tracking frame whose region does not fit the "
+        "tracking model is not localized (the filter goes on with the odometry and the fused "
+        "coarse priors) instead of running the first model in a small region",
+    )
+    ap.add_argument(
         "--track-fit-fraction",
         type=float,
         default=1.0,
@@ -334,6 +341,8 @@ def run(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     if args.track_run_dir and not args.closed_loop:
         raise SystemExit("--track-run-dir is for --closed-loop")
+    if args.no_full_model_tracking and not args.track_run_dir:
+        raise SystemExit("--no-full-model-tracking is for a --track-run-dir model")
     if args.track_covariance_scale is not None and not args.track_run_dir:
         raise SystemExit("--track-covariance-scale is for a --track-run-dir model")
     if args.calibrate_closed_loop and not (args.closed_loop and args.track_run_dir
@@ -512,6 +521,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 kappa=kappa_fixes,
                                 confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
                                 track_fit_fraction=args.track_fit_fraction,
+                                full_model_tracking=not args.no_full_model_tracking,
                                 **levels)  # fmt: skip
     except ValueError as e:
         raise SystemExit(str(e)) from None

@@ -361,6 +361,16 @@ def test_a_second_model_takes_the_tracking_frames(plane_drive):
                         cfg=dataclasses.replace(CFG, track_fit_fraction=0.01))  # fmt: skip
     np.testing.assert_array_equal(res.ranges[2:, :2], 5.0)
     assert dist[1:].max() <= 0.3
+    # without full-model tracking those frames are not localized at all: no fix, no miss (the
+    # track is not lost: it dead-reckons from the first fix)
+    res, _, _ = _run(plane_drive, track_loc=small,
+                     cfg=dataclasses.replace(CFG, track_fit_fraction=0.01,
+                                             full_model_tracking=False))  # fmt: skip
+    assert all(res.flags[k] == ["no_model_fits"] for k in range(2, 30))
+    assert np.isnan(res.z[2:]).all() and not res.dense[2:].any() and not res.accepted[2:].any()
+    assert res.reinit[1] and not res.on_track_model.any()
+    with pytest.raises(ValueError, match="full_model_tracking must be a bool"):
+        tr.TrackerConfig(full_model_tracking=0)
     with pytest.raises(ValueError, match="track_fit_fraction must be in"):
         tr.TrackerConfig(track_fit_fraction=1.5)
 
@@ -699,6 +709,8 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.load_track_model(tmp_path / "missing", sizes, "m")
     with pytest.raises(SystemExit, match="--track-run-dir is for --closed-loop"):
         exp.run(["--raw-rgb", "--track-run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--no-full-model-tracking is for a --track-run-dir"):
+        exp.run(["--raw-rgb", "--closed-loop", "--no-full-model-tracking"])
     with pytest.raises(SystemExit, match="--track-covariance-scale is for a --track-run-dir"):
         exp.run(["--raw-rgb", "--closed-loop", "--track-covariance-scale", "2"])
     with pytest.raises(SystemExit, match="--calibrate-closed-loop needs --closed-loop"):

@@ -162,6 +162,12 @@ class TrackerConfig:
         (measured: fix errors correlated over 12–50 frames, means up to 4.6 m laterally on a
         drive): white measurement noise, however scaled, is the wrong model for it. None (both):
         no bias states.
+      full_model_tracking: with a tracking model (:func:`track`'s ``track_loc``), a tracking
+        frame whose region does not fit it runs the full model (True), or is not localized at
+        all (False: the filter goes on with the odometry and the fused coarse priors until the
+        region fits; flagged ``"no_model_fits"``, not a miss). The full model's fixes in small
+        regions can be worse than none (measured: the ±20 m demo model's lateral fixes 5–10 m
+        off for 7 s of a drive's acquisition, where the priors alone converge).
     """
 
     n_sigma: float = 3.0
@@ -181,8 +187,12 @@ class TrackerConfig:
     track_response: tuple[float, float, float] | None = None
     track_bias_sigma: tuple[float, float, float] | None = None
     track_bias_frames: tuple[float, float, float] | None = None
+    full_model_tracking: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.full_model_tracking, bool):
+            v = self.full_model_tracking
+            raise ValueError(f"TrackerConfig.full_model_tracking must be a bool, got {v!r}")
         if (self.track_bias_sigma is None) != (self.track_bias_frames is None):
             raise ValueError(
                 "TrackerConfig.track_bias_sigma and track_bias_frames go together (both or None)"
@@ -656,6 +666,11 @@ def track(
         else:
             # the tracking model while the region fits it, else the full model
             small = track_loc is loc or _fits(P, x[2], trained_track, cfg, cfg.track_fit_fraction)
+            if not (small or cfg.full_model_tracking):  # no fix until the region fits
+                out.flags[k].append("no_model_fits")
+                out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
+                lost = is_lost(missed, P, cfg)
+                continue
             base, base_ranges = (track_loc, trained_track) if small else (loc, trained)
             ranges, mode, opts = search_ranges(P, x[2], base_ranges, cfg), "track", options
             if (ranges, small) not in cache:
