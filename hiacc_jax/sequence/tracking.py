@@ -197,17 +197,16 @@ class TrackerConfig:
             raise ValueError(
                 "TrackerConfig.track_bias_sigma and track_bias_frames go together (both or None)"
             )
-        for name, lo in (("track_bias_sigma", 0.0), ("track_bias_frames", None)):
+        for name, positive in (("track_bias_sigma", False), ("track_bias_frames", True)):
             v = getattr(self, name)
             if v is None:
                 continue
             a = np.asarray(v, np.float64)
-            if a.shape != (3,) or not (
-                np.all(np.isfinite(a)) and np.all(a >= lo if lo is not None else a > 0)
-            ):
+            ok = a.shape == (3,) and np.all(np.isfinite(a))
+            if not (ok and np.all(a > 0 if positive else a >= 0)):
                 raise ValueError(
                     f"TrackerConfig.{name} must be three finite values "
-                    f"{'>= 0' if lo is not None else '> 0'} (lon, lat, heading), got {v!r}"
+                    f"{'> 0' if positive else '>= 0'} (lon, lat, heading), got {v!r}"
                 )
             object.__setattr__(self, name, tuple(float(x) for x in a))
         if not (math.isfinite(self.track_fit_fraction) and 0 < self.track_fit_fraction <= 1):
