@@ -864,8 +864,10 @@ def track_fix_bias(tracked, kappa, max_lag: int = 30, frames_range=(1.0, 1000.0)
     non-negative for each). The bias becomes filter states; the rest stays the fixes' own
     noise, its variance inflated by ``(1 + ρ)/(1 − ρ)`` for its remaining correlation (what
     correlated errors do to an average): ``kappa_white = σ_v² (1 + ρ)/(1 − ρ) / median(C_ii)``
-    (the median: the Laplace variances are heavy-tailed). ``frames`` = −1/ln φ, within
-    ``frames_range`` (1 where no bias is found). The split is weakly determined where the bias
+    (the median: an earlier version with the mean, and another lag fit, gave a lateral κ of 14
+    on the development world's calibration pass, where this one gives 178, and its closed loop
+    lost the track for 108 frames). ``frames`` = −1/ln φ, within ``frames_range`` (1 where no
+    bias is found). The split is weakly determined where the bias
     dominates (the tests' synthetic errors: the rest's κ within a factor 2.5). NaN for a DoF
     with fewer than 20 fixes."""
     e, C, ids = _track_fixes(tracked, kappa, True)
