@@ -378,28 +378,34 @@ def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
     return x_new, 0.5 * (P_new + P_new.T)
 
 
-def update(x, P, z, R, cfg: KalmanConfig):
-    """Kalman update with a direct pose measurement z (3,) (E, N, ψ), covariance R (3, 3).
+def update(x, P, z, R, cfg: KalmanConfig, H=None):
+    """Kalman update with a pose measurement z (3,) (E, N, ψ), covariance R (3, 3).
+
+    ``H`` (3, n): the measurement's Jacobian for a state x (n,) whose first three entries are
+    the pose (z ≈ H x; e.g. a fix that also measures a bias state); None: the identity, z
+    measures x (3,) directly (bit for bit the same arithmetic as without it).
 
     Returns (x', P', d², accepted): the innovation's squared Mahalanobis distance and whether it
     passed the gate (a rejected or non-finite measurement leaves x, P unchanged)."""
     z, R = np.asarray(z, np.float64), np.asarray(R, np.float64)
     if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
         return x, P, math.inf, False
-    y = z - x
+    n = len(x)
+    H = np.eye(3, n) if H is None else np.asarray(H, np.float64)
+    y = z - H @ x
     y[2] = wrap_angle(y[2])
-    S = P + R
+    S = H @ P @ H.T + R
     try:
         d2 = float(y @ np.linalg.solve(S, y))
     except np.linalg.LinAlgError:
         return x, P, math.inf, False
     if cfg.gate_chi2 is not None and d2 > cfg.gate_chi2:
         return x, P, d2, False
-    Kg = np.linalg.solve(S, P).T  # P Sᵀ⁻¹ = P S⁻¹ (symmetric)
+    Kg = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (P, S symmetric)
     x_new = x + Kg @ y
     x_new[2] = wrap_angle(x_new[2])
-    I_K = np.eye(3) - Kg
-    P_new = I_K @ P @ I_K.T + Kg @ R @ Kg.T  # Joseph form
+    I_KH = np.eye(n) - Kg @ H
+    P_new = I_KH @ P @ I_KH.T + Kg @ R @ Kg.T  # Joseph form
     return x_new, 0.5 * (P_new + P_new.T), d2, True
 
 

@@ -452,7 +452,6 @@ class _TrackFilter:
         var = np.asarray(cfg.track_bias_sigma, np.float64) ** 2
         self.phi = np.exp(-1.0 / np.asarray(cfg.track_bias_frames, np.float64))
         self.q_bias = var * (1.0 - self.phi**2)  # the stationary variance kept
-        self.bias_var = var
         self.s = np.concatenate([x0, np.zeros(3)])
         self.S = np.zeros((6, 6))
         self.S[:3, :3], self.S[3:, 3:] = P0, np.diag(var)
@@ -487,34 +486,16 @@ class _TrackFilter:
         """Update with a pose measurement ``z`` (E, N, ψ), covariance ``R``; ``bias_jacobian``
         (3, 3): the fix measures ``x + J b`` (a tracking-model fix), None: ``x`` alone.
         Returns ``(d², accepted)`` as :func:`hiacc_jax.sequence.kalman.update`."""
-        if not self.biased:
+        H = None
+        if self.biased:
+            H = np.zeros((3, 6))
+            H[:, :3] = np.eye(3)
             if bias_jacobian is not None:
-                raise ValueError("_TrackFilter.update: a bias Jacobian needs the bias model")
-            self.s, self.S, d2, ok = kf.update(self.s, self.S, z, R, kcfg)
-            return d2, ok
-        z, R = np.asarray(z, np.float64), np.asarray(R, np.float64)
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-            return math.inf, False
-        H = np.zeros((3, 6))
-        H[:, :3] = np.eye(3)
-        if bias_jacobian is not None:
-            H[:, 3:] = bias_jacobian
-        y = z - H @ self.s
-        y[2] = kf.wrap_angle(y[2])
-        Sy = H @ self.S @ H.T + R
-        try:
-            d2 = float(y @ np.linalg.solve(Sy, y))
-            Kg = np.linalg.solve(Sy, H @ self.S).T  # S Hᵀ Sy⁻¹
-        except np.linalg.LinAlgError:
-            return math.inf, False
-        if kcfg.gate_chi2 is not None and d2 > kcfg.gate_chi2:
-            return d2, False
-        s = self.s + Kg @ y
-        s[2] = kf.wrap_angle(s[2])
-        I_KH = np.eye(6) - Kg @ H
-        S = I_KH @ self.S @ I_KH.T + Kg @ R @ Kg.T  # Joseph form
-        self.s, self.S = s, 0.5 * (S + S.T)
-        return d2, True
+                H[:, 3:] = bias_jacobian
+        elif bias_jacobian is not None:
+            raise ValueError("_TrackFilter.update: a bias Jacobian needs the bias model")
+        self.s, self.S, d2, ok = kf.update(self.s, self.S, z, R, kcfg, H)
+        return d2, ok
 
     def reset(self, x, P) -> None:
         """(Re)initialise the pose at ``x``, ``P`` (a confirmed dense fix); the bias keeps its
