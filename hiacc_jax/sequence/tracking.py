@@ -806,21 +806,28 @@ def track_fix_response(tracked, clip=(0.1, 2.0)) -> np.ndarray:
     for i in range(3):
         x, y = d[:, i], b[:, i]
         ok = np.isfinite(x) & np.isfinite(y)
-        x, y = x[ok] - x[ok].mean(), y[ok] - y[ok].mean()
-        if len(x) >= 20 and np.sum(x * x) > 0:
-            out[i] = float(np.clip(np.sum(x * y) / np.sum(x * x), *clip))
+        if ok.sum() >= 20:
+            out[i] = float(np.clip(_slope(x[ok], y[ok]), *clip))  # NaN (no spread) stays NaN
     return out
+
+
+def _slope(x, y) -> float:
+    """The least-squares slope of ``y`` on ``x`` (with an intercept); NaN when ``x`` has no
+    spread."""
+    xc = x - x.mean() if len(x) else x
+    sxx = float(np.sum(xc * xc))
+    return float(np.sum(xc * (y - y.mean())) / sxx) if sxx > 0 else math.nan
 
 
 def _lag_moments(e, ids, max_lag: int):
     """``m[L]`` = mean of ``e_t e_{t+L}`` over the consecutive pairs of each drive (``ids``),
     L = 0..max_lag (NaN where no pair): the raw (not demeaned) second moments, since a drive's
     persistent offset is the bias itself."""
+    series = [e[ids == j] for j in np.unique(ids)]
     m = np.full(max_lag + 1, np.nan)
     for L in range(max_lag + 1):
         num, den = 0.0, 0
-        for j in np.unique(ids):
-            v = e[ids == j]
+        for v in series:
             if len(v) > L:
                 num += float(np.sum(v[: len(v) - L] * v[L:]))
                 den += len(v) - L
@@ -910,11 +917,8 @@ def offset_response(offsets, estimates) -> dict:
     for d, name in enumerate(("lon", "lat", "heading")):
         ok = np.isfinite(o[:, d]) & np.isfinite(e[:, d])
         x, y = o[ok, d], e[ok, d]
-        xc = x - x.mean() if len(x) else x
-        slope = float(np.sum(xc * (y - y.mean())) / np.sum(xc * xc)) if np.sum(xc * xc) > 0 else (
-            math.nan)  # fmt: skip
         err = np.abs(y - x)
-        out[name] = {"slope": slope,
+        out[name] = {"slope": _slope(x, y),
                      "fix_error_median": float(np.median(err)) if len(x) else math.nan,
                      "zero_error_median": float(np.median(np.abs(x))) if len(x) else math.nan,
                      "fix_better": float(np.mean(err < np.abs(x))) if len(x) else math.nan,
