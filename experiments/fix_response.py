@@ -82,13 +82,7 @@ def run(argv=None) -> dict:
         raise SystemExit(f"--split {args.split}: {split_list} does not exist")
     ds, inputs = sq.open_split(root, split_list, loc, sizes)
     small = tr.localizer_with_ranges(loc, region)
-    levels = tuple(loc.config.lm.levels)
-    dense = inf.InferenceOptions(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
-    if dense.search_config.level not in levels:
-        import dataclasses
-
-        dense = dense.replace(search_config=dataclasses.replace(dense.search_config,
-                                                                level=min(levels)))  # fmt: skip
+    dense = tr.dense_search_options(loc, inf.InferenceOptions())
     modes = {"lm": inf.InferenceOptions(), "dense": dense}
     rng = np.random.default_rng(args.seed)
     half = np.array([args.offset_m, args.offset_m, args.offset_deg])

@@ -509,6 +509,19 @@ class _TrackFilter:
         self.S[3:, :3] = 0.0
 
 
+def dense_search_options(loc, options):
+    """``options`` (:class:`~hiacc_jax.inference.InferenceOptions`) turned into a dense search
+    over ``loc``'s whole region from one start (the search replaces the starts), without early
+    stopping; on the coarsest of ``loc``'s LM levels when ``search_config.level`` is not one of
+    them (e.g. raw RGB on levels (1, 2))."""
+    dense = options.replace(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
+    levels = tuple(loc.config.lm.levels)
+    if dense.search_config.level not in levels:
+        sc = dataclasses.replace(dense.search_config, level=min(levels))
+        dense = dense.replace(search_config=sc)
+    return dense
+
+
 def track(
     loc,
     ground: Callable[[int], tuple[np.ndarray, np.ndarray]],
@@ -572,11 +585,7 @@ def track(
     if coarse_prior_cov is not None and coarse_prior is None:
         raise ValueError("track: coarse_prior_cov needs coarse_prior (the poses it belongs to)")
     prior_kcfg = dataclasses.replace(kcfg, gate_chi2=None)
-    dense_options = options.replace(search="dense", starts=((0.0, 0.0, 0.0),), early_stop=False)
-    levels = tuple(loc.config.lm.levels)
-    if dense_options.search_config.level not in levels:  # e.g. raw RGB on levels (1, 2)
-        sc = dataclasses.replace(dense_options.search_config, level=min(levels))
-        dense_options = dense_options.replace(search_config=sc)
+    dense_options = dense_search_options(loc, options)
     trained = PoseScale.of(loc.config.lm)
     track_loc = loc if track_loc is None else track_loc
     trained_track = PoseScale.of(track_loc.config.lm)
