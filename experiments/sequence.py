@@ -27,7 +27,9 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   correlation time over a closed-loop pass on the ``--calibrate-on`` drives; with
   ``--per-dof-correlation`` one τ per DoF, ``--closed-loop-kappa`` κ per DoF from those
   closed-loop fixes, ``--fix-response`` their response to the truth's offset undone first, and
-  ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there). In the
+  ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there);
+  ``--mid-run-dir RUN [RUN ...]`` adds mid-range models between the two (e.g. ±5 m between
+  ±20 m and ±2.5 m), each taking the frames whose region fits it but not the tracking model. In the
   closed loop a calibrated κ is multiplied by the calibration errors' correlation time τ
   (printed).
 
@@ -108,6 +110,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=None,
         help="closed loop: a second training run (best checkpoint) for the tracking frames, "
         "e.g. one trained at ±5 m; the first model keeps the first fix and the lost-track search",
+    )
+    ap.add_argument(
+        "--mid-run-dir",
+        nargs="+",
+        default=None,
+        help="closed loop with --track-run-dir: mid-range training runs (best checkpoints; from "
+        "the smallest trained ranges up, e.g. one trained at ±5 m between a ±20 m first model "
+        "and a ±2.5 m tracking model): a frame whose region does not fit the tracking model "
+        "runs the first of them it fits; κ calibrated at each one's own region with "
+        "--calibrate-on (times its τ), else the first model's",
     )
     ap.add_argument("--n-sigma", type=float, default=3.0, help="closed loop: region = n·σ")
     ap.add_argument("--lost-after", type=int, default=5, help="closed loop: misses = lost")
@@ -266,31 +278,33 @@ def _run_sizes(rec: dict) -> dict:
     }
 
 
-def load_track_model(run_dir, sizes: dict, what: str):
-    """``(Localizer, description)`` of ``--track-run-dir``: its best checkpoint; a SystemExit
-    naming both when its tile or ground size differs from the first model's (``sizes``)."""
+def load_track_model(run_dir, sizes: dict, what: str, option: str = "--track-run-dir",
+                     role: str = "tracking frames"):  # fmt: skip
+    """``(Localizer, description)`` of ``--track-run-dir`` (or ``option``, e.g. a
+    ``--mid-run-dir`` run, described as ``role``): its best checkpoint; a SystemExit naming both
+    when its tile or ground size differs from the first model's (``sizes``)."""
     from hiacc_jax import checkpoints
     from hiacc_jax.inference import Localizer
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise SystemExit(f"--track-run-dir {run_dir}: no such directory")
+        raise SystemExit(f"{option} {run_dir}: no such directory")
     rec = checkpoints.read_run_config(run_dir)
     if rec is None:
-        raise SystemExit(f"--track-run-dir {run_dir}: no {checkpoints.CONFIG_FILE} (not a run)")
+        raise SystemExit(f"{option} {run_dir}: no {checkpoints.CONFIG_FILE} (not a run)")
     got_sizes = _run_sizes(rec)
     got = (got_sizes["sat_side_px"], got_sizes["grd_hw"])
     want = (int(sizes["sat_side_px"]), tuple(sizes["grd_hw"]))
     if got != want:
         raise SystemExit(
-            f"--track-run-dir {run_dir}: satellite side / ground size {got} differ from the "
+            f"{option} {run_dir}: satellite side / ground size {got} differ from the "
             f"first model's {want}; the two models must take the same tiles and images"
         )
     loc = Localizer.from_checkpoint(run_dir, "best")
     lm = loc.config.lm
     region = (f"lon ±{lm.shift_range_lon_m:g} m, lat ±{lm.shift_range_lat_m:g} m, "
               f"heading ±{lm.rotation_range_deg:g}°")
-    return loc, f"{what}; tracking frames: run {run_dir} (best checkpoint, trained {region})"
+    return loc, f"{what}; {role}: run {run_dir} (best checkpoint, trained {region})"
 
 
 def _data_root(args, run_root: str | None = None) -> tuple[Path, bool]:
@@ -341,6 +355,8 @@ def run(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     if args.track_run_dir and not args.closed_loop:
         raise SystemExit("--track-run-dir is for --closed-loop")
+    if args.mid_run_dir and not args.track_run_dir:
+        raise SystemExit("--mid-run-dir is for a --track-run-dir model (it sits between the two)")
     if args.no_full_model_tracking and not args.track_run_dir:
         raise SystemExit("--no-full-model-tracking is for a --track-run-dir model")
     if args.track_covariance_scale is not None and not args.track_run_dir:
@@ -509,20 +525,28 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         return k * tau[name]
 
     kappa_fixes = kappa if calibrate is None else kappa_times_tau(loc, "model")
-    track_loc, track_kappa = None, None
+    track_loc, track_kappa, mid_locs, mid_kappa = None, None, (), None
     if args.track_run_dir:
         track_loc, what = load_track_model(args.track_run_dir, sizes, what)
         if args.track_covariance_scale is not None:
             track_kappa = float(args.track_covariance_scale)
         elif calibrate is not None:  # the tracking model's own κ, on its own (smaller) region
             track_kappa = kappa_times_tau(track_loc, "tracking model")
+    for i, run_dir in enumerate(args.mid_run_dir or ()):
+        m, what = load_track_model(run_dir, sizes, what, "--mid-run-dir", f"mid-range model {i}")
+        mid_locs += (m,)
+    if mid_locs and calibrate is not None:  # each one's κ·τ at its own region
+        mid_kappa = tuple(kappa_times_tau(m, f"mid-range model {i}")
+                          for i, m in enumerate(mid_locs))  # fmt: skip
     try:
         tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after,
                                 kappa=kappa_fixes,
                                 confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
                                 track_fit_fraction=args.track_fit_fraction,
                                 full_model_tracking=not args.no_full_model_tracking,
-                                **levels)  # fmt: skip
+                                mid_kappa=mid_kappa, **levels)  # fmt: skip
+        if mid_locs:  # the ranges must nest: refused before any drive is tracked
+            tr.check_cascade(loc, mid_locs, track_loc)
     except ValueError as e:
         raise SystemExit(str(e)) from None
     if args.calibrate_closed_loop:
@@ -537,7 +561,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         first = (cal_estimates or {}).get("model")
         cal_tracked = list(_track_drives(args, cal_root, cal_ds, cal_inputs, cal_drives, loc,
                                          track_loc, kcfg, tcfg, options, kappa, sizes,
-                                         estimates=first))  # fmt: skip
+                                         estimates=first, mid_locs=mid_locs))  # fmt: skip
         tracked = [(d.result, d.truth) for d in cal_tracked]
         fused_cal = [d.fused for d in cal_tracked]
         if args.fix_response:
@@ -550,7 +574,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                   flush=True)  # fmt: skip
             tracked = [(d.result, d.truth) for d in _track_drives(
                 args, cal_root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
-                kappa, sizes, fused=fused_cal)]  # fmt: skip
+                kappa, sizes, fused=fused_cal, mid_locs=mid_locs)]  # fmt: skip
         tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa,
                                                       per_dof=args.per_dof_correlation)  # fmt: skip
         if n_fix < 20:
@@ -586,7 +610,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         for i in range(args.coverage_passes):
             tracked = [(d.result, d.truth) for d in _track_drives(
                 args, cal_root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
-                kappa, sizes, fused=fused_cal)]  # fmt: skip
+                kappa, sizes, fused=fused_cal, mid_locs=mid_locs)]  # fmt: skip
             cov_cal = [tr.coverage_95(r.x, r.P, t, args.warmup) for r, t in tracked]
             q = tr.coverage_scale(tracked, args.warmup)
             if not (math.isfinite(q) and q > 0):
@@ -609,7 +633,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     out.mkdir(parents=True, exist_ok=True)
     for (day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
             _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options,
-                          kappa, sizes)):  # fmt: skip
+                          kappa, sizes, mid_locs=mid_locs)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
         R_priors = np.stack([sq.uniform_prior_covariance(p[2], *ranges) for p in fd.prior])
         priors_only = sq.run_filter(fd.prior, R_priors, odo, fd.prior[0], R_priors[0],
@@ -667,6 +691,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                        (("closed_loop", e_cl), ("open_loop", e_ol), ("dead_reckoning", e_dr),
                         ("priors_and_odometry", e_po))},
             "coverage_95": cover[-1], "lost_runs_frames": lost_runs,
+            "first_fix_frame": _first_fix(res), "mid_model": res.mid_model.tolist(),
         })  # fmt: skip
     rows = tr.error_rows(errors, args.warmup)
     text = [
@@ -675,13 +700,19 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         f"{tcfg.kappa:.4g} (closed loop: κ·τ, τ = {tau['model']:.3g})"
         + ("" if track_kappa is None else f", tracking model {_fmt_scale(track_kappa, '.4g')} "
            f"(τ = {_fmt_scale(tau['tracking model'], '.3g')})")
+        + "".join(f", mid-range model {i} {_fmt_scale(k, '.4g')} "
+                  f"(τ = {tau[f'mid-range model {i}']:.3g})"
+                  for i, k in enumerate(mid_kappa or ()))  # fmt: skip
         + "; odometry noise "
         f"{'on' if args.odometry_noise else 'as read'}; coarse priors "
         f"{'fused' if args.fuse_coarse_prior else 'centre the lost-track search only'}",
         tr.format_error_rows(rows, args.warmup),
         "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover),
         "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
-        + "; longest lost stretch (frames) per drive: "
+        + "; first accepted fix (frame) per drive: "
+        + ", ".join("none" if d["first_fix_frame"] is None else str(d["first_fix_frame"])
+                    for d in per_drive)  # fmt: skip
+        + "; longest stretch without an accepted fix after it (frames) per drive: "
         + ", ".join(str(max(d["lost_runs_frames"], default=0)) for d in per_drive),
         f"figures: {', '.join(fig_paths)}",
     ]
@@ -754,7 +785,7 @@ class _TrackedDrive(NamedTuple):
 
 
 def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options, kappa,
-                  sizes, fused=None, estimates=None):  # fmt: skip
+                  sizes, fused=None, estimates=None, mid_locs=()):  # fmt: skip
     """Each drive of ``by_drive`` tracked in closed loop: yields a :class:`_TrackedDrive`.
     ``fused``: the open-loop :class:`~hiacc_jax.sequence.DriveResult` of these drives from an
     earlier call (the same model and κ; their coarse priors are what the tracker needs), else
@@ -802,7 +833,7 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
         res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
                        progress=not args.quiet,
                        coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc,
-                       coarse_prior_cov=prior_cov)  # fmt: skip
+                       coarse_prior_cov=prior_cov, mid_locs=mid_locs)  # fmt: skip
         yield _TrackedDrive(day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res)
 
 
@@ -836,10 +867,21 @@ def _fmt_scale(v, spec: str) -> str:
     return "(" + ", ".join(format(float(x), spec) for x in a) + ") (lon, lat, heading)"
 
 
+def _first_fix(res) -> int | None:
+    """The first frame with an accepted measurement (None: none was)."""
+    hits = np.flatnonzero(np.asarray(res.accepted, bool))
+    return int(hits[0]) if len(hits) else None
+
+
 def _lost_runs(res) -> list[int]:
-    """Lengths (frames) of the stretches without an accepted measurement."""
+    """Lengths (frames) of the stretches without an accepted measurement after the first one
+    (the acquisition before it, e.g. with ``--no-full-model-tracking`` while no model's
+    ranges fit the region, is :func:`_first_fix`'s, not a lost track); [] with none at all."""
+    first = _first_fix(res)
+    if first is None:
+        return []
     runs, n = [], 0
-    for a in res.accepted:
+    for a in res.accepted[first:]:
         if a:
             if n:
                 runs.append(n)

@@ -375,6 +375,53 @@ def test_a_second_model_takes_the_tracking_frames(plane_drive):
         tr.TrackerConfig(track_fit_fraction=1.5)
 
 
+def test_a_mid_range_model_takes_the_frames_the_tracking_model_cannot(plane_drive):
+    """The cascade: full ±20 m, mid ±5 m, tracking model with a ±0.1° heading range that no
+    3σ region fits: every tracking frame runs the mid-range model, clipped to its ±5 m, with
+    its own κ; the ranges must nest."""
+    from hiacc_jax.config import LMConfig
+    from hiacc_jax.inference import Localizer
+
+    def raw(m, deg):
+        return Localizer.raw_rgb(
+            LMConfig(shift_range_lon_m=m, shift_range_lat_m=m, rotation_range_deg=deg))
+
+    tiny, mid = raw(2.5, 0.1), raw(5.0, 5.0)
+    res, dist, _ = _run(plane_drive, track_loc=tiny, mid_locs=[mid],
+                        cfg=dataclasses.replace(CFG, mid_kappa=(1.0,)))  # fmt: skip
+    np.testing.assert_array_equal(res.ranges[:2], [[20.0, 20.0, 10.0]] * 2)  # dense, lost
+    np.testing.assert_array_equal(res.mid_model[:2], -1)
+    np.testing.assert_array_equal(res.mid_model[2:], 0)
+    assert not res.on_track_model.any() and res.accepted[2:].all()
+    assert np.all(res.ranges[2:, :2] <= 5.0) and np.all(res.ranges[2:, 2] <= 5.0)
+    assert dist[1:].max() <= 0.3
+    # its κ scales its fixes' covariance: frame 2 is the first mid-range fix, from the same
+    # prediction in both runs
+    res4, _, _ = _run(plane_drive, track_loc=tiny, mid_locs=[mid],
+                      cfg=dataclasses.replace(CFG, mid_kappa=(4.0,)))  # fmt: skip
+    np.testing.assert_allclose(res4.R[2], 4.0 * res.R[2], rtol=1e-9)
+    np.testing.assert_allclose(res4.R[1], res.R[1], rtol=1e-12)  # the full model's: its κ
+    # a tracking model that fits takes over from the mid-range one
+    res, _, _ = _run(plane_drive, track_loc=raw(2.5, 5.0), mid_locs=[mid])
+    assert res.on_track_model[2:].all() and (res.mid_model == -1).all()
+    # the ranges must nest, the κ count match, the tracking model exist
+    with pytest.raises(ValueError, match=r"mid_locs\[0\]'s trained ranges .* exceed loc's"):
+        _run(plane_drive, track_loc=tiny, mid_locs=[raw(30.0, 5.0)])
+    with pytest.raises(ValueError, match=r"track_loc's trained ranges .* exceed mid_locs\[0\]"):
+        _run(plane_drive, track_loc=raw(5.0, 5.0), mid_locs=[raw(2.5, 5.0)])
+    with pytest.raises(ValueError, match="need a track_loc"):
+        _run(plane_drive, mid_locs=[mid])
+    with pytest.raises(ValueError, match="2 TrackerConfig.mid_kappa for 1 mid_locs"):
+        _run(plane_drive, track_loc=tiny, mid_locs=[mid],
+             cfg=dataclasses.replace(CFG, mid_kappa=(1.0, 2.0)))  # fmt: skip
+    with pytest.raises(ValueError, match=r"mid_kappa\[0\] must be > 0"):
+        tr.TrackerConfig(mid_kappa=(0.0,))
+    with pytest.raises(ValueError, match="mid_kappa must be a sequence"):
+        tr.TrackerConfig(mid_kappa=2.0)
+    assert tr.TrackerConfig(mid_kappa=(np.array([1, 2, 3]), 2.0)).mid_kappa == ((1.0, 2.0, 3.0),
+                                                                                2.0)  # fmt: skip
+
+
 def _noisy_priors(truth, half_m, half_deg, seed):
     """Coarse priors: the truth plus an error uniform within ±half_m along each of the truth's
     own (forward, left) axes and ±half_deg in heading (the benchmark's tile priors)."""
@@ -709,6 +756,10 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.load_track_model(tmp_path / "missing", sizes, "m")
     with pytest.raises(SystemExit, match="--track-run-dir is for --closed-loop"):
         exp.run(["--raw-rgb", "--track-run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--mid-run-dir is for a --track-run-dir model"):
+        exp.run(["--raw-rgb", "--closed-loop", "--mid-run-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--mid-run-dir .*: satellite side / ground size"):
+        exp.load_track_model(tmp_path, sizes, "m", "--mid-run-dir", "mid-range model 0")
     with pytest.raises(SystemExit, match="--no-full-model-tracking is for a --track-run-dir"):
         exp.run(["--raw-rgb", "--closed-loop", "--no-full-model-tracking"])
     with pytest.raises(SystemExit, match="--track-covariance-scale is for a --track-run-dir"):
@@ -838,9 +889,15 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
             "--split", "test2", "--calibrate-on", str(root / "test1_files.txt"),
             "--closed-loop", "--fuse-coarse-prior", "--calibrate-closed-loop",
             "--closed-loop-kappa", "--coverage-passes", "1", "--warmup", "2",
+            "--mid-run-dir", str(run),
             "--batch-size", "3", "--out", str(out), "--quiet"]  # fmt: skip
     r = exp.run(argv)
     rec = json.loads((out / "tracking_results.json").read_text())
+    # the mid-range model (here the same run: the tracking model, of the same ranges, fits
+    # first) has its own κ·τ, calibrated at its region, and its frames on record
+    (mk,) = rec["tracker"]["mid_kappa"]
+    assert math.isfinite(mk) and mk > 0 and "mid-range model 0" in rec["correlation_time"]
+    assert rec["per_drive"][0]["mid_model"] == [-1] * 30
     assert len(r["per_drive"]) == 1 and len(rec["per_drive"][0]["closed_loop"]) == 30
     # one coverage pass: the coverage it saw on the calibration drive and its scale
     (cs,) = rec["coverage_scales"]
@@ -854,6 +911,18 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     assert all(math.isfinite(v) and v > 0 for v in tk)
     report = (out / "tracking_report.txt").read_text()
     assert "(lon, lat, heading)" in report and "closed-loop tracking" in report
+
+
+def test_lost_runs_start_at_the_first_fix():
+    from types import SimpleNamespace
+
+    from experiments import sequence as exp
+
+    acc = np.array([0, 0, 0, 1, 1, 0, 0, 1, 0], bool)  # acquisition 3 frames, then 2 and 1 missed
+    res = SimpleNamespace(accepted=acc)
+    assert exp._first_fix(res) == 3 and exp._lost_runs(res) == [2, 1]
+    res = SimpleNamespace(accepted=np.zeros(5, bool))
+    assert exp._first_fix(res) is None and exp._lost_runs(res) == []
 
 
 def test_offset_response_measures_how_far_the_fixes_follow_the_truth():

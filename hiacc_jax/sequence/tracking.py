@@ -40,7 +40,9 @@ the priors' independent errors average down while the fixes narrow the region. W
 small-range model (``track_loc``) the tracking frames run on it only while the region fits
 ``track_fit_fraction`` of its ranges, on the full model before; its fixes get their own κ
 (``track_kappa``), which in closed loop must account for their frame-to-frame correlation
-(:func:`track_fix_correlation_time`).
+(:func:`track_fix_correlation_time`). Between the two, a cascade of mid-range models
+(``mid_locs``, e.g. ±5 m between a ±20 m first model and a ±2.5 m tracking model) takes the
+frames whose region fits one of them but not the tracking model: the smallest that fits.
 
 numpy only (the localizer is called through its public API). World poses are ``(E, N, ψ)``
 arrays (:mod:`hiacc_jax.sequence.kalman`); tile-frame poses :class:`~hiacc_jax.pose.Pose`,
@@ -168,6 +170,8 @@ class TrackerConfig:
         region fits; flagged ``"no_model_fits"``, not a miss). The full model's fixes in small
         regions can be worse than none (measured: the ±20 m demo model's lateral fixes 5–10 m
         off for 7 s of a drive's acquisition, where the priors alone converge).
+      mid_kappa: κ of each mid-range model of :func:`track`'s ``mid_locs`` (same order; each a
+        float or three per DoF, as ``track_kappa``); None: ``kappa`` for all of them.
     """
 
     n_sigma: float = 3.0
@@ -188,6 +192,7 @@ class TrackerConfig:
     track_bias_sigma: tuple[float, float, float] | None = None
     track_bias_frames: tuple[float, float, float] | None = None
     full_model_tracking: bool = True
+    mid_kappa: tuple[float | tuple[float, float, float], ...] | None = None
 
     def __post_init__(self):
         if not isinstance(self.full_model_tracking, bool):
@@ -214,14 +219,14 @@ class TrackerConfig:
                 f"TrackerConfig.track_fit_fraction must be in (0, 1], got {self.track_fit_fraction}"
             )
         if self.track_kappa is not None:
-            tk = np.asarray(self.track_kappa, np.float64)
-            if tk.shape not in ((), (3,)) or not (np.all(np.isfinite(tk)) and np.all(tk > 0)):
-                raise ValueError(
-                    "TrackerConfig.track_kappa must be > 0, three values > 0 (lon, lat, "
-                    f"heading) or None, got {self.track_kappa!r}"
-                )
-            if tk.shape == (3,):  # hashable and JSON-friendly
-                object.__setattr__(self, "track_kappa", tuple(float(v) for v in tk))
+            object.__setattr__(self, "track_kappa", _checked_kappa(self.track_kappa,
+                                                                   "track_kappa"))  # fmt: skip
+        if self.mid_kappa is not None:
+            if isinstance(self.mid_kappa, (str, bytes)) or not hasattr(self.mid_kappa, "__len__"):
+                raise ValueError(f"TrackerConfig.mid_kappa must be a sequence of κ (one per "
+                                 f"mid-range model) or None, got {self.mid_kappa!r}")  # fmt: skip
+            object.__setattr__(self, "mid_kappa", tuple(
+                _checked_kappa(v, f"mid_kappa[{i}]") for i, v in enumerate(self.mid_kappa)))
         if self.track_response is not None:
             a = np.asarray(self.track_response, np.float64)
             if a.shape != (3,) or not (np.all(np.isfinite(a)) and np.all(a > 0)):
@@ -258,6 +263,18 @@ class TrackerConfig:
             v = tuple(getattr(self, name))
             if not v or any(not (math.isfinite(x) and x > 0) for x in v) or list(v) != sorted(v):
                 raise ValueError(f"TrackerConfig.{name} must be increasing and > 0, got {v}")
+
+
+def _checked_kappa(value, name: str):
+    """A κ of :class:`TrackerConfig`: a float > 0, or three > 0 (lon, lat, heading) as a tuple
+    (hashable and JSON-friendly); a ValueError naming the field otherwise."""
+    tk = np.asarray(value, np.float64)
+    if tk.shape not in ((), (3,)) or not (np.all(np.isfinite(tk)) and np.all(tk > 0)):
+        raise ValueError(
+            f"TrackerConfig.{name} must be > 0, three values > 0 (lon, lat, heading) or None, "
+            f"got {value!r}"
+        )
+    return tuple(float(v) for v in tk) if tk.shape == (3,) else value
 
 
 def covariance_in_tile_frame(P_world, heading_rad: float) -> np.ndarray:
@@ -404,8 +421,10 @@ class TrackResult:
     flags: why a measurement was skipped ("gated" for a gate rejection); prior_fused: the
     frame's coarse prior updated the filter (``coarse_prior_cov``); reacquired: a lost track
     resumed tracking from the fused state (no dense fix); on_track_model: the frame ran on the
-    tracking model (``track_loc``, its region fitting); bias (F, 3): the filtered fix bias
-    (lon m, lat m, heading deg; NaN without ``TrackerConfig.track_bias_sigma``).
+    tracking model (``track_loc``, its region fitting); mid_model (F,) int: the index into
+    ``mid_locs`` of the mid-range model the frame ran on, −1 where none did; bias (F, 3): the
+    filtered fix bias (lon m, lat m, heading deg; NaN without
+    ``TrackerConfig.track_bias_sigma``).
     """
 
     x: np.ndarray
@@ -425,6 +444,7 @@ class TrackResult:
     reacquired: np.ndarray | None = None
     on_track_model: np.ndarray | None = None
     bias: np.ndarray | None = None
+    mid_model: np.ndarray | None = None
 
 
 def _odometry_step(odo: kf.Odometry, k: int):
@@ -509,6 +529,23 @@ class _TrackFilter:
         self.S[3:, :3] = 0.0
 
 
+def check_cascade(loc, mid_locs: Sequence, track_loc) -> None:
+    """The cascade of :func:`track`: the models' trained ranges (``LMConfig``) must nest, the
+    tracking model's ≤ each mid-range model's (listed from the smallest up) ≤ the full model's,
+    per DoF; a ValueError naming the pair otherwise (a model that could never take a frame, or
+    one tried before a smaller one). Without mid-range models nothing is asked of the pair."""
+    if not mid_locs:
+        return
+    chain = [("track_loc", track_loc)] + [(f"mid_locs[{i}]", m) for i, m in enumerate(mid_locs)]
+    chain = [(n, PoseScale.of(m.config.lm)) for n, m in [*chain, ("loc", loc)]]
+    for (na, a), (nb, b) in zip(chain[:-1], chain[1:], strict=True):
+        if not (a.lon_m <= b.lon_m and a.lat_m <= b.lat_m and a.heading_deg <= b.heading_deg):
+            raise ValueError(
+                f"track: {na}'s trained ranges {a} exceed {nb}'s {b}; mid_locs go from the "
+                "smallest ranges up, between track_loc's and loc's"
+            )
+
+
 def dense_search_options(loc, options):
     """``options`` (:class:`~hiacc_jax.inference.InferenceOptions`) turned into a dense search
     over ``loc``'s whole region from one start (the search replaces the starts), without early
@@ -537,6 +574,7 @@ def track(
     coarse_prior: Callable[[int], np.ndarray] | None = None,
     track_loc=None,
     coarse_prior_cov: Callable[[int], np.ndarray] | None = None,
+    mid_locs: Sequence = (),
 ) -> TrackResult:
     """Track a drive of F frames in closed loop (module docstring).
 
@@ -574,6 +612,15 @@ def track(
         ``loc`` until its region fits ``track_loc``: the priors' independent errors average down
         over the frames while the fixes narrow it. None: the coarse priors only centre a lost
         track's dense search.
+      mid_locs: a cascade of mid-range localizers between ``loc`` and ``track_loc`` (needs
+        ``track_loc``), listed from the smallest trained ranges up, each at least
+        ``track_loc``'s and at most ``loc``'s: a tracking frame whose region does not fit
+        ``track_loc`` runs the first of them whose ranges it fits (the same
+        ``track_fit_fraction``; the region clipped to that model's ranges; κ
+        ``cfg.mid_kappa[i]``), and only when none fits the full model (or none, with
+        ``cfg.full_model_tracking=False``). A ±20 m model's fixes in a 5–10 m region can be
+        worse than none, while the ±2.5 m model takes over only once σ ≤ 1.25 m (``n_sigma``
+        2): the acquisition in between is what a ±5 m model is for.
     """
     from hiacc_jax import inference as inf
 
@@ -587,10 +634,20 @@ def track(
     prior_kcfg = dataclasses.replace(kcfg, gate_chi2=None)
     dense_options = dense_search_options(loc, options)
     trained = PoseScale.of(loc.config.lm)
+    mid_locs = tuple(mid_locs)
+    if mid_locs and track_loc is None:
+        raise ValueError("track: mid_locs need a track_loc (they sit between it and loc)")
     track_loc = loc if track_loc is None else track_loc
     trained_track = PoseScale.of(track_loc.config.lm)
-    # the tracking frames' region -> track_loc with it (the dense search always runs ``loc``)
-    cache: dict[tuple[PoseScale, bool], object] = {(trained_track, True): track_loc}
+    trained_mid = [PoseScale.of(m.config.lm) for m in mid_locs]
+    check_cascade(loc, mid_locs, track_loc)
+    if cfg.mid_kappa is not None and len(cfg.mid_kappa) != len(mid_locs):
+        raise ValueError(f"track: {len(cfg.mid_kappa)} TrackerConfig.mid_kappa for "
+                         f"{len(mid_locs)} mid_locs")  # fmt: skip
+    # (region, model key) -> that model with the region (the dense search always runs ``loc``);
+    # key "track", "full" or the mid model's index
+    cache: dict[tuple[PoseScale, object], object] = {(trained_track, "track"): track_loc}
+    cache.update({(t, i): m for i, (t, m) in enumerate(zip(trained_mid, mid_locs, strict=True))})
     F_ = len(odometry)
     out = TrackResult(
         x=np.zeros((F_, 3)),
@@ -610,6 +667,7 @@ def track(
         reacquired=np.zeros(F_, bool),
         on_track_model=np.zeros(F_, bool),
         bias=np.full((F_, 3), np.nan),
+        mid_model=np.full(F_, -1, np.int64),
     )
     filt = _TrackFilter(x0, P0, cfg)
     lost, missed = True, 0
@@ -653,19 +711,28 @@ def track(
         if lost:
             ranges, mode, opts, model = trained, "dense", dense_options, loc
         else:
-            # the tracking model while the region fits it, else the full model
+            # the tracking model while the region fits it, else the smallest mid-range model
+            # that it fits, else the full model
             small = track_loc is loc or _fits(P, x[2], trained_track, cfg, cfg.track_fit_fraction)
-            if not (small or cfg.full_model_tracking):  # no fix until the region fits
+            key, base, base_ranges = ("track", track_loc, trained_track) if small else (
+                "full", loc, trained)  # fmt: skip
+            if not small:
+                for i, t in enumerate(trained_mid):
+                    if _fits(P, x[2], t, cfg, cfg.track_fit_fraction):
+                        key, base, base_ranges = i, mid_locs[i], t
+                        break
+            if key == "full" and not cfg.full_model_tracking:  # no fix until a region fits
                 out.flags[k].append("no_model_fits")
                 out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
                 lost = is_lost(missed, P, cfg)
                 continue
-            base, base_ranges = (track_loc, trained_track) if small else (loc, trained)
             ranges, mode, opts = search_ranges(P, x[2], base_ranges, cfg), "track", options
-            if (ranges, small) not in cache:
-                cache[(ranges, small)] = localizer_with_ranges(base, ranges)
-            model = cache[(ranges, small)]
+            if (ranges, key) not in cache:
+                cache[(ranges, key)] = localizer_with_ranges(base, ranges)
+            model = cache[(ranges, key)]
             out.on_track_model[k] = small
+            if not isinstance(key, str):
+                out.mid_model[k] = key
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
         r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
@@ -682,6 +749,8 @@ def track(
                 if cfg.track_response is not None:  # the model's partial response undone
                     a = np.asarray(cfg.track_response)
                     est, cov = est / a, np.asarray(cov, np.float64) / np.outer(a, a)
+            elif out.mid_model[k] >= 0 and cfg.mid_kappa is not None:
+                kappa = cfg.mid_kappa[out.mid_model[k]]
             z, R = kf.estimate_to_world(
                 centre, Pose.from_array(est), scale_covariance(cov, kappa)
             )
