@@ -629,7 +629,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
               "closed-loop tracking": []}  # fmt: skip
     prior_cfg = dataclasses.replace(kcfg, gate_chi2=None, reinit_after=None)
     ranges = _prior_ranges(loc)
-    per_drive, fig_paths, cover = [], [], []
+    per_drive, fig_paths, cover, cover_pos = [], [], [], []
     out.mkdir(parents=True, exist_ok=True)
     for (day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
             _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options,
@@ -648,6 +648,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         errors["open-loop fusion"].append(e_ol)
         errors["closed-loop tracking"].append(e_cl)
         cover.append(tr.coverage_95(res.x, res.P, truth, args.warmup))
+        cover_pos.append(tr.coverage_95(res.x, res.P, truth, args.warmup, position_only=True))
         sig = tr.filter_sigmas(res.P, truth)
         t_rel = t_s - t_s[0]
         fig_paths.append(str(figures.plot_track_errors(
@@ -690,7 +691,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "errors": {n: sq.errors_record(e) for n, e in
                        (("closed_loop", e_cl), ("open_loop", e_ol), ("dead_reckoning", e_dr),
                         ("priors_and_odometry", e_po))},
-            "coverage_95": cover[-1], "lost_runs_frames": lost_runs,
+            "coverage_95": cover[-1], "coverage_95_position": cover_pos[-1],
+            "lost_runs_frames": lost_runs,
             "first_fix_frame": _first_fix(res), "mid_model": res.mid_model.tolist(),
         })  # fmt: skip
     rows = tr.error_rows(errors, args.warmup)
@@ -707,7 +709,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         f"{'on' if args.odometry_noise else 'as read'}; coarse priors "
         f"{'fused' if args.fuse_coarse_prior else 'centre the lost-track search only'}",
         tr.format_error_rows(rows, args.warmup),
-        "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover),
+        "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover)
+        + "; position only (95 % ellipse): " + ", ".join(f"{c:.2f}" for c in cover_pos),
         "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
         + "; first accepted fix (frame) per drive: "
         + ", ".join("none" if d["first_fix_frame"] is None else str(d["first_fix_frame"])
@@ -718,6 +721,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     ]
     record = {
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
+        "coverage_95_position": cover_pos,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
         "kappa_open_loop": kappa, "correlation_time": tau, "coverage_scales": coverage_scales,
         "fix_response": response, "fix_bias": fix_bias,

@@ -595,6 +595,15 @@ def test_coverage_scale_is_the_factor_that_makes_the_filter_consistent():
     scaled = dataclasses.replace(res, P=res.P * 4.0)
     assert tr.coverage_95(x, scaled.P, truth) == pytest.approx(0.95, abs=0.01)
     assert tr.coverage_scale([(scaled, truth)]) == pytest.approx(1.0, rel=0.08)
+    # the position ellipse (χ²₂): the 2-D marginal, blind to the heading error
+    u2 = 5.991464547107979 / 4.0  # χ²₂'s cdf: 1 − e^(−u/2)
+    assert tr.coverage_95(x, res.P, truth, position_only=True) == pytest.approx(
+        1 - math.exp(-u2 / 2), abs=0.025)
+    off_heading = x.copy()
+    off_heading[:, 2] += 1.0  # 100 σ off in heading only
+    assert tr.coverage_95(off_heading, scaled.P, truth) < 0.01
+    assert tr.coverage_95(off_heading, scaled.P, truth, position_only=True) == pytest.approx(
+        0.95, abs=0.01)
     # the warm-up is left out: wild first frames do not count
     wild = x.copy()
     wild[:100] += 50.0
@@ -847,6 +856,10 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     # every frame's search centre and the tracker's settings are on record
     assert len(rec["per_drive"][0]["search_centre"]) == 6
     assert rec["tracker"]["confirm_fixes"] == 2
+    # the 3-DoF ellipsoid's and the position ellipse's coverage, per drive and in the report
+    assert len(rec["coverage_95_position"]) == 1 and 0.0 <= rec["coverage_95_position"][0] <= 1.0
+    assert rec["per_drive"][0]["coverage_95_position"] == rec["coverage_95_position"][0]
+    assert "position only (95 % ellipse)" in (out / "tracking_report.txt").read_text()
     assert "closed-loop tracking" in (out / "tracking_report.txt").read_text()
     assert len(r["figures"]) == 2
     for f in r["figures"]:

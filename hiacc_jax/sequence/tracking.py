@@ -1087,23 +1087,26 @@ def filter_sigmas(P_world, truth_world) -> dict:
     return {"lon_m": sd[:, 0], "lat_m": sd[:, 1], "heading_deg": sd[:, 2]}
 
 
-def filter_nees(x, P, truth) -> np.ndarray:
+def filter_nees(x, P, truth, position_only: bool = False) -> np.ndarray:
     """(F,) squared Mahalanobis distances of the filter's 3-DoF errors ``x − truth`` (heading
     wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared
-    (:func:`hiacc_jax.inference.uncertainty.mahalanobis_sq`)."""
+    (:func:`hiacc_jax.inference.uncertainty.mahalanobis_sq`). ``position_only``: of the
+    position error (E, N) under ``P``'s position block (its 2-D marginal)."""
     from hiacc_jax.inference.uncertainty import mahalanobis_sq
 
     e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
     e[:, 2] = kf.wrap_angle(e[:, 2])
-    return mahalanobis_sq(e, P)
+    return mahalanobis_sq(e, P, (True, True, not position_only))
 
 
-def coverage_95(x, P, truth, warmup: int = 0) -> float:
+def coverage_95(x, P, truth, warmup: int = 0, position_only: bool = False) -> float:
     """Fraction of frames (after ``warmup``) whose 3-DoF error lies in the filter's 95 %
-    ellipsoid (χ²₃ 95 % = 7.815)."""
+    ellipsoid (χ²₃ 95 % = 7.815); ``position_only``: whose position error lies in its 95 %
+    position ellipse (the 2-D marginal, χ²₂ 95 % = 5.991)."""
     from hiacc_jax.inference.uncertainty import CHI2_95
 
-    return float(np.mean(filter_nees(x, P, truth)[warmup:] <= CHI2_95[3]))
+    d2 = filter_nees(x, P, truth, position_only)[warmup:]
+    return float(np.mean(d2 <= CHI2_95[2 if position_only else 3]))
 
 
 def coverage_scale(tracked, warmup: int = 0) -> float:
