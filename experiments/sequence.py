@@ -709,6 +709,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         f"{'on' if args.odometry_noise else 'as read'}; coarse priors "
         f"{'fused' if args.fuse_coarse_prior else 'centre the lost-track search only'}",
         tr.format_error_rows(rows, args.warmup),
+        _per_drive_lines(per_drive, errors, args.warmup),
         "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover)
         + "; position only (95 % ellipse): " + ", ".join(f"{c:.2f}" for c in cover_pos),
         "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
@@ -869,6 +870,29 @@ def _fmt_scale(v, spec: str) -> str:
     if a.ndim == 0:
         return format(float(a), spec)
     return "(" + ", ".join(format(float(x), spec) for x in a) + ") (lon, lat, heading)"
+
+
+def _per_drive_lines(per_drive: list, errors: dict, warmup: int) -> str:
+    """The closed loop's and the no-fix baseline's rows per drive (the targets are per drive),
+    with its coverages, first accepted fix and longest stretch without one after it."""
+    from hiacc_jax.sequence import tracking as tr
+
+    lines = ["per drive (medians / p95 after the warm-up; cover: 3-DoF ellipsoid / position "
+             "ellipse; first fix; longest stretch without a fix after it):"]  # fmt: skip
+    for j, d in enumerate(per_drive):
+        for name in ("closed-loop tracking", "coarse priors + odometry"):
+            r = tr.error_rows({name: [errors[name][j]]}, warmup)[name]
+            line = (f"  {d['drive']:>22s} {name:24s} lat {r['median_lat_m']:5.2f} / "
+                    f"{r['p95_lat_m']:5.2f}  lon {r['median_lon_m']:5.2f} / {r['p95_lon_m']:5.2f}"
+                    f"  hd {r['median_heading_deg']:5.2f} / {r['p95_heading_deg']:5.2f}  "
+                    f"<=1 m {r['within_1m']:.2f}")  # fmt: skip
+            if name == "closed-loop tracking":
+                first = d["first_fix_frame"]
+                line += (f"  cover {d['coverage_95']:.2f} / {d['coverage_95_position']:.2f}  "
+                         f"first fix {'none' if first is None else first}  longest "
+                         f"{max(d['lost_runs_frames'], default=0)}")  # fmt: skip
+            lines.append(line)
+    return "\n".join(lines)
 
 
 def _first_fix(res) -> int | None:

@@ -859,7 +859,12 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     # the 3-DoF ellipsoid's and the position ellipse's coverage, per drive and in the report
     assert len(rec["coverage_95_position"]) == 1 and 0.0 <= rec["coverage_95_position"][0] <= 1.0
     assert rec["per_drive"][0]["coverage_95_position"] == rec["coverage_95_position"][0]
-    assert "position only (95 % ellipse)" in (out / "tracking_report.txt").read_text()
+    report = (out / "tracking_report.txt").read_text()
+    assert "position only (95 % ellipse)" in report
+    # one closed-loop row and one no-fix row per drive, with its first fix
+    drive = rec["per_drive"][0]["drive"]
+    rows_d = [ln for ln in report.splitlines() if ln.strip().startswith(drive)]
+    assert len(rows_d) == 2 and "first fix" in rows_d[0] and "coarse priors" in rows_d[1]
     assert "closed-loop tracking" in (out / "tracking_report.txt").read_text()
     assert len(r["figures"]) == 2
     for f in r["figures"]:
