@@ -3,7 +3,9 @@
 One query = one satellite image (512x512) and one ground image (256x1024), batch 1, both
 branches in one jitted call. Reports, per (variant, layout): the median and spread of
 `--runs` timed calls after one warm-up (plus each branch alone), the FLOPs (analytic, dense
-3x3 taps, and XLA's own count), the achieved GFLOP/s and its fraction of `--peak-gflops`, the
+3x3 taps, and XLA's own count), the achieved GFLOP/s and its fraction of the peaks printed
+first (the CPU's nominal peak from /proc/cpuinfo or `--peak-gflops`, and the best square float32
+XLA matrix product measured in the same run, `--matmul-sides`), the
 throughput at the `--batches` sizes, the compiled memory footprint and the process's peak RSS.
 Optionally (`--torch-baseline`) the same network in PyTorch on the same machine.
 
@@ -33,9 +35,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from common import cpu_nominal_peak, measured_matmul_gflops  # noqa: E402
 
-from hiacc_jax.config import UNetConfig
-from hiacc_jax.models.unet import FeatureExtractor, count_conv_flops, init_feature_extractor
+from hiacc_jax.config import UNetConfig  # noqa: E402
+from hiacc_jax.models.unet import (  # noqa: E402
+    FeatureExtractor,
+    count_conv_flops,
+    init_feature_extractor,
+)
 
 
 def _hw(text: str) -> tuple[int, int]:
@@ -109,8 +116,9 @@ def _cost(compiled) -> dict:
 
 
 def bench_config(
-    cfg: UNetConfig, sat_hw, grd_hw, runs: int, batches: list[int], peak_gflops: float
+    cfg: UNetConfig, sat_hw, grd_hw, runs: int, batches: list[int], peaks: dict[str, float]
 ) -> dict:
+    """One (variant, layout) row; ``peaks``: name -> GFLOP/s, the first the primary peak."""
     model = FeatureExtractor(cfg)
     variables = init_feature_extractor(cfg, jax.random.key(0))
 
@@ -149,7 +157,8 @@ def bench_config(
     res["both_branches"] = _summary(_time(compiled, variables, sat, grd, runs=runs))
     med = res["both_branches"]["median_s"]
     res["achieved_gflops"] = flops / med / 1e9
-    res["fraction_of_peak"] = res["achieved_gflops"] / peak_gflops
+    res["fraction_of"] = {name: res["achieved_gflops"] / value for name, value in peaks.items()}
+    res["fraction_of_peak"] = next(iter(res["fraction_of"].values()))
     res["sat_branch"] = _summary(_time(jax.jit(sat_only), variables, sat, runs=runs))
     res["grd_branch"] = _summary(_time(jax.jit(grd_only), variables, grd, runs=runs))
     res["throughput"] = {}
@@ -221,6 +230,43 @@ def torch_baseline(sat_hw, grd_hw, runs: int) -> dict:
     return {"torch": torch.__version__, "threads": threads, **_summary((wall, cpu))}
 
 
+def peaks_to_compare(given: float | None, matmul_sides: str, info: dict):
+    """``({name: GFLOP/s}, words)``: the given or the CPU's nominal peak, then the measured
+    matrix-product rate; both recorded in ``info`` (``peak_nominal``, ``peak_matmul``)."""
+    peaks, words = {}, []
+    if given is not None:
+        if not given > 0:
+            raise SystemExit(f"--peak-gflops must be positive, got {given}")
+        peaks[f"{given:g} (given)"] = given
+        info["peak_nominal"] = {"gflops": given, "given": True}
+        words.append(f"given {given:g} GFLOP/s")
+    elif jax.default_backend() == "cpu":
+        nominal = cpu_nominal_peak()
+        info["peak_nominal"] = nominal
+        if nominal is None:
+            words.append("no nominal peak (/proc/cpuinfo lacks the clock or the flags)")
+        else:
+            peaks[f"{nominal['gflops']:g} (nominal)"] = nominal["gflops"]
+            words.append(
+                f"nominal {nominal['gflops']:g} GFLOP/s = {nominal['cores']:g} cores x "
+                f"{nominal['mhz']:.0f} MHz x {nominal['flops_per_cycle']} float32 FLOP/cycle "
+                f"({nominal['isa']}, two FMA pipes assumed; the clock is the listed one, a "
+                "boosting CPU peaks higher)"
+            )
+    sides = [int(v) for v in matmul_sides.split(",") if v.strip()]
+    if sides:
+        mm = measured_matmul_gflops(sides)
+        info["peak_matmul"] = mm
+        peaks[f"{mm['gflops']:g} (matmul)"] = mm["gflops"]
+        words.append(
+            f"measured {mm['gflops']:g} GFLOP/s (best square float32 XLA matmul of sides "
+            f"{', '.join(mm['per_side'])}: {', '.join(map(str, mm['per_side'].values()))})"
+        )
+    if not peaks:
+        raise SystemExit("no peak to compare with: give --peak-gflops or --matmul-sides")
+    return peaks, "; ".join(words)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sat", type=_hw, default=(512, 512), help="satellite HxW (default 512)")
@@ -233,8 +279,13 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--peak-gflops",
         type=float,
-        default=128.0,
-        help="nominal peak for the fraction (issue 4: 128 for the 2-core CPU)",
+        help="the peak to compare with (default: the CPU's nominal peak from /proc/cpuinfo, "
+        "cores x clock x FLOPs per cycle; on other backends none)",
+    )
+    ap.add_argument(
+        "--matmul-sides",
+        default="2048,4096",
+        help="square float32 XLA matrix products timed as the attainable peak ('' for none)",
     )
     ap.add_argument("--torch-baseline", action="store_true")
     ap.add_argument("--json", type=Path, help="write all results here")
@@ -252,13 +303,15 @@ def main(argv=None) -> dict:
         "sat_hw": args.sat,
         "grd_hw": args.grd,
     }
+    peaks, peak_words = peaks_to_compare(args.peak_gflops, args.matmul_sides, info)
     print(json.dumps(info), flush=True)
+    print(f"peaks: {peak_words}", flush=True)
     results = {"info": info, "rows": []}
     for variant in args.variants.split(","):
         for layout in args.layouts.split(","):
             kw = {"variant": variant.strip(), "layout": layout.strip()}
             cfg = UNetConfig.compact(args.compact, **kw) if args.compact else UNetConfig(**kw)
-            row = bench_config(cfg, args.sat, args.grd, args.runs, batches, args.peak_gflops)
+            row = bench_config(cfg, args.sat, args.grd, args.runs, batches, peaks)
             results["rows"].append(row)
             b = row["both_branches"]
             thr = ", ".join(
@@ -272,7 +325,8 @@ def main(argv=None) -> dict:
                 f"(sat {row['sat_branch']['median_s']:.3f}, "
                 f"grd {row['grd_branch']['median_s']:.3f}); {row['analytic_flops'] / 1e9:.1f} "
                 f"GFLOP -> {row['achieved_gflops']:.1f} GFLOP/s = "
-                f"{100 * row['fraction_of_peak']:.0f}% of {args.peak_gflops:g}; {thr}; "
+                + ", ".join(f"{100 * v:.0f}% of {k}" for k, v in row["fraction_of"].items())
+                + f"; {thr}; "
                 f"XLA temp {temp:.0f} MiB; compile {row['compile_s']:.1f} s",
                 flush=True,
             )

@@ -114,3 +114,83 @@ def peak_memory_gib() -> dict:
     if stats and "peak_bytes_in_use" in stats:
         out["device_peak_GiB"] = round(stats["peak_bytes_in_use"] / 1024**3, 2)
     return out
+
+
+#: float32 FLOPs per cycle per core of the widest fused multiply-add the CPU's flags advertise,
+#: assuming two FMA pipes of that width (AVX2 + FMA: Intel since Haswell, AMD since Zen 2; AVX-512:
+#: Intel Xeon with two 512-bit FMA units, AMD Zen 5). A CPU with one 512-bit pipe, or Zen 4's
+#: double-pumped 256-bit pipes, reaches half the AVX-512 figure: the nominal peak is an upper bound.
+FLOPS_PER_CYCLE = (("avx512f", 64), ("fma", 32), ("avx", 16), ("sse2", 8))
+
+
+def cpu_nominal_peak(cpuinfo: str | None = None, cpus: int | None = None) -> dict | None:
+    """The CPU's nominal float32 peak from ``/proc/cpuinfo`` (or ``cpuinfo``, its text):
+    ``cores × clock × FLOPs per cycle`` (:data:`FLOPS_PER_CYCLE`), or None where the file, the
+    clock or the flags are missing (not Linux, or an unknown layout).
+
+    ``cpus`` is the number of logical CPUs this process may use (default: its affinity); with
+    SMT (``siblings`` > ``cpu cores``) two logical CPUs share one core's pipes, so the count is
+    scaled by ``cpu cores / siblings``. The clock is the largest ``cpu MHz`` listed: in a VM the
+    base clock the hypervisor reports, so a CPU that boosts above it has a higher real peak.
+    """
+    import os
+    from pathlib import Path
+
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None
+    fields: dict[str, list[str]] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(key.strip(), []).append(value.strip())
+    try:
+        mhz = max(float(v) for v in fields["cpu MHz"])
+        flags = set(fields["flags"][0].split())
+    except (KeyError, ValueError, IndexError):
+        return None
+    per_cycle, isa = next(((n, f) for f, n in FLOPS_PER_CYCLE if f in flags), (None, None))
+    if per_cycle is None:
+        return None
+    if cpus is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = float(cpus)
+    try:
+        siblings, per_package = int(fields["siblings"][0]), int(fields["cpu cores"][0])
+        if siblings > per_package > 0:
+            cores = cpus * per_package / siblings
+    except (KeyError, ValueError, IndexError):
+        pass
+    return {
+        "gflops": round(cores * mhz * 1e-3 * per_cycle, 1),
+        "cores": cores,
+        "mhz": mhz,
+        "flops_per_cycle": per_cycle,
+        "isa": isa,
+    }
+
+
+def measured_matmul_gflops(sides=(2048, 4096), runs: int = 3) -> dict:
+    """The best float32 rate of a square XLA matrix product on the default device (GFLOP/s),
+    the attainable peak a dense convolution can be compared with; per side and the best."""
+    import jax
+    import jax.numpy as jnp
+
+    per_side = {}
+    for n in sides:
+        a = jax.random.normal(jax.random.key(n), (n, n), jnp.float32)
+        fn = jax.jit(lambda m: m @ m)
+        jax.block_until_ready(fn(a))
+        best = min(_timed(fn, a) for _ in range(runs))
+        per_side[str(n)] = round(2 * n**3 / best / 1e9, 1)
+    return {"gflops": max(per_side.values()), "per_side": per_side}
+
+
+def _timed(fn, *args) -> float:
+    import jax
+
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t

@@ -71,3 +71,63 @@ def test_scripts_run_at_the_small_scale(tmp_path, script):
     else:
         assert len(res["layers"]) == 2 * 14  # 7 encoder, 4 decoder convolutions, 3 heads
         assert max(layer["dw_rel_diff"] for layer in res["layers"]) < 1e-4
+
+
+_CPUINFO = """processor\t: {i}
+model name\t: Test CPU
+cpu MHz\t\t: {mhz}
+siblings\t: {siblings}
+cpu cores\t: {cores}
+flags\t\t: {flags}
+"""
+
+
+def _cpuinfo(n, mhz="2445.414", siblings=2, cores=2, flags="fpu sse2 avx fma avx2"):
+    return "\n".join(
+        _CPUINFO.format(i=i, mhz=mhz, siblings=siblings, cores=cores, flags=flags) for i in range(n)
+    )
+
+
+def test_cpu_nominal_peak_counts_cores_clock_and_vector_width():
+    import common
+
+    # 2 cores x 2445.414 MHz x 32 float32 FLOP/cycle (AVX2 + FMA, two pipes) = 156.5 GFLOP/s.
+    p = common.cpu_nominal_peak(_cpuinfo(2), cpus=2)
+    want = {"gflops": 156.5, "cores": 2.0, "mhz": 2445.414, "flops_per_cycle": 32, "isa": "fma"}
+    assert p == want
+    # AVX-512: 64 FLOP/cycle; the largest listed clock counts.
+    text = _cpuinfo(1, mhz="3000.0", flags="sse2 avx fma avx512f") + "\n" + _cpuinfo(1, mhz="1500")
+    assert common.cpu_nominal_peak(text, cpus=2)["gflops"] == 2 * 3.0 * 64
+    # SMT: 4 logical CPUs on 2 cores share the pipes.
+    smt = common.cpu_nominal_peak(_cpuinfo(4, siblings=4, cores=2), cpus=4)
+    assert smt["cores"] == 2.0 and smt["gflops"] == 156.5
+    # No clock, or no vector flag it knows: no nominal peak rather than a guess.
+    assert common.cpu_nominal_peak("processor\t: 0\nflags\t: avx2 fma\n", cpus=2) is None
+    assert common.cpu_nominal_peak(_cpuinfo(2, flags="neon asimd"), cpus=2) is None
+
+
+def test_bench_features_reports_fractions_of_the_peaks_it_prints(tmp_path, capsys):
+    import bench_features
+
+    args = ["--sat", "32", "--grd", "16x64", "--compact", "8", "--runs", "1", "--batches", ""]
+    args += ["--variants", "default", "--layouts", "NHWC", "--matmul-sides", "64,128"]
+    res = bench_features.main([*args, "--peak-gflops", "50", "--json", str(tmp_path / "r.json")])
+    out = capsys.readouterr().out
+    assert "peaks: given 50 GFLOP/s; measured" in out
+    (row,) = res["rows"]
+    mm = res["info"]["peak_matmul"]
+    assert sorted(mm["per_side"]) == ["128", "64"] and mm["gflops"] == max(mm["per_side"].values())
+    assert list(row["fraction_of"]) == ["50 (given)", f"{mm['gflops']:g} (matmul)"]
+    assert row["fraction_of_peak"] == pytest.approx(row["achieved_gflops"] / 50)
+    assert row["fraction_of"][f"{mm['gflops']:g} (matmul)"] == pytest.approx(
+        row["achieved_gflops"] / mm["gflops"]
+    )
+    assert f"% of {mm['gflops']:g} (matmul)" in out
+    assert json.loads((tmp_path / "r.json").read_text())["info"]["peak_nominal"]["given"] is True
+    # Without --peak-gflops on a CPU: the nominal peak from /proc/cpuinfo comes first.
+    res = bench_features.main([*args, "--matmul-sides", ""])
+    nominal = res["info"]["peak_nominal"]
+    if nominal is not None:  # Linux with a clock in /proc/cpuinfo
+        assert list(res["rows"][0]["fraction_of"]) == [f"{nominal['gflops']:g} (nominal)"]
+    with pytest.raises(SystemExit, match="must be positive"):
+        bench_features.main([*args, "--peak-gflops", "0"])
