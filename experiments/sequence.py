@@ -194,6 +194,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "within this fraction of its trained ranges (default 1)",
     )
     ap.add_argument(
+        "--border-fraction",
+        type=float,
+        default=None,
+        help="closed loop: a tracking fix at this fraction of its search region (lon or lat) "
+        "or beyond is skipped as 'at_border' (default: no such rule)",
+    )
+    ap.add_argument(
         "--fuse-coarse-prior",
         action="store_true",
         help="closed loop: fuse every frame's coarse prior (the benchmark's tile centre, uniform "
@@ -544,7 +551,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
                                 track_fit_fraction=args.track_fit_fraction,
                                 full_model_tracking=not args.no_full_model_tracking,
-                                mid_kappa=mid_kappa, **levels)  # fmt: skip
+                                mid_kappa=mid_kappa, border_fraction=args.border_fraction,
+                                **levels)  # fmt: skip
         if mid_locs:  # the ranges must nest: refused before any drive is tracked
             tr.check_cascade(loc, mid_locs, track_loc)
     except ValueError as e:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import types
 
 import numpy as np
 import pytest
@@ -228,6 +229,42 @@ def test_a_wrong_measurement_is_gated(plane_drive):
     res, dist, _ = _run(plane_drive, shift)
     assert not res.accepted[15] and "gated" in res.flags[15] and res.d2[15] > kf.CHI2_3_999
     assert dist[1:].max() <= 0.3 and res.dense.sum() == 2
+
+
+def test_a_fix_at_the_region_border_is_skipped(plane_drive):
+    """``border_fraction``: a tracking fix moved to 95 % of its region laterally (frame 15) is
+    flagged ``at_border`` and skipped, so the covariance grows; the exact fixes are not."""
+    base, _, _ = _run(plane_drive)  # the regions the tracker chooses, frame by frame
+
+    def to_border(k, r, mode):
+        if k != 15:
+            return r
+        p = r.pose
+        lat = np.full_like(np.asarray(p.lat_m), 0.95 * base.ranges[15][1])
+        return dataclasses.replace(r, pose=Pose(p.lon_m, lat, p.heading_deg))
+
+    cfg = dataclasses.replace(CFG, border_fraction=0.9)
+    res, dist, _ = _run(plane_drive, to_border, cfg=cfg)
+    assert np.all(res.ranges[:16] == base.ranges[:16])  # same regions up to the forced fix
+    assert res.flags[15] == ["at_border"] and not res.accepted[15] and np.isnan(res.d2[15])
+    assert res.P[15][1, 1] > res.P[14][1, 1] and res.P[15][0, 0] > res.P[14][0, 0]
+    assert not any("at_border" in f for i, f in enumerate(res.flags) if i != 15)
+    assert res.accepted[2:].sum() == len(res.accepted) - 3
+    assert dist[1:].max() <= 0.3, dist.round(2)
+    # the dense frames keep their fixes whatever the rule (the region is the model's)
+    assert res.reinit[1] and res.dense.sum() == 2
+    with pytest.raises(ValueError, match="border_fraction must be in"):
+        tr.TrackerConfig(border_fraction=1.5)
+
+
+def test_at_region_border_is_the_larger_position_fraction():
+    r = types.SimpleNamespace(pose=Pose(np.array([1.0, -4.6]), np.array([-4.4, 0.1]),
+                                        np.array([9.0, 0.0])))  # fmt: skip
+    ranges = PoseScale(5.0, 5.0, 2.5)
+    assert not tr.at_region_border(r, ranges, 0.9, 0)  # 0.2 and 0.88 of 5 m; heading ignored
+    assert tr.at_region_border(r, ranges, 0.9, 1)  # |−4.6| ≥ 4.5
+    assert tr.at_region_border(r, ranges, 0.88, 0)
+    assert not tr.at_region_border(r, ranges, None, 1)
 
 
 def test_a_partial_response_of_the_fixes_is_undone(plane_drive):
@@ -873,10 +910,13 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     assert not any(rec["per_drive"][0]["prior_fused"]) and not rec["fuse_coarse_prior"]
     # the same with every frame's coarse prior fused: on record per frame
     out2 = tmp_path / "out_fused"
-    argv2 = [*argv[: argv.index("--out")], "--fuse-coarse-prior", "--out", str(out2), "--quiet"]
+    argv2 = [*argv[: argv.index("--out")], "--fuse-coarse-prior", "--border-fraction", "0.9",
+             "--out", str(out2), "--quiet"]  # fmt: skip
     r2 = exp.run(argv2)
     rec2 = json.loads((out2 / "tracking_results.json").read_text())
     assert rec2["fuse_coarse_prior"] and all(rec2["per_drive"][0]["prior_fused"])
+    # the border rule, off by default, is on record with the tracker's settings
+    assert rec["tracker"]["border_fraction"] is None and rec2["tracker"]["border_fraction"] == 0.9
     assert len(r2["per_drive"][0]["reacquired"]) == 6
     assert "coarse priors fused" in (out2 / "tracking_report.txt").read_text()
 

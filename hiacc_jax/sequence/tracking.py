@@ -172,6 +172,13 @@ class TrackerConfig:
         off for 7 s of a drive's acquisition, where the priors alone converge).
       mid_kappa: κ of each mid-range model of :func:`track`'s ``mid_locs`` (same order; each a
         float or three per DoF, as ``track_kappa``); None: ``kappa`` for all of them.
+      border_fraction: a tracking-frame fix whose longitudinal or lateral offset from the tile
+        centre is at least this fraction of its search region's half-size on that axis is not
+        used (flagged ``"at_border"``, a miss): the estimate stopped at the region's edge, so
+        the truth may lie beyond it, and a skipped fix lets the covariance, and with it the next
+        region, grow. Measured on ten closed-loop long-drive runs (issue 14): fixes at ≥ 0.9 of
+        the region were 0–112 per 290 frames with median errors 2–3.5 m on nine of them,
+        against 0.3–0.6 m for the others. None (default): no such rule.
     """
 
     n_sigma: float = 3.0
@@ -193,6 +200,7 @@ class TrackerConfig:
     track_bias_frames: tuple[float, float, float] | None = None
     full_model_tracking: bool = True
     mid_kappa: tuple[float | tuple[float, float, float], ...] | None = None
+    border_fraction: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.full_model_tracking, bool):
@@ -218,6 +226,9 @@ class TrackerConfig:
             raise ValueError(
                 f"TrackerConfig.track_fit_fraction must be in (0, 1], got {self.track_fit_fraction}"
             )
+        b = self.border_fraction
+        if b is not None and not (isinstance(b, (int, float)) and math.isfinite(b) and 0 < b <= 1):
+            raise ValueError(f"TrackerConfig.border_fraction must be in (0, 1] or None, got {b!r}")
         if self.track_kappa is not None:
             object.__setattr__(self, "track_kappa", _checked_kappa(self.track_kappa,
                                                                    "track_kappa"))  # fmt: skip
@@ -363,6 +374,16 @@ def measurement_flags(result, index: int = 0, max_ambiguity: float = 1.0) -> lis
     if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(cov))) and "degenerate" not in out:
         out.append("non_finite")
     return out
+
+
+def at_region_border(result, ranges: PoseScale, fraction: float | None, index: int = 0) -> bool:
+    """Whether sample ``index``'s estimate lies at ≥ ``fraction`` of the search region
+    ``ranges`` from the tile centre, longitudinally or laterally (False for ``fraction`` None;
+    :attr:`TrackerConfig.border_fraction`)."""
+    if fraction is None:
+        return False
+    lon, lat = (float(v) for v in np.asarray(result.pose.as_array())[index][:2])
+    return abs(lon) >= fraction * ranges.lon_m or abs(lat) >= fraction * ranges.lat_m
 
 
 def is_lost(missed_in_a_row: int, P_world, cfg: TrackerConfig) -> bool:
@@ -739,6 +760,8 @@ def track(
         if measure is not None:
             r = measure(k, r, mode)
         flags = measurement_flags(r, 0, cfg.max_ambiguity)
+        if mode == "track" and not flags and at_region_border(r, ranges, cfg.border_fraction):
+            flags.append("at_border")
         out.flags[k].extend(flags)
         if not flags:
             kappa = cfg.kappa
