@@ -557,6 +557,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             tr.check_cascade(loc, mid_locs, track_loc)
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    models = _Models(loc, track_loc, mid_locs)
     if args.calibrate_closed_loop:
         # the tracking model's fixes in closed loop (tiles around the prediction) are far more
         # correlated from frame to frame than at the calibration list's random priors: track the
@@ -567,9 +568,9 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # the first model's estimates of the calibration list (same inputs, same options) are
         # the ones its κ was fitted on: the open-loop fusion of the pass reuses them
         first = (cal_estimates or {}).get("model")
-        cal_tracked = list(_track_drives(args, cal_root, cal_ds, cal_inputs, cal_drives, loc,
-                                         track_loc, kcfg, tcfg, options, kappa, sizes,
-                                         estimates=first, mid_locs=mid_locs))  # fmt: skip
+        cal_split = _Split(cal_root, cal_ds, cal_inputs, cal_drives)
+        cal_tracked = list(_track_drives(args, cal_split, models, kcfg, tcfg, options, kappa,
+                                         sizes, estimates=first))  # fmt: skip
         tracked = [(d.result, d.truth) for d in cal_tracked]
         fused_cal = [d.fused for d in cal_tracked]
         if args.fix_response:
@@ -581,8 +582,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             print(f"closed-loop fix response α on {cal_list}: {_fmt_scale(response, '.3g')}",
                   flush=True)  # fmt: skip
             tracked = [(d.result, d.truth) for d in _track_drives(
-                args, cal_root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
-                kappa, sizes, fused=fused_cal, mid_locs=mid_locs)]  # fmt: skip
+                args, cal_split, models, kcfg, tcfg, options, kappa, sizes,
+                fused=fused_cal)]  # fmt: skip
         tau_cl, n_fix = tr.track_fix_correlation_time(tracked, track_kappa,
                                                       per_dof=args.per_dof_correlation)  # fmt: skip
         if n_fix < 20:
@@ -617,8 +618,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # inside its 95 % ellipsoid there
         for i in range(args.coverage_passes):
             tracked = [(d.result, d.truth) for d in _track_drives(
-                args, cal_root, cal_ds, cal_inputs, cal_drives, loc, track_loc, kcfg, tcfg, options,
-                kappa, sizes, fused=fused_cal, mid_locs=mid_locs)]  # fmt: skip
+                args, cal_split, models, kcfg, tcfg, options, kappa, sizes,
+                fused=fused_cal)]  # fmt: skip
             cov_cal = [tr.coverage_95(r.x, r.P, t, args.warmup) for r, t in tracked]
             q = tr.coverage_scale(tracked, args.warmup)
             if not (math.isfinite(q) and q > 0):
@@ -640,8 +641,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     per_drive, fig_paths, cover, cover_pos = [], [], [], []
     out.mkdir(parents=True, exist_ok=True)
     for (day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
-            _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options,
-                          kappa, sizes, mid_locs=mid_locs)):  # fmt: skip
+            _track_drives(args, _Split(root, ds, inputs, by_drive), models, kcfg, tcfg, options,
+                          kappa, sizes)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
         R_priors = np.stack([sq.uniform_prior_covariance(p[2], *ranges) for p in fd.prior])
         priors_only = sq.run_filter(fd.prior, R_priors, odo, fd.prior[0], R_priors[0],
@@ -797,9 +798,27 @@ class _TrackedDrive(NamedTuple):
     result: object  # the TrackResult
 
 
-def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, options, kappa,
-                  sizes, fused=None, estimates=None, mid_locs=()):  # fmt: skip
-    """Each drive of ``by_drive`` tracked in closed loop: yields a :class:`_TrackedDrive`.
+class _Split(NamedTuple):
+    """A split's drives as :func:`_track_drives` reads them."""
+
+    root: object  # the dataset root
+    ds: object  # the split's dataset
+    inputs: object  # its model inputs
+    by_drive: dict  # (day, drive) -> the dataset's indices, in frame order
+
+
+class _Models(NamedTuple):
+    """The models of the closed loop (:func:`hiacc_jax.sequence.tracking.track`'s ``loc``,
+    ``track_loc`` and ``mid_locs``)."""
+
+    first: object  # the full-range model: the open-loop fixes and the dense searches
+    track: object  # the tracking model (None: the first model)
+    mid: tuple  # the mid-range models, smallest range first
+
+
+def _track_drives(args, split: _Split, models: _Models, kcfg, tcfg, options, kappa, sizes,
+                  fused=None, estimates=None):  # fmt: skip
+    """Each drive of ``split`` tracked in closed loop: yields a :class:`_TrackedDrive`.
     ``fused``: the open-loop :class:`~hiacc_jax.sequence.DriveResult` of these drives from an
     earlier call (the same model and κ; their coarse priors are what the tracker needs), else
     they are fused here, from ``estimates`` (``localize_and_fuse``'s) when given, else
@@ -809,6 +828,8 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
     from hiacc_jax.data.synthetic.world import OdometryNoise
     from hiacc_jax.sequence import tracking as tr
 
+    root, ds, inputs, by_drive = split
+    loc = models.first
     if fused is None:
         fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
                                         batch_size=args.batch_size, kappa=kappa,
@@ -845,8 +866,8 @@ def _track_drives(args, root, ds, inputs, by_drive, loc, track_loc, kcfg, tcfg, 
 
         res = tr.track(loc, ground, cutter, odo, x0, P0, kcfg, tcfg, options,
                        progress=not args.quiet,
-                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=track_loc,
-                       coarse_prior_cov=prior_cov, mid_locs=mid_locs)  # fmt: skip
+                       coarse_prior=lambda k, p=fd.prior: p[k], track_loc=models.track,
+                       coarse_prior_cov=prior_cov, mid_locs=models.mid)  # fmt: skip
         yield _TrackedDrive(day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res)
 
 
