@@ -178,7 +178,10 @@ class TrackerConfig:
         the truth may lie beyond it, and a skipped fix lets the covariance, and with it the next
         region, grow. Measured on ten closed-loop long-drive runs (issue 14): fixes at ≥ 0.9 of
         the region were 0–112 per 290 frames with median errors 2–3.5 m on nine of them,
-        against 0.3–0.6 m for the others. None (default): no such rule.
+        against 0.3–0.6 m for the others. Skipping them (0.9) took the runs' p95 below 3 m
+        on 8 of 10 (7 without), coverage in 90–98 % on 2 (3 without), and left one drive 56
+        frames without a fix at the smallest region (README, closed loop). None (default): no
+        such rule.
     """
 
     n_sigma: float = 3.0
