@@ -34,9 +34,9 @@ def random_feature_pyramid(rng: np.random.Generator, batch: int):
     return sats, grds
 
 
-def median_seconds(fn, *args, runs: int = 3) -> float:
-    """Median wall time of ``fn(*args)`` over ``runs`` calls after one warm-up (compile) call,
-    each waited for with ``jax.block_until_ready``."""
+def wall_seconds(fn, *args, runs: int = 3) -> list[float]:
+    """Wall times of ``runs`` calls of ``fn(*args)`` after one warm-up (compile) call, each
+    waited for with ``jax.block_until_ready``."""
     import jax
 
     jax.block_until_ready(fn(*args))
@@ -45,7 +45,12 @@ def median_seconds(fn, *args, runs: int = 3) -> float:
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return ts
+
+
+def median_seconds(fn, *args, runs: int = 3) -> float:
+    """Median of :func:`wall_seconds`."""
+    return statistics.median(wall_seconds(fn, *args, runs=runs))
 
 
 def model_config(name: str, compute_dtype: str = "float32"):
@@ -181,16 +186,6 @@ def measured_matmul_gflops(sides=(2048, 4096), runs: int = 3) -> dict:
     per_side = {}
     for n in sides:
         a = jax.random.normal(jax.random.key(n), (n, n), jnp.float32)
-        fn = jax.jit(lambda m: m @ m)
-        jax.block_until_ready(fn(a))
-        best = min(_timed(fn, a) for _ in range(runs))
+        best = min(wall_seconds(jax.jit(lambda m: m @ m), a, runs=runs))
         per_side[str(n)] = round(2 * n**3 / best / 1e9, 1)
     return {"gflops": max(per_side.values()), "per_side": per_side}
-
-
-def _timed(fn, *args) -> float:
-    import jax
-
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t
