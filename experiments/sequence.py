@@ -201,6 +201,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "or beyond is skipped as 'at_border' (default: no such rule)",
     )
     ap.add_argument(
+        "--region-sigma-cap",
+        type=float,
+        default=None,
+        help="closed loop: a tracking fix's σ per DoF at most this multiple of a guess uniform "
+        "over its search region (half-size/√3; default: no cap)",
+    )
+    ap.add_argument(
         "--fuse-coarse-prior",
         action="store_true",
         help="closed loop: fuse every frame's coarse prior (the benchmark's tile centre, uniform "
@@ -552,6 +559,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 track_fit_fraction=args.track_fit_fraction,
                                 full_model_tracking=not args.no_full_model_tracking,
                                 mid_kappa=mid_kappa, border_fraction=args.border_fraction,
+                                region_sigma_cap=args.region_sigma_cap,
                                 **levels)  # fmt: skip
         if mid_locs:  # the ranges must nest: refused before any drive is tracked
             tr.check_cascade(loc, mid_locs, track_loc)

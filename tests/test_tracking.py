@@ -257,6 +257,44 @@ def test_a_fix_at_the_region_border_is_skipped(plane_drive):
         tr.TrackerConfig(border_fraction=1.5)
 
 
+def test_a_region_capped_covariance_lets_right_fixes_pull_the_filter_back(plane_drive):
+    """``region_sigma_cap``: with a tracking κ so large that the exact fixes barely count, the
+    filter drifts with the odometry (1.3 m by the end); capping each fix's σ at its region's
+    uniform σ (2.9 m at ±5 m) makes the same fixes count, and a tighter cap more so."""
+    cfg = dataclasses.replace(CFG, track_kappa=1e6)
+    loose, dist_loose, _ = _run(plane_drive, cfg=cfg)
+    capped, dist_capped, _ = _run(plane_drive, cfg=dataclasses.replace(cfg, region_sigma_cap=1.0))
+    tight, dist_tight, _ = _run(plane_drive, cfg=dataclasses.replace(cfg, region_sigma_cap=0.1))
+    assert np.all(loose.ranges == capped.ranges) and capped.dense.sum() == 2
+    assert dist_loose[-1] > 1.0, dist_loose.round(2)
+    assert dist_capped[-1] < 0.75 * dist_loose[-1], (dist_loose.round(2), dist_capped.round(2))
+    assert dist_tight[1:].max() <= 0.3, dist_tight.round(2)
+    assert capped.P[20][0, 0] < loose.P[20][0, 0] and capped.P[20][1, 1] < loose.P[20][1, 1]
+    # a capped fix's σ per DoF in the tile frame is at most its region's half-size / √3
+    k = 20
+    S = tr.covariance_in_tile_frame(capped.R[k], capped.x_pred[k][2])
+    bound = np.asarray(capped.ranges[k]) / math.sqrt(3)
+    assert np.all(np.sqrt(np.diag(S))[:2] <= bound[:2] * 1.05), (np.sqrt(np.diag(S)), bound)
+
+
+def test_region_bounded_covariance_caps_each_dof_and_keeps_the_correlations():
+    from hiacc_jax.pose import PoseScale
+
+    C = np.array([[100.0, 6.0, 0.5], [6.0, 1.0, 0.1], [0.5, 0.1, 9.0]])
+    ranges = PoseScale(5.0, 2.5, 2.5)
+    S = tr.region_bounded_covariance(C, ranges, 1.0)
+    # lon (10 m) and heading (3°) above their bounds 2.89 m / 1.44°; lat (1 m) below 1.44 m
+    assert np.allclose(np.diag(S), [25.0 / 3, 1.0, 6.25 / 3])
+    corr = lambda M: M / np.sqrt(np.outer(np.diag(M), np.diag(M)))  # noqa: E731
+    assert np.allclose(corr(S), corr(C))
+    assert np.allclose(np.diag(tr.region_bounded_covariance(C, ranges, 2.0)),
+                       [100.0 / 3, 1.0, 25.0 / 3])  # fmt: skip
+    assert np.array_equal(tr.region_bounded_covariance(C, ranges, None), C)
+    for bad in (0.0, -1.0, float("nan"), "1"):
+        with pytest.raises(ValueError, match="region_sigma_cap must be > 0"):
+            tr.TrackerConfig(region_sigma_cap=bad)
+
+
 def test_at_region_border_is_the_larger_position_fraction():
     r = types.SimpleNamespace(pose=Pose(np.array([1.0, -4.6]), np.array([-4.4, 0.1]),
                                         np.array([9.0, 0.0])))  # fmt: skip
@@ -911,12 +949,14 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     # the same with every frame's coarse prior fused: on record per frame
     out2 = tmp_path / "out_fused"
     argv2 = [*argv[: argv.index("--out")], "--fuse-coarse-prior", "--border-fraction", "0.9",
-             "--out", str(out2), "--quiet"]  # fmt: skip
+             "--region-sigma-cap", "1.5", "--out", str(out2), "--quiet"]  # fmt: skip
     r2 = exp.run(argv2)
     rec2 = json.loads((out2 / "tracking_results.json").read_text())
     assert rec2["fuse_coarse_prior"] and all(rec2["per_drive"][0]["prior_fused"])
     # the border rule, off by default, is on record with the tracker's settings
     assert rec["tracker"]["border_fraction"] is None and rec2["tracker"]["border_fraction"] == 0.9
+    assert rec["tracker"]["region_sigma_cap"] is None
+    assert rec2["tracker"]["region_sigma_cap"] == 1.5
     assert len(r2["per_drive"][0]["reacquired"]) == 6
     assert "coarse priors fused" in (out2 / "tracking_report.txt").read_text()
 

@@ -182,6 +182,13 @@ class TrackerConfig:
         on 8 of 10 (7 without), coverage in 90–98 % on 2 (3 without), and left one drive 56
         frames without a fix at the smallest region (README, closed loop). None (default): no
         such rule.
+      region_sigma_cap: a tracking-frame fix's standard deviation per DoF is at most this
+        multiple of the σ of a guess uniform over its search region (half-size / √3: ±5 m →
+        2.89 m), the correlations kept (:func:`region_bounded_covariance`). A κ calibrated for
+        correlated fixes (scaled by their correlation time) can give a small-region fix a σ
+        larger than its whole region (measured: ~11 m for a ±5 m model's longitudinal fixes),
+        so that right fixes after a wrong acquisition pull the filter back only over tens of
+        frames. None (default): no cap.
     """
 
     n_sigma: float = 3.0
@@ -204,6 +211,7 @@ class TrackerConfig:
     full_model_tracking: bool = True
     mid_kappa: tuple[float | tuple[float, float, float], ...] | None = None
     border_fraction: float | None = None
+    region_sigma_cap: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.full_model_tracking, bool):
@@ -232,6 +240,9 @@ class TrackerConfig:
         b = self.border_fraction
         if b is not None and not (isinstance(b, (int, float)) and math.isfinite(b) and 0 < b <= 1):
             raise ValueError(f"TrackerConfig.border_fraction must be in (0, 1] or None, got {b!r}")
+        c = self.region_sigma_cap
+        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+            raise ValueError(f"TrackerConfig.region_sigma_cap must be > 0 or None, got {c!r}")
         if self.track_kappa is not None:
             object.__setattr__(self, "track_kappa", _checked_kappa(self.track_kappa,
                                                                    "track_kappa"))  # fmt: skip
@@ -355,6 +366,19 @@ def scale_covariance(cov, kappa) -> np.ndarray:
         return cov * k
     s = np.sqrt(k)
     return cov * s[:, None] * s[None, :]
+
+
+def region_bounded_covariance(cov, ranges: PoseScale, cap: float | None) -> np.ndarray:
+    """``cov`` (3, 3) (lon, lat, heading: m, m, deg) with each DoF's σ at most ``cap`` × the σ
+    of a guess uniform over ``ranges`` (half-size / √3), the correlations kept (both rows and
+    columns of a capped DoF scaled); ``cap`` None: ``cov`` unchanged."""
+    cov = np.asarray(cov, np.float64)
+    if cap is None:
+        return cov
+    bound = cap * np.array([ranges.lon_m, ranges.lat_m, ranges.heading_deg]) / math.sqrt(3.0)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    d = np.where(sd > bound, bound / np.maximum(sd, 1e-300), 1.0)
+    return cov * d[:, None] * d[None, :]
 
 
 def measurement_flags(result, index: int = 0, max_ambiguity: float = 1.0) -> list[str]:
@@ -777,9 +801,10 @@ def track(
                     est, cov = est / a, np.asarray(cov, np.float64) / np.outer(a, a)
             elif out.mid_model[k] >= 0 and cfg.mid_kappa is not None:
                 kappa = cfg.mid_kappa[out.mid_model[k]]
-            z, R = kf.estimate_to_world(
-                centre, Pose.from_array(est), scale_covariance(cov, kappa)
-            )
+            cov = scale_covariance(cov, kappa)
+            if mode == "track":
+                cov = region_bounded_covariance(cov, ranges, cfg.region_sigma_cap)
+            z, R = kf.estimate_to_world(centre, Pose.from_array(est), cov)
             out.z[k], out.R[k] = z, R
             if mode == "dense" and candidates.confirmed(k, z):  # (re)initialise at the fix
                 filt.reset(z, R + np.eye(3) * 1e-9)
