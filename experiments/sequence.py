@@ -666,6 +666,12 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         errors["closed-loop tracking"].append(e_cl)
         cover.append(tr.coverage_95(res.x, res.P, truth, args.warmup))
         cover_pos.append(tr.coverage_95(res.x, res.P, truth, args.warmup, position_only=True))
+        # how far from 0.95 a consistent filter's coverage spreads over a drive with errors this
+        # correlated (the errors' own correlation time, an AR(1) summary)
+        tau_err = tr.error_correlation_frames(res.x, res.P, truth, args.warmup)
+        n_cov = len(truth) - args.warmup
+        cover_range = (tr.consistent_coverage_range(tau_err, n_cov)
+                       if np.isfinite(tau_err) and n_cov > 0 else (math.nan, math.nan))  # fmt: skip
         sig = tr.filter_sigmas(res.P, truth)
         t_rel = t_s - t_s[0]
         fig_paths.append(str(figures.plot_track_errors(
@@ -709,6 +715,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                        (("closed_loop", e_cl), ("open_loop", e_ol), ("dead_reckoning", e_dr),
                         ("priors_and_odometry", e_po))},
             "coverage_95": cover[-1], "coverage_95_position": cover_pos[-1],
+            "error_correlation_frames": tau_err,
+            "coverage_95_consistent_10_90": list(cover_range),
             "lost_runs_frames": lost_runs,
             "first_fix_frame": _first_fix(res), "mid_model": res.mid_model.tolist(),
         })  # fmt: skip
@@ -729,6 +737,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         _per_drive_lines(per_drive, errors, args.warmup),
         "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover)
         + "; position only (95 % ellipse): " + ", ".join(f"{c:.2f}" for c in cover_pos),
+        _coverage_context(per_drive, args.warmup),
         "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
         + "; first accepted fix (frame) per drive: "
         + ", ".join("none" if d["first_fix_frame"] is None else str(d["first_fix_frame"])
@@ -930,6 +939,32 @@ def _per_drive_lines(per_drive: list, errors: dict, warmup: int) -> str:
                          f"{max(d['lost_runs_frames'], default=0)}")  # fmt: skip
             lines.append(line)
     return "\n".join(lines)
+
+
+def _coverage_context(per_drive: list, warmup: int) -> str:
+    """The per-drive coverages beside the 10–90 % range a consistent filter would show with
+    each drive's error correlation time, and the coverage pooled over the drives with its
+    range (:func:`hiacc_jax.sequence.tracking.consistent_coverage_range`)."""
+    from hiacc_jax.sequence import tracking as tr
+
+    parts, taus, ns, hits = [], [], [], 0.0
+    for d in per_drive:
+        tau, (lo, hi) = d["error_correlation_frames"], d["coverage_95_consistent_10_90"]
+        n = len(d["frames"]) - warmup
+        if not (np.isfinite(tau) and n > 0):
+            parts.append(f"{d['coverage_95']:.2f} (no usable errors)")
+            continue
+        parts.append(f"{d['coverage_95']:.2f} (consistent {lo:.2f}–{hi:.2f}, τ {tau:.0f})")
+        taus.append(tau)
+        ns.append(n)
+        hits += d["coverage_95"] * n
+    line = ("coverage per drive against a consistent filter's 10–90 % range with the drive's "
+            "error correlation time τ (frames): " + ", ".join(parts))  # fmt: skip
+    if taus:
+        lo, hi = tr.consistent_coverage_range(taus, ns)
+        line += (f"; pooled over {len(taus)} drive(s): {hits / sum(ns):.3f} (consistent "
+                 f"{lo:.3f}–{hi:.3f})")  # fmt: skip
+    return line
 
 
 def _first_fix(res) -> int | None:

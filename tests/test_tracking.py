@@ -814,6 +814,58 @@ def test_track_fix_bias_recovers_a_slow_bias_and_its_white_rest():
     assert all(np.isnan(v).all() for v in tr.track_fix_bias(few, kappa))
 
 
+def _ar1_track(tau, n, sigma=(0.5, 0.3, 0.014), seed=0):
+    """A made-up drive whose filter errors are an AR(1) process of correlation time ``tau``
+    frames with the filter's (constant, correlated) covariance (σ 0.5 m, 0.3 m, 0.8°): (x, P,
+    truth)."""
+    rng = np.random.default_rng(seed)
+    L = np.diag(sigma) @ np.array([[1.0, 0.0, 0.0], [0.4, 0.9, 0.0], [0.1, 0.2, 0.95]])
+    phi = math.exp(-1.0 / tau) if tau > 0 else 0.0
+    w = np.zeros((n, 3))
+    w[0] = rng.standard_normal(3)
+    for t in range(1, n):
+        w[t] = phi * w[t - 1] + math.sqrt(1 - phi**2) * rng.standard_normal(3)
+    truth = np.stack([np.linspace(0, 200, n), np.linspace(5, -40, n), np.linspace(-3, 3, n)], 1)
+    P = np.broadcast_to(L @ L.T, (n, 3, 3)).copy()
+    return truth + w @ L.T, P, truth
+
+
+def test_whitened_errors_square_to_the_nees_and_give_the_correlation_time():
+    x, P, truth = _ar1_track(20.0, 4000)
+    w = tr.whitened_errors(x, P, truth)
+    assert np.allclose(np.sum(w * w, axis=1), tr.filter_nees(x, P, truth))
+    assert np.allclose(w.std(axis=0), 1.0, atol=0.2)  # unit variance per DoF
+    assert tr.error_correlation_frames(x, P, truth) == pytest.approx(20.0, rel=0.2)
+    xw, Pw, tw = _ar1_track(0.0, 4000, seed=1)
+    assert tr.error_correlation_frames(xw, Pw, tw) < 0.5  # white errors
+    assert math.isnan(tr.error_correlation_frames(x[:2], P[:2], truth[:2]))
+    bad = P.copy()
+    bad[5] = -np.eye(3)
+    assert np.isnan(tr.whitened_errors(x, bad, truth)[5]).all()
+
+
+def test_consistent_coverage_spreads_with_the_errors_correlation_time():
+    white = tr.consistent_coverage_range(0.0, 290)
+    assert 0.92 < white[0] < 0.95 < white[1] < 0.98
+    lo, hi = tr.consistent_coverage_range(45.0, 290)
+    assert lo < 0.9 and hi == 1.0  # one drive: often outside 0.90–0.98, or even 1.00
+    pooled = tr.consistent_coverage_range([45.0] * 10, [290] * 10)
+    assert lo < pooled[0] < 0.95 < pooled[1] < hi
+    assert tr.consistent_coverage_range(45.0, 290) == (lo, hi)  # seeded
+    # and it is what the made-up drives show: their own coverages fall in the range 80 % of
+    # the time (checked over 40 drives with the estimated correlation time)
+    inside = []
+    for seed in range(40):
+        x, P, truth = _ar1_track(30.0, 290, seed=seed)
+        a, b = tr.consistent_coverage_range(tr.error_correlation_frames(x, P, truth), 290,
+                                            draws=1000)  # fmt: skip
+        inside.append(a <= tr.coverage_95(x, P, truth) <= b)
+    assert 0.6 <= np.mean(inside) <= 0.97, np.mean(inside)
+    for args in ((-1.0, 290), (math.nan, 290), (5.0, 0), ([5.0, 6.0], [290])):
+        with pytest.raises(ValueError, match="consistent_coverage_range"):
+            tr.consistent_coverage_range(*args)
+
+
 def test_scale_covariance_per_dof_keeps_the_correlations():
     C = np.array([[4.0, 1.0, 0.2], [1.0, 1.0, 0.1], [0.2, 0.1, 0.25]])
     assert np.allclose(tr.scale_covariance(C, 3.0), 3.0 * C)
@@ -922,6 +974,11 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     rec = json.loads((out / "tracking_results.json").read_text())
     for name, row in rows.items():
         assert rec["table"][name] == pytest.approx(row)
+    # the drive's coverage beside a consistent filter's range at its errors' correlation time
+    pd0 = rec["per_drive"][0]
+    lo, hi = pd0["coverage_95_consistent_10_90"]
+    assert pd0["error_correlation_frames"] >= 0 and 0 <= lo <= hi <= 1
+    assert "pooled over 1 drive(s)" in (out / "tracking_report.txt").read_text()
     assert rec["command"][3:] == argv
     assert len(rec["per_drive"][0]["closed_loop"]) == 6
     # the no-fix baseline starts at the first frame's coarse prior (the open-loop track's)

@@ -1171,3 +1171,77 @@ def coverage_scale(tracked, warmup: int = 0) -> float:
     d2 = np.concatenate(d2) if d2 else np.zeros(0)
     d2 = d2[np.isfinite(d2)]
     return float(np.quantile(d2, 0.95) / CHI2_95[3]) if d2.size else math.nan
+
+
+def whitened_errors(x, P, truth) -> np.ndarray:
+    """(F, 3) filter errors ``x − truth`` (E, N, ψ; heading wrapped) whitened by the filter's
+    covariances ``P`` (F, 3, 3): ``L⁻¹ e`` with ``P = L Lᵀ``. A consistent filter's are unit
+    Gaussian per frame; their squared norm is :func:`filter_nees`. NaN rows where ``P`` is not
+    positive definite or an input is not finite."""
+    e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
+    e[:, 2] = kf.wrap_angle(e[:, 2])
+    out = np.full_like(e, np.nan)
+    for i, (ei, Pi) in enumerate(zip(e, np.asarray(P, np.float64), strict=True)):
+        if not (np.all(np.isfinite(ei)) and np.all(np.isfinite(Pi))):
+            continue
+        try:
+            out[i] = np.linalg.solve(np.linalg.cholesky(0.5 * (Pi + Pi.T)), ei)
+        except np.linalg.LinAlgError:
+            continue
+    return out
+
+
+def error_correlation_frames(x, P, truth, warmup: int = 0) -> float:
+    """Correlation time (frames) of a tracked drive's whitened filter errors after ``warmup``
+    (:func:`whitened_errors`): ``τ = −1 / ln ρ`` with ``ρ`` their lag-1 autocorrelation, pooled
+    over the three DoFs (each DoF's mean removed). 0 when ``ρ ≤ 0`` (white errors); NaN with
+    fewer than 3 usable frames. An AR(1) summary of the errors' memory, for
+    :func:`consistent_coverage_range`."""
+    w = whitened_errors(x, P, truth)[warmup:]
+    w = w[np.all(np.isfinite(w), axis=1)]
+    if len(w) < 3:
+        return math.nan
+    a = w - w.mean(axis=0)
+    den = float(np.sum(a * a))
+    if den <= 0:
+        return math.nan
+    rho = float(np.sum(a[1:] * a[:-1]) / den)
+    if rho <= 0:
+        return 0.0
+    return float(-1.0 / math.log(min(rho, 1.0 - 1e-9)))
+
+
+def consistent_coverage_range(tau_frames, n_frames, quantiles=(0.1, 0.9), draws: int = 4000,
+                              seed: int = 0) -> tuple[float, ...]:  # fmt: skip
+    """Quantiles of the 95 % ellipsoid coverage that a *consistent* filter would show over
+    drives of ``n_frames`` frames whose errors have correlation time ``tau_frames`` (one value
+    each, or sequences of one per drive: the coverage pooled over those drives, frames
+    weighted): the errors drawn as 3-DoF unit Gaussian AR(1) processes (``φ = exp(−1/τ)``, τ = 0
+    white), ``draws`` times, seeded. One drive's coverage averages strongly correlated frames,
+    so it spreads far from 0.95 even when the covariance is right: with τ = 45 frames over 290
+    frames the 10–90 % range is 0.87–1.00, about 40 % of drives fall in 0.90–0.98 and about a
+    fifth show 1.00 (white errors: 0.93–0.97)."""
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    taus = np.atleast_1d(np.asarray(tau_frames, np.float64))
+    ns = np.atleast_1d(np.asarray(n_frames, np.int64))
+    if taus.shape != ns.shape or taus.ndim != 1:
+        raise ValueError(f"consistent_coverage_range: {taus.shape[0]} correlation times for "
+                         f"{ns.shape[0]} drives")  # fmt: skip
+    if not (np.all(np.isfinite(taus)) and np.all(taus >= 0) and np.all(ns >= 1)):
+        raise ValueError(f"consistent_coverage_range: correlation times must be finite and "
+                         f">= 0 and frames >= 1, got {taus.tolist()}, {ns.tolist()}")  # fmt: skip
+    q = np.asarray(quantiles, np.float64)
+    if not (q.ndim == 1 and np.all((q >= 0) & (q <= 1))):
+        raise ValueError(f"consistent_coverage_range: quantiles must be in [0, 1], got {quantiles}")
+    rng = np.random.default_rng(seed)
+    inside = np.zeros(draws)
+    for tau, n in zip(taus, ns, strict=True):
+        phi = math.exp(-1.0 / tau) if tau > 0 else 0.0
+        e = rng.standard_normal((draws, 3))
+        hits = np.zeros(draws)
+        for _ in range(int(n)):
+            hits += np.sum(e * e, axis=1) <= CHI2_95[3]
+            e = phi * e + math.sqrt(1.0 - phi * phi) * rng.standard_normal((draws, 3))
+        inside += hits
+    return tuple(float(v) for v in np.quantile(inside / ns.sum(), q))
