@@ -131,3 +131,34 @@ def test_bench_features_reports_fractions_of_the_peaks_it_prints(tmp_path, capsy
         assert list(res["rows"][0]["fraction_of"]) == [f"{nominal['gflops']:g} (nominal)"]
     with pytest.raises(SystemExit, match="must be positive"):
         bench_features.main([*args, "--peak-gflops", "0"])
+
+
+def test_ab_train_step_refuses_a_baseline_without_the_package(tmp_path):
+    import ab_train_step
+
+    with pytest.raises(SystemExit, match="no hiacc_jax/__init__.py"):
+        ab_train_step.main(["--baseline-checkout", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--baseline-checkout is required"):
+        ab_train_step.main([])
+    with pytest.raises(SystemExit, match="must be >= 1"):
+        ab_train_step.main(["--baseline-checkout", str(ROOT), "--rounds", "0"])
+
+
+@pytest.mark.slow  # ~50 s: two processes, each compiling the tiny training step
+def test_ab_train_step_times_both_checkouts_in_turn(tmp_path):
+    """This checkout against itself at the tiny scale: both workers import the package from
+    the checkout they were given and take the same steps (same loss)."""
+    out = tmp_path / "ab.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "ab_train_step.py"), "--baseline-checkout",
+         str(ROOT), "--scale", "small", "--rounds", "1", "--steps", "1", "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(out.read_text())
+    (row,) = res["rounds"]
+    for side in ("baseline", "this"):
+        assert Path(row[side]["package"]) == ROOT / "hiacc_jax"
+        assert row[side]["median_s"] > 0
+    assert row["baseline"]["loss"] == row["this"]["loss"]
+    assert res["speedup_median"] == row["speedup"] > 0
