@@ -188,7 +188,10 @@ class TrackerConfig:
         correlated fixes (scaled by their correlation time) can give a small-region fix a σ
         larger than its whole region (measured: ~11 m for a ±5 m model's longitudinal fixes),
         so that right fixes after a wrong acquisition pull the filter back only over tens of
-        frames. None (default): no cap.
+        frames. Measured with 1.0 on the third world's two drives and two seeds (README, closed
+        loop): one acquisition's p95 3.60 → 0.79 m, another's wrong mid-range fixes locked the
+        track 9 m off for the whole drive, and the ellipses became too narrow on all four. None
+        (default): no cap.
     """
 
     n_sigma: float = 3.0
@@ -1145,9 +1148,14 @@ def filter_nees(x, P, truth, position_only: bool = False) -> np.ndarray:
     position error (E, N) under ``P``'s position block (its 2-D marginal)."""
     from hiacc_jax.inference.uncertainty import mahalanobis_sq
 
+    return mahalanobis_sq(_filter_errors(x, truth), P, (True, True, not position_only))
+
+
+def _filter_errors(x, truth) -> np.ndarray:
+    """(F, 3) ``x − truth`` (E, N, ψ) in float64, the heading difference wrapped."""
     e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
     e[:, 2] = kf.wrap_angle(e[:, 2])
-    return mahalanobis_sq(e, P, (True, True, not position_only))
+    return e
 
 
 def coverage_95(x, P, truth, warmup: int = 0, position_only: bool = False) -> float:
@@ -1178,8 +1186,7 @@ def whitened_errors(x, P, truth) -> np.ndarray:
     covariances ``P`` (F, 3, 3): ``L⁻¹ e`` with ``P = L Lᵀ``. A consistent filter's are unit
     Gaussian per frame; their squared norm is :func:`filter_nees`. NaN rows where ``P`` is not
     positive definite or an input is not finite."""
-    e = np.asarray(x, np.float64) - np.asarray(truth, np.float64)
-    e[:, 2] = kf.wrap_angle(e[:, 2])
+    e = _filter_errors(x, truth)
     out = np.full_like(e, np.nan)
     for i, (ei, Pi) in enumerate(zip(e, np.asarray(P, np.float64), strict=True)):
         if not (np.all(np.isfinite(ei)) and np.all(np.isfinite(Pi))):
@@ -1196,7 +1203,9 @@ def error_correlation_frames(x, P, truth, warmup: int = 0) -> float:
     (:func:`whitened_errors`): ``τ = −1 / ln ρ`` with ``ρ`` their lag-1 autocorrelation, pooled
     over the three DoFs (each DoF's mean removed). 0 when ``ρ ≤ 0`` (white errors); NaN with
     fewer than 3 usable frames. An AR(1) summary of the errors' memory, for
-    :func:`consistent_coverage_range`."""
+    :func:`consistent_coverage_range`. Removing the means makes it low for a short drive
+    (about 22 for a true 30 over 290 frames) and lower still for a biased one, so the range
+    it leads to is, if anything, narrower than a consistent filter's."""
     w = whitened_errors(x, P, truth)[warmup:]
     w = w[np.all(np.isfinite(w), axis=1)]
     if len(w) < 3:
