@@ -26,7 +26,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
@@ -40,11 +39,8 @@ def _worker(repo: Path, scale: str, steps: int) -> dict:
     src = Path(hiacc_jax.__file__).resolve()
     if repo.resolve() not in src.parents:
         raise SystemExit(f"imported hiacc_jax from {src}, not from {repo}")
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
+    from common import time_steps, train_batch
 
-    from hiacc_jax import constants
     from hiacc_jax.config import LMConfig, ModelConfig, TrainConfig
     from hiacc_jax.train import init_train_state, make_train_step
 
@@ -56,29 +52,11 @@ def _worker(repo: Path, scale: str, steps: int) -> dict:
         mcfg, batch, sat, grd = cpu().model, 4, 256, (128, 512)
     else:
         mcfg, batch, sat, grd = ModelConfig.compact(8, lm=LMConfig(n_iters=1)), 1, 64, (32, 128)
-    rng = np.random.default_rng(0)
-    K = np.array(constants.REFERENCE_K_256x1024, np.float32).copy()
-    K[0] *= grd[1] / 1024.0
-    K[1] *= grd[0] / 256.0
-    data = {
-        "sat": jnp.asarray(rng.uniform(size=(batch, sat, sat, 3)).astype(np.float32)),
-        "grd": jnp.asarray(rng.uniform(size=(batch, *grd, 3)).astype(np.float32)),
-        "K": jnp.asarray(np.broadcast_to(K, (batch, 3, 3)).copy()),
-        "pose": jnp.asarray(rng.uniform(-1, 1, size=(batch, 3)).astype(np.float32)),
-    }
+    data = train_batch(batch, sat, grd)
     tcfg = TrainConfig(batch_size=batch)
     state = init_train_state(mcfg, tcfg)
     step = make_train_step(mcfg, tcfg)
-    t0 = time.perf_counter()
-    state, metrics = step(state, data)
-    jax.block_until_ready(metrics)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        state, metrics = step(state, data)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t0)
+    first, times, state, metrics = time_steps(step, state, data, steps)
     return {
         "checkout": str(repo),
         "package": str(src.parent),

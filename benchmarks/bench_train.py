@@ -34,7 +34,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from common import memory_analysis_gib, model_config, peak_memory_gib, train_batch  # noqa: E402
+from common import (  # noqa: E402
+    memory_analysis_gib,
+    model_config,
+    peak_memory_gib,
+    time_steps,
+    train_batch,
+)
 
 from hiacc_jax.config import TrainConfig  # noqa: E402
 from hiacc_jax.train import init_train_state, make_train_step  # noqa: E402
@@ -65,14 +71,7 @@ def time_step(
     compiled = step.lower(state, data).compile()
     compile_s = time.perf_counter() - t0
     mem = memory_analysis_gib(compiled)
-    state, metrics = compiled(state, data)
-    jax.block_until_ready(metrics)
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        state, metrics = compiled(state, data)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t0)
+    _, times, state, metrics = time_steps(compiled, state, data, steps)
     loss = float(metrics["loss"])
     if not np.isfinite(loss):
         raise FloatingPointError(f"{model} batch {batch} {dtype} remat={remat}: loss {loss}")

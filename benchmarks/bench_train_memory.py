@@ -26,7 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from common import memory_analysis_gib, model_config, peak_memory_gib, train_batch  # noqa: E402
+from common import (  # noqa: E402
+    memory_analysis_gib,
+    model_config,
+    peak_memory_gib,
+    time_steps,
+    train_batch,
+)
 
 from hiacc_jax import constants  # noqa: E402
 from hiacc_jax.config import TrainConfig  # noqa: E402
@@ -50,16 +56,7 @@ def run_steps(model: str, batch: int, remat: bool, steps: int, sat_side: int, gr
     state = init_train_state(mcfg, tcfg)
     step = make_train_step(mcfg, tcfg)
     data = train_batch(batch, sat_side, grd_hw)
-    t0 = time.perf_counter()
-    state, metrics = step(state, data)
-    jax.block_until_ready(metrics)
-    first_s = time.perf_counter() - t0
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        state, metrics = step(state, data)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t0)
+    first_s, times, state, metrics = time_steps(step, state, data, steps)
     return {
         "remat": remat,
         "first_call_s": round(first_s, 2),

@@ -87,6 +87,25 @@ def train_batch(batch: int, sat_side: int, grd_hw: tuple[int, int], seed: int = 
     }
 
 
+def time_steps(step, state, data, steps: int):
+    """``(first_s, times, state, metrics)``: one call of the training step ``step(state,
+    data)`` (for a jitted step its compilation; for a compiled one a warm-up), then ``steps``
+    timed calls, each waited for with ``jax.block_until_ready``; the state is carried."""
+    import jax
+
+    t0 = time.perf_counter()
+    state, metrics = step(state, data)
+    jax.block_until_ready(metrics)
+    first_s = time.perf_counter() - t0
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        state, metrics = step(state, data)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t0)
+    return first_s, times, state, metrics
+
+
 def memory_analysis_gib(compiled) -> dict:
     """XLA's memory analysis of a compiled program in GiB (temporaries, arguments, outputs,
     aliased, code), or ``{"memory_analysis": "not reported by this backend"}``."""
