@@ -950,10 +950,10 @@ def _coverage_context(per_drive: list, warmup: int) -> str:
     parts, taus, ns, hits = [], [], [], 0.0
     for d in per_drive:
         tau, (lo, hi) = d["error_correlation_frames"], d["coverage_95_consistent_10_90"]
-        n = len(d["frames"]) - warmup
-        if not (np.isfinite(tau) and n > 0):
+        if not np.isfinite(lo):  # run_closed_loop found no usable errors for its range
             parts.append(f"{d['coverage_95']:.2f} (no usable errors)")
             continue
+        n = len(d["frames"]) - warmup
         parts.append(f"{d['coverage_95']:.2f} (consistent {lo:.2f}–{hi:.2f}, τ {tau:.0f})")
         taus.append(tau)
         ns.append(n)
