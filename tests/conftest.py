@@ -9,6 +9,9 @@ Every session compares the checkout before and after (:func:`checkout_entries`):
 the repository root, in ``runs/`` or ``outputs/`` (ignored by git, where runs land), or a new file
 anywhere that git does not ignore fails the session, naming it. Entries that were there before the
 session (a developer's own runs) never count.
+
+The default suite compiles with LLVM's optimisation level 0 (:data:`SUITE_XLA_FLAG`, set in
+``XLA_FLAGS`` by :func:`pytest_configure`): its time is mostly XLA compiling tiny programs.
 """
 
 from __future__ import annotations
@@ -122,6 +125,39 @@ def checkout_entries(root: Path = REPO_ROOT) -> set[str]:
     if res.returncode == 0:
         out |= {line for line in res.stdout.splitlines() if line}
     return out
+
+
+#: The XLA option the default suite compiles with: LLVM's optimisation level 0 for XLA:CPU's
+#: generated kernels (XLA's default is 2). The suite's programs are tiny, so compiling them is
+#: most of its time: measured on the 2-core development machine of 2026-12-23, the default suite
+#: took 8 min 57 s with it against 12 min 47 s without (781 passed both times), while a compiled
+#: CPU-scale training step ran 2.2x slower (0.93-1.05 s against 0.43 s, batch 4). The level
+#: changes float rounding (the order of summation, fused multiply-adds), not XLA's semantics.
+SUITE_XLA_FLAG = "--xla_backend_optimization_level=0"
+
+
+def selects_only_fast_tests(markexpr: str) -> bool:
+    """True for the default suite's marker expression (``not slow``, ``addopts``): a run that
+    selects the slow tests, whose time is mostly running full-size programs, keeps XLA's level."""
+    return " ".join(markexpr.split()) == "not slow"
+
+
+def suite_xla_flags(flags: str, markexpr: str) -> str:
+    """``XLA_FLAGS`` for a test session: ``flags`` with :data:`SUITE_XLA_FLAG` added when the
+    session runs only the fast tests, unless ``flags`` names an optimisation level itself
+    (``XLA_FLAGS=--xla_backend_optimization_level=2 python -m pytest``: XLA's default codegen)."""
+    if not selects_only_fast_tests(markexpr) or "--xla_backend_optimization_level" in flags:
+        return flags
+    return f"{flags} {SUITE_XLA_FLAG}".strip()
+
+
+def pytest_configure(config):
+    # Before collection imports the test modules, hence before any XLA backend starts (XLA reads
+    # XLA_FLAGS once, then); the subprocesses that tests start inherit it.
+    config.hiacc_xla_flags_before = os.environ.get("XLA_FLAGS", "")
+    flags = suite_xla_flags(config.hiacc_xla_flags_before, config.getoption("markexpr") or "")
+    if flags:
+        os.environ["XLA_FLAGS"] = flags
 
 
 def pytest_sessionstart(session):
