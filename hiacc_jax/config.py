@@ -43,32 +43,50 @@ def _parse_interval(spec: str):
     return lo, hi, lo_c == "[", hi_c == "]"
 
 
+def _numeric_kind(hint) -> tuple[type | None, bool]:
+    """``(float or int, optional)`` for a field annotated ``float``/``int`` or that ``| None``;
+    ``(None, False)`` for any other annotation."""
+    if hint in (float, int):
+        return hint, False
+    args = typing.get_args(hint)
+    if len(args) == 2 and type(None) in args:
+        (kind,) = (a for a in args if a is not type(None))
+        if kind in (float, int):
+            return kind, True
+    return None, False
+
+
 def check_numeric_fields(obj, ranges: Mapping[str, str] | None = None) -> None:
     """Reject non-finite and out-of-range numeric fields of the config dataclass ``obj``.
 
     Every field annotated ``float`` or ``int`` must be a finite real number (NaN/inf never pass:
-    ``x <= 0`` alone misses NaN); ``ranges`` maps field names to intervals such as ``"(0, inf)"``
-    or ``"[0, 1)"``. A ValueError names the class, the field and the value."""
+    ``x <= 0`` alone misses NaN); one annotated ``float | None`` or ``int | None`` may also be
+    None (then its range is not checked). ``ranges`` maps field names to intervals such as
+    ``"(0, inf)"`` or ``"[0, 1)"``. A ValueError names the class, the field and the value."""
     cls = type(obj).__name__
     hints = typing.get_type_hints(type(obj))
     ranges = dict(ranges or {})
     for f in dataclasses.fields(obj):
-        hint = hints.get(f.name)
-        if hint not in (float, int):
+        kind, optional = _numeric_kind(hints.get(f.name))
+        if kind is None:
             continue
         v = getattr(obj, f.name)
+        spec = ranges.pop(f.name, None)
+        if optional and v is None:
+            continue
+        what = f"{'an integer' if kind is int else 'a number'}{' or None' if optional else ''}"
         if isinstance(v, bool) or not isinstance(v, numbers.Real):
-            raise ValueError(f"{cls}.{f.name} must be a number, got {v!r}")
+            raise ValueError(f"{cls}.{f.name} must be {what}, got {v!r}")
         if not math.isfinite(float(v)):
             raise ValueError(f"{cls}.{f.name} must be finite, got {v!r}")
-        if hint is int and float(v) != int(v):
-            raise ValueError(f"{cls}.{f.name} must be an integer, got {v!r}")
-        spec = ranges.pop(f.name, None)
+        if kind is int and float(v) != int(v):
+            raise ValueError(f"{cls}.{f.name} must be {what}, got {v!r}")
         if spec is not None:
             lo, hi, lo_in, hi_in = _parse_interval(spec)
             ok = (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
             if not ok:
-                raise ValueError(f"{cls}.{f.name} must be in {spec}, got {v!r}")
+                none = " or None" if optional else ""
+                raise ValueError(f"{cls}.{f.name} must be in {spec}{none}, got {v!r}")
     if ranges:
         raise ValueError(f"{cls}: ranges given for unknown numeric fields {sorted(ranges)}")
 

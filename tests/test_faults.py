@@ -32,6 +32,8 @@ from hiacc_jax.data import synthetic as syn
 from hiacc_jax.data.errors import MissingFileError
 from hiacc_jax.eval.ford import FordConfig
 from hiacc_jax.inference.types import InferenceOptions
+from hiacc_jax.sequence.kalman import KalmanConfig
+from hiacc_jax.sequence.tracking import TrackerConfig
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_SAT, TINY_GRD = 64, (32, 128)
@@ -356,11 +358,12 @@ def test_huge_learning_rate_stops_training(data_cfg, tmp_path):
 
 
 def _numeric_fields(cls):
+    """The fields annotated float, int or either ``| None`` (what check_numeric_fields checks)."""
     hints = typing.get_type_hints(cls)
     return [
         (cls, f.name, hints[f.name])
         for f in dataclasses.fields(cls)
-        if hints[f.name] in (float, int)
+        if config._numeric_kind(hints[f.name])[0] is not None
     ]
 
 
@@ -372,6 +375,8 @@ CONFIG_CLASSES = (
     TrainConfig,
     FordConfig,
     InferenceOptions,
+    TrackerConfig,
+    KalmanConfig,
 )
 NUMERIC = [x for cls in CONFIG_CLASSES for x in _numeric_fields(cls)]
 
@@ -421,6 +426,16 @@ OUT_OF_RANGE = [
     (InferenceOptions, "tolerance_m", -0.1),
     (InferenceOptions, "tolerance_deg", -0.1),
     (InferenceOptions, "covariance_scale", 0.0),
+    (TrackerConfig, "n_sigma", 0.0),
+    (TrackerConfig, "border_fraction", 1.5),
+    (TrackerConfig, "border_fraction", 0.0),
+    (TrackerConfig, "region_sigma_cap", 0.0),
+    (TrackerConfig, "region_sigma_cap", "1"),
+    (KalmanConfig, "sigma_velocity_mps", -0.1),
+    (KalmanConfig, "sigma_walk_rad", -1e-3),
+    (KalmanConfig, "gate_chi2", 0.0),
+    (KalmanConfig, "reinit_after", 0),
+    (KalmanConfig, "reinit_after", 1.5),
 ]
 
 

@@ -291,7 +291,7 @@ def test_region_bounded_covariance_caps_each_dof_and_keeps_the_correlations():
                        [100.0 / 3, 1.0, 25.0 / 3])  # fmt: skip
     assert np.array_equal(tr.region_bounded_covariance(C, ranges, None), C)
     for bad in (0.0, -1.0, float("nan"), "1"):
-        with pytest.raises(ValueError, match="region_sigma_cap must be > 0"):
+        with pytest.raises(ValueError, match="region_sigma_cap must be"):
             tr.TrackerConfig(region_sigma_cap=bad)
 
 

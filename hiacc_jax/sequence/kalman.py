@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from hiacc_jax import constants
+from hiacc_jax.config import check_numeric_fields
 from hiacc_jax.data.kitti_layout import OXTS_FIELDS
 from hiacc_jax.pose import Pose
 
@@ -323,23 +324,17 @@ class KalmanConfig:
     reinit_after: int | None = None
 
     def __post_init__(self):
-        for name in (
-            "sigma_velocity_mps",
-            "sigma_yaw_rate_radps",
-            "sigma_walk_m",
-            "sigma_walk_rad",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"KalmanConfig.{name} must be finite and >= 0, got {v}")
-        if self.gate_chi2 is not None and not self.gate_chi2 > 0:
-            raise ValueError(f"KalmanConfig.gate_chi2 must be > 0 or None, got {self.gate_chi2}")
-        if self.reinit_after is not None and not (
-            isinstance(self.reinit_after, int) and self.reinit_after >= 1
-        ):
-            raise ValueError(
-                f"KalmanConfig.reinit_after must be an int >= 1 or None, got {self.reinit_after}"
-            )
+        check_numeric_fields(
+            self,
+            {
+                "sigma_velocity_mps": "[0, inf)",
+                "sigma_yaw_rate_radps": "[0, inf)",
+                "sigma_walk_m": "[0, inf)",
+                "sigma_walk_rad": "[0, inf)",
+                "gate_chi2": "(0, inf)",
+                "reinit_after": "[1, inf)",
+            },
+        )
 
 
 def motion_model(x, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):

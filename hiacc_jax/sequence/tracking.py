@@ -240,12 +240,6 @@ class TrackerConfig:
             raise ValueError(
                 f"TrackerConfig.track_fit_fraction must be in (0, 1], got {self.track_fit_fraction}"
             )
-        b = self.border_fraction
-        if b is not None and not (isinstance(b, (int, float)) and math.isfinite(b) and 0 < b <= 1):
-            raise ValueError(f"TrackerConfig.border_fraction must be in (0, 1] or None, got {b!r}")
-        c = self.region_sigma_cap
-        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
-            raise ValueError(f"TrackerConfig.region_sigma_cap must be > 0 or None, got {c!r}")
         if self.track_kappa is not None:
             object.__setattr__(self, "track_kappa", _checked_kappa(self.track_kappa,
                                                                    "track_kappa"))  # fmt: skip
@@ -276,6 +270,8 @@ class TrackerConfig:
                 "confirm_window": "[1, inf)",
                 "confirm_radius_m": "(0, inf)",
                 "confirm_heading_deg": "(0, inf)",
+                "border_fraction": "(0, 1]",
+                "region_sigma_cap": "(0, inf)",
             },
         )
         for name in ("lost_after", "confirm_fixes", "confirm_window"):
