@@ -208,6 +208,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "over its search region (half-size/√3; default: no cap)",
     )
     ap.add_argument(
+        "--odometry-error-sigma",
+        type=float,
+        nargs=2,
+        metavar=("SCALE", "DEG_S"),
+        default=None,
+        help="closed loop: estimate the odometry's speed-scale error and yaw-rate bias as two "
+        "more filter states, with these prior standard deviations (a fraction, deg/s; "
+        "default: no such states, the odometry's errors white only)",
+    )
+    ap.add_argument(
+        "--odometry-error-frames",
+        type=float,
+        nargs=2,
+        metavar=("SCALE", "YAW_RATE"),
+        default=(3000.0, 3000.0),
+        help="closed loop, with --odometry-error-sigma: the two states' correlation times in "
+        "frames (Gauss-Markov; default 3000 each: constant over a drive)",
+    )
+    ap.add_argument(
         "--fuse-coarse-prior",
         action="store_true",
         help="closed loop: fuse every frame's coarse prior (the benchmark's tile centre, uniform "
@@ -552,6 +571,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     if mid_locs and calibrate is not None:  # each one's κ·τ at its own region
         mid_kappa = tuple(kappa_times_tau(m, f"mid-range model {i}")
                           for i, m in enumerate(mid_locs))  # fmt: skip
+    odo_sigma = None if args.odometry_error_sigma is None else tuple(args.odometry_error_sigma)
     try:
         tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after,
                                 kappa=kappa_fixes,
@@ -560,6 +580,9 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 full_model_tracking=not args.no_full_model_tracking,
                                 mid_kappa=mid_kappa, border_fraction=args.border_fraction,
                                 region_sigma_cap=args.region_sigma_cap,
+                                odometry_error_sigma=odo_sigma,
+                                odometry_error_frames=None if odo_sigma is None
+                                else tuple(args.odometry_error_frames),
                                 **levels)  # fmt: skip
         if mid_locs:  # the ranges must nest: refused before any drive is tracked
             tr.check_cascade(loc, mid_locs, track_loc)
@@ -652,6 +675,9 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             _track_drives(args, _Split(root, ds, inputs, by_drive), models, kcfg, tcfg, options,
                           kappa, sizes)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
+        # the correction the odometry needed against the true motion: what the odometry-error
+        # states should find
+        odo_needed = list(tr.odometry_correction_from_truth(truth, odo))
         R_priors = np.stack([sq.uniform_prior_covariance(p[2], *ranges) for p in fd.prior])
         priors_only = sq.run_filter(fd.prior, R_priors, odo, fd.prior[0], R_priors[0],
                                     prior_cfg).x  # fmt: skip
@@ -719,6 +745,9 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "coverage_95_consistent_10_90": list(cover_range),
             "lost_runs_frames": lost_runs,
             "first_fix_frame": _first_fix(res), "mid_model": res.mid_model.tolist(),
+            "odometry_correction_scale_yaw_rate_deg_s": np.where(
+                np.isfinite(res.odometry_correction), res.odometry_correction, None).tolist(),
+            "odometry_correction_needed": odo_needed,
         })  # fmt: skip
     rows = tr.error_rows(errors, args.warmup)
     text = [
@@ -744,6 +773,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                     for d in per_drive)  # fmt: skip
         + "; longest stretch without an accepted fix after it (frames) per drive: "
         + ", ".join(str(max(d["lost_runs_frames"], default=0)) for d in per_drive),
+        *([] if tcfg.odometry_error_sigma is None else [_odometry_line(per_drive)]),
         f"figures: {', '.join(fig_paths)}",
     ]
     record = {
@@ -939,6 +969,19 @@ def _per_drive_lines(per_drive: list, errors: dict, warmup: int) -> str:
                          f"{max(d['lost_runs_frames'], default=0)}")  # fmt: skip
             lines.append(line)
     return "\n".join(lines)
+
+
+def _odometry_line(per_drive: list) -> str:
+    """The odometry-error states' estimates at each drive's last frame, beside the correction
+    the odometry needed against the true motion (``odometry_correction_from_truth``)."""
+    parts = []
+    for d in per_drive:
+        last = d["odometry_correction_scale_yaw_rate_deg_s"][-1]
+        c, w = (math.nan if v is None else v for v in last)
+        c0, w0 = d["odometry_correction_needed"]
+        parts.append(f"{c:+.4f}, {w:+.3f} deg/s (needed {c0:+.4f}, {w0:+.3f} deg/s)")
+    return ("odometry corrections at the last frame per drive (speed scale, yaw rate): "
+            + "; ".join(parts))  # fmt: skip
 
 
 def _coverage_context(per_drive: list, warmup: int) -> str:

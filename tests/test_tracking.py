@@ -277,6 +277,83 @@ def test_a_region_capped_covariance_lets_right_fixes_pull_the_filter_back(plane_
     assert np.all(np.sqrt(np.diag(S))[:2] <= bound[:2] * 1.05), (np.sqrt(np.diag(S)), bound)
 
 
+def test_odometry_error_states_learn_the_odometrys_scale_and_bias(plane_drive):
+    """``odometry_error_sigma``: the plane drive's odometry runs 4 % fast with a 2 deg/s
+    yaw-rate bias. With fixes weak enough (κ = 1000) that the filter settles 0.6 m behind the
+    truth, as far as their pull balances the drift, two states for the odometry's scale and
+    bias learn both from the same fixes and take the lag away."""
+    cutter, truth, _, _, _, odo = plane_drive
+    c_true, d_true = tr.odometry_correction_from_truth(truth, odo)
+    assert c_true == pytest.approx(1 / 1.04 - 1, abs=1e-3) and d_true == pytest.approx(-2.0, 1e-6)
+    cfg = dataclasses.replace(CFG, track_kappa=1e3)
+    base, dist_base, _ = _run(plane_drive, cfg=cfg)
+    assert np.all(np.isnan(base.odometry_correction))
+    cfg_odo = dataclasses.replace(cfg, odometry_error_sigma=(0.05, 3.0),
+                                  odometry_error_frames=(1e4, 1e4))  # fmt: skip
+    res, dist, _ = _run(plane_drive, cfg=cfg_odo)
+    assert np.all(base.dense == res.dense) and res.dense.sum() == 2
+    assert dist_base[-5:].min() > 0.4, dist_base.round(2)
+    assert dist[-5:].max() < 0.5 * dist_base[-5:].min(), (dist_base.round(2), dist.round(2))
+    c, d = res.odometry_correction[-1]
+    assert c == pytest.approx(c_true, abs=0.012) and d == pytest.approx(d_true, abs=0.6)
+    # before the track starts (frame 0: lost, dead reckoning) the states keep their prior
+    assert np.all(res.odometry_correction[0] == 0.0)
+
+
+def test_odometry_error_states_predict_with_the_motions_jacobian():
+    """One prediction with the odometry states: the pose moves with the corrected odometry,
+    the pose block grows as without the states (zero corrections), and the pose–state
+    cross-covariances are the motion's derivatives (finite differences) times the states'
+    variances; a reset keeps the states' estimates and drops their correlation with the pose."""
+    kcfg = kf.KalmanConfig()
+    x0, P0 = np.array([1.0, 2.0, 0.3]), np.diag([0.5, 0.4, 0.01])
+    cfg = dataclasses.replace(CFG, odometry_error_sigma=(0.02, 0.5),
+                              odometry_error_frames=(100.0, 200.0))  # fmt: skip
+    f = tr._TrackFilter(x0, P0, cfg)
+    vf, vl, w, dt = 8.0, 0.3, 0.1, 0.1
+    f.predict(vf, vl, w, dt, kcfg)
+    x_ref, P_ref = kf.predict(x0, P0, vf, vl, w, dt, kcfg)
+    eps, var = 1e-6, np.array([0.02, math.radians(0.5)]) ** 2
+
+    def moved(c, d):
+        return kf.motion_model(x0, vf * (1 + c), vl * (1 + c), w + d, dt, kcfg)[0]
+
+    J = np.stack([(moved(eps, 0) - moved(-eps, 0)) / (2 * eps),
+                  (moved(0, eps) - moved(0, -eps)) / (2 * eps)], 1)  # fmt: skip
+    phi = np.exp(-1.0 / np.array([100.0, 200.0]))
+    assert np.allclose(f.x, x_ref, atol=1e-12)
+    # the pose block: as without the states, plus the states' uncertainty through the motion
+    assert np.allclose(f.P, P_ref + J @ np.diag(var) @ J.T, rtol=1e-6, atol=1e-12)
+    assert np.allclose(f.S[:3, 3:], J * var * phi, rtol=1e-6, atol=1e-12)
+    # a state's estimate moves the prediction
+    f.s[3:] = [0.01, math.radians(1.0)]
+    assert np.allclose(f.odometry_correction, [0.01, 1.0])
+    x_before = f.x
+    f.predict(vf, vl, w, dt, kcfg)
+    c_, d_ = 0.01 * phi[0], math.radians(1.0) * phi[1]
+    assert np.allclose(f.x, kf.motion_model(x_before, vf * (1 + 0.01), vl * (1 + 0.01),
+                                            w + math.radians(1.0), dt, kcfg)[0])  # fmt: skip
+    assert np.allclose(f.s[3:], [c_, d_])
+    f.reset(np.zeros(3), np.eye(3))
+    assert np.allclose(f.s[3:], [c_, d_]) and np.all(f.S[:3, 3:] == 0) and np.all(f.x == 0)
+
+
+def test_odometry_error_settings_are_checked():
+    with pytest.raises(ValueError, match="go together"):
+        tr.TrackerConfig(odometry_error_sigma=(0.02, 0.2))
+    with pytest.raises(ValueError, match="odometry_error_sigma must be two finite values >= 0"):
+        tr.TrackerConfig(odometry_error_sigma=(0.02, 0.2, 1.0), odometry_error_frames=(1, 1))
+    with pytest.raises(ValueError, match="odometry_error_frames must be two finite values > 0"):
+        tr.TrackerConfig(odometry_error_sigma=(0.02, 0.2), odometry_error_frames=(0.0, 1.0))
+    with pytest.raises(ValueError, match="odometry_error_sigma"):
+        tr.TrackerConfig(odometry_error_sigma=(-0.1, 0.2), odometry_error_frames=(1.0, 1.0))
+    c = tr.TrackerConfig(odometry_error_sigma=[0.02, 0.2], odometry_error_frames=[3000, 3000])
+    assert c.odometry_error_sigma == (0.02, 0.2) and c.odometry_error_frames == (3000.0, 3000.0)
+    with pytest.raises(ValueError, match="truth must be"):
+        tr.odometry_correction_from_truth(np.zeros((3, 3)), kf.Odometry(
+            np.arange(4.0), np.ones(4), np.zeros(4), np.zeros(4)))  # fmt: skip
+
+
 def test_region_bounded_covariance_caps_each_dof_and_keeps_the_correlations():
     from hiacc_jax.pose import PoseScale
 
@@ -1006,7 +1083,8 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     # the same with every frame's coarse prior fused: on record per frame
     out2 = tmp_path / "out_fused"
     argv2 = [*argv[: argv.index("--out")], "--fuse-coarse-prior", "--border-fraction", "0.9",
-             "--region-sigma-cap", "1.5", "--out", str(out2), "--quiet"]  # fmt: skip
+             "--region-sigma-cap", "1.5", "--odometry-error-sigma", "0.02", "0.2",
+             "--out", str(out2), "--quiet"]  # fmt: skip
     r2 = exp.run(argv2)
     rec2 = json.loads((out2 / "tracking_results.json").read_text())
     assert rec2["fuse_coarse_prior"] and all(rec2["per_drive"][0]["prior_fused"])
@@ -1016,6 +1094,18 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     assert rec2["tracker"]["region_sigma_cap"] == 1.5
     assert len(r2["per_drive"][0]["reacquired"]) == 6
     assert "coarse priors fused" in (out2 / "tracking_report.txt").read_text()
+    # the odometry-error states: settings, per-frame estimates, the line with what was needed
+    assert rec["tracker"]["odometry_error_sigma"] is None
+    assert rec2["tracker"]["odometry_error_sigma"] == [0.02, 0.2]
+    assert rec2["tracker"]["odometry_error_frames"] == [3000.0, 3000.0]
+    est = rec2["per_drive"][0]["odometry_correction_scale_yaw_rate_deg_s"]
+    assert len(est) == 6 and all(v is None for v in rec["per_drive"][0][
+        "odometry_correction_scale_yaw_rate_deg_s"][-1])  # fmt: skip
+    assert all(np.isfinite(v) for v in est[-1])
+    needed = rec2["per_drive"][0]["odometry_correction_needed"]
+    assert needed == rec["per_drive"][0]["odometry_correction_needed"] and len(needed) == 2
+    assert "odometry corrections at the last frame" in (out2 / "tracking_report.txt").read_text()
+    assert "odometry corrections" not in (out / "tracking_report.txt").read_text()
 
 
 @pytest.mark.slow  # ~1-2 min: a 1-step model, a 90-frame world, the calibrated closed loop

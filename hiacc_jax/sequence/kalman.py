@@ -342,6 +342,13 @@ def motion_model(x, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
     heading): ``(x', F, Q)``, the predicted pose (3,) (E, N, ψ), its Jacobian ∂x'/∂x (3, 3)
     and the process noise (3, 3) (the odometry noise through its Jacobian, plus the random
     walk), so that ``P' = F P Fᵀ + Q``."""
+    return motion_model_with_inputs(x, v_forward, v_left, yaw_rate, dt, cfg)[:3]
+
+
+def motion_model_with_inputs(x, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
+    """:func:`motion_model`'s ``(x', F, Q)`` and ``G`` (3, 3), the Jacobian of ``x'`` with
+    respect to the odometry inputs (v_f, v_l, ω): how the prediction moves with a correction
+    of the odometry (e.g. states for its scale and bias)."""
     x = np.asarray(x, np.float64)
     psi_m = x[2] + 0.5 * yaw_rate * dt
     c, s = math.cos(psi_m), math.sin(psi_m)
@@ -350,7 +357,6 @@ def motion_model(x, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
     dpsi = np.array([-dp[1], dp[0]])  # ∂dp/∂ψ
     F = np.eye(3)
     F[:2, 2] = dpsi
-    # noise inputs (v_f, v_l, ω)
     G = np.zeros((3, 3))
     G[:2, 0] = np.array([c, s]) * dt
     G[:2, 1] = np.array([-s, c]) * dt
@@ -360,7 +366,7 @@ def motion_model(x, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):
         [cfg.sigma_velocity_mps**2, cfg.sigma_velocity_mps**2, cfg.sigma_yaw_rate_radps**2]
     )
     Qw = np.diag([cfg.sigma_walk_m**2, cfg.sigma_walk_m**2, cfg.sigma_walk_rad**2]) * abs(dt)
-    return x_new, F, G @ Qu @ G.T + Qw
+    return x_new, F, G @ Qu @ G.T + Qw, G
 
 
 def predict(x, P, v_forward, v_left, yaw_rate, dt, cfg: KalmanConfig):

@@ -192,6 +192,18 @@ class TrackerConfig:
         loop): one acquisition's p95 3.60 → 0.79 m, another's wrong mid-range fixes locked the
         track 9 m off for the whole drive, and the ellipses became too narrow on all four. None
         (default): no cap.
+      odometry_error_sigma, odometry_error_frames: states for the odometry's own errors (two
+        more states, estimated from the fixes with the pose): a speed-scale correction ``c``
+        (true body velocity = odometry velocity · (1 + c)) and a yaw-rate correction ``d``
+        (true yaw rate = odometry yaw rate + d, in deg/s here), each a Gauss–Markov process
+        per frame with stationary standard deviation ``odometry_error_sigma`` (scale, deg/s)
+        and correlation time ``odometry_error_frames`` (frames). An odometer's scale error and
+        a gyro's bias are constant over minutes, so without these states the prediction runs
+        ahead or behind the truth frame after frame and the filter settles where the fixes'
+        pull balances that drift: measured on the third world's first drive (seed 1), the
+        closed loop lagged 1.2–2 m longitudinally over frames 100–300 while the tracking
+        model's fixes there were within ~0.5 m of the truth. None (both, default): the
+        odometry's errors are white noise only (``KalmanConfig.sigma_*``).
     """
 
     n_sigma: float = 3.0
@@ -215,6 +227,8 @@ class TrackerConfig:
     mid_kappa: tuple[float | tuple[float, float, float], ...] | None = None
     border_fraction: float | None = None
     region_sigma_cap: float | None = None
+    odometry_error_sigma: tuple[float, float] | None = None
+    odometry_error_frames: tuple[float, float] | None = None
 
     def __post_init__(self):
         if not isinstance(self.full_model_tracking, bool):
@@ -224,16 +238,24 @@ class TrackerConfig:
             raise ValueError(
                 "TrackerConfig.track_bias_sigma and track_bias_frames go together (both or None)"
             )
-        for name, positive in (("track_bias_sigma", False), ("track_bias_frames", True)):
+        if (self.odometry_error_sigma is None) != (self.odometry_error_frames is None):
+            raise ValueError("TrackerConfig.odometry_error_sigma and odometry_error_frames go "
+                             "together (both or None)")  # fmt: skip
+        for name, positive, n, what in (
+            ("track_bias_sigma", False, 3, "lon, lat, heading"),
+            ("track_bias_frames", True, 3, "lon, lat, heading"),
+            ("odometry_error_sigma", False, 2, "speed scale, yaw rate deg/s"),
+            ("odometry_error_frames", True, 2, "speed scale, yaw rate"),
+        ):
             v = getattr(self, name)
             if v is None:
                 continue
             a = np.asarray(v, np.float64)
-            ok = a.shape == (3,) and np.all(np.isfinite(a))
+            ok = a.shape == (n,) and np.all(np.isfinite(a))
             if not (ok and np.all(a > 0 if positive else a >= 0)):
                 raise ValueError(
-                    f"TrackerConfig.{name} must be three finite values "
-                    f"{'> 0' if positive else '>= 0'} (lon, lat, heading), got {v!r}"
+                    f"TrackerConfig.{name} must be {['two', 'three'][n - 2]} finite values "
+                    f"{'> 0' if positive else '>= 0'} ({what}), got {v!r}"
                 )
             object.__setattr__(self, name, tuple(float(x) for x in a))
         if not (math.isfinite(self.track_fit_fraction) and 0 < self.track_fit_fraction <= 1):
@@ -471,7 +493,9 @@ class TrackResult:
     tracking model (``track_loc``, its region fitting); mid_model (F,) int: the index into
     ``mid_locs`` of the mid-range model the frame ran on, −1 where none did; bias (F, 3): the
     filtered fix bias (lon m, lat m, heading deg; NaN without
-    ``TrackerConfig.track_bias_sigma``).
+    ``TrackerConfig.track_bias_sigma``); odometry_correction (F, 2): the filtered odometry
+    speed-scale correction and yaw-rate correction in deg/s (NaN without
+    ``TrackerConfig.odometry_error_sigma``).
     """
 
     x: np.ndarray
@@ -492,6 +516,7 @@ class TrackResult:
     on_track_model: np.ndarray | None = None
     bias: np.ndarray | None = None
     mid_model: np.ndarray | None = None
+    odometry_correction: np.ndarray | None = None
 
 
 def _odometry_step(odo: kf.Odometry, k: int):
@@ -503,24 +528,41 @@ def _odometry_step(odo: kf.Odometry, k: int):
     )
 
 
+def _record(out: TrackResult, k: int, filt: _TrackFilter) -> None:
+    """Frame ``k``'s filtered state into ``out``."""
+    out.x[k], out.P[k] = filt.x, filt.P
+    out.bias[k], out.odometry_correction[k] = filt.bias, filt.odometry_correction
+
+
 class _TrackFilter:
-    """The tracker's state: the camera pose ``x`` (E, N, ψ) with covariance ``P``, and with a
+    """The tracker's state: the camera pose ``x`` (E, N, ψ) with covariance ``P``; with a
     fix-bias model (``TrackerConfig.track_bias_*``) the tracking model's fix bias ``b`` (lon m,
-    lat m, heading deg, tile frame) estimated jointly with it (six states). Without it every
-    step is :func:`hiacc_jax.sequence.kalman.predict` / :func:`~hiacc_jax.sequence.kalman.update`
-    exactly."""
+    lat m, heading deg, tile frame), and with an odometry-error model
+    (``TrackerConfig.odometry_error_*``) the odometry's speed-scale and yaw-rate corrections
+    ``(c, d)`` (d in rad/s here), all estimated jointly with the pose (state order: pose, b,
+    (c, d)). Without either every step is :func:`hiacc_jax.sequence.kalman.predict` /
+    :func:`~hiacc_jax.sequence.kalman.update` exactly."""
 
     def __init__(self, x0, P0, cfg: TrackerConfig):
         x0, P0 = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
         self.biased = cfg.track_bias_sigma is not None
-        if not self.biased:
+        self.odometry_states = cfg.odometry_error_sigma is not None
+        if not (self.biased or self.odometry_states):
             self.s, self.S = x0, P0
             return
-        var = np.asarray(cfg.track_bias_sigma, np.float64) ** 2
-        self.phi = np.exp(-1.0 / np.asarray(cfg.track_bias_frames, np.float64))
-        self.q_bias = var * (1.0 - self.phi**2)  # the stationary variance kept
-        self.s = np.concatenate([x0, np.zeros(3)])
-        self.S = np.zeros((6, 6))
+        var, phi = [np.zeros(0)], [np.zeros(0)]
+        if self.biased:
+            var.append(np.asarray(cfg.track_bias_sigma, np.float64) ** 2)
+            phi.append(np.exp(-1.0 / np.asarray(cfg.track_bias_frames, np.float64)))
+        if self.odometry_states:
+            sd = np.asarray(cfg.odometry_error_sigma, np.float64) * np.array([1.0, math.pi / 180])
+            var.append(sd**2)
+            phi.append(np.exp(-1.0 / np.asarray(cfg.odometry_error_frames, np.float64)))
+        var, self.phi = np.concatenate(var), np.concatenate(phi)
+        self.q_extra = var * (1.0 - self.phi**2)  # the stationary variance kept
+        self.io = 3 + (3 if self.biased else 0)  # where (c, d) start
+        self.s = np.concatenate([x0, np.zeros(len(var))])
+        self.S = np.zeros((3 + len(var), 3 + len(var)))
         self.S[:3, :3], self.S[3:, 3:] = P0, np.diag(var)
 
     @property
@@ -534,18 +576,33 @@ class _TrackFilter:
     @property
     def bias(self) -> np.ndarray:
         """(3,) the fix bias (lon m, lat m, heading deg); NaN without the bias model."""
-        return self.s[3:].copy() if self.biased else np.full(3, np.nan)
+        return self.s[3:6].copy() if self.biased else np.full(3, np.nan)
+
+    @property
+    def odometry_correction(self) -> np.ndarray:
+        """(2,) the odometry's speed-scale correction and yaw-rate correction (deg/s); NaN
+        without the odometry-error model."""
+        if not self.odometry_states:
+            return np.full(2, np.nan)
+        c, d = self.s[self.io : self.io + 2]
+        return np.array([c, math.degrees(d)])
 
     def predict(self, vf, vl, w, dt, kcfg: kf.KalmanConfig) -> None:
-        if not self.biased:
+        if not (self.biased or self.odometry_states):
             self.s, self.S = kf.predict(self.s, self.S, vf, vl, w, dt, kcfg)
             return
-        x_new, F, Q = kf.motion_model(self.s[:3], vf, vl, w, dt, kcfg)
-        A = np.zeros((6, 6))
+        c, d = self.s[self.io : self.io + 2] if self.odometry_states else (0.0, 0.0)
+        vf_c, vl_c, w_c = vf * (1.0 + c), vl * (1.0 + c), w + d
+        x_new, F, Q, G = kf.motion_model_with_inputs(self.s[:3], vf_c, vl_c, w_c, dt, kcfg)
+        n = len(self.s)
+        A = np.zeros((n, n))
         A[:3, :3], A[3:, 3:] = F, np.diag(self.phi)
+        if self.odometry_states:  # ∂x'/∂c, ∂x'/∂d through the corrected inputs
+            A[:3, self.io] = G[:, 0] * vf + G[:, 1] * vl
+            A[:3, self.io + 1] = G[:, 2]
         S = A @ self.S @ A.T
         S[:3, :3] += Q
-        S[3:, 3:] += np.diag(self.q_bias)
+        S[3:, 3:] += np.diag(self.q_extra)
         self.s = np.concatenate([x_new, self.phi * self.s[3:]])
         self.S = 0.5 * (S + S.T)
 
@@ -554,20 +611,20 @@ class _TrackFilter:
         (3, 3): the fix measures ``x + J b`` (a tracking-model fix), None: ``x`` alone.
         Returns ``(d², accepted)`` as :func:`hiacc_jax.sequence.kalman.update`."""
         H = None
-        if self.biased:
-            H = np.zeros((3, 6))
+        if self.biased or self.odometry_states:
+            H = np.zeros((3, len(self.s)))
             H[:, :3] = np.eye(3)
-            if bias_jacobian is not None:
-                H[:, 3:] = bias_jacobian
-        elif bias_jacobian is not None:
-            raise ValueError("_TrackFilter.update: a bias Jacobian needs the bias model")
+        if bias_jacobian is not None:
+            if not self.biased:
+                raise ValueError("_TrackFilter.update: a bias Jacobian needs the bias model")
+            H[:, 3:6] = bias_jacobian
         self.s, self.S, d2, ok = kf.update(self.s, self.S, z, R, kcfg, H)
         return d2, ok
 
     def reset(self, x, P) -> None:
-        """(Re)initialise the pose at ``x``, ``P`` (a confirmed dense fix); the bias keeps its
-        estimate, uncorrelated with the new pose."""
-        if not self.biased:
+        """(Re)initialise the pose at ``x``, ``P`` (a confirmed dense fix); the fix bias and the
+        odometry corrections keep their estimates, uncorrelated with the new pose."""
+        if not (self.biased or self.odometry_states):
             self.s, self.S = np.asarray(x, np.float64).copy(), np.asarray(P, np.float64).copy()
             return
         self.s[:3] = x
@@ -715,6 +772,7 @@ def track(
         on_track_model=np.zeros(F_, bool),
         bias=np.full((F_, 3), np.nan),
         mid_model=np.full(F_, -1, np.int64),
+        odometry_correction=np.full((F_, 2), np.nan),
     )
     filt = _TrackFilter(x0, P0, cfg)
     lost, missed = True, 0
@@ -753,7 +811,7 @@ def track(
             out.flags[k].append("tile_off_map")
             lost = lost or is_lost(missed + 1, P, cfg)
             missed += 1
-            out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
+            _record(out, k, filt)
             continue
         if lost:
             ranges, mode, opts, model = trained, "dense", dense_options, loc
@@ -770,7 +828,7 @@ def track(
                         break
             if key == "full" and not cfg.full_model_tracking:  # no fix until a region fits
                 out.flags[k].append("no_model_fits")
-                out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
+                _record(out, k, filt)
                 lost = is_lost(missed, P, cfg)
                 continue
             ranges, mode, opts = search_ranges(P, x[2], base_ranges, cfg), "track", options
@@ -825,7 +883,7 @@ def track(
         elif not out.reinit[k]:
             missed = 0
             lost = is_lost(0, P, cfg)
-        out.x[k], out.P[k], out.bias[k] = x, P, filt.bias
+        _record(out, k, filt)
     return out
 
 
@@ -1070,6 +1128,33 @@ def noisy_odometry(odo: kf.Odometry, noise, seed: int) -> kf.Odometry:
 
 # ----------------------------------------------------------------------------------------------
 # A benchmark drive (KITTI layout: the synthetic world or KITTI) in closed loop
+
+
+def odometry_correction_from_truth(truth_world, odo: kf.Odometry) -> tuple[float, float]:
+    """The speed-scale and yaw-rate corrections ``(c, d deg/s)`` that, in the least-squares
+    sense, take the odometry ``odo``'s steps (as the tracker integrates them: mean velocities
+    between frames) to the true ones of ``truth_world`` (F, 3) (E, N, ψ), i.e. true body
+    velocity ≈ odometry velocity · (1 + c) and true yaw rate ≈ odometry yaw rate + d: what
+    :class:`TrackerConfig`'s odometry-error states should estimate on that drive."""
+    x = np.asarray(truth_world, np.float64)
+    F_ = len(odo.t_s)
+    if x.shape != (F_, 3) or F_ < 2 or not np.all(np.isfinite(x)):
+        raise ValueError(f"odometry_correction_from_truth: truth must be ({F_}, 3) finite poses "
+                         f"of the odometry's frames (at least 2), got {x.shape}")  # fmt: skip
+    v_odo, v_true, w_err = [], [], []
+    for k in range(1, F_):
+        vf, vl, w, dt = _odometry_step(odo, k)
+        dpsi = float(kf.wrap_angle(x[k, 2] - x[k - 1, 2]))
+        psi_m = x[k - 1, 2] + 0.5 * dpsi
+        c, s = math.cos(psi_m), math.sin(psi_m)
+        dE, dN = x[k, 0] - x[k - 1, 0], x[k, 1] - x[k - 1, 1]
+        v_true += [(c * dE + s * dN) / dt, (-s * dE + c * dN) / dt]
+        v_odo += [vf, vl]
+        w_err.append(dpsi / dt - w)
+    v_odo, v_true = np.asarray(v_odo), np.asarray(v_true)
+    if not float(v_odo @ v_odo) > 0:
+        raise ValueError("odometry_correction_from_truth: the odometry shows no motion")
+    return float(v_odo @ v_true / (v_odo @ v_odo)) - 1.0, math.degrees(float(np.mean(w_err)))
 
 
 def drive_maps(root, day: str, drive: str, frames, oxts):
