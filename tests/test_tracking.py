@@ -336,6 +336,15 @@ def test_odometry_error_states_predict_with_the_motions_jacobian():
     assert np.allclose(f.s[3:], [c_, d_])
     f.reset(np.zeros(3), np.eye(3))
     assert np.allclose(f.s[3:], [c_, d_]) and np.all(f.S[:3, 3:] == 0) and np.all(f.x == 0)
+    # with the fix-bias model too: pose, fix bias (3), then the odometry states (2)
+    both = dataclasses.replace(cfg, track_bias_sigma=(1.0, 1.0, 1.0),
+                               track_bias_frames=(50.0, 50.0, 50.0))  # fmt: skip
+    g = tr._TrackFilter(x0, P0, both)
+    g.predict(vf, vl, w, dt, kcfg)
+    assert g.S.shape == (8, 8) and np.allclose(g.S[:3, 6:], J * var * phi, rtol=1e-6)
+    assert np.allclose(g.S[:3, 3:6], 0) and np.all(g.bias == 0)
+    d2, ok = g.update(g.x + [0.5, 0.0, 0.0], np.eye(3) * 0.1, kcfg, np.eye(3))
+    assert ok and np.any(g.bias != 0) and np.any(g.odometry_correction != 0)
 
 
 def test_odometry_error_settings_are_checked():

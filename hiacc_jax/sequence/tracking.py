@@ -202,8 +202,12 @@ class TrackerConfig:
         ahead or behind the truth frame after frame and the filter settles where the fixes'
         pull balances that drift: measured on the third world's first drive (seed 1), the
         closed loop lagged 1.2–2 m longitudinally over frames 100–300 while the tracking
-        model's fixes there were within ~0.5 m of the truth. None (both, default): the
-        odometry's errors are white noise only (``KalmanConfig.sigma_*``).
+        model's fixes there were within ~0.5 m of the truth. With (0.02, 0.2) on the ten
+        long-drive runs of the README's command (README, closed loop): that drive's median
+        1.89 → 0.81 m, medians below 1 m on all ten (nine before), the coverage pooled over
+        them 0.850 → 0.915; where the odometry needs little correction the states absorb some
+        of the fixes' correlated error (development drive medians +0.06–0.14 m). None (both,
+        default): the odometry's errors are white noise only (``KalmanConfig.sigma_*``).
     """
 
     n_sigma: float = 3.0
