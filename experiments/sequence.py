@@ -677,7 +677,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         dead = sq.dead_reckoning(odo, truth[0])
         # the correction the odometry needed against the true motion: what the odometry-error
         # states should find
-        odo_needed = list(tr.odometry_correction_from_truth(truth, odo))
+        odo_needed = [v if math.isfinite(v) else None
+                      for v in tr.odometry_correction_from_truth(truth, odo)]  # fmt: skip
         R_priors = np.stack([sq.uniform_prior_covariance(p[2], *ranges) for p in fd.prior])
         priors_only = sq.run_filter(fd.prior, R_priors, odo, fd.prior[0], R_priors[0],
                                     prior_cfg).x  # fmt: skip
@@ -978,7 +979,7 @@ def _odometry_line(per_drive: list) -> str:
     for d in per_drive:
         last = d["odometry_correction_scale_yaw_rate_deg_s"][-1]
         c, w = (math.nan if v is None else v for v in last)
-        c0, w0 = d["odometry_correction_needed"]
+        c0, w0 = (math.nan if v is None else v for v in d["odometry_correction_needed"])
         parts.append(f"{c:+.4f}, {w:+.3f} deg/s (needed {c0:+.4f}, {w0:+.3f} deg/s)")
     return ("odometry corrections at the last frame per drive (speed scale, yaw rate): "
             + "; ".join(parts))  # fmt: skip

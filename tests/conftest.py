@@ -132,7 +132,8 @@ def checkout_entries(root: Path = REPO_ROOT) -> set[str]:
 #: most of its time: measured on the 2-core development machine of 2026-12-23, the default suite
 #: took 8 min 57 s with it against 12 min 47 s without (781 passed both times), while a compiled
 #: CPU-scale training step ran 2.2x slower (0.93-1.05 s against 0.43 s, batch 4). The level
-#: changes float rounding (the order of summation, fused multiply-adds), not XLA's semantics.
+#: changes the generated code's float rounding, not XLA's semantics: the suite's tolerances and
+#: bit-identity checks (two runs under the same flags) hold at either level.
 SUITE_XLA_FLAG = "--xla_backend_optimization_level=0"
 
 

@@ -361,6 +361,10 @@ def test_odometry_error_settings_are_checked():
     with pytest.raises(ValueError, match="truth must be"):
         tr.odometry_correction_from_truth(np.zeros((3, 3)), kf.Odometry(
             np.arange(4.0), np.ones(4), np.zeros(4), np.zeros(4)))  # fmt: skip
+    # a standing vehicle: no scale to fit (NaN), the yaw-rate correction still defined
+    still = kf.Odometry(np.arange(4.0) * 0.1, np.zeros(4), np.zeros(4), np.full(4, 0.01))
+    c, d = tr.odometry_correction_from_truth(np.zeros((4, 3)), still)
+    assert math.isnan(c) and d == pytest.approx(-math.degrees(0.01))
 
 
 def test_region_bounded_covariance_caps_each_dof_and_keeps_the_correlations():

@@ -1139,7 +1139,8 @@ def odometry_correction_from_truth(truth_world, odo: kf.Odometry) -> tuple[float
     sense, take the odometry ``odo``'s steps (as the tracker integrates them: mean velocities
     between frames) to the true ones of ``truth_world`` (F, 3) (E, N, ψ), i.e. true body
     velocity ≈ odometry velocity · (1 + c) and true yaw rate ≈ odometry yaw rate + d: what
-    :class:`TrackerConfig`'s odometry-error states should estimate on that drive."""
+    :class:`TrackerConfig`'s odometry-error states should estimate on that drive. NaN where
+    the drive gives nothing to fit (no motion, or no step with a positive time)."""
     x = np.asarray(truth_world, np.float64)
     F_ = len(odo.t_s)
     if x.shape != (F_, 3) or F_ < 2 or not np.all(np.isfinite(x)):
@@ -1148,6 +1149,8 @@ def odometry_correction_from_truth(truth_world, odo: kf.Odometry) -> tuple[float
     v_odo, v_true, w_err = [], [], []
     for k in range(1, F_):
         vf, vl, w, dt = _odometry_step(odo, k)
+        if not dt > 0:
+            continue
         dpsi = float(kf.wrap_angle(x[k, 2] - x[k - 1, 2]))
         psi_m = x[k - 1, 2] + 0.5 * dpsi
         c, s = math.cos(psi_m), math.sin(psi_m)
@@ -1156,9 +1159,10 @@ def odometry_correction_from_truth(truth_world, odo: kf.Odometry) -> tuple[float
         v_odo += [vf, vl]
         w_err.append(dpsi / dt - w)
     v_odo, v_true = np.asarray(v_odo), np.asarray(v_true)
-    if not float(v_odo @ v_odo) > 0:
-        raise ValueError("odometry_correction_from_truth: the odometry shows no motion")
-    return float(v_odo @ v_true / (v_odo @ v_odo)) - 1.0, math.degrees(float(np.mean(w_err)))
+    d = math.degrees(float(np.mean(w_err))) if w_err else math.nan
+    if not float(v_odo @ v_odo) > 0:  # (also: no step at all)
+        return math.nan, d
+    return float(v_odo @ v_true / (v_odo @ v_odo)) - 1.0, d
 
 
 def drive_maps(root, day: str, drive: str, frames, oxts):
