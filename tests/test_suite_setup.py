@@ -29,5 +29,9 @@ def test_this_session_runs_with_the_flags_the_rule_gives(request):
     markexpr = request.config.getoption("markexpr") or ""
     before = request.config.hiacc_xla_flags_before
     assert os.environ.get("XLA_FLAGS", "") == suite_xla_flags(before, markexpr)
-    if selects_only_fast_tests(markexpr) and "optimization_level" not in before:
+    # (in a pytest-xdist worker ``before`` already holds the controller's flag: only a level
+    # other than it is the caller's own)
+    if selects_only_fast_tests(markexpr) and "optimization_level" not in before.replace(
+        SUITE_XLA_FLAG, ""
+    ):
         assert SUITE_XLA_FLAG in os.environ["XLA_FLAGS"].split()
