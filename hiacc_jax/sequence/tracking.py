@@ -238,13 +238,12 @@ class TrackerConfig:
         if not isinstance(self.full_model_tracking, bool):
             v = self.full_model_tracking
             raise ValueError(f"TrackerConfig.full_model_tracking must be a bool, got {v!r}")
-        if (self.track_bias_sigma is None) != (self.track_bias_frames is None):
-            raise ValueError(
-                "TrackerConfig.track_bias_sigma and track_bias_frames go together (both or None)"
-            )
-        if (self.odometry_error_sigma is None) != (self.odometry_error_frames is None):
-            raise ValueError("TrackerConfig.odometry_error_sigma and odometry_error_frames go "
-                             "together (both or None)")  # fmt: skip
+        for sigma, frames in (("track_bias_sigma", "track_bias_frames"),
+                              ("odometry_error_sigma", "odometry_error_frames")):  # fmt: skip
+            if (getattr(self, sigma) is None) != (getattr(self, frames) is None):
+                raise ValueError(
+                    f"TrackerConfig.{sigma} and {frames} go together (both or None)"
+                )
         for name, positive, n, what in (
             ("track_bias_sigma", False, 3, "lon, lat, heading"),
             ("track_bias_frames", True, 3, "lon, lat, heading"),
