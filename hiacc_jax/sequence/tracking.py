@@ -550,7 +550,8 @@ class _TrackFilter:
         x0, P0 = np.asarray(x0, np.float64).copy(), np.asarray(P0, np.float64).copy()
         self.biased = cfg.track_bias_sigma is not None
         self.odometry_states = cfg.odometry_error_sigma is not None
-        if not (self.biased or self.odometry_states):
+        self.pose_only = not (self.biased or self.odometry_states)
+        if self.pose_only:
             self.s, self.S = x0, P0
             return
         var, phi = [np.zeros(0)], [np.zeros(0)]
@@ -591,7 +592,7 @@ class _TrackFilter:
         return np.array([c, math.degrees(d)])
 
     def predict(self, vf, vl, w, dt, kcfg: kf.KalmanConfig) -> None:
-        if not (self.biased or self.odometry_states):
+        if self.pose_only:
             self.s, self.S = kf.predict(self.s, self.S, vf, vl, w, dt, kcfg)
             return
         c, d = self.s[self.io : self.io + 2] if self.odometry_states else (0.0, 0.0)
@@ -614,7 +615,7 @@ class _TrackFilter:
         (3, 3): the fix measures ``x + J b`` (a tracking-model fix), None: ``x`` alone.
         Returns ``(d², accepted)`` as :func:`hiacc_jax.sequence.kalman.update`."""
         H = None
-        if self.biased or self.odometry_states:
+        if not self.pose_only:
             H = np.zeros((3, len(self.s)))
             H[:, :3] = np.eye(3)
         if bias_jacobian is not None:
@@ -627,7 +628,7 @@ class _TrackFilter:
     def reset(self, x, P) -> None:
         """(Re)initialise the pose at ``x``, ``P`` (a confirmed dense fix); the fix bias and the
         odometry corrections keep their estimates, uncorrelated with the new pose."""
-        if not (self.biased or self.odometry_states):
+        if self.pose_only:
             self.s, self.S = np.asarray(x, np.float64).copy(), np.asarray(P, np.float64).copy()
             return
         self.s[:3] = x
