@@ -187,6 +187,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "coarse priors) instead of running the first model in a small region",
     )
     ap.add_argument(
+        "--mid-dense",
+        action="store_true",
+        help="closed loop with --mid-run-dir: the mid-range models search their region densely "
+        "and refine the best candidates (as the lost-track search) instead of the LM from the "
+        "tile centre; ambiguous fixes are skipped; their κ is calibrated the same way",
+    )
+    ap.add_argument(
         "--track-fit-fraction",
         type=float,
         default=1.0,
@@ -390,6 +397,8 @@ def run(argv: list[str] | None = None) -> dict:
         raise SystemExit("--track-run-dir is for --closed-loop")
     if args.mid_run_dir and not args.track_run_dir:
         raise SystemExit("--mid-run-dir is for a --track-run-dir model (it sits between the two)")
+    if args.mid_dense and not args.mid_run_dir:
+        raise SystemExit("--mid-dense is for --mid-run-dir models")
     if args.no_full_model_tracking and not args.track_run_dir:
         raise SystemExit("--no-full-model-tracking is for a --track-run-dir model")
     if args.track_covariance_scale is not None and not args.track_run_dir:
@@ -435,14 +444,16 @@ def run(argv: list[str] | None = None) -> dict:
             raise SystemExit(f"--calibrate-root {args.calibrate_root}: no such directory")
         cal_root = Path(args.calibrate_root) if args.calibrate_root else root
 
-        def calibrate(model, name):
-            """``(κ, τ)`` of ``model`` fitted on the calibration list at the model's own region:
-            the single-frame covariance scale and its errors' correlation time (frames)."""
+        def calibrate(model, name, model_options=None):
+            """``(κ, τ)`` of ``model`` fitted on the calibration list at the model's own region
+            (localized with ``model_options``, default ``options``): the single-frame covariance
+            scale and its errors' correlation time (frames)."""
             if name in fits:
                 return fits[name]["kappa"], fits[name]["correlation_time"]
             _, cal_inputs = sq.open_split(cal_root, cal_list, model, sizes)
+            opts = options if model_options is None else model_options
             k, fit, cal_estimates[name] = sq.calibrate_covariance(
-                model, cal_inputs, args.batch_size, options, progress, return_estimates=True)
+                model, cal_inputs, args.batch_size, opts, progress, return_estimates=True)
             fits[name] = {"split": str(cal_list), **fit}
             print(
                 f"calibrated covariance scale κ = {k:.4g} ({name}) on {cal_list} ({fit['n']} "
@@ -552,8 +563,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     tau = {"model": 1.0, "tracking model": 1.0}
     coverage_scales, response, fix_bias = [], None, None
 
-    def kappa_times_tau(model, name):
-        k, t = calibrate(model, name)
+    def kappa_times_tau(model, name, model_options=None):
+        k, t = calibrate(model, name, model_options)
         tau[name] = t if math.isfinite(t) else 1.0
         return k * tau[name]
 
@@ -569,8 +580,10 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         m, what = load_track_model(run_dir, sizes, what, "--mid-run-dir", f"mid-range model {i}")
         mid_locs += (m,)
     if mid_locs and calibrate is not None:  # each one's κ·τ at its own region
-        mid_kappa = tuple(kappa_times_tau(m, f"mid-range model {i}")
-                          for i, m in enumerate(mid_locs))  # fmt: skip
+        mid_kappa = tuple(
+            kappa_times_tau(m, f"mid-range model {i}",
+                            tr.dense_search_options(m, options) if args.mid_dense else None)
+            for i, m in enumerate(mid_locs))  # fmt: skip
     odo_sigma = None if args.odometry_error_sigma is None else tuple(args.odometry_error_sigma)
     try:
         tcfg = tr.TrackerConfig(n_sigma=args.n_sigma, lost_after=args.lost_after,
@@ -578,6 +591,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
                                 track_fit_fraction=args.track_fit_fraction,
                                 full_model_tracking=not args.no_full_model_tracking,
+                                mid_dense=args.mid_dense,
                                 mid_kappa=mid_kappa, border_fraction=args.border_fraction,
                                 region_sigma_cap=args.region_sigma_cap,
                                 odometry_error_sigma=odo_sigma,

@@ -587,6 +587,54 @@ def test_a_mid_range_model_takes_the_frames_the_tracking_model_cannot(plane_driv
                                                                                 2.0)  # fmt: skip
 
 
+def test_mid_range_models_can_search_their_region_densely(plane_drive):
+    """``mid_dense``: the mid-range frames run the dense search over the (clipped) region and
+    refine its candidates, as the lost-track search does (a refined ambiguity ratio comes
+    back; the LM from the tile centre has none), and an ambiguous mid-range fix is skipped."""
+    from hiacc_jax.config import LMConfig
+    from hiacc_jax.inference import Localizer
+
+    def raw(m, deg):
+        return Localizer.raw_rgb(
+            LMConfig(shift_range_lon_m=m, shift_range_lat_m=m, rotation_range_deg=deg))
+
+    tiny, mid = raw(2.5, 0.1), raw(5.0, 5.0)
+    seen = {}
+
+    def record(k, r, mode):
+        seen[k] = (mode, float(np.asarray(r.refined_ambiguity)[0]))
+        return r
+
+    def make_ambiguous(k, r, mode):
+        record(k, r, mode)
+        if k != 12:
+            return r
+        return dataclasses.replace(r, refined_ambiguity=np.full_like(
+            np.asarray(r.refined_ambiguity), 0.95))  # fmt: skip
+
+    kw = dict(track_loc=tiny, mid_locs=[mid])
+    lm_cfg = dataclasses.replace(CFG, mid_kappa=(1.0,))
+    res_lm, _, _ = _run(plane_drive, record, cfg=lm_cfg, **kw)
+    lm_amb = dict(seen)
+    seen.clear()
+    cfg = dataclasses.replace(lm_cfg, mid_dense=True)
+    res, dist, _ = _run(plane_drive, record, cfg=cfg, **kw)
+    mid_frames = np.flatnonzero(res.mid_model == 0)
+    assert len(mid_frames) >= 20 and np.array_equal(mid_frames, np.flatnonzero(
+        res_lm.mid_model == 0))  # fmt: skip
+    assert all(seen[k][0] == "track" and np.isfinite(seen[k][1]) for k in mid_frames)
+    assert all(np.isnan(lm_amb[k][1]) for k in mid_frames)
+    assert not res.dense[mid_frames].any()  # ``dense`` stays the lost-track search's
+    assert res.accepted[mid_frames].all() and dist[1:].max() <= 0.3, dist.round(2)
+    assert np.all(res.ranges[mid_frames, :2] <= 5.0)
+    # an ambiguous mid-range fix is a miss
+    res_a, dist_a, _ = _run(plane_drive, make_ambiguous, cfg=cfg, **kw)
+    assert res_a.flags[12] == ["ambiguous"] and not res_a.accepted[12]
+    assert res_a.accepted[mid_frames[mid_frames != 12]].all() and dist_a[1:].max() <= 0.3
+    with pytest.raises(ValueError, match="mid_dense must be a bool"):
+        tr.TrackerConfig(mid_dense=1)
+
+
 def _noisy_priors(truth, half_m, half_deg, seed):
     """Coarse priors: the truth plus an error uniform within ±half_m along each of the truth's
     own (forward, left) axes and ±half_deg in heading (the benchmark's tile priors)."""
@@ -986,6 +1034,8 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.run(["--raw-rgb", "--closed-loop", "--mid-run-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="--mid-run-dir .*: satellite side / ground size"):
         exp.load_track_model(tmp_path, sizes, "m", "--mid-run-dir", "mid-range model 0")
+    with pytest.raises(SystemExit, match="--mid-dense is for --mid-run-dir models"):
+        exp.run(["--raw-rgb", "--closed-loop", "--track-run-dir", str(tmp_path), "--mid-dense"])
     with pytest.raises(SystemExit, match="--no-full-model-tracking is for a --track-run-dir"):
         exp.run(["--raw-rgb", "--closed-loop", "--no-full-model-tracking"])
     with pytest.raises(SystemExit, match="--track-covariance-scale is for a --track-run-dir"):

@@ -170,6 +170,14 @@ class TrackerConfig:
         region fits; flagged ``"no_model_fits"``, not a miss). The full model's fixes in small
         regions can be worse than none (measured: the ±20 m demo model's lateral fixes 5–10 m
         off for 7 s of a drive's acquisition, where the priors alone converge).
+      mid_dense: the mid-range models of :func:`track`'s ``mid_locs`` search their whole
+        (clipped) region densely and refine the best candidates
+        (:func:`dense_search_options`, as the lost-track search does) instead of starting the LM
+        at the tile centre, and a fix flagged ambiguous (``max_ambiguity``) is skipped. In the
+        acquisition the prediction can be further off than its σ says, and the LM from the
+        tile centre then moves only part of the way (measured on the third world's first drive:
+        a ±10 m model's fixes 5–10 m short along the road for 15 frames, each accepted, the
+        track 6–7 m behind). False (default): the LM from the tile centre.
       mid_kappa: κ of each mid-range model of :func:`track`'s ``mid_locs`` (same order; each a
         float or three per DoF, as ``track_kappa``); None: ``kappa`` for all of them.
       border_fraction: a tracking-frame fix whose longitudinal or lateral offset from the tile
@@ -228,6 +236,7 @@ class TrackerConfig:
     track_bias_sigma: tuple[float, float, float] | None = None
     track_bias_frames: tuple[float, float, float] | None = None
     full_model_tracking: bool = True
+    mid_dense: bool = False
     mid_kappa: tuple[float | tuple[float, float, float], ...] | None = None
     border_fraction: float | None = None
     region_sigma_cap: float | None = None
@@ -235,9 +244,10 @@ class TrackerConfig:
     odometry_error_frames: tuple[float, float] | None = None
 
     def __post_init__(self):
-        if not isinstance(self.full_model_tracking, bool):
-            v = self.full_model_tracking
-            raise ValueError(f"TrackerConfig.full_model_tracking must be a bool, got {v!r}")
+        for name in ("full_model_tracking", "mid_dense"):
+            v = getattr(self, name)
+            if not isinstance(v, bool):
+                raise ValueError(f"TrackerConfig.{name} must be a bool, got {v!r}")
         for sigma, frames in (("track_bias_sigma", "track_bias_frames"),
                               ("odometry_error_sigma", "odometry_error_frames")):  # fmt: skip
             if (getattr(self, sigma) is None) != (getattr(self, frames) is None):
@@ -839,6 +849,8 @@ def track(
             if (ranges, key) not in cache:
                 cache[(ranges, key)] = localizer_with_ranges(base, ranges)
             model = cache[(ranges, key)]
+            if cfg.mid_dense and not isinstance(key, str):
+                opts = dense_search_options(model, options)
             out.on_track_model[k] = small
             if not isinstance(key, str):
                 out.mid_model[k] = key
