@@ -188,10 +188,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--mid-dense",
-        action="store_true",
-        help="closed loop with --mid-run-dir: the mid-range models search their region densely "
-        "and refine the best candidates (as the lost-track search) instead of the LM from the "
-        "tile centre; ambiguous fixes are skipped; their κ is calibrated the same way",
+        type=int,
+        nargs="*",
+        metavar="I",
+        default=None,
+        help="closed loop with --mid-run-dir: the mid-range models (all, or those of the given "
+        "0-based indices into --mid-run-dir) search their region densely and refine the best "
+        "candidates (as the lost-track search) instead of the LM from the tile centre; "
+        "ambiguous fixes are skipped; their κ is calibrated the same way",
     )
     ap.add_argument(
         "--track-fit-fraction",
@@ -397,8 +401,13 @@ def run(argv: list[str] | None = None) -> dict:
         raise SystemExit("--track-run-dir is for --closed-loop")
     if args.mid_run_dir and not args.track_run_dir:
         raise SystemExit("--mid-run-dir is for a --track-run-dir model (it sits between the two)")
-    if args.mid_dense and not args.mid_run_dir:
-        raise SystemExit("--mid-dense is for --mid-run-dir models")
+    if args.mid_dense is not None:
+        if not args.mid_run_dir:
+            raise SystemExit("--mid-dense is for --mid-run-dir models")
+        bad = sorted(i for i in args.mid_dense if not 0 <= i < len(args.mid_run_dir))
+        if bad:
+            raise SystemExit(f"--mid-dense {bad}: not an index into the "
+                             f"{len(args.mid_run_dir)} --mid-run-dir models")  # fmt: skip
     if args.no_full_model_tracking and not args.track_run_dir:
         raise SystemExit("--no-full-model-tracking is for a --track-run-dir model")
     if args.track_covariance_scale is not None and not args.track_run_dir:
@@ -579,10 +588,13 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     for i, run_dir in enumerate(args.mid_run_dir or ()):
         m, what = load_track_model(run_dir, sizes, what, "--mid-run-dir", f"mid-range model {i}")
         mid_locs += (m,)
+    # which mid-range models search densely (--mid-dense: all without indices)
+    mid_dense = tuple(args.mid_dense is not None and (not args.mid_dense or i in args.mid_dense)
+                      for i in range(len(mid_locs)))  # fmt: skip
     if mid_locs and calibrate is not None:  # each one's κ·τ at its own region
         mid_kappa = tuple(
             kappa_times_tau(m, f"mid-range model {i}",
-                            tr.dense_search_options(m, options) if args.mid_dense else None)
+                            tr.dense_search_options(m, options) if mid_dense[i] else None)
             for i, m in enumerate(mid_locs))  # fmt: skip
     odo_sigma = None if args.odometry_error_sigma is None else tuple(args.odometry_error_sigma)
     try:
@@ -591,7 +603,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 confirm_fixes=args.confirm_fixes, track_kappa=track_kappa,
                                 track_fit_fraction=args.track_fit_fraction,
                                 full_model_tracking=not args.no_full_model_tracking,
-                                mid_dense=args.mid_dense,
+                                mid_dense=mid_dense if mid_dense else False,
                                 mid_kappa=mid_kappa, border_fraction=args.border_fraction,
                                 region_sigma_cap=args.region_sigma_cap,
                                 odometry_error_sigma=odo_sigma,
@@ -772,7 +784,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         + ("" if track_kappa is None else f", tracking model {_fmt_scale(track_kappa, '.4g')} "
            f"(τ = {_fmt_scale(tau['tracking model'], '.3g')})")
         + "".join(f", mid-range model {i} {_fmt_scale(k, '.4g')} "
-                  f"(τ = {tau[f'mid-range model {i}']:.3g})"
+                  f"(τ = {tau[f'mid-range model {i}']:.3g}"
+                  f"{'; dense search' if mid_dense[i] else ''})"
                   for i, k in enumerate(mid_kappa or ()))  # fmt: skip
         + "; odometry noise "
         f"{'on' if args.odometry_noise else 'as read'}; coarse priors "

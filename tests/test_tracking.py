@@ -631,8 +631,17 @@ def test_mid_range_models_can_search_their_region_densely(plane_drive):
     res_a, dist_a, _ = _run(plane_drive, make_ambiguous, cfg=cfg, **kw)
     assert res_a.flags[12] == ["ambiguous"] and not res_a.accepted[12]
     assert res_a.accepted[mid_frames[mid_frames != 12]].all() and dist_a[1:].max() <= 0.3
-    with pytest.raises(ValueError, match="mid_dense must be a bool"):
-        tr.TrackerConfig(mid_dense=1)
+    # per mid-range model: (True,) is True for the one model; the count must match
+    seen.clear()
+    res_t, _, _ = _run(plane_drive, record, cfg=dataclasses.replace(cfg, mid_dense=(True,)), **kw)
+    assert all(np.isfinite(seen[k][1]) for k in mid_frames)
+    np.testing.assert_array_equal(res_t.x, res.x)
+    with pytest.raises(ValueError, match="2 TrackerConfig.mid_dense for 1 mid_locs"):
+        _run(plane_drive, cfg=dataclasses.replace(cfg, mid_dense=(True, False)), **kw)
+    for bad in (1, (), (True, 1), "yes"):
+        with pytest.raises(ValueError, match="mid_dense must be a bool or a non-empty tuple"):
+            tr.TrackerConfig(mid_dense=bad)
+    assert tr.TrackerConfig(mid_dense=[False, True]).mid_dense == (False, True)
 
 
 def _noisy_priors(truth, half_m, half_deg, seed):
@@ -1036,6 +1045,9 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.load_track_model(tmp_path, sizes, "m", "--mid-run-dir", "mid-range model 0")
     with pytest.raises(SystemExit, match="--mid-dense is for --mid-run-dir models"):
         exp.run(["--raw-rgb", "--closed-loop", "--track-run-dir", str(tmp_path), "--mid-dense"])
+    with pytest.raises(SystemExit, match=r"--mid-dense \[-1, 1\]: not an index into the 1"):
+        exp.run(["--raw-rgb", "--closed-loop", "--track-run-dir", str(tmp_path),
+                 "--mid-run-dir", str(tmp_path), "--mid-dense", "0", "1", "-1"])  # fmt: skip
     with pytest.raises(SystemExit, match="--no-full-model-tracking is for a --track-run-dir"):
         exp.run(["--raw-rgb", "--closed-loop", "--no-full-model-tracking"])
     with pytest.raises(SystemExit, match="--track-covariance-scale is for a --track-run-dir"):
@@ -1197,7 +1209,7 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
             "--split", "test2", "--calibrate-on", str(root / "test1_files.txt"),
             "--closed-loop", "--fuse-coarse-prior", "--calibrate-closed-loop",
             "--closed-loop-kappa", "--coverage-passes", "1", "--warmup", "2",
-            "--mid-run-dir", str(run),
+            "--mid-run-dir", str(run), "--mid-dense",
             "--batch-size", "3", "--out", str(out), "--quiet"]  # fmt: skip
     r = exp.run(argv)
     rec = json.loads((out / "tracking_results.json").read_text())
@@ -1206,6 +1218,8 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     (mk,) = rec["tracker"]["mid_kappa"]
     assert math.isfinite(mk) and mk > 0 and "mid-range model 0" in rec["correlation_time"]
     assert rec["per_drive"][0]["mid_model"] == [-1] * 30
+    # --mid-dense: its κ calibrated with the dense search, on record and in the report
+    assert rec["tracker"]["mid_dense"] == [True]
     assert len(r["per_drive"]) == 1 and len(rec["per_drive"][0]["closed_loop"]) == 30
     # one coverage pass: the coverage it saw on the calibration drive and its scale
     (cs,) = rec["coverage_scales"]
@@ -1219,6 +1233,7 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     assert all(math.isfinite(v) and v > 0 for v in tk)
     report = (out / "tracking_report.txt").read_text()
     assert "(lon, lat, heading)" in report and "closed-loop tracking" in report
+    assert "mid-range model 0" in report and "; dense search)" in report
 
 
 def test_lost_runs_start_at_the_first_fix():

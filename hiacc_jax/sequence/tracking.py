@@ -177,7 +177,8 @@ class TrackerConfig:
         acquisition the prediction can be further off than its σ says, and the LM from the
         tile centre then moves only part of the way (measured on the third world's first drive:
         a ±10 m model's fixes 5–10 m short along the road for 15 frames, each accepted, the
-        track 6–7 m behind). False (default): the LM from the tile centre.
+        track 6–7 m behind). A tuple of bools chooses per mid-range model (same order as
+        ``mid_locs``). False (default): the LM from the tile centre.
       mid_kappa: κ of each mid-range model of :func:`track`'s ``mid_locs`` (same order; each a
         float or three per DoF, as ``track_kappa``); None: ``kappa`` for all of them.
       border_fraction: a tracking-frame fix whose longitudinal or lateral offset from the tile
@@ -236,7 +237,7 @@ class TrackerConfig:
     track_bias_sigma: tuple[float, float, float] | None = None
     track_bias_frames: tuple[float, float, float] | None = None
     full_model_tracking: bool = True
-    mid_dense: bool = False
+    mid_dense: bool | tuple[bool, ...] = False
     mid_kappa: tuple[float | tuple[float, float, float], ...] | None = None
     border_fraction: float | None = None
     region_sigma_cap: float | None = None
@@ -244,10 +245,16 @@ class TrackerConfig:
     odometry_error_frames: tuple[float, float] | None = None
 
     def __post_init__(self):
-        for name in ("full_model_tracking", "mid_dense"):
-            v = getattr(self, name)
-            if not isinstance(v, bool):
-                raise ValueError(f"TrackerConfig.{name} must be a bool, got {v!r}")
+        if not isinstance(self.full_model_tracking, bool):
+            v = self.full_model_tracking
+            raise ValueError(f"TrackerConfig.full_model_tracking must be a bool, got {v!r}")
+        md = self.mid_dense
+        if not isinstance(md, bool):
+            if not (isinstance(md, (tuple, list)) and md and all(isinstance(v, bool)
+                                                                  for v in md)):  # fmt: skip
+                raise ValueError("TrackerConfig.mid_dense must be a bool or a non-empty tuple of "
+                                 f"bools (one per mid-range model), got {md!r}")  # fmt: skip
+            object.__setattr__(self, "mid_dense", tuple(md))
         for sigma, frames in (("track_bias_sigma", "track_bias_frames"),
                               ("odometry_error_sigma", "odometry_error_frames")):  # fmt: skip
             if (getattr(self, sigma) is None) != (getattr(self, frames) is None):
@@ -499,7 +506,9 @@ class TrackResult:
     z, R: the measurement in the world frame (NaN where none); d2: its innovation distance;
     accepted: it updated the filter; reinit: the state was (re)initialised by a dense fix
     (confirmed by ``confirm_fixes`` agreeing ones; an unconfirmed one is flagged "unconfirmed");
-    dense: a dense search ran; ranges (F, 3): the region used (lon m, lat m, heading deg);
+    dense: the lost-track dense search ran (the full model over its whole region; a
+    ``TrackerConfig.mid_dense`` frame's search is not counted here); ranges (F, 3): the region
+    used (lon m, lat m, heading deg);
     flags: why a measurement was skipped ("gated" for a gate rejection); prior_fused: the
     frame's coarse prior updated the filter (``coarse_prior_cov``); reacquired: a lost track
     resumed tracking from the fused state (no dense fix); on_track_model: the frame ran on the
@@ -759,6 +768,9 @@ def track(
     trained_track = PoseScale.of(track_loc.config.lm)
     trained_mid = [PoseScale.of(m.config.lm) for m in mid_locs]
     check_cascade(loc, mid_locs, track_loc)
+    if not isinstance(cfg.mid_dense, bool) and len(cfg.mid_dense) != len(mid_locs):
+        raise ValueError(f"track: {len(cfg.mid_dense)} TrackerConfig.mid_dense for "
+                         f"{len(mid_locs)} mid_locs")  # fmt: skip
     if cfg.mid_kappa is not None and len(cfg.mid_kappa) != len(mid_locs):
         raise ValueError(f"track: {len(cfg.mid_kappa)} TrackerConfig.mid_kappa for "
                          f"{len(mid_locs)} mid_locs")  # fmt: skip
@@ -849,7 +861,8 @@ def track(
             if (ranges, key) not in cache:
                 cache[(ranges, key)] = localizer_with_ranges(base, ranges)
             model = cache[(ranges, key)]
-            if cfg.mid_dense and not isinstance(key, str):
+            if not isinstance(key, str) and (cfg.mid_dense if isinstance(cfg.mid_dense, bool)
+                                             else cfg.mid_dense[key]):  # fmt: skip
                 opts = dense_search_options(model, options)
             out.on_track_model[k] = small
             if not isinstance(key, str):
