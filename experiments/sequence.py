@@ -198,6 +198,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "ambiguous fixes are skipped; their κ is calibrated the same way",
     )
     ap.add_argument(
+        "--max-ambiguity",
+        type=float,
+        default=0.8,
+        help="closed loop: a dense fix (lost-track search, --mid-dense) whose refined ambiguity "
+        "ratio (best against the best other minimum) is above this is not used (default 0.8)",
+    )
+    ap.add_argument(
         "--track-fit-fraction",
         type=float,
         default=1.0,
@@ -604,6 +611,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 track_fit_fraction=args.track_fit_fraction,
                                 full_model_tracking=not args.no_full_model_tracking,
                                 mid_dense=mid_dense if mid_dense else False,
+                                max_ambiguity=args.max_ambiguity,
                                 mid_kappa=mid_kappa, border_fraction=args.border_fraction,
                                 region_sigma_cap=args.region_sigma_cap,
                                 odometry_error_sigma=odo_sigma,

@@ -427,6 +427,7 @@ OUT_OF_RANGE = [
     (InferenceOptions, "tolerance_deg", -0.1),
     (InferenceOptions, "covariance_scale", 0.0),
     (TrackerConfig, "n_sigma", 0.0),
+    (TrackerConfig, "max_ambiguity", 1.5),
     (TrackerConfig, "border_fraction", 1.5),
     (TrackerConfig, "border_fraction", 0.0),
     (TrackerConfig, "region_sigma_cap", 0.0),

@@ -1209,7 +1209,7 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
             "--split", "test2", "--calibrate-on", str(root / "test1_files.txt"),
             "--closed-loop", "--fuse-coarse-prior", "--calibrate-closed-loop",
             "--closed-loop-kappa", "--coverage-passes", "1", "--warmup", "2",
-            "--mid-run-dir", str(run), "--mid-dense",
+            "--mid-run-dir", str(run), "--mid-dense", "--max-ambiguity", "0.7",
             "--batch-size", "3", "--out", str(out), "--quiet"]  # fmt: skip
     r = exp.run(argv)
     rec = json.loads((out / "tracking_results.json").read_text())
@@ -1219,7 +1219,7 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     assert math.isfinite(mk) and mk > 0 and "mid-range model 0" in rec["correlation_time"]
     assert rec["per_drive"][0]["mid_model"] == [-1] * 30
     # --mid-dense: its κ calibrated with the dense search, on record and in the report
-    assert rec["tracker"]["mid_dense"] == [True]
+    assert rec["tracker"]["mid_dense"] == [True] and rec["tracker"]["max_ambiguity"] == 0.7
     assert len(r["per_drive"]) == 1 and len(rec["per_drive"][0]["closed_loop"]) == 30
     # one coverage pass: the coverage it saw on the calibration drive and its scale
     (cs,) = rec["coverage_scales"]
