@@ -177,8 +177,12 @@ class TrackerConfig:
         acquisition the prediction can be further off than its σ says, and the LM from the
         tile centre then moves only part of the way (measured on the third world's first drive:
         a ±10 m model's fixes 5–10 m short along the road for 15 frames, each accepted, the
-        track 6–7 m behind). A tuple of bools chooses per mid-range model (same order as
-        ``mid_locs``). False (default): the LM from the tile centre.
+        track 6–7 m behind). With it (all mid-range models), on the ten closed-loop
+        long-drive runs of the README (with ``odometry_error_sigma`` (0.02, 0.2) and
+        ``border_fraction`` 0.9): p95 below 3 m on 9 of 10 (8 without), the longest stretch
+        without a fix 12 frames (23), pooled coverage 0.956 (0.976); the ±10 m model alone
+        (``(False, True)``) was no better. A tuple of bools chooses per mid-range model (same
+        order as ``mid_locs``). False (default): the LM from the tile centre.
       mid_kappa: κ of each mid-range model of :func:`track`'s ``mid_locs`` (same order; each a
         float or three per DoF, as ``track_kappa``); None: ``kappa`` for all of them.
       border_fraction: a tracking-frame fix whose longitudinal or lateral offset from the tile
