@@ -57,6 +57,8 @@ import numpy as np
 
 from experiments import cli, configs
 
+#: ``--odometry-error-frames`` when not given: the odometry-error states constant over a drive.
+ODOMETRY_ERROR_FRAMES = (3000.0, 3000.0)
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
@@ -240,7 +242,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=float,
         nargs=2,
         metavar=("SCALE", "YAW_RATE"),
-        default=(3000.0, 3000.0),
+        default=None,
         help="closed loop, with --odometry-error-sigma: the two states' correlation times in "
         "frames (Gauss-Markov; default 3000 each: constant over a drive)",
     )
@@ -408,6 +410,9 @@ def run(argv: list[str] | None = None) -> dict:
         raise SystemExit("--track-run-dir is for --closed-loop")
     if args.mid_run_dir and not args.track_run_dir:
         raise SystemExit("--mid-run-dir is for a --track-run-dir model (it sits between the two)")
+    if args.odometry_error_frames is not None and args.odometry_error_sigma is None:
+        raise SystemExit("--odometry-error-frames is for --odometry-error-sigma (the states it "
+                         "sets the correlation times of)")  # fmt: skip
     if args.mid_dense is not None:
         if not args.mid_run_dir:
             raise SystemExit("--mid-dense is for --mid-run-dir models")
@@ -616,7 +621,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                 region_sigma_cap=args.region_sigma_cap,
                                 odometry_error_sigma=odo_sigma,
                                 odometry_error_frames=None if odo_sigma is None
-                                else tuple(args.odometry_error_frames),
+                                else tuple(args.odometry_error_frames or ODOMETRY_ERROR_FRAMES),
                                 **levels)  # fmt: skip
         if mid_locs:  # the ranges must nest: refused before any drive is tracked
             tr.check_cascade(loc, mid_locs, track_loc)

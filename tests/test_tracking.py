@@ -1043,6 +1043,8 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
         exp.run(["--raw-rgb", "--closed-loop", "--mid-run-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="--mid-run-dir .*: satellite side / ground size"):
         exp.load_track_model(tmp_path, sizes, "m", "--mid-run-dir", "mid-range model 0")
+    with pytest.raises(SystemExit, match="--odometry-error-frames is for --odometry-error-sigma"):
+        exp.run(["--raw-rgb", "--closed-loop", "--odometry-error-frames", "10", "10"])
     with pytest.raises(SystemExit, match="--mid-dense is for --mid-run-dir models"):
         exp.run(["--raw-rgb", "--closed-loop", "--track-run-dir", str(tmp_path), "--mid-dense"])
     with pytest.raises(SystemExit, match=r"--mid-dense \[-1, 1\]: not an index into the 1"):
