@@ -769,6 +769,8 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "prediction": res.x_pred.tolist(), "search_centre": res.search_centre.tolist(),
             "measurement": res.z.tolist(),
             "d2": res.d2.tolist(), "accepted": res.accepted.tolist(),
+            "refined_ambiguity": np.where(np.isfinite(res.ambiguity), res.ambiguity,
+                                          None).tolist(),  # fmt: skip
             "reinit": res.reinit.tolist(), "dense": res.dense.tolist(),
             "prior_fused": res.prior_fused.tolist(), "reacquired": res.reacquired.tolist(),
             "on_track_model": res.on_track_model.tolist(),

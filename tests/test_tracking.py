@@ -624,6 +624,9 @@ def test_mid_range_models_can_search_their_region_densely(plane_drive):
         res_lm.mid_model == 0))  # fmt: skip
     assert all(seen[k][0] == "track" and np.isfinite(seen[k][1]) for k in mid_frames)
     assert all(np.isnan(lm_amb[k][1]) for k in mid_frames)
+    # the ratio is on record per frame: the dense frames' (lost-track and mid-range), not the LM's
+    np.testing.assert_array_equal(res.ambiguity[mid_frames], [seen[k][1] for k in mid_frames])
+    assert np.isfinite(res.ambiguity[:2]).all() and np.isnan(res_lm.ambiguity[mid_frames]).all()
     assert not res.dense[mid_frames].any()  # ``dense`` stays the lost-track search's
     assert res.accepted[mid_frames].all() and dist[1:].max() <= 0.3, dist.round(2)
     assert np.all(res.ranges[mid_frames, :2] <= 5.0)
@@ -1222,6 +1225,8 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     assert rec["per_drive"][0]["mid_model"] == [-1] * 30
     # --mid-dense: its κ calibrated with the dense search, on record and in the report
     assert rec["tracker"]["mid_dense"] == [True] and rec["tracker"]["max_ambiguity"] == 0.7
+    amb = rec["per_drive"][0]["refined_ambiguity"]
+    assert len(amb) == 30 and all(v is None or 0.0 <= v <= 1.0 for v in amb)
     assert len(r["per_drive"]) == 1 and len(rec["per_drive"][0]["closed_loop"]) == 30
     # one coverage pass: the coverage it saw on the calibration drive and its scale
     (cs,) = rec["coverage_scales"]

@@ -521,7 +521,10 @@ class TrackResult:
     filtered fix bias (lon m, lat m, heading deg; NaN without
     ``TrackerConfig.track_bias_sigma``); odometry_correction (F, 2): the filtered odometry
     speed-scale correction and yaw-rate correction in deg/s (NaN without
-    ``TrackerConfig.odometry_error_sigma``).
+    ``TrackerConfig.odometry_error_sigma``); ambiguity (F,): the localizer's refined ambiguity
+    ratio of the frame's dense search (the lost-track search or ``TrackerConfig.mid_dense``;
+    what ``max_ambiguity`` is compared with), NaN where the LM from the tile centre ran or
+    nothing was localized.
     """
 
     x: np.ndarray
@@ -543,6 +546,7 @@ class TrackResult:
     bias: np.ndarray | None = None
     mid_model: np.ndarray | None = None
     odometry_correction: np.ndarray | None = None
+    ambiguity: np.ndarray | None = None
 
 
 def _odometry_step(odo: kf.Odometry, k: int):
@@ -803,6 +807,7 @@ def track(
         bias=np.full((F_, 3), np.nan),
         mid_model=np.full(F_, -1, np.int64),
         odometry_correction=np.full((F_, 2), np.nan),
+        ambiguity=np.full(F_, np.nan),
     )
     filt = _TrackFilter(x0, P0, cfg)
     lost, missed = True, 0
@@ -876,6 +881,7 @@ def track(
         r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
         if measure is not None:
             r = measure(k, r, mode)
+        out.ambiguity[k] = float(np.asarray(r.refined_ambiguity)[0])
         flags = measurement_flags(r, 0, cfg.max_ambiguity)
         if mode == "track" and not flags and at_region_border(r, ranges, cfg.border_fraction):
             flags.append("at_border")
