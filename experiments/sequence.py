@@ -60,6 +60,7 @@ from experiments import cli, configs
 #: ``--odometry-error-frames`` when not given: the odometry-error states constant over a drive.
 ODOMETRY_ERROR_FRAMES = (3000.0, 3000.0)
 
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
         prog="python -m experiments.sequence", description=__doc__.split("\n\n")[1]
