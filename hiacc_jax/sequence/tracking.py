@@ -776,8 +776,11 @@ def track(
     trained_track = PoseScale.of(track_loc.config.lm)
     trained_mid = [PoseScale.of(m.config.lm) for m in mid_locs]
     check_cascade(loc, mid_locs, track_loc)
-    if not isinstance(cfg.mid_dense, bool) and len(cfg.mid_dense) != len(mid_locs):
-        raise ValueError(f"track: {len(cfg.mid_dense)} TrackerConfig.mid_dense for "
+    # whether each mid-range model searches densely (one bool for all of them, or one each)
+    mid_dense = ((cfg.mid_dense,) * len(mid_locs) if isinstance(cfg.mid_dense, bool)
+                 else cfg.mid_dense)  # fmt: skip
+    if len(mid_dense) != len(mid_locs):
+        raise ValueError(f"track: {len(mid_dense)} TrackerConfig.mid_dense for "
                          f"{len(mid_locs)} mid_locs")  # fmt: skip
     if cfg.mid_kappa is not None and len(cfg.mid_kappa) != len(mid_locs):
         raise ValueError(f"track: {len(cfg.mid_kappa)} TrackerConfig.mid_kappa for "
@@ -870,12 +873,11 @@ def track(
             if (ranges, key) not in cache:
                 cache[(ranges, key)] = localizer_with_ranges(base, ranges)
             model = cache[(ranges, key)]
-            if not isinstance(key, str) and (cfg.mid_dense if isinstance(cfg.mid_dense, bool)
-                                             else cfg.mid_dense[key]):  # fmt: skip
-                opts = dense_search_options(model, options)
             out.on_track_model[k] = small
             if not isinstance(key, str):
                 out.mid_model[k] = key
+                if mid_dense[key]:
+                    opts = dense_search_options(model, options)
         out.ranges[k] = ranges
         out.dense[k] = mode == "dense"
         r = model.localize(sat[None], grd[None], np.asarray(K)[None], options=opts)
