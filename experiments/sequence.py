@@ -183,6 +183,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "filter's errors there inside its 95 %% ellipsoid (default 0)",
     )
     ap.add_argument(
+        "--coverage-scale",
+        choices=("kappa", "filter"),
+        default="kappa",
+        help="what a coverage pass scales: the tracking model's κ (default), or the whole "
+        "filter's noise (every model's κ, the process noise and the bias/odometry-error "
+        "states' σ; hiacc_jax.sequence.tracking.scale_filter_noise), which scales the "
+        "covariances it reports even where the process noise sets them",
+    )
+    ap.add_argument(
         "--no-full-model-tracking",
         action="store_true",
         help="closed loop with --track-run-dir: a tracking frame whose region does not fit the "
@@ -439,6 +448,8 @@ def run(argv: list[str] | None = None) -> dict:
     args.per_dof_correlation = args.per_dof_correlation or args.closed_loop_kappa
     if args.coverage_passes < 0 or (args.coverage_passes and not args.calibrate_closed_loop):
         raise SystemExit("--coverage-passes must be >= 0 and is for --calibrate-closed-loop")
+    if args.coverage_scale != "kappa" and not args.coverage_passes:
+        raise SystemExit("--coverage-scale is for --coverage-passes N (N >= 1)")
     if args.calibrate_closed_loop and args.track_covariance_scale is not None:
         raise SystemExit("--calibrate-closed-loop replaces --track-covariance-scale")
     if args.batch_size < 1:
@@ -584,6 +595,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
     # variance by about τ); a κ given on the command line is used as it is.
     tau = {"model": 1.0, "tracking model": 1.0}
     coverage_scales, response, fix_bias = [], None, None
+    kcfg_given = kcfg
 
     def kappa_times_tau(model, name, model_options=None):
         k, t = calibrate(model, name, model_options)
@@ -695,25 +707,37 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             q = tr.coverage_scale(tracked, args.warmup)
             if not (math.isfinite(q) and q > 0):
                 raise SystemExit(f"--coverage-passes: no usable filter errors on {cal_list}")
-            scaled = [float(v) * q for v in np.atleast_1d(track_kappa)]
-            track_kappa = tuple(scaled) if len(scaled) == 3 else scaled[0]
-            tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
-            coverage_scales.append({"coverage_before": cov_cal, "scale": q})
+            if args.coverage_scale == "filter":
+                kcfg, tcfg = tr.scale_filter_noise(kcfg, tcfg, q)
+                track_kappa = tcfg.track_kappa
+                what_scaled = (f"the filter's noise scaled by {q:.3g} (σ by {math.sqrt(q):.3g}): "
+                               f"odometry σ {kcfg.sigma_velocity_mps:.3g} m/s, "
+                               f"{math.degrees(kcfg.sigma_yaw_rate_radps):.3g} deg/s, "
+                               f"tracking model κ")  # fmt: skip
+            else:
+                scaled = [float(v) * q for v in np.atleast_1d(track_kappa)]
+                track_kappa = tuple(scaled) if len(scaled) == 3 else scaled[0]
+                tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
+                what_scaled = f"κ scaled by {q:.3g}: tracking model κ"
+            coverage_scales.append({"coverage_before": cov_cal, "scale": q,
+                                    "scaled": args.coverage_scale})  # fmt: skip
             print(f"coverage pass {i + 1} on {cal_list}: 95 % coverage "
-                  f"{', '.join(f'{c:.2f}' for c in cov_cal)} -> κ scaled by {q:.3g}: tracking "
-                  f"model κ = {_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
+                  f"{', '.join(f'{c:.2f}' for c in cov_cal)} -> {what_scaled} = "
+                  f"{_fmt_scale(track_kappa, '.4g')}", flush=True)  # fmt: skip
     # "coarse priors + odometry": the same filter fed every frame's coarse prior (ungated) and
     # no fix at all, what the closed loop's fixes must beat (on the synthetic benchmark the
     # priors' errors are independent from frame to frame, so they average down)
     errors = {"dead reckoning": [], "coarse priors + odometry": [], "open-loop fusion": [],
               "closed-loop tracking": []}  # fmt: skip
-    prior_cfg = dataclasses.replace(kcfg, gate_chi2=None, reinit_after=None)
+    # the baselines (open-loop fusion, coarse priors + odometry) keep the given process noise
+    # when a coverage pass scaled the closed loop's
+    prior_cfg = dataclasses.replace(kcfg_given, gate_chi2=None, reinit_after=None)
     ranges = _prior_ranges(loc)
     per_drive, fig_paths, cover, cover_pos = [], [], [], []
     out.mkdir(parents=True, exist_ok=True)
     for (day, drive, frames, t_s, truth, odo, maps, map_kind, cutter, fd, res) in (
             _track_drives(args, _Split(root, ds, inputs, by_drive), models, kcfg, tcfg, options,
-                          kappa, sizes)):  # fmt: skip
+                          kappa, sizes, open_kcfg=kcfg_given)):  # fmt: skip
         dead = sq.dead_reckoning(odo, truth[0])
         # the correction the odometry needed against the true motion: what the odometry-error
         # states should find
@@ -824,6 +848,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         "warmup_frames": args.warmup, "table": rows, "coverage_95": cover,
         "coverage_95_position": cover_pos,
         "tracker": dataclasses.asdict(tcfg), "kalman": kcfg.__dict__,
+        "kalman_baselines": kcfg_given.__dict__,
         "kappa_open_loop": kappa, "correlation_time": tau, "coverage_scales": coverage_scales,
         "fix_response": response, "fix_bias": fix_bias,
         "odometry_noise": args.odometry_noise, "fuse_coarse_prior": args.fuse_coarse_prior,
@@ -908,12 +933,12 @@ class _Models(NamedTuple):
 
 
 def _track_drives(args, split: _Split, models: _Models, kcfg, tcfg, options, kappa, sizes,
-                  fused=None, estimates=None):  # fmt: skip
+                  fused=None, estimates=None, open_kcfg=None):  # fmt: skip
     """Each drive of ``split`` tracked in closed loop: yields a :class:`_TrackedDrive`.
     ``fused``: the open-loop :class:`~hiacc_jax.sequence.DriveResult` of these drives from an
     earlier call (the same model and κ; their coarse priors are what the tracker needs), else
-    they are fused here, from ``estimates`` (``localize_and_fuse``'s) when given, else
-    localized first."""
+    they are fused here (with ``open_kcfg``, default ``kcfg``), from ``estimates``
+    (``localize_and_fuse``'s) when given, else localized first."""
     from hiacc_jax import sequence as sq
     from hiacc_jax.data.kitti_layout import OXTS_FIELDS
     from hiacc_jax.data.synthetic.world import OdometryNoise
@@ -922,8 +947,8 @@ def _track_drives(args, split: _Split, models: _Models, kcfg, tcfg, options, kap
     root, ds, inputs, by_drive = split
     loc = models.first
     if fused is None:
-        fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, kcfg, options,
-                                        batch_size=args.batch_size, kappa=kappa,
+        fused, _ = sq.localize_and_fuse(root, ds, inputs, by_drive, loc, open_kcfg or kcfg,
+                                        options, batch_size=args.batch_size, kappa=kappa,
                                         progress=not args.quiet,
                                         estimates=estimates)  # fmt: skip
     ranges = _prior_ranges(loc)

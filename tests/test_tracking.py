@@ -891,6 +891,70 @@ def test_fix_bias_states_separate_a_persistent_fix_error_from_the_pose():
         plain.update(fixes[1], R, kcfg, np.eye(3))
 
 
+def test_scaling_the_filter_noise_scales_its_covariances_and_keeps_its_track():
+    # every noise scaled by q (and the start's covariance and the fixes' with it, as the caller
+    # would): the same poses and q times the covariances, with the bias and odometry-error
+    # states on; scaling the fixes' covariance alone does not do that when the odometry's
+    # process noise dominates
+    rng = np.random.default_rng(9)
+    n = 80
+    truth, odo = _drive_north(n)
+    odo = kf.Odometry(odo.t_s, odo.v_forward_mps * 1.02 + rng.normal(size=n) * 0.2,
+                      rng.normal(size=n) * 0.1, rng.normal(size=n) * 0.02 + 0.003)  # fmt: skip
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(1.0),
+                           gate_chi2=None)  # fmt: skip
+    cfg = tr.TrackerConfig(kappa=3.0, track_kappa=(2.0, 3.0, 4.0), mid_kappa=(5.0, (1.0, 2.0, 3.0)),
+                           track_bias_sigma=(1.0, 1.0, 0.5), track_bias_frames=(50.0, 50.0, 50.0),
+                           odometry_error_sigma=(0.02, 0.2),
+                           odometry_error_frames=(3000.0, 3000.0))  # fmt: skip
+    fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
+    R = np.diag([0.25, 0.25, 1e-4])
+    P0 = np.diag([4.0, 4.0, 1e-3])
+    q = 0.3
+    kq, cq = tr.scale_filter_noise(kcfg, cfg, q)
+    # what is scaled: κ by q, σ by √q; the rest as given
+    assert cq.kappa == pytest.approx(0.9) and cq.track_kappa == pytest.approx((0.6, 0.9, 1.2))
+    assert cq.mid_kappa[0] == pytest.approx(1.5)
+    assert cq.mid_kappa[1] == pytest.approx((0.3, 0.6, 0.9))
+    r = math.sqrt(q)
+    assert kq.sigma_velocity_mps == pytest.approx(0.4 * r)
+    assert kq.sigma_yaw_rate_radps == pytest.approx(math.radians(1.0) * r)
+    assert kq.sigma_walk_m == pytest.approx(kcfg.sigma_walk_m * r)
+    assert kq.sigma_walk_rad == pytest.approx(kcfg.sigma_walk_rad * r)
+    assert cq.track_bias_sigma == pytest.approx((r, r, 0.5 * r))
+    assert cq.odometry_error_sigma == pytest.approx((0.02 * r, 0.2 * r))
+    assert cq.track_bias_frames == cfg.track_bias_frames and kq.gate_chi2 is None
+    assert cq.odometry_error_frames == cfg.odometry_error_frames
+    ref = tr._TrackFilter(truth[0], P0, cfg)
+    sc = tr._TrackFilter(truth[0], P0 * q, cq)
+    xs_ref, xs_sc, P_ref, P_sc = [], [], [], []
+    for k in range(1, n):
+        vf, vl, w, dt = tr._odometry_step(odo, k)
+        ref.predict(vf, vl, w, dt, kcfg)
+        sc.predict(vf, vl, w, dt, kq)
+        J = kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0))
+        ref.update(fixes[k], R, kcfg, J)
+        sc.update(fixes[k], R * q, kq, J)
+        xs_ref.append(ref.x), xs_sc.append(sc.x), P_ref.append(ref.P), P_sc.append(sc.P)
+    np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(P_sc), q * np.array(P_ref), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(sc.odometry_correction, ref.odometry_correction, atol=1e-12)
+    # the fixes' covariance alone scaled: the steady covariance moves far less than q
+    only_r = tr._TrackFilter(truth[0], P0 * q, cfg)
+    for k in range(1, n):
+        vf, vl, w, dt = tr._odometry_step(odo, k)
+        only_r.predict(vf, vl, w, dt, kcfg)
+        only_r.update(fixes[k], R * q, kcfg, kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0)))
+    assert only_r.P[1, 1] > 1.5 * q * P_ref[-1][1, 1]
+    # None fields stay None; a bad scale is refused
+    _, plain = tr.scale_filter_noise(kcfg, tr.TrackerConfig(), 2.0)
+    assert plain.track_kappa is None and plain.mid_kappa is None
+    assert plain.track_bias_sigma is None and plain.odometry_error_sigma is None
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="scale must be finite and > 0"):
+            tr.scale_filter_noise(kcfg, cfg, bad)
+
+
 def test_zero_fix_bias_is_the_plain_filter():
     # σ_b = 0: the six-state filter gives the three-state one's poses and covariances
     rng = np.random.default_rng(8)
@@ -1064,6 +1128,8 @@ def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
                  "--track-run-dir", str(tmp_path), "--track-covariance-scale", "2"])  # fmt: skip
     with pytest.raises(SystemExit, match="--coverage-passes must be >= 0"):
         exp.run(["--raw-rgb", "--closed-loop", "--coverage-passes", "1"])
+    with pytest.raises(SystemExit, match="--coverage-scale is for --coverage-passes N"):
+        exp.run(["--raw-rgb", "--closed-loop", "--coverage-scale", "filter"])
     for flag in ("--per-dof-correlation", "--closed-loop-kappa", "--fix-response", "--fix-bias"):
         with pytest.raises(SystemExit, match="--fix-bias are for --calibrate-closed-loop"):
             exp.run(["--raw-rgb", "--closed-loop", flag])
@@ -1188,11 +1254,14 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     assert "odometry corrections" not in (out / "tracking_report.txt").read_text()
 
 
-@pytest.mark.slow  # ~1-2 min: a 1-step model, a 90-frame world, the calibrated closed loop
-def test_calibrated_closed_loop_command_end_to_end(tmp_path):
+@pytest.mark.slow  # ~1-2 min each: a 1-step model, a 90-frame world, the calibrated closed loop
+@pytest.mark.parametrize("coverage_scale", ["kappa", "filter"])
+def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     """``--calibrate-closed-loop --closed-loop-kappa --coverage-passes 1`` with a second model:
     the calibration passes run on the calibration list's drives, their κ, τ and coverage scale
-    are on record, and the tracking model's κ per DoF is the one the report prints."""
+    are on record, and the tracking model's κ per DoF is the one the report prints; with
+    ``--coverage-scale filter`` the pass scaled the closed loop's process noise too, and the
+    baselines kept the given one."""
     from conftest import TINY_WORLD_AND_MODEL
 
     from experiments import kitti as kitti_cli
@@ -1215,7 +1284,8 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
             "--closed-loop", "--fuse-coarse-prior", "--calibrate-closed-loop",
             "--closed-loop-kappa", "--coverage-passes", "1", "--warmup", "2",
             "--mid-run-dir", str(run), "--mid-dense", "--max-ambiguity", "0.7",
-            "--batch-size", "3", "--out", str(out), "--quiet"]  # fmt: skip
+            "--batch-size", "3", "--out", str(out), "--quiet",
+            "--coverage-scale", coverage_scale]  # fmt: skip
     r = exp.run(argv)
     rec = json.loads((out / "tracking_results.json").read_text())
     # the mid-range model (here the same run: the tracking model, of the same ranges, fits
@@ -1231,7 +1301,12 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path):
     # one coverage pass: the coverage it saw on the calibration drive and its scale
     (cs,) = rec["coverage_scales"]
     assert len(cs["coverage_before"]) == 1 and 0.0 <= cs["coverage_before"][0] <= 1.0
-    assert math.isfinite(cs["scale"]) and cs["scale"] > 0
+    assert math.isfinite(cs["scale"]) and cs["scale"] > 0 and cs["scaled"] == coverage_scale
+    given, used = rec["kalman_baselines"], rec["kalman"]
+    assert given["sigma_velocity_mps"] == 0.1  # the command line's default
+    root_q = math.sqrt(cs["scale"]) if coverage_scale == "filter" else 1.0
+    for name in ("sigma_velocity_mps", "sigma_yaw_rate_radps", "sigma_walk_m", "sigma_walk_rad"):
+        assert used[name] == pytest.approx(given[name] * root_q, rel=1e-12)
     # the tracking model's κ: three values (lon, lat, heading), each its DoF's closed-loop κ
     # times its correlation time, times the coverage scale
     tk = rec["tracker"]["track_kappa"]

@@ -1307,6 +1307,49 @@ def coverage_scale(tracked, warmup: int = 0) -> float:
     return float(np.quantile(d2, 0.95) / CHI2_95[3]) if d2.size else math.nan
 
 
+def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
+    """``(kcfg, cfg)`` with every noise the filter is told about scaled by ``q`` as a
+    covariance: the measurements' κ (``kappa``, ``track_kappa``, ``mid_kappa``) by ``q``, the
+    process noise (odometry velocity and yaw rate, the random walks) and the σ of the fix-bias
+    and odometry-error states by ``√q``. The gate (``gate_chi2``), the correlation times and
+    what the caller passes besides (the initial covariance, fused coarse priors' covariances)
+    are left as they are.
+
+    Where those are scaled too (or are negligible), the filter's gains, and so its track, are
+    unchanged and every covariance it reports is ``q`` times larger: the one-parameter family
+    :func:`coverage_scale` measures the factor of. Scaling only a κ does not do that where the
+    process noise sets the covariance (steady tracking with odometry)."""
+    q = float(q)
+    if not (math.isfinite(q) and q > 0):
+        raise ValueError(f"scale_filter_noise: the scale must be finite and > 0, got {q!r}")
+    r = math.sqrt(q)
+
+    def times(kappa):
+        if kappa is None:
+            return None
+        return tuple(float(v) * q for v in kappa) if isinstance(kappa, tuple) else float(kappa) * q
+
+    def sigmas(values):
+        return None if values is None else tuple(float(v) * r for v in values)
+
+    kcfg = dataclasses.replace(
+        kcfg,
+        sigma_velocity_mps=kcfg.sigma_velocity_mps * r,
+        sigma_yaw_rate_radps=kcfg.sigma_yaw_rate_radps * r,
+        sigma_walk_m=kcfg.sigma_walk_m * r,
+        sigma_walk_rad=kcfg.sigma_walk_rad * r,
+    )
+    cfg = dataclasses.replace(
+        cfg,
+        kappa=float(cfg.kappa) * q,
+        track_kappa=times(cfg.track_kappa),
+        mid_kappa=None if cfg.mid_kappa is None else tuple(times(k) for k in cfg.mid_kappa),
+        track_bias_sigma=sigmas(cfg.track_bias_sigma),
+        odometry_error_sigma=sigmas(cfg.odometry_error_sigma),
+    )
+    return kcfg, cfg
+
+
 def whitened_errors(x, P, truth) -> np.ndarray:
     """(F, 3) filter errors ``x − truth`` (E, N, ψ; heading wrapped) whitened by the filter's
     covariances ``P`` (F, 3, 3): ``L⁻¹ e`` with ``P = L Lᵀ``. A consistent filter's are unit
