@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -56,6 +55,8 @@ from typing import NamedTuple
 import numpy as np
 
 from experiments import cli, configs
+from hiacc_jax.eval.metrics import write_results_json
+from hiacc_jax.io import atomic_write_text
 
 #: ``--odometry-error-frames`` when not given: the odometry-error states constant over a drive.
 ODOMETRY_ERROR_FRAMES = (3000.0, 3000.0)
@@ -990,7 +991,8 @@ def _track_drives(args, split: _Split, models: _Models, kcfg, tcfg, options, kap
 def _write_results(out, stem, text, record, argv, what, root, synthetic, split, t0) -> None:
     """Print the report ``text`` (lines; the synthetic notice added on the synthetic world), write
     ``<stem>_report.txt`` and ``<stem>_results.json`` (the command, model, data and split first,
-    then ``record``, then the wall time) and the closing line."""
+    then ``record``, then the wall time; strict JSON: a NaN or inf is written as null) and the
+    closing line."""
     if synthetic:
         text = [*text, cli.SYNTHETIC_NOTICE.format(root=root)]
     report = "\n".join(text)
@@ -1004,8 +1006,9 @@ def _write_results(out, stem, text, record, argv, what, root, synthetic, split, 
         **record,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-    (out / f"{stem}_results.json").write_text(json.dumps(record, indent=1, default=float))
-    (out / f"{stem}_report.txt").write_text(report + "\n")
+    # strict JSON (a NaN or inf as null), each file written whole or not at all
+    write_results_json(out / f"{stem}_results.json", record)
+    atomic_write_text(out / f"{stem}_report.txt", report + "\n")
     print(f"results in {out}; wall time {time.perf_counter() - t0:.0f} s", flush=True)
 
 

@@ -430,6 +430,29 @@ def test_experiment_end_to_end_on_a_tiny_drive(tiny_world, tmp_path, monkeypatch
         exp.run(argv + ["--split", "nope"])
 
 
+def test_results_json_is_strict(tmp_path):
+    # a frame without a measurement carries NaN; the record says null (strict JSON, which
+    # json.dumps's default would not be: a bare NaN token), numpy values as plain numbers
+    import json
+    import time
+
+    from experiments import sequence as exp
+
+    def refuse(token):
+        raise AssertionError(f"non-strict JSON token {token}")
+
+    record = {"d2": [1.5, float("nan"), np.float32(2.5)], "x": np.arange(3.0), "inf": math.inf,
+              "flag": np.bool_(True)}  # fmt: skip
+    exp._write_results(tmp_path, "tracking", ["a line"], record, ["--quiet"], "model", tmp_path,
+                       False, "test2", time.perf_counter())  # fmt: skip
+    text = (tmp_path / "tracking_results.json").read_text()
+    rec = json.loads(text, parse_constant=refuse)
+    assert rec["d2"] == [1.5, None, 2.5] and rec["x"] == [0.0, 1.0, 2.0]
+    assert rec["inf"] is None and rec["flag"] is True and rec["split"] == "test2"
+    assert (tmp_path / "tracking_report.txt").read_text() == "a line\n"
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
 def test_error_correlation_time_of_independent_and_ar1_errors():
     from hiacc_jax.sequence.drive import error_correlation_time, error_correlation_times
 
