@@ -27,7 +27,8 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   correlation time over a closed-loop pass on the ``--calibrate-on`` drives; with
   ``--per-dof-correlation`` one τ per DoF, ``--closed-loop-kappa`` κ per DoF from those
   closed-loop fixes, ``--fix-response`` their response to the truth's offset undone first, and
-  ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there);
+  ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there, with
+  ``--coverage-scale filter`` the whole filter's noise, process noise included);
   ``--mid-run-dir RUN [RUN ...]`` adds mid-range models between the two (e.g. ±5 m between
   ±20 m and ±2.5 m), each taking the frames whose region fits it but not the tracking model. In the
   closed loop a calibrated κ is multiplied by the calibration errors' correlation time τ

@@ -1315,10 +1315,12 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
     what the caller passes besides (the initial covariance, fused coarse priors' covariances)
     are left as they are.
 
-    Where those are scaled too (or are negligible), the filter's gains, and so its track, are
-    unchanged and every covariance it reports is ``q`` times larger: the one-parameter family
-    :func:`coverage_scale` measures the factor of. Scaling only a κ does not do that where the
-    process noise sets the covariance (steady tracking with odometry)."""
+    Where those are scaled too (or are negligible), the filter's gains are unchanged and every
+    covariance it computes is ``q`` times larger for the same measurements: the one-parameter
+    family :func:`coverage_scale` measures the factor of. In :func:`track` the search regions
+    (``n_sigma``·σ) and the gate see the scaled covariances, so the fixes, and with them the
+    errors, can change too. Scaling only a κ does not scale the covariances where the process
+    noise sets them (steady tracking with odometry)."""
     q = float(q)
     if not (math.isfinite(q) and q > 0):
         raise ValueError(f"scale_filter_noise: the scale must be finite and > 0, got {q!r}")
