@@ -812,6 +812,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "coverage_95": cover[-1], "coverage_95_position": cover_pos[-1],
             "error_correlation_frames": tau_err,
             "coverage_95_consistent_10_90": list(cover_range),
+            "error_over_sigma_q50_q95": tr.error_over_sigma(e_cl, sig, args.warmup),
             "lost_runs_frames": lost_runs,
             "first_fix_frame": _first_fix(res), "mid_model": res.mid_model.tolist(),
             "odometry_correction_scale_yaw_rate_deg_s": np.where(
@@ -837,6 +838,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         "closed-loop 95 % ellipsoid coverage per drive: " + ", ".join(f"{c:.2f}" for c in cover)
         + "; position only (95 % ellipse): " + ", ".join(f"{c:.2f}" for c in cover_pos),
         _coverage_context(per_drive, args.warmup),
+        _error_over_sigma_line(per_drive),
         "dense searches per drive: " + ", ".join(str(sum(d["dense"])) for d in per_drive)
         + "; first accepted fix (frame) per drive: "
         + ", ".join("none" if d["first_fix_frame"] is None else str(d["first_fix_frame"])
@@ -1055,6 +1057,19 @@ def _odometry_line(per_drive: list) -> str:
         parts.append(f"{c:+.4f}, {w:+.3f} deg/s (needed {c0:+.4f}, {w0:+.3f} deg/s)")
     return ("odometry corrections at the last frame per drive (speed scale, yaw rate): "
             + "; ".join(parts))  # fmt: skip
+
+
+def _error_over_sigma_line(per_drive: list) -> str:
+    """Per drive and DoF, the closed loop's median and 95th percentile of |error| / σ after the
+    warm-up (``error_over_sigma_q50_q95``): which DoF's σ is too wide or too narrow."""
+    parts = []
+    for d in per_drive:
+        r = d["error_over_sigma_q50_q95"]
+        parts.append(f"{d['drive']}: " + ", ".join(
+            f"{short} {r[name][0]:.2f} / {r[name][1]:.2f}"
+            for short, name in (("lon", "lon_m"), ("lat", "lat_m"), ("hd", "heading_deg"))))
+    return ("closed-loop |error| / filter σ per drive after the warm-up (median / 95th "
+            "percentile; a consistent filter's: 0.67 / 1.96): " + "; ".join(parts))  # fmt: skip
 
 
 def _coverage_context(per_drive: list, warmup: int) -> str:

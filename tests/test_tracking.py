@@ -839,6 +839,34 @@ def test_coverage_scale_is_the_factor_that_makes_the_filter_consistent():
     assert math.isnan(tr.coverage_scale([]))
 
 
+def test_error_over_sigma_says_which_dof_is_too_wide_or_too_narrow():
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(5)
+    n = 20000
+    sig = {"lon_m": np.full(n, 0.5), "lat_m": np.full(n, 0.2), "heading_deg": np.full(n, 1.0)}
+    # lon errors twice its σ (too narrow), lat as its σ (consistent), heading half (too wide)
+    e = SimpleNamespace(lon_m=rng.normal(size=n) * 1.0, lat_m=rng.normal(size=n) * 0.2,
+                        heading_deg=rng.normal(size=n) * 0.5)  # fmt: skip
+    r = tr.error_over_sigma(e, sig)
+    assert r["lon_m"] == pytest.approx([2 * 0.6745, 2 * 1.960], rel=0.04)
+    assert r["lat_m"] == pytest.approx([0.6745, 1.960], rel=0.04)
+    assert r["heading_deg"] == pytest.approx([0.5 * 0.6745, 0.5 * 1.960], rel=0.04)
+    # the warm-up is left out; frames without a σ (0 or NaN) or an error do not count
+    wild = SimpleNamespace(lon_m=np.r_[np.full(100, 50.0), e.lon_m[:1000]],
+                           lat_m=np.r_[np.full(100, 50.0), e.lat_m[:1000]],
+                           heading_deg=np.r_[np.full(100, 50.0), e.heading_deg[:1000]])
+    sig2 = {k: np.r_[v[:100], v[:1000]] for k, v in sig.items()}
+    sig2["lat_m"][500] = 0.0
+    sig2["lat_m"][501] = np.nan
+    wild.lon_m[600] = np.nan
+    r2 = tr.error_over_sigma(wild, sig2, warmup=100)
+    assert r2["lat_m"][1] < 3.0 and r2["lon_m"][1] < 6.0 and r2["heading_deg"][1] < 2.0
+    assert all(math.isfinite(v) for q in r2.values() for v in q)
+    none = tr.error_over_sigma(e, {k: np.full(n, np.nan) for k in sig})
+    assert all(math.isnan(v) for q in none.values() for v in q)
+
+
 def _drive_north(n, dt=0.1, v=8.0):
     """A straight drive north (ψ = 90°: lateral left = −E) at ``v`` m/s: (truth (n, 3), exact
     odometry)."""
@@ -1197,6 +1225,10 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     rec = json.loads((out / "tracking_results.json").read_text())
     for name, row in rows.items():
         assert rec["table"][name] == pytest.approx(row)
+    # |error| / σ per DoF: on record and in the report
+    eos = rec["per_drive"][0]["error_over_sigma_q50_q95"]
+    assert set(eos) == {"lon_m", "lat_m", "heading_deg"} and all(len(q) == 2 for q in eos.values())
+    assert "closed-loop |error| / filter σ per drive" in (out / "tracking_report.txt").read_text()
     # the drive's coverage beside a consistent filter's range at its errors' correlation time
     pd0 = rec["per_drive"][0]
     lo, hi = pd0["coverage_95_consistent_10_90"]

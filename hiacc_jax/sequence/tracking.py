@@ -1267,6 +1267,25 @@ def filter_sigmas(P_world, truth_world) -> dict:
     return {"lon_m": sd[:, 0], "lat_m": sd[:, 1], "heading_deg": sd[:, 2]}
 
 
+def error_over_sigma(errors, sigmas: dict, warmup: int = 0, quantiles=(0.5, 0.95)) -> dict:
+    """Per DoF, quantiles of the filter's |error| / σ after ``warmup``: ``errors`` with fields
+    ``lon_m``, ``lat_m``, ``heading_deg`` (F,) (:func:`hiacc_jax.sequence.errors_in_camera_frame`
+    of the track), ``sigmas`` the same keys (:func:`filter_sigmas`). ``{field: [q, ...]}``, NaN
+    where no frame is usable. A consistent filter's median is 0.674 and 95th percentile 1.960
+    per DoF; below them its σ of that DoF is too wide, above too narrow — which DoF makes a 3-DoF
+    coverage (:func:`coverage_95`) high or low."""
+    out = {}
+    for name in ("lon_m", "lat_m", "heading_deg"):
+        e = np.abs(np.asarray(getattr(errors, name), np.float64))[warmup:]
+        sd = np.asarray(sigmas[name], np.float64)[warmup:]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = e / sd
+        z = z[np.isfinite(z)]
+        out[name] = ([float(np.quantile(z, q)) for q in quantiles] if z.size
+                     else [math.nan] * len(quantiles))  # fmt: skip
+    return out
+
+
 def filter_nees(x, P, truth, position_only: bool = False) -> np.ndarray:
     """(F,) squared Mahalanobis distances of the filter's 3-DoF errors ``x − truth`` (heading
     wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared
