@@ -717,8 +717,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                                f"{math.degrees(kcfg.sigma_yaw_rate_radps):.3g} deg/s, "
                                f"tracking model κ")  # fmt: skip
             else:
-                scaled = [float(v) * q for v in np.atleast_1d(track_kappa)]
-                track_kappa = tuple(scaled) if len(scaled) == 3 else scaled[0]
+                track_kappa = tr.scale_kappa(track_kappa, q)
                 tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
                 what_scaled = f"κ scaled by {q:.3g}: tracking model κ"
             coverage_scales.append({"coverage_before": cov_cal, "scale": q,

@@ -1326,6 +1326,15 @@ def coverage_scale(tracked, warmup: int = 0) -> float:
     return float(np.quantile(d2, 0.95) / CHI2_95[3]) if d2.size else math.nan
 
 
+def scale_kappa(kappa, q: float):
+    """A :class:`TrackerConfig` κ times ``q``: a float for a scalar, a tuple for three per DoF
+    (lon, lat, heading; any sequence or array), None left None."""
+    if kappa is None:
+        return None
+    k = np.asarray(kappa, np.float64) * q
+    return tuple(float(v) for v in k) if k.ndim else float(k)
+
+
 def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
     """``(kcfg, cfg)`` with every noise the filter is told about scaled by ``q`` as a
     covariance: the measurements' κ (``kappa``, ``track_kappa``, ``mid_kappa``) by ``q``, the
@@ -1345,11 +1354,6 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
         raise ValueError(f"scale_filter_noise: the scale must be finite and > 0, got {q!r}")
     r = math.sqrt(q)
 
-    def times(kappa):
-        if kappa is None:
-            return None
-        return tuple(float(v) * q for v in kappa) if isinstance(kappa, tuple) else float(kappa) * q
-
     def sigmas(values):
         return None if values is None else tuple(float(v) * r for v in values)
 
@@ -1363,8 +1367,9 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
     cfg = dataclasses.replace(
         cfg,
         kappa=float(cfg.kappa) * q,
-        track_kappa=times(cfg.track_kappa),
-        mid_kappa=None if cfg.mid_kappa is None else tuple(times(k) for k in cfg.mid_kappa),
+        track_kappa=scale_kappa(cfg.track_kappa, q),
+        mid_kappa=None if cfg.mid_kappa is None else tuple(scale_kappa(k, q)
+                                                           for k in cfg.mid_kappa),  # fmt: skip
         track_bias_sigma=sigmas(cfg.track_bias_sigma),
         odometry_error_sigma=sigmas(cfg.odometry_error_sigma),
     )
