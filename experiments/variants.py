@@ -20,9 +20,12 @@ The families (paper table in brackets; the first variant of each is the method i
                  cross-entropy over the dense search's cost volume added to the loss,
                  :class:`hiacc_jax.losses.DenseLoss`) / fullimage (every row of the ground view
                  in the residual, the learned confidence weighting the pixels) /
-                 dense_fullimage (both). Every variant trains and is evaluated on the larger
-                 world :data:`LARGE_WORLD` and the beyond variants are evaluated with dense
-                 search + refinement (``infer.search=dense``)
+                 dense_fullimage (both) / dense_refine (the dense loss, and the iterate loss
+                 with the LM started near the truth, ±5 m / ±5°, :data:`NEAR_START`, where a
+                 dense search leaves the refinement at inference; the coarse-global then
+                 fine-local training of CCVPE and HC-Net). Every variant trains and is
+                 evaluated on the larger world :data:`LARGE_WORLD` and the beyond variants are
+                 evaluated with dense search + refinement (``infer.search=dense``)
 """
 
 from __future__ import annotations
@@ -44,6 +47,11 @@ DENSE_EVAL: tuple[str, ...] = ("infer.search=dense",)
 #: cross-entropy; at weight 1 it was a ~10 % perturbation of the paper's gradient).
 DENSE_LOSS: tuple[str, ...] = ("train.dense_loss_weight=10.0",)
 FULL_IMAGE: tuple[str, ...] = ("model.lm.residual_row_start=0", "model.lm.use_confidence=true")
+#: The LM's iterates trained from near the truth (``TrainConfig.lm_start_radius_*``): ±5 m along
+#: and across, ±5° in heading, about where the dense search leaves the refinement (the dense
+#: variant's dense argmin: Test1 lateral within 3 m 77 %, longitudinal within 5 m 59 %, heading
+#: within 5° 53 %; README, "Beyond the paper").
+NEAR_START: tuple[str, ...] = ("train.lm_start_radius_m=5.0", "train.lm_start_radius_deg=5.0")
 
 #: family -> variant -> overrides on top of the scale's base config.
 FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
@@ -81,6 +89,7 @@ FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
         "dense": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS),
         "fullimage": (*LARGE_WORLD, *DENSE_EVAL, *FULL_IMAGE),
         "dense_fullimage": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS, *FULL_IMAGE),
+        "dense_refine": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS, *NEAR_START),
     },
 }
 
@@ -150,6 +159,7 @@ __all__ = [
     "DENSE_LOSS",
     "FULL_IMAGE",
     "LARGE_WORLD",
+    "NEAR_START",
     "FAMILIES",
     "SCALES",
     "SCALE_OVERRIDES",

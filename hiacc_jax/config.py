@@ -552,6 +552,12 @@ class TrainConfig:
       dense_loss_temperature, dense_loss_sigma_m, dense_loss_sigma_deg, dense_loss_level,
       dense_loss_heading_step_deg, dense_loss_subpixel: its softmax temperature, target spread
         (m, degrees), feature level and search grid (:class:`hiacc_jax.losses.DenseLoss`).
+      lm_start_radius_m, lm_start_radius_deg: beyond the paper, where the LM's iterates start in
+        training: 0 and 0 (the default) the prior (the tile centre, the paper); otherwise the
+        truth moved by a uniform draw in ±``lm_start_radius_m`` along and across the road and
+        ±``lm_start_radius_deg`` in heading, per sample and step (clipped to the search
+        region), i.e. about where a dense search leaves the refinement at inference
+        (:func:`hiacc_jax.train.lm_start_poses`).
     """
 
     seed: int = 0
@@ -582,11 +588,15 @@ class TrainConfig:
     dense_loss_level: int = 0
     dense_loss_heading_step_deg: float = 1.0
     dense_loss_subpixel: int = 1
+    lm_start_radius_m: float = 0.0
+    lm_start_radius_deg: float = 0.0
 
     def __post_init__(self):
         check_numeric_fields(
             self,
             {
+                "lm_start_radius_m": "[0, inf)",
+                "lm_start_radius_deg": "[0, inf)",
                 "dense_loss_weight": "[0, inf)",
                 "dense_loss_temperature": "(0, inf)",
                 "dense_loss_sigma_m": "[0, inf)",

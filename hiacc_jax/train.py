@@ -179,17 +179,45 @@ def make_train_step(
     process). A custom ``tx`` is never shared.
     """
     dense = DenseLoss.from_train(cfg)
+    start = lm_start_radius(cfg)
     if tx is not None:
-        return _build_train_step(model_config, cfg.remat, cfg.loss_form, tx, mesh, dense)
+        return _build_train_step(model_config, cfg.remat, cfg.loss_form, tx, mesh, dense, start)
     return _cached_train_step(
-        model_config, cfg.remat, cfg.loss_form, cfg.beta1, cfg.beta2, cfg.eps, mesh, dense
+        model_config, cfg.remat, cfg.loss_form, cfg.beta1, cfg.beta2, cfg.eps, mesh, dense, start
     )
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_train_step(model_config, remat, loss_form, beta1, beta2, eps, mesh, dense=None):
+def _cached_train_step(
+    model_config, remat, loss_form, beta1, beta2, eps, mesh, dense=None, start=None
+):
     tx = optax.inject_hyperparams(optax.adam)(learning_rate=0.0, b1=beta1, b2=beta2, eps=eps)
-    return _build_train_step(model_config, remat, loss_form, tx, mesh, dense)
+    return _build_train_step(model_config, remat, loss_form, tx, mesh, dense, start)
+
+
+def lm_start_radius(cfg: TrainConfig) -> tuple[float, float] | None:
+    """``(radius_m, radius_deg)`` of a TrainConfig's LM start around the truth, or None (both
+    zero: the LM starts at the prior, the paper)."""
+    r = (float(cfg.lm_start_radius_m), float(cfg.lm_start_radius_deg))
+    return None if r == (0.0, 0.0) else r
+
+
+def lm_start_poses(rng, gt_pose, lm_cfg, radius_m: float, radius_deg: float):
+    """(B, 3) normalised LM starts for training beyond the paper: the truth ``gt_pose`` (B, 3,
+    normalised) moved by independent uniform draws in ±``radius_m`` (longitudinal and lateral)
+    and ±``radius_deg`` (heading), clipped to the search region ``|ξ| ≤ 1``. A DoF whose range
+    is 0 (fixed, e.g. a known heading) starts at the truth's value.
+
+    The refinement that follows a dense search at inference starts within a few metres of the
+    truth, not at the tile centre up to the whole region away, which is where the paper's loss
+    trains the iterates from; this trains them from where they will start."""
+    scale = PoseScale.of(lm_cfg)
+    radius = [radius_m, radius_m, radius_deg]
+    half = jnp.asarray(
+        [r / s if s > 0 else 0.0 for r, s in zip(radius, scale, strict=True)], jnp.float32
+    )
+    draw = jax.random.uniform(rng, gt_pose.shape, jnp.float32, -1.0, 1.0)
+    return jnp.clip(gt_pose + draw * half, -1.0, 1.0)
 
 
 def _is_feature_call(module, method_name: str) -> bool:
@@ -197,12 +225,15 @@ def _is_feature_call(module, method_name: str) -> bool:
 
 
 def _build_train_step(
-    model_config: ModelConfig, remat: bool, loss_form: str, tx, mesh, dense: DenseLoss | None = None
+    model_config: ModelConfig, remat: bool, loss_form: str, tx, mesh,
+    dense: DenseLoss | None = None, start: tuple[float, float] | None = None,
 ):
     """The jitted step; ``dense`` (beyond the paper) adds ``dense.weight ×`` the dense
     cross-entropy (:func:`hiacc_jax.losses.dense_loss_batch`) on the features of the forward
-    itself (captured from the U-Nets' call, not recomputed). ``dense=None``: the paper's loss,
-    the same computation as before the dense loss existed."""
+    itself (captured from the U-Nets' call, not recomputed); ``start`` (beyond the paper,
+    ``(radius_m, radius_deg)``) starts the LM near the truth (:func:`lm_start_poses`, its own
+    key folded from the step's). ``dense=None, start=None``: the paper's loss, the same
+    computation as before either existed."""
     model = build_model(model_config, remat)
     lm = model_config.lm
     scale = PoseScale.of(lm).as_array(jnp.float32, xp=jnp)  # normalised -> m, m, deg
@@ -215,15 +246,19 @@ def _build_train_step(
     def loss_fn(params, batch, rng):
         B = batch["sat"].shape[0]
         draws = reset_draws_for(rng, B, model_config)
+        init = None
+        if start is not None:
+            init = lm_start_poses(jax.random.fold_in(rng, 1), batch["pose"], lm, *start)
         if dense is None:
             res = model.apply(
-                {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws
+                {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws,
+                init_pose=init,
             )
             loss = pose_loss(res.poses, batch["pose"], lm, form=loss_form)
             return loss, (res.pose, {})
         res, inter = model.apply(
             {"params": params}, batch["sat"], batch["grd"], batch["K"], reset_draws=draws,
-            capture_intermediates=_is_feature_call, mutable=["intermediates"],
+            init_pose=init, capture_intermediates=_is_feature_call, mutable=["intermediates"],
         )
         sat_pyr, grd_pyr = inter["intermediates"]["features"]["__call__"][0]
         k = model_config.unet.levels.index(dense.level)

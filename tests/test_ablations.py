@@ -54,6 +54,9 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
         ("beyond", "dense"): world | {"infer.search", "train.dense_loss_weight"},
         ("beyond", "fullimage"): world | {"infer.search"} | full,
         ("beyond", "dense_fullimage"): world | {"infer.search", "train.dense_loss_weight"} | full,
+        ("beyond", "dense_refine"): world | {
+            "infer.search", "train.dense_loss_weight", "train.lm_start_radius_m",
+            "train.lm_start_radius_deg"},
     })
     n = 0
     for scale in SCALES:

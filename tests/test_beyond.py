@@ -130,10 +130,13 @@ def test_beyond_configs_resolve():
             assert exp.infer.compare_search == (v == "paper")
             assert (exp.train.dense_loss_weight > 0) == ("dense" in v)
             assert (exp.model.lm.residual_row_start == 0.0) == ("fullimage" in v)
+            near = (exp.train.lm_start_radius_m, exp.train.lm_start_radius_deg)
+            assert near == ((5.0, 5.0) if v == "dense_refine" else (0.0, 0.0))
     # the paper's own configs are unchanged: no dense loss, bottom half
     for name in ("paper", "reference", "cpu"):
         exp = configs.get_config(name)
         assert exp.train.dense_loss_weight == 0.0 and exp.model.lm.residual_row_start == 0.5
+        assert exp.train.lm_start_radius_m == 0.0 == exp.train.lm_start_radius_deg
 
 
 def _summary(x, init=1.0):
@@ -222,3 +225,78 @@ def test_named_beyond_config_takes_a_training_step(tiny_batch):
     # the dense term is reported on its own, and the loss holds weight × it
     d = float(metrics["dense_loss"])
     assert d > 0 and float(metrics["loss"]) > tc.dense_loss_weight * d
+
+
+# ----------------------------------------------------------------------------------------------
+# The LM started near the truth in training (the dense_refine variant)
+
+
+def test_lm_start_poses_lie_around_the_truth_within_the_radius():
+    """Each DoF's start is the truth moved by at most its radius (metres along and across,
+    degrees in heading), the draws fill that box, the region clips them, and a fixed DoF (zero
+    range) starts at the truth."""
+    from hiacc_jax import train as tr
+
+    cfg = LMConfig()  # ±20 m, ±10°
+    scale = PoseScale.of(cfg)
+    truth = jnp.asarray([[0.1, -0.3, 0.5]] * 4000, jnp.float32)
+    start = tr.lm_start_poses(jax.random.PRNGKey(3), truth, cfg, 5.0, 2.0)
+    off = np.asarray(Pose.from_normalized(start - truth, scale).as_array())
+    assert np.all(np.abs(off[:, :2]) <= 5.0 + 1e-4) and np.all(np.abs(off[:, 2]) <= 2.0 + 1e-4)
+    # uniform over the box: |offset| quantiles near r/2 and the extremes reached
+    np.testing.assert_allclose(np.median(np.abs(off), axis=0), [2.5, 2.5, 1.0], rtol=0.08)
+    assert np.all(np.max(np.abs(off), axis=0) > [4.9, 4.9, 1.95])
+    # the three DoFs are drawn independently (not one draw for all)
+    assert abs(np.corrcoef(off[:, 0], off[:, 1])[0, 1]) < 0.1
+    assert not np.allclose(off[:, 0], off[:, 2] * 2.5)
+    # near the region's edge the starts are clipped to |ξ| ≤ 1
+    edge = tr.lm_start_poses(jax.random.PRNGKey(4), jnp.full((500, 3), 0.95), cfg, 5.0, 5.0)
+    assert float(jnp.max(edge)) == 1.0  # ±5 m is ±0.25 of the shifts, ±5° ±0.5 of the heading
+    assert np.all(np.min(np.asarray(edge), axis=0) > np.asarray([0.7, 0.7, 0.45]) - 1e-6)
+    # a known heading (range 0): the heading starts at the truth's
+    fixed = tr.lm_start_poses(jax.random.PRNGKey(3), truth, cfg.replace(rotation_range_deg=0.0),
+                              5.0, 5.0)
+    np.testing.assert_array_equal(np.asarray(fixed[:, 2]), np.asarray(truth[:, 2]))
+    # zero radius: the TrainConfig keeps the paper's start (no start poses at all)
+    assert tr.lm_start_radius(configs.get_config("cpu").train) is None
+    assert tr.lm_start_radius(configs.get_config("cpu-beyond-dense_refine").train) == (5.0, 5.0)
+    with pytest.raises(ValueError, match="lm_start_radius_m"):
+        dataclasses.replace(configs.get_config("cpu").train, lm_start_radius_m=-1.0)
+
+
+def test_training_step_starts_the_lm_near_the_truth(tiny_batch):
+    """With a start radius the step's LM starts at the truth (a radius of 1e-5 m / 1e-5°: the
+    step's final pose is the model's own LM run from the truth, not from the prior), and the
+    step is finite and moves the parameters; without one the step is the paper's."""
+    from hiacc_jax import train as tr
+    from hiacc_jax.config import UNetConfig
+    from hiacc_jax.eval.prediction import reset_draws_for
+
+    exp = configs.get_config("cpu-beyond-dense_refine")
+    sat, grd, K = tiny_batch  # sat 32², ground 16×64
+    mc = exp.model.replace(unet=UNetConfig.compact(8), lm=exp.model.lm.replace(n_iters=1))
+    truth = jnp.asarray([[0.5, -0.4, 0.6], [-0.3, 0.45, -0.5]], jnp.float32)
+    batch = {"sat": sat, "grd": grd, "K": K, "pose": truth}
+    tc = dataclasses.replace(exp.train, vgg16_weights=None, remat=False, dense_loss_weight=0.0,
+                             lm_start_radius_m=1e-5, lm_start_radius_deg=1e-5)
+    paper_tc = dataclasses.replace(tc, lm_start_radius_m=0.0, lm_start_radius_deg=0.0)
+    state = tr.init_train_state(mc, tc)
+    params = jax.tree.map(np.asarray, state.params)
+    draws = reset_draws_for(jax.random.fold_in(state.rng, 0), 2, mc)
+    model = tr.build_model(mc)
+    scale = PoseScale.of(mc.lm).as_array()
+
+    def errors(init):
+        res = model.apply({"params": params}, sat, grd, K, init_pose=init, reset_draws=draws)
+        return np.mean(np.abs(np.asarray(res.pose) - np.asarray(truth)), axis=0) * scale
+
+    from_truth, from_prior = errors(truth), errors(None)
+    assert np.max(np.abs(from_truth - from_prior)) > 0.5  # the two starts are told apart
+    _, m = tr.make_train_step(mc, tc)(state, batch)
+    got = np.asarray([float(m["lon_m"]), float(m["lat_m"]), float(m["heading_deg"])])
+    np.testing.assert_allclose(got, from_truth, atol=2e-3)
+    assert int(m["nonfinite"]) == 0 and float(m["grad_norm"]) > 0
+    state = tr.init_train_state(mc, paper_tc)
+    _, m = tr.make_train_step(mc, paper_tc)(state, batch)
+    got = np.asarray([float(m["lon_m"]), float(m["lat_m"]), float(m["heading_deg"])])
+    np.testing.assert_allclose(got, from_prior, atol=2e-3)
