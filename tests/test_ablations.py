@@ -49,14 +49,14 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
     world = {"synthetic.frames", "synthetic.town_side_m", "synthetic.street_poles",
              "synthetic.tree_jitter"}  # frames_per_drive 20 is the default's already
     full = {"model.lm.residual_row_start", "model.lm.use_confidence"}
+    dense_eval = {"infer.search", "eval.checkpoint"}  # dense search of the latest checkpoint
     expected.update({
         ("beyond", "paper"): world | {"infer.compare_search"},
-        ("beyond", "dense"): world | {"infer.search", "train.dense_loss_weight"},
-        ("beyond", "fullimage"): world | {"infer.search"} | full,
-        ("beyond", "dense_fullimage"): world | {"infer.search", "train.dense_loss_weight"} | full,
-        ("beyond", "dense_refine"): world | {
-            "infer.search", "train.dense_loss_weight", "train.lm_start_radius_m",
-            "train.lm_start_radius_deg"},
+        ("beyond", "dense"): world | dense_eval | {"train.dense_loss_weight"},
+        ("beyond", "fullimage"): world | dense_eval | full,
+        ("beyond", "dense_fullimage"): world | dense_eval | {"train.dense_loss_weight"} | full,
+        ("beyond", "dense_refine"): world | dense_eval | {
+            "train.dense_loss_weight", "train.lm_start_radius_m", "train.lm_start_radius_deg"},
     })
     n = 0
     for scale in SCALES:
@@ -76,12 +76,16 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
                     if scale == "cpu"
                     else set()
                 )
-                assert changed == expected.get((family, variant), set()) | length, name
+                want = expected.get((family, variant), set()) | length
+                latest = "eval.checkpoint" in expected.get((family, variant), set())
+                if latest and scale == "cpu":  # the cpu demo's own choice: not a change there
+                    want = want - {"eval.checkpoint"}
+                assert changed == want, name
+                assert exp.eval.checkpoint == ("latest" if latest else "best"), name
                 if scale == "cpu":
                     t = exp.train
                     assert (t.max_steps, t.max_train_seconds, t.lr_schedule, t.val_every_epochs,
                             t.epochs) == (500, 0.0, "constant", 1, 40)
-                    assert exp.eval.checkpoint == "best"
                 n += 1
     assert n == len(configs.ablation_configs()) == 2 * sum(map(len, FAMILIES.values()))
     assert configs.get_config("cpu-search-10m").model.lm.shift_range_lat_m == 5.0

@@ -127,6 +127,9 @@ def test_beyond_configs_resolve():
             assert exp.train.max_steps == configs.get_config(f"{scale}-loss-full").train.max_steps
             dense_eval = v != "paper"
             assert (exp.infer.search == "dense") == dense_eval
+            # validation runs the paper's forward: a dense-evaluated variant takes its last
+            # checkpoint, not the one that forward liked best
+            assert exp.eval.checkpoint == ("latest" if dense_eval else "best")
             assert exp.infer.compare_search == (v == "paper")
             assert (exp.train.dense_loss_weight > 0) == ("dense" in v)
             assert (exp.model.lm.residual_row_start == 0.0) == ("fullimage" in v)
