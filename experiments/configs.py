@@ -365,8 +365,10 @@ def describe(exp: ExperimentConfig) -> dict:
 def experiment_from_record(record: dict) -> ExperimentConfig:
     """The :class:`ExperimentConfig` of a training run's ``config.json`` (see
     :mod:`hiacc_jax.train`): its ``model``, ``data``, ``train`` sections and, when recorded, its
-    ``eval`` section, its synthetic world (``synthetic_world``) and its name (``experiment``).
-    Sections it lacks keep the ``cpu`` config's values. Unknown keys in a section raise."""
+    ``eval`` and ``infer`` sections (how the run is evaluated: a run of a dense-evaluated
+    config is evaluated with dense search again), its synthetic world (``synthetic_world``) and
+    its name (``experiment``). Sections it lacks keep the ``cpu`` config's values. Unknown keys in
+    a section raise."""
     for key in ("model", "data", "train"):
         if not isinstance(record.get(key), dict):
             raise ValueError(f"run config lacks its {key!r} section")
@@ -377,6 +379,8 @@ def experiment_from_record(record: dict) -> ExperimentConfig:
     )
     if isinstance(record.get("eval"), dict):
         kw["eval"] = from_dict(EvalConfig, record["eval"])
+    if isinstance(record.get("infer"), dict):
+        kw["infer"] = from_dict(InferConfig, record["infer"])
     if isinstance(record.get("synthetic_world"), dict):
         kw["synthetic"] = from_dict(SyntheticConfig, record["synthetic_world"])
     base = cpu()

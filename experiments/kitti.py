@@ -236,6 +236,7 @@ def train_and_evaluate(
         extra_record={
             "experiment": exp.name,
             "eval": described["eval"],
+            "infer": described["infer"],
             "synthetic": synthetic,
             "synthetic_world": described["synthetic"] if synthetic else None,
             "command": command,

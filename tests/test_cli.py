@@ -184,6 +184,7 @@ def test_cli_train_then_eval_end_to_end(trained, capsys):
     assert record["synthetic"] is True and record["model"]["lm"]["n_iters"] == 1
     assert record["command"][:3] == ["python", "-m", "experiments.kitti"]
     assert record["synthetic_world"]["frames"] == 10 and record["eval"]["batch_size"] == 2
+    assert record["infer"]["search"] == "none"  # how the run is evaluated, for eval --run-dir
     for sub in ("eval", "eval_untrained"):
         for name in (
             "results.json",
@@ -462,3 +463,19 @@ def test_eval_takes_the_inference_options_and_compares_the_search(cache, tmp_pat
     rows = [line.split()[:3] for line in printed.splitlines() if line.startswith("Test1 ")]
     assert [r[1] for r in rows] == ["init", "model", "model"]  # the prior once
     assert rows[1][2].isdigit() and rows[2][2] == "dense"
+
+
+def test_a_runs_record_brings_its_evaluation_settings_back():
+    """``eval --run-dir`` evaluates a run as its config says: the recorded ``infer`` section (a
+    dense-evaluated beyond variant: dense search again) and ``eval`` section come back; a run
+    recorded before ``infer`` was (no section) gets the defaults, the paper's forward."""
+    exp = configs.get_config("cpu-beyond-dense_refine")
+    d = configs.describe(exp)
+    record = {k: d[k] for k in ("model", "data", "train", "eval", "infer")}
+    back = configs.experiment_from_record(record)
+    assert back.infer == exp.infer and back.infer.search == "dense"
+    assert back.eval.checkpoint == "latest" and back.train == exp.train
+    old = configs.experiment_from_record({k: d[k] for k in ("model", "data", "train")})
+    assert old.infer == configs.InferConfig() and old.infer.search == "none"
+    with pytest.raises((TypeError, ValueError), match="nonsense"):
+        configs.experiment_from_record({**record, "infer": {**d["infer"], "nonsense": 1}})
