@@ -33,7 +33,7 @@ from typing import Any
 
 import jax
 
-from hiacc_jax.config import ModelConfig, TrainConfig, from_dict
+from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig, from_dict, to_dict
 from hiacc_jax.io import atomic_write_text
 from hiacc_jax.models.localizer import init_model
 
@@ -242,6 +242,29 @@ def _identity(record: Mapping) -> dict:
     return out
 
 
+def _section_defaults() -> dict:
+    """The default values of the identity sections (``model``, ``data``, ``train``)."""
+    return {"model": to_dict(ModelConfig()), "data": to_dict(DataConfig()),
+            "train": to_dict(TrainConfig())}  # fmt: skip
+
+
+def _fill_later_fields(old: Mapping, new: Mapping, defaults: Mapping) -> dict:
+    """``old`` (a run's recorded identity) with each field it lacks and ``new`` holds at that
+    field's default value filled in from ``new``: a field added to the code after the run was
+    written does not stop its resume, as long as it keeps the behaviour the run had (its
+    default). A field set to another value, or one without a known default, stays absent and
+    differs."""
+    out = dict(old)
+    for k, v in new.items():
+        d = defaults.get(k, "<no default>") if isinstance(defaults, Mapping) else "<no default>"
+        if k not in old:
+            if not isinstance(v, Mapping) and v == d:
+                out[k] = v
+        elif isinstance(old[k], Mapping) and isinstance(v, Mapping):
+            out[k] = _fill_later_fields(old[k], v, d if isinstance(d, Mapping) else {})
+    return out
+
+
 def _diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
     keys = sorted(set(a) | set(b))
     out = []
@@ -278,7 +301,8 @@ def prepare_run_dir(run_dir: str | os.PathLike, record: dict, *, resume: bool) -
             atomic_write_text(run / CONFIG_FILE, json.dumps(record, indent=2) + "\n")
         _barrier(f"prepare_run_dir:{run}:written")
         return False
-    diff = _diff(_identity(old), _identity(record))
+    now = _identity(record)
+    diff = _diff(_fill_later_fields(_identity(old), now, _section_defaults()), now)
     if diff:
         raise ValueError(
             f"run directory {run} holds a run with a different config "

@@ -388,6 +388,30 @@ def test_run_dir_config_is_written_and_protected(tmp_path):
     assert (stray / "precious.txt").read_text() == "keep"
 
 
+def test_a_run_written_before_a_field_existed_resumes_while_it_keeps_its_default(tmp_path):
+    """A field added to the code after a run was written (absent from its config.json) does
+    not stop the resume when the resumed config holds that field's default (the behaviour the
+    run had); set to anything else, it differs and the resume is refused, by name."""
+    rec = {"model": config.to_dict(TINY_MODEL), "data": config.to_dict(DataConfig()),
+           "train": config.to_dict(tiny_train_config())}  # fmt: skip
+    old = json.loads(json.dumps(rec))
+    del old["train"]["lm_start_radius_m"], old["model"]["lm"]["n_iters"]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(old))
+    # the tiny model's LM runs 1 round, not the default's: an absent n_iters is not taken as 1
+    assert TINY_MODEL.lm.n_iters != LMConfig().n_iters
+    with pytest.raises(ValueError, match=r"model\.lm\.n_iters: '<absent>' \(run\)") as err:
+        checkpoints.prepare_run_dir(run, rec, resume=True)
+    assert "lm_start_radius" not in str(err.value)  # absent and at its default: not a difference
+    (run / "config.json").write_text(json.dumps({**old, "model": rec["model"]}))
+    assert checkpoints.prepare_run_dir(run, rec, resume=True) is True
+    moved = {**rec, "train": {**rec["train"], "lm_start_radius_m": 5.0}}
+    with pytest.raises(ValueError, match=r"train\.lm_start_radius_m: '<absent>' \(run\) vs 5\.0"):
+        checkpoints.prepare_run_dir(run, moved, resume=True)
+    assert json.loads((run / "config.json").read_text())["train"] == old["train"]  # untouched
+
+
 def test_config_round_trip():
     for cfg in (TINY_MODEL, ModelConfig.reference(), ModelConfig(unet=UNetConfig.compact(4))):
         again = config.from_dict(ModelConfig, json.loads(json.dumps(config.to_dict(cfg))))
