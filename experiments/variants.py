@@ -23,7 +23,10 @@ The families (paper table in brackets; the first variant of each is the method i
                  dense_fullimage (both) / dense_refine (the dense loss, and the iterate loss
                  with the LM started near the truth, ±5 m / ±5°, :data:`NEAR_START`, where a
                  dense search leaves the refinement at inference; the coarse-global then
-                 fine-local training of CCVPE and HC-Net). Every variant trains and is
+                 fine-local training of CCVPE and HC-Net) / dense_refine_overlap (that, with
+                 the cost normalised over the part of the view inside the map,
+                 ``model.lm.overlap_norm``: the paper's cost favours poses that keep more of the
+                 view inside the map, i.e. behind the prior). Every variant trains and is
                  evaluated on the larger world :data:`LARGE_WORLD` and the beyond variants are
                  evaluated with dense search + refinement (``infer.search=dense``)
 """
@@ -57,6 +60,11 @@ FULL_IMAGE: tuple[str, ...] = ("model.lm.residual_row_start=0", "model.lm.use_co
 #: variant's dense argmin: Test1 lateral within 3 m 77 %, longitudinal within 5 m 59 %, heading
 #: within 5° 53 %; README, "Beyond the paper").
 NEAR_START: tuple[str, ...] = ("train.lm_start_radius_m=5.0", "train.lm_start_radius_deg=5.0")
+#: The cost over the overlap of the view and the map (``LMConfig.overlap_norm``). Measured on
+#: dense_refine seed 0 (Test1, dense search + refinement): 38 % of the frames end more than 5 m
+#: off along the road, nearly all of them behind the truth (at −8 to −20 m), and at 82 % of
+#: them more of the view lies inside the map than at the truth.
+OVERLAP: tuple[str, ...] = ("model.lm.overlap_norm=true",)
 
 #: family -> variant -> overrides on top of the scale's base config.
 FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
@@ -95,6 +103,7 @@ FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
         "fullimage": (*LARGE_WORLD, *DENSE_EVAL, *FULL_IMAGE),
         "dense_fullimage": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS, *FULL_IMAGE),
         "dense_refine": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS, *NEAR_START),
+        "dense_refine_overlap": (*LARGE_WORLD, *DENSE_EVAL, *DENSE_LOSS, *NEAR_START, *OVERLAP),
     },
 }
 
@@ -165,6 +174,7 @@ __all__ = [
     "FULL_IMAGE",
     "LARGE_WORLD",
     "NEAR_START",
+    "OVERLAP",
     "FAMILIES",
     "SCALES",
     "SCALE_OVERRIDES",

@@ -123,6 +123,16 @@ class LMConfig:
       residual_row_start: fraction of the ground feature rows dropped at the top; 0.5 keeps the
         bottom half (rows ``v ≥ H//2``) as the reference does.
       renormalize: re-normalise projected and ground features over the used rows (spec §7.1-2).
+      overlap_norm: beyond the paper (default False: the paper's cost). The paper's residual
+        keeps a ground pixel whose point falls outside the satellite map at the pose (its
+        projected feature is 0, its residual the whole ground feature), so a pose that puts
+        more of the view inside the map costs less whatever the map shows: with the camera's
+        footprint reaching ahead, poses behind the prior are favoured (on the CPU-scale
+        synthetic tiles the used ground pixels inside the map fall from 99 % at −20 m to 81 % at
+        +20 m along the road). True: the ground features are re-normalised over the pixels
+        inside the map at the pose, and the pixels outside leave the residual, i.e. the cost is
+        ``2 − 2·cos`` over the overlap (``w ≡ 1``) at every pose (:func:`hiacc_jax.lm.
+        normal_equations`, :func:`hiacc_jax.search.dense_cost`). Needs ``renormalize``.
       reset: what happens to a shift outside ``(−reset_bound, reset_bound)`` after a step:
         ``"reference"`` a U(−1, 1) draw (injectable), ``"prior"`` the initial value, ``"clip"``
         clipped to the bound (``|ŝ| > bound`` only), ``"none"`` left alone.
@@ -154,6 +164,7 @@ class LMConfig:
     use_confidence: bool = False
     residual_row_start: float = 0.5
     renormalize: bool = True
+    overlap_norm: bool = False
     reset: str = "clip"
     reset_bound: float = 1.0
     reset_heading: bool = True
@@ -209,6 +220,8 @@ class LMConfig:
             raise ValueError("LMConfig shift/rotation ranges must be >= 0")
         if self.reset_bound <= 0:
             raise ValueError(f"LMConfig.reset_bound must be > 0, got {self.reset_bound}")
+        if self.overlap_norm and not self.renormalize:
+            raise ValueError("LMConfig.overlap_norm=True needs renormalize=True")
         object.__setattr__(self, "levels", tuple(int(level) for level in self.levels))
 
     @classmethod
@@ -447,6 +460,11 @@ class ModelConfig:
         if self.projection not in PROJECTIONS:
             raise ValueError(
                 f"ModelConfig.projection={self.projection!r} is not one of {PROJECTIONS}"
+            )
+        if self.lm.overlap_norm and (self.optimizer != "lm" or self.projection != PROJECTIONS[0]):
+            raise ValueError(
+                "LMConfig.overlap_norm=True is implemented for the LM with the paper's projection "
+                f"only, not optimizer={self.optimizer!r}, projection={self.projection!r}"
             )
         if self.projection != PROJECTIONS[0] and self.optimizer != "lm":
             raise ValueError(

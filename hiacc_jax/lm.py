@@ -145,6 +145,17 @@ def _channel_sums_jvp(primals, tangents):
     return channel_sums(products), tuple(jnp.sum(d, axis=-1) for d in dproducts)
 
 
+def overlap_ground(g_n, inside, grd_sq=None):
+    """``LMConfig.overlap_norm``: the ground features (P, C) re-normalised over the pixels
+    ``inside`` (P,) the map at the pose, zero elsewhere, and their squared norms (P,). The mask is
+    a step function of the pose: no derivative flows through it."""
+    keep = inside.astype(g_n.dtype)
+    sq = jnp.sum(g_n * g_n, -1) if grd_sq is None else grd_sq
+    total = jnp.sum(keep * sq)
+    scale = jnp.where(total > 0, jax.lax.rsqrt(jnp.where(total > 0, total, 1.0)), 0.0)
+    return g_n * (keep * scale)[:, None], keep * sq * scale * scale
+
+
 def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
     """Gauss-Newton normal equations at ``pose_norm`` for one level.
 
@@ -160,11 +171,14 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
     uv = uv_of(pose_norm)
 
     g_n = inp.grd_feat.reshape(P, C)  # ground features, already re-normalised
+    g_sq = inp.grd_sq.reshape(P)
 
     if cfg.jacobian == "fused":
         # Per-pixel channel sums; the (P, C) Jacobian is never formed:
         # J_k = dF/du·du/dξ_k + dF/dv·dv/dξ_k, so JᵀWJ and JᵀWe reduce to 9 sums per pixel.
         val, dfu, dfv, inside = warp.bilinear_sample_with_gradient(inp.sat_feat, uv, cfg.border)
+        if cfg.overlap_norm:
+            g_n, g_sq = overlap_ground(g_n, inside & (m > 0), g_sq)
         sums = channel_sums(
             (
                 dfu * dfu,
@@ -195,7 +209,7 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
             + jnp.einsum("p,pi,pj->ij", c, jv, jv)
         )
         g = ju.T @ gu + jv.T @ gv
-        cost = jnp.sum(w * (s_val_val * (inv * inv) - 2.0 * s_val_g * inv + inp.grd_sq.reshape(P)))
+        cost = jnp.sum(w * (s_val_val * (inv * inv) - 2.0 * s_val_g * inv + g_sq))
     else:
 
         def projected(xi):
@@ -204,6 +218,8 @@ def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):
 
         val = projected(pose_norm)
         _, inside = warp.bilinear_sample(inp.sat_feat, uv, cfg.border)
+        if cfg.overlap_norm:
+            g_n, _ = overlap_ground(g_n, inside & (m > 0), g_sq)
         n_s = _safe_norm(val) if cfg.renormalize else 1.0
         e = val / n_s - g_n
         J = jax.jacfwd(projected)(pose_norm) / n_s  # (P, C, 3)

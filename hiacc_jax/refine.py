@@ -234,13 +234,16 @@ def residual_vector(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig):
         inp.xyz_cam.reshape(P, 3), pose_m, inp.meters_per_pixel, inp.origin_px,
         lm_cfg.camera_height_m,
     )
-    val, _ = warp.bilinear_sample(inp.sat_feat, uv, lm_cfg.border)
+    val, inside = warp.bilinear_sample(inp.sat_feat, uv, lm_cfg.border)
     val = val * inp.below_horizon.reshape(P, 1)
     if lm_cfg.renormalize:
         sq = jnp.sum(val * val)
         n_s = jnp.maximum(jnp.sqrt(jnp.where(sq > 0, sq, 1.0)) * (sq > 0), 1e-6)
         val = val / n_s
-    e = (val - inp.grd_feat.reshape(P, C)) * jnp.sqrt(inp.grd_weight.reshape(P, 1))
+    g = inp.grd_feat.reshape(P, C)
+    if lm_cfg.overlap_norm:
+        g, _ = lm.overlap_ground(g, inside & (inp.below_horizon.reshape(P) > 0))
+    e = (val - g) * jnp.sqrt(inp.grd_weight.reshape(P, 1))
     return e.reshape(-1)
 
 

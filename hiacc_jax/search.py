@@ -178,9 +178,11 @@ def _static_float(x):
 def _sat_transforms(F, N: int, exact: bool):
     """FFTs of the satellite-side maps on the padded grid (index i ↔ map coordinate i − 1).
 
-    Returns ``(F̂ (D, C, N, N//2+1), B̂ (11, N, N//2+1))``: ``D`` = 4 corner-shifted, R-masked maps
+    Returns ``(F̂ (D, C, N, N//2+1), B̂ (12, N, N//2+1))``: ``D`` = 4 corner-shifted, R-masked maps
     (exact) or 1 zero-padded map; ``B`` = the 10 corner-pair products (R-masked, or over the
-    zero-padded band) and the indicator of ``R`` (last).
+    zero-padded band), the indicator of ``R``, and the indicator of the anchors whose samples
+    the correlation counts (``R`` exact; ``R`` and its one-cell band otherwise: the ground
+    energy of ``LMConfig.overlap_norm`` is taken over the same points as the correlation).
     """
     A, _, C = F.shape
     Fz = jnp.pad(F, ((1, 1), (1, 1), (0, 0)))  # Fz[k] = F(k − 1), k ∈ [0, A + 1]
@@ -200,17 +202,20 @@ def _sat_transforms(F, N: int, exact: bool):
         zp = [Fz[dv:dv + A + 1, du:du + A + 1] for du, dv in CORNERS]
         pairs = [on_grid(jnp.sum(zp[i] * zp[j], -1), 0) for i, j in CORNER_PAIRS]
     inside_r = on_grid(jnp.ones((A - 1, A - 1), F.dtype), 1)
+    counted = inside_r if exact else on_grid(jnp.ones((A + 1, A + 1), F.dtype), 0)
     Fm = jnp.stack(maps).transpose(0, 3, 1, 2)  # (D, C, N, N)
-    Bm = jnp.stack(pairs + [inside_r])  # (11, N, N)
+    Bm = jnp.stack(pairs + [inside_r, counted])  # (12, N, N)
     return jnp.fft.rfft2(Fm), jnp.fft.rfft2(Bm)
 
 
-def _splat(uv, g_w, m, mw, T: int, N: int, exact: bool, use_weights: bool):
+def _splat(uv, g_w, m, mw, T: int, N: int, exact: bool, use_weights: bool, g_sq=None):
     """Ground-side maps of one point set on the padded grid (index j ↔ anchor coordinate j − 1 − T).
 
     uv (P, 2) sample points at zero translation; g_w (P, C) ground features × weights; m (P,) used
-    mask; mw (P,) mask × weight. Returns ``(S (D, C, N, N), Q (K, N, N))``, ``K`` = 11 (+10 with
-    weights): the 10 corner-pair maps, the count map, then the weighted pair maps.
+    mask; mw (P,) mask × weight; g_sq (P,) the ground features' squared norms
+    (``LMConfig.overlap_norm``; None: not needed). Returns ``(S (D, C, N, N), Q (K, N, N))``,
+    ``K`` = 11 (+10 with weights, then +1 or +2 with ``g_sq``): the 10 corner-pair maps, the count
+    map, the weighted pair maps, then the energy maps ``m·g_sq`` (and ``mw·g_sq``).
     """
     P, C = g_w.shape
     A_max = N  # anchors beyond the window can never be valid: they are dropped
@@ -242,6 +247,8 @@ def _splat(uv, g_w, m, mw, T: int, N: int, exact: bool, use_weights: bool):
     scal = [pw * m for pw in pair_w] + [m]
     if use_weights:
         scal += [pw * mw for pw in pair_w]
+    if g_sq is not None:
+        scal += [m * g_sq] + ([mw * g_sq] if use_weights else [])
     Q = scatter(ju, jv, jnp.stack(scal, -1))
     return S, Q
 
@@ -287,7 +294,9 @@ def dense_cost(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, lm_cfg: 
     w = inp.grd_weight.reshape(P).astype(dtype)
     g = inp.grd_feat.reshape(P, C).astype(dtype)
     g_w = g * w[:, None]
-    g_sq_w = jnp.sum(w * inp.grd_sq.reshape(P))
+    g_sq = inp.grd_sq.reshape(P).astype(dtype)
+    g_sq_w = jnp.sum(w * g_sq)
+    overlap = lm_cfg.overlap_norm
     mpp = inp.meters_per_pixel.astype(dtype)
 
     F_hat, B_hat = _sat_transforms(F, N, exact)
@@ -300,14 +309,17 @@ def dense_cost(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, lm_cfg: 
         uv = geometry.sat_uv_from_ground_points(xyz, pose_m, mpp, inp.origin_px,
                                                 lm_cfg.camera_height_m)
         uv = uv + jnp.stack([off_u, off_v])
-        S, Q = _splat(uv, g_w, m, m * w, T, N, exact, use_w)
+        S, Q = _splat(uv, g_w, m, m * w, T, N, exact, use_w, g_sq if overlap else None)
         S_hat, Q_hat = jnp.fft.rfft2(S), jnp.fft.rfft2(Q)
         num = jnp.einsum("dcxy,dcxy->xy", F_hat, jnp.conj(S_hat))
         den = jnp.sum(B_hat[:n_pair] * jnp.conj(Q_hat[:n_pair]), 0)
         cnt = B_hat[n_pair] * jnp.conj(Q_hat[n_pair])
         parts = [num, den, cnt]
         if use_w:
-            parts.append(jnp.sum(B_hat[:n_pair] * jnp.conj(Q_hat[n_pair + 1:]), 0))
+            parts.append(jnp.sum(B_hat[:n_pair] * jnp.conj(Q_hat[n_pair + 1:2 * n_pair + 1]), 0))
+        if overlap:  # the ground energy inside the map: the indicator of R against m·‖g‖²
+            e0 = 2 * n_pair + 1 if use_w else n_pair + 1
+            parts += [B_hat[n_pair + 1] * jnp.conj(Q_hat[k]) for k in range(e0, Q_hat.shape[0])]
         out = jnp.fft.irfft2(jnp.stack(parts), s=(N, N))
         return out[:, idx][:, :, idx]  # (3|4, n, n): [v shift, u shift]
 
@@ -323,6 +335,9 @@ def dense_cost(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, lm_cfg: 
     out = out.transpose(3, 0, 4, 1, 5, 2).reshape(out.shape[3], n_h, n * k, n * k)
     X, Ns, cnt = out[0], out[1], out[2]
     Nw = out[3] if use_w else Ns
+    if overlap:  # the ground features' energy inside the map (and its weighted form) per pose
+        G_in = out[4 if use_w else 3]
+        Gw_in = out[5] if use_w else G_in
 
     shift = (np.arange(n * k) / k - T).astype(np.float32)
     sv, su = np.meshgrid(shift, shift, indexing="ij")
@@ -340,7 +355,13 @@ def dense_cost(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, lm_cfg: 
     signal = Ns > jnp.maximum(1e-5 * n_valid * feat_sq_mean, 1e-30)
     valid = in_region & (n_valid > 0.5) & signal
     Ns_safe = jnp.where(valid, Ns, 1.0)
-    cost = Nw / Ns_safe - 2.0 * X / jnp.sqrt(Ns_safe) + g_sq_w
+    if overlap:
+        # cost = Σ_in w‖v/√N_s − g/√G_in‖²: the ground re-normalised over the overlap
+        valid = valid & (G_in > 1e-6 * jnp.maximum(jnp.sum(g_sq), 1e-30))
+        G_safe = jnp.where(valid, G_in, 1.0)
+        cost = Nw / Ns_safe - 2.0 * X / jnp.sqrt(Ns_safe * G_safe) + Gw_in / G_safe
+    else:
+        cost = Nw / Ns_safe - 2.0 * X / jnp.sqrt(Ns_safe) + g_sq_w
     valid = valid & jnp.isfinite(cost)
     cost = jnp.where(valid, cost, jnp.inf)
 

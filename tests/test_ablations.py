@@ -57,6 +57,9 @@ def test_every_ablation_name_resolves_and_differs_only_as_intended():
         ("beyond", "dense_fullimage"): world | dense_eval | {"train.dense_loss_weight"} | full,
         ("beyond", "dense_refine"): world | dense_eval | {
             "train.dense_loss_weight", "train.lm_start_radius_m", "train.lm_start_radius_deg"},
+        ("beyond", "dense_refine_overlap"): world | dense_eval | {
+            "train.dense_loss_weight", "train.lm_start_radius_m", "train.lm_start_radius_deg",
+            "model.lm.overlap_norm"},
     })
     n = 0
     for scale in SCALES:

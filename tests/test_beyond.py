@@ -32,11 +32,13 @@ def scene():
     return sats[LEVEL][None], grds[LEVEL][None], K_l[None], truth, hw
 
 
-def test_dense_loss_gradient_is_finite_and_prefers_the_truth(scene):
+@pytest.mark.parametrize("overlap", [False, True])
+def test_dense_loss_gradient_is_finite_and_prefers_the_truth(scene, overlap):
     """On a scene whose LM cost is 0 at the truth, the dense loss is lower with the true label
-    than with a wrong one, and its gradient w.r.t. both feature maps is finite and nonzero."""
+    than with a wrong one, and its gradient w.r.t. both feature maps is finite and nonzero;
+    with the paper's cost and with the overlap-normalised one (LMConfig.overlap_norm)."""
     sat, grd, K, truth, _ = scene
-    cfg = LMConfig()
+    cfg = LMConfig(overlap_norm=overlap)
     dense = DenseLoss(level=LEVEL, heading_step_deg=3.0, temperature=0.05, sigma_m=1.5)
     scale = PoseScale.of(cfg)
 
@@ -134,12 +136,14 @@ def test_beyond_configs_resolve():
             assert (exp.train.dense_loss_weight > 0) == ("dense" in v)
             assert (exp.model.lm.residual_row_start == 0.0) == ("fullimage" in v)
             near = (exp.train.lm_start_radius_m, exp.train.lm_start_radius_deg)
-            assert near == ((5.0, 5.0) if v == "dense_refine" else (0.0, 0.0))
+            assert near == ((5.0, 5.0) if v.startswith("dense_refine") else (0.0, 0.0))
+            assert exp.model.lm.overlap_norm == v.endswith("overlap")
     # the paper's own configs are unchanged: no dense loss, bottom half
     for name in ("paper", "reference", "cpu"):
         exp = configs.get_config(name)
         assert exp.train.dense_loss_weight == 0.0 and exp.model.lm.residual_row_start == 0.5
         assert exp.train.lm_start_radius_m == 0.0 == exp.train.lm_start_radius_deg
+        assert not exp.model.lm.overlap_norm
 
 
 def _summary(x, init=1.0):
@@ -265,6 +269,18 @@ def test_lm_start_poses_lie_around_the_truth_within_the_radius():
     assert tr.lm_start_radius(configs.get_config("cpu-beyond-dense_refine").train) == (5.0, 5.0)
     with pytest.raises(ValueError, match="lm_start_radius_m"):
         dataclasses.replace(configs.get_config("cpu").train, lm_start_radius_m=-1.0)
+
+
+def test_overlap_norm_is_refused_where_it_is_not_implemented():
+    from hiacc_jax.config import ModelConfig
+
+    with pytest.raises(ValueError, match="renormalize"):
+        LMConfig(overlap_norm=True, renormalize=False)
+    lm_cfg = LMConfig(overlap_norm=True)
+    assert ModelConfig(lm=lm_cfg).lm.overlap_norm  # the LM with the paper's projection
+    for kw in ({"optimizer": "adam"}, {"projection": "s2gp_polar"}):
+        with pytest.raises(ValueError, match="overlap_norm"):
+            ModelConfig(lm=lm_cfg, **kw)
 
 
 def test_training_step_starts_the_lm_near_the_truth(tiny_batch):

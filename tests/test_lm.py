@@ -138,12 +138,17 @@ def test_no_nan_gradient_at_the_zero_pose_and_zero_features():
         assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
 
 
-@pytest.mark.parametrize("border", ["clean", "reference"])
-def test_fused_and_jacfwd_jacobians_agree(border):
+@pytest.mark.parametrize("border,overlap", [("clean", False), ("reference", False),
+                                            ("clean", True)])  # fmt: skip
+def test_fused_and_jacfwd_jacobians_agree(border, overlap):
     rng = np.random.default_rng(5)
     sats, grds = random_features(rng)
     init = jnp.asarray([0.1, 0.05, -0.2])
-    base = LMConfig(n_iters=2, border=border)
+    base = LMConfig(n_iters=2, border=border, overlap_norm=overlap)
+    if overlap:  # the overlap's cost is another one here: part of the view leaves the map
+        paper = run(sats, grds, base.replace(overlap_norm=False), init_pose=init)
+        other = run(sats, grds, base, init_pose=init)
+        assert np.max(np.abs(np.asarray(paper.cost) - np.asarray(other.cost))) > 2e-4
     assert base.jacobian == "fused"
     fused = run(sats, grds, base, init_pose=init)
     res = run(sats, grds, base.replace(jacobian="jacfwd"), init_pose=init)

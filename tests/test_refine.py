@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,11 +120,14 @@ def test_refine_rejects_cost_increase_and_recovers():
     assert float(cost) < c0
 
 
-def test_residual_vector_matches_lm_cost():
+@pytest.mark.parametrize("overlap", [False, True])
+def test_residual_vector_matches_lm_cost(overlap):
     sats, grds, K = consistent_scene(128, (64, 256), (3.0, -2.0, 4.0), seed=4)
-    inp = lm.prepare_level(sats[1], grds[1], K, (64, 256), EXTENT_M, CFG)
-    for p in ((0.0, 0.0, 0.0), (3.0, -2.0, 4.0), (-11.0, 7.0, -6.0)):
+    cfg = dataclasses.replace(CFG, overlap_norm=overlap)
+    grd = grds[1] + 0.02 * jnp.asarray(np.random.default_rng(1).normal(size=grds[1].shape))
+    inp = lm.prepare_level(sats[1], grd.astype(jnp.float32), K, (64, 256), EXTENT_M, cfg)
+    for p in ((0.0, 0.0, 0.0), (3.0, -2.0, 4.0), (-11.0, 7.0, -6.0), (19.0, -18.0, 9.0)):
         xi = jnp.asarray(Pose(*p).to_normalized(SCALE), jnp.float32)
-        e = refine.residual_vector(xi, inp, CFG)
-        want = float(lm.normal_equations(xi, inp, CFG)[2])
+        e = refine.residual_vector(xi, inp, cfg)
+        want = float(lm.normal_equations(xi, inp, cfg)[2])
         assert float(jnp.sum(e * e)) == pytest.approx(want, rel=1e-5, abs=1e-6)

@@ -34,28 +34,45 @@ def scene():
     return sats, grds, K
 
 
-@pytest.mark.parametrize("subpixel,use_conf", [(1, False), (2, True)])
-def test_dense_cost_equals_lm_cost_at_grid_poses(scene, subpixel, use_conf):
+@pytest.mark.parametrize(
+    "subpixel,use_conf,overlap", [(1, False, False), (2, True, False), (1, False, True),
+                                  (2, True, True)])  # fmt: skip
+def test_dense_cost_equals_lm_cost_at_grid_poses(scene, subpixel, use_conf, overlap):
+    """The dense cost is the LM's cost at every grid pose, the paper's (ground features
+    normalised over the whole view) and the overlap-normalised one (LMConfig.overlap_norm)."""
     sats, grds, K = scene
     level = 1
-    cfg = dataclasses.replace(CFG, use_confidence=use_conf)
+    cfg = dataclasses.replace(CFG, use_confidence=use_conf, overlap_norm=overlap)
     conf = None
     if use_conf:
         rng = np.random.default_rng(3)
         conf = jnp.asarray(rng.uniform(0.2, 1.0, grds[level].shape[:2] + (1,)), jnp.float32)
     scfg = search.SearchConfig(level=level, subpixel=subpixel, heading_step_deg=2.5,
                                exact_border=True)
-    dc = dense_cost(sats[level], grds[level], K, GRD_HW, EXTENT_M, cfg, scfg, conf)
+    grd = grds[level]
+    if overlap:  # features on every ground pixel (the scene's are 0 where the truth's view
+        # leaves the map, so only a view with energy everywhere tells the two costs apart)
+        noise = np.random.default_rng(5).normal(size=grd.shape).astype(np.float32)
+        grd = l2_normalize(grd + 0.3 * jnp.asarray(noise) / np.sqrt(noise.size))
+    dc = dense_cost(sats[level], grd, K, GRD_HW, EXTENT_M, cfg, scfg, conf)
     assert dc.cost.shape == (9, dc.shift_px.size, dc.shift_px.size)
-    inp = lm.prepare_level(sats[level], grds[level], K, GRD_HW, EXTENT_M, cfg, conf)
+    inp = lm.prepare_level(sats[level], grd, K, GRD_HW, EXTENT_M, cfg, conf)
     cells = np.argwhere(np.asarray(dc.valid))
     assert len(cells) > 100
     rng = np.random.default_rng(0)
     pick = cells[rng.choice(len(cells), 150, replace=False)]
+    n_in = np.asarray(dc.n_valid)[tuple(cells.T)]
+    partial = cells[n_in < n_in.max()]  # poses with part of the view outside the map
+    assert len(partial) > 50
+    pick = np.concatenate([pick, partial[rng.choice(len(partial), 50, replace=False)]])
     want = np.asarray(_lm_costs(dc, inp, cfg, pick))
     got = np.asarray(dc.cost)[tuple(pick.T)]
     np.testing.assert_allclose(got, want, atol=2e-5, rtol=1e-5)
     assert np.ptp(want) > 0.5  # the check compares a cost that varies
+    if overlap:  # ... and one that differs from the paper's where the view leaves the map
+        paper = np.asarray(_lm_costs(dc, inp, dataclasses.replace(cfg, overlap_norm=False),
+                                     pick[-50:]))
+        assert np.max(np.abs(paper - want[-50:])) > 5e-3
 
 
 def test_approximate_border_is_exact_inside_and_bounded(scene):
@@ -184,3 +201,32 @@ def test_periodic_scene_ambiguous_distinctive_not(search_level2):
     assert abs(lon_d[0] - pose[0]) < 1.6
     # The periodic scene's two best minima are one period (12.5 m) apart along the road.
     assert abs(abs(lon_p[1] - lon_p[0]) - 12.53) < 1.6
+
+
+def test_overlap_norm_removes_the_pull_towards_poses_that_keep_the_view_inside_the_map(scene):
+    """Features with a shared positive component (as ReLU features have) and no structure: the
+    paper's cost charges every ground pixel that falls outside the map its whole feature, so it
+    falls steadily towards the poses behind the prior (the footprint reaches ahead; from there
+    more of it is inside the map) and its minimum sits at the back of the region. Normalised
+    over the overlap (LMConfig.overlap_norm) the same cost shows no such trend."""
+    sats, grds, K = scene
+    level = 2  # its rows reach farthest: the most of the view leaves the map
+    rng = np.random.default_rng(7)
+    sat = 1.0 + 0.3 * rng.random(sats[level].shape).astype(np.float32)
+    grd = 1.0 + 0.3 * rng.random(grds[level].shape).astype(np.float32)
+    sat, grd = l2_normalize(sat), l2_normalize(grd)
+    scfg = search.SearchConfig(level=level, heading_step_deg=5.0)
+    trend = {}
+    for overlap in (False, True):
+        cfg = dataclasses.replace(CFG, overlap_norm=overlap)
+        dc = dense_cost(sat, grd, K, GRD_HW, EXTENT_M, cfg, scfg, None)
+        valid = np.asarray(dc.valid)
+        lon, cost = np.asarray(dc.grid.lon_m)[valid], np.asarray(dc.cost)[valid]
+        back, front = cost[lon < -10].mean(), cost[lon > 10].mean()
+        trend[overlap] = front - back
+        best = np.unravel_index(np.argmin(np.where(valid, np.asarray(dc.cost), np.inf)),
+                                valid.shape)
+        if not overlap:
+            assert float(np.asarray(dc.grid.lon_m)[best]) < -5.0  # behind the prior
+    assert trend[False] > 0.02  # the front costs more than the back with the paper's cost
+    assert abs(trend[True]) < 0.1 * trend[False]  # not with the overlap's
