@@ -321,7 +321,7 @@ def dense_cost(sat_feat, grd_feat, K_image, grd_image_hw, sat_extent_m, lm_cfg: 
             e0 = 2 * n_pair + 1 if use_w else n_pair + 1
             parts += [B_hat[n_pair + 1] * jnp.conj(Q_hat[k]) for k in range(e0, Q_hat.shape[0])]
         out = jnp.fft.irfft2(jnp.stack(parts), s=(N, N))
-        return out[:, idx][:, :, idx]  # (3|4, n, n): [v shift, u shift]
+        return out[:, idx][:, :, idx]  # (parts, n, n): [v shift, u shift]
 
     frac = np.arange(k, dtype=np.float32) / k
     hh, fv, fu = np.meshgrid(np.deg2rad(headings).astype(np.float32), frac, frac, indexing="ij")
