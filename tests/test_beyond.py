@@ -208,13 +208,15 @@ def test_readme_block_is_replaced(tmp_path):
 
 
 @pytest.mark.slow  # one compile of the U-Nets + LM + dense cost step: 477 s on the loaded 2 cores
-def test_named_beyond_config_takes_a_training_step(tiny_batch):
-    """cpu-beyond-dense_fullimage shrunk: one step with the dense loss and the full image is
-    finite and moves the ground network."""
+@pytest.mark.parametrize("variant", ["dense_fullimage", "dense_refine_overlap"])
+def test_named_beyond_config_takes_a_training_step(tiny_batch, variant):
+    """cpu-beyond-dense_fullimage (the dense loss and the full image) and
+    cpu-beyond-dense_refine_overlap (the dense loss, the LM started near the truth, the cost over
+    the overlap) shrunk: one step is finite and moves the ground network."""
     from hiacc_jax import train as tr
     from hiacc_jax.config import UNetConfig
 
-    exp = configs.get_config("cpu-beyond-dense_fullimage")
+    exp = configs.get_config(f"cpu-beyond-{variant}")
     sat, grd, K = tiny_batch  # sat 32², ground 16×64
     mc = exp.model.replace(unet=UNetConfig.compact(16),
                            lm=exp.model.lm.replace(n_iters=1, levels=(2,)))
@@ -291,7 +293,8 @@ def test_training_step_starts_the_lm_near_the_truth(tiny_batch):
     from hiacc_jax.config import UNetConfig
     from hiacc_jax.eval.prediction import reset_draws_for
 
-    exp = configs.get_config("cpu-beyond-dense_refine")
+    exp = configs.get_config("cpu-beyond-dense_refine_overlap")  # the start, the overlap's cost
+    assert exp.model.lm.overlap_norm
     sat, grd, K = tiny_batch  # sat 32², ground 16×64
     mc = exp.model.replace(unet=UNetConfig.compact(8), lm=exp.model.lm.replace(n_iters=1))
     truth = jnp.asarray([[0.5, -0.4, 0.6], [-0.3, 0.45, -0.5]], jnp.float32)
