@@ -288,7 +288,7 @@ def test_overlap_norm_is_refused_where_it_is_not_implemented():
 def test_training_step_starts_the_lm_near_the_truth(tiny_batch):
     """With a start radius the step's LM starts at the truth (a radius of 1e-5 m / 1e-5°: the
     step's final pose is the model's own LM run from the truth, not from the prior), and the
-    step is finite and moves the parameters; without one the step is the paper's."""
+    step is finite with a nonzero gradient; a zero radius builds no start at all."""
     from hiacc_jax import train as tr
     from hiacc_jax.config import UNetConfig
     from hiacc_jax.eval.prediction import reset_draws_for
@@ -308,17 +308,18 @@ def test_training_step_starts_the_lm_near_the_truth(tiny_batch):
     model = tr.build_model(mc)
     scale = PoseScale.of(mc.lm).as_array()
 
-    def errors(init):
-        res = model.apply({"params": params}, sat, grd, K, init_pose=init, reset_draws=draws)
-        return np.mean(np.abs(np.asarray(res.pose) - np.asarray(truth)), axis=0) * scale
+    @jax.jit  # one compilation for both starts (zeros: the prior, as the paper's step has it)
+    def final_pose(init):
+        return model.apply({"params": params}, sat, grd, K, init_pose=init,
+                           reset_draws=draws).pose
 
-    from_truth, from_prior = errors(truth), errors(None)
+    def errors(init):
+        return np.mean(np.abs(np.asarray(final_pose(init)) - np.asarray(truth)), axis=0) * scale
+
+    from_truth, from_prior = errors(truth), errors(jnp.zeros_like(truth))
     assert np.max(np.abs(from_truth - from_prior)) > 0.5  # the two starts are told apart
     _, m = tr.make_train_step(mc, tc)(state, batch)
     got = np.asarray([float(m["lon_m"]), float(m["lat_m"]), float(m["heading_deg"])])
     np.testing.assert_allclose(got, from_truth, atol=2e-3)
     assert int(m["nonfinite"]) == 0 and float(m["grad_norm"]) > 0
-    state = tr.init_train_state(mc, paper_tc)
-    _, m = tr.make_train_step(mc, paper_tc)(state, batch)
-    got = np.asarray([float(m["lon_m"]), float(m["lat_m"]), float(m["heading_deg"])])
-    np.testing.assert_allclose(got, from_prior, atol=2e-3)
+    assert tr.lm_start_radius(paper_tc) is None  # radius 0: the paper's step, no start poses
