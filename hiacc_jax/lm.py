@@ -145,15 +145,15 @@ def _channel_sums_jvp(primals, tangents):
     return channel_sums(products), tuple(jnp.sum(d, axis=-1) for d in dproducts)
 
 
-def overlap_ground(g_n, inside, grd_sq=None):
+def overlap_ground(g_n, inside, grd_sq):
     """``LMConfig.overlap_norm``: the ground features (P, C) re-normalised over the pixels
-    ``inside`` (P,) the map at the pose, zero elsewhere, and their squared norms (P,). The mask is
-    a step function of the pose: no derivative flows through it."""
+    ``inside`` (P,) the map at the pose, zero elsewhere, and their squared norms (P,), from the
+    features' squared norms ``grd_sq`` (P,) (``LevelInputs.grd_sq``). The mask is a step function
+    of the pose: no derivative flows through it."""
     keep = inside.astype(g_n.dtype)
-    sq = jnp.sum(g_n * g_n, -1) if grd_sq is None else grd_sq
-    total = jnp.sum(keep * sq)
+    total = jnp.sum(keep * grd_sq)
     scale = jnp.where(total > 0, jax.lax.rsqrt(jnp.where(total > 0, total, 1.0)), 0.0)
-    return g_n * (keep * scale)[:, None], keep * sq * scale * scale
+    return g_n * (keep * scale)[:, None], keep * grd_sq * scale * scale
 
 
 def normal_equations(pose_norm, inp: LevelInputs, cfg: LMConfig):

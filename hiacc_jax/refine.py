@@ -242,7 +242,8 @@ def residual_vector(pose_norm, inp: lm.LevelInputs, lm_cfg: LMConfig):
         val = val / n_s
     g = inp.grd_feat.reshape(P, C)
     if lm_cfg.overlap_norm:
-        g, _ = lm.overlap_ground(g, inside & (inp.below_horizon.reshape(P) > 0))
+        g, _ = lm.overlap_ground(g, inside & (inp.below_horizon.reshape(P) > 0),
+                                 inp.grd_sq.reshape(P))
     e = (val - g) * jnp.sqrt(inp.grd_weight.reshape(P, 1))
     return e.reshape(-1)
 

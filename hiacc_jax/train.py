@@ -82,7 +82,7 @@ from hiacc_jax.losses import DenseLoss, dense_loss_batch, pose_loss
 from hiacc_jax.models.localizer import CrossViewLocalizer, init_model
 from hiacc_jax.models.unet import FeatureExtractor
 from hiacc_jax.parallel import make_mesh, replicated, shard_batch
-from hiacc_jax.pose import PoseScale
+from hiacc_jax.pose import Pose, PoseScale
 from hiacc_jax.progress import echo
 from hiacc_jax.train_data import epoch_batches, ford_training_datasets, training_datasets
 
@@ -211,11 +211,9 @@ def lm_start_poses(rng, gt_pose, lm_cfg, radius_m: float, radius_deg: float):
     The refinement that follows a dense search at inference starts within a few metres of the
     truth, not at the tile centre up to the whole region away, which is where the paper's loss
     trains the iterates from; this trains them from where they will start."""
-    scale = PoseScale.of(lm_cfg)
-    radius = [radius_m, radius_m, radius_deg]
     half = jnp.asarray(
-        [r / s if s > 0 else 0.0 for r, s in zip(radius, scale, strict=True)], jnp.float32
-    )
+        Pose(radius_m, radius_m, radius_deg).to_normalized(PoseScale.of(lm_cfg)), jnp.float32
+    )  # a fixed DoF (zero range) normalises to 0
     draw = jax.random.uniform(rng, gt_pose.shape, jnp.float32, -1.0, 1.0)
     return jnp.clip(gt_pose + draw * half, -1.0, 1.0)
 
