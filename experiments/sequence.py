@@ -13,9 +13,10 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
 
 * no ``--data-root``: the run's own data root, else the synthetic world of ``experiments.kitti``
   (generated once, cached); results on a synthetic world (``synthetic_world.json``) say so;
-* the model: ``--run-dir`` (a training run, its best checkpoint and its data sizes; the default
-  is the newest ``runs/*`` with a checkpoint, announced), ``--weights`` (the authors' checkpoint,
-  reference config) or ``--raw-rgb`` (no network: raw RGB features, a pipeline check);
+* the model: ``--run-dir`` (a training run: the checkpoint its evaluation recorded,
+  ``eval.checkpoint``, best by default, and its data sizes; the default is the newest
+  ``runs/*`` with a checkpoint, announced), ``--weights`` (the authors' checkpoint, reference
+  config) or ``--raw-rgb`` (no network: raw RGB features, a pipeline check);
 * the covariance scale κ: ``--covariance-scale`` (default 1, the plain Laplace value) or
   ``--calibrate-on val`` (fit κ on the run's validation split, ``<run>/splits/val.txt``, or any
   test-format list given as a path) so that 95 % of that split's errors fall in the 95 % ellipse;
@@ -68,7 +69,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         prog="python -m experiments.sequence", description=__doc__.split("\n\n")[1]
     )
     model = ap.add_mutually_exclusive_group()
-    model.add_argument("--run-dir", default=None, help="training run directory (best checkpoint)")
+    model.add_argument(
+        "--run-dir",
+        default=None,
+        help="training run directory (the checkpoint its eval.checkpoint names; best by default)",
+    )
     model.add_argument("--weights", default=None, help="the authors' .pth/.npz (reference model)")
     model.add_argument("--raw-rgb", action="store_true", help="no network: raw RGB features")
     ap.add_argument("--data-root", default=None, help="KITTI-layout root (default: synthetic)")
@@ -113,18 +118,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--track-run-dir",
         default=None,
-        help="closed loop: a second training run (best checkpoint) for the tracking frames, "
-        "e.g. one trained at ±5 m; the first model keeps the first fix and the lost-track search",
+        help="closed loop: a second training run (its recorded checkpoint) for the tracking "
+        "frames, e.g. one trained at ±5 m; the first model keeps the first fix and the "
+        "lost-track search",
     )
     ap.add_argument(
         "--mid-run-dir",
         nargs="+",
         default=None,
-        help="closed loop with --track-run-dir: mid-range training runs (best checkpoints; from "
-        "the smallest trained ranges up, e.g. one trained at ±5 m between a ±20 m first model "
-        "and a ±2.5 m tracking model): a frame whose region does not fit the tracking model "
-        "runs the first of them it fits; κ calibrated at each one's own region with "
-        "--calibrate-on (times its τ), else the first model's",
+        help="closed loop with --track-run-dir: mid-range training runs (their recorded "
+        "checkpoints; from the smallest trained ranges up, e.g. one trained at ±5 m between a "
+        "±20 m first model and a ±2.5 m tracking model): a frame whose region does not fit the "
+        "tracking model runs the first of them it fits; κ calibrated at each one's own region "
+        "with --calibrate-on (times its τ), else the first model's",
     )
     ap.add_argument("--n-sigma", type=float, default=3.0, help="closed loop: region = n·σ")
     ap.add_argument("--lost-after", type=int, default=5, help="closed loop: misses = lost")
@@ -312,13 +318,15 @@ def load_model(args):
             )
         if not args.run_dir:
             print(f"using the newest training run {run_dir} (pass --run-dir to choose)", flush=True)
-        loc = Localizer.from_checkpoint(run_dir, "best")
         from hiacc_jax import checkpoints
 
-        sizes = _run_sizes(checkpoints.read_run_config(run_dir))
+        rec = checkpoints.read_run_config(run_dir)
+        which = _recorded_checkpoint(rec)
+        loc = Localizer.from_checkpoint(run_dir, which)
+        sizes = _run_sizes(rec)
         if sizes["preset"] is None:
             raise SystemExit(f"--run-dir {run_dir}: its config.json has no data.preset")
-        what = f"run {run_dir} (best checkpoint)"
+        what = f"run {run_dir} ({which} checkpoint)"
     if args.levels and not args.raw_rgb:
         raise SystemExit("--levels is for --raw-rgb (a network's levels are part of its config)")
     if args.n_iters is not None and not args.raw_rgb:
@@ -346,7 +354,8 @@ def _run_sizes(rec: dict) -> dict:
 def load_track_model(run_dir, sizes: dict, what: str, option: str = "--track-run-dir",
                      role: str = "tracking frames"):  # fmt: skip
     """``(Localizer, description)`` of ``--track-run-dir`` (or ``option``, e.g. a
-    ``--mid-run-dir`` run, described as ``role``): its best checkpoint; a SystemExit naming both
+    ``--mid-run-dir`` run, described as ``role``): the checkpoint the run recorded for its
+    evaluation (:func:`_recorded_checkpoint`); a SystemExit naming both
     when its tile or ground size differs from the first model's (``sizes``)."""
     from hiacc_jax import checkpoints
     from hiacc_jax.inference import Localizer
@@ -365,11 +374,25 @@ def load_track_model(run_dir, sizes: dict, what: str, option: str = "--track-run
             f"{option} {run_dir}: satellite side / ground size {got} differ from the "
             f"first model's {want}; the two models must take the same tiles and images"
         )
-    loc = Localizer.from_checkpoint(run_dir, "best")
+    which = _recorded_checkpoint(rec)
+    loc = Localizer.from_checkpoint(run_dir, which)
     lm = loc.config.lm
     region = (f"lon ±{lm.shift_range_lon_m:g} m, lat ±{lm.shift_range_lat_m:g} m, "
               f"heading ±{lm.rotation_range_deg:g}°")
-    return loc, f"{what}; {role}: run {run_dir} (best checkpoint, trained {region})"
+    return loc, f"{what}; {role}: run {run_dir} ({which} checkpoint, trained {region})"
+
+
+def _recorded_checkpoint(rec: dict | None) -> str:
+    """The checkpoint a run recorded for its evaluation (``eval.checkpoint``: ``best`` or
+    ``latest``; ``best`` when the record has none, as runs before the field did): the one its own
+    evaluation reported, so the tracker uses the model whose numbers the run printed (a run
+    trained with the dense loss records ``latest``: its validation, by the LM from the tile
+    centre, does not rank those checkpoints)."""
+    which = ((rec or {}).get("eval") or {}).get("checkpoint", "best")
+    if which not in ("best", "latest"):
+        raise SystemExit(f"the run's config.json names eval.checkpoint={which!r}; "
+                         "expected 'best' or 'latest'")
+    return which
 
 
 def _data_root(args, run_root: str | None = None) -> tuple[Path, bool]:

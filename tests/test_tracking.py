@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1116,6 +1117,42 @@ def test_scale_covariance_per_dof_keeps_the_correlations():
     corr = lambda M: M / np.sqrt(np.outer(np.diag(M), np.diag(M)))  # noqa: E731
     assert np.allclose(corr(S), corr(C))
     assert np.allclose(tr.scale_covariance(np.stack([C, 2 * C]), (4.0, 9.0, 1.0))[1], 2 * S)
+
+
+@pytest.mark.parametrize("recorded", [None, "best", "latest", "newest"])
+def test_the_tracker_takes_the_checkpoint_each_run_evaluated(tmp_path, monkeypatch, recorded):
+    """``--run-dir``, ``--track-run-dir`` and ``--mid-run-dir`` load the checkpoint the run's
+    evaluation recorded (``eval.checkpoint``; the cpu demo and the dense-loss runs record
+    ``latest``), ``best`` for a record without one; anything else is refused, naming it."""
+    from experiments import sequence as exp
+    from hiacc_jax.config import ModelConfig
+    from hiacc_jax.inference import Localizer
+
+    rec = {"data": {"sat_side_px": 128, "grd_hw": [32, 128], "preset": "default"}}
+    if recorded is not None:
+        rec["eval"] = {"checkpoint": recorded}
+    (tmp_path / "config.json").write_text(json.dumps(rec))
+    asked = []
+
+    def fake(run_dir, which="best"):
+        asked.append((Path(run_dir), which))
+        return types.SimpleNamespace(config=ModelConfig())
+
+    monkeypatch.setattr(Localizer, "from_checkpoint", staticmethod(fake))
+    sizes = {"sat_side_px": 128, "grd_hw": (32, 128)}
+    if recorded == "newest":
+        with pytest.raises(SystemExit, match="eval.checkpoint='newest'"):
+            exp.load_track_model(tmp_path, sizes, "m")
+        with pytest.raises(SystemExit, match="eval.checkpoint='newest'"):
+            exp.load_model(exp.parse_args(["--run-dir", str(tmp_path)]))
+        assert asked == []
+        return
+    want = recorded or "best"
+    _, what = exp.load_track_model(tmp_path, sizes, "m", "--mid-run-dir", "mid-range model 0")
+    assert asked == [(tmp_path, want)] and f"({want} checkpoint, trained lon ±" in what
+    _, got_sizes, run_dir, what = exp.load_model(exp.parse_args(["--run-dir", str(tmp_path)]))
+    assert asked[1] == (tmp_path, want) and what == f"run {tmp_path} ({want} checkpoint)"
+    assert got_sizes["grd_hw"] == (32, 128)
 
 
 def test_track_run_dir_must_match_the_first_models_sizes(tmp_path):
