@@ -385,9 +385,9 @@ def load_track_model(run_dir, sizes: dict, what: str, option: str = "--track-run
 def _recorded_checkpoint(rec: dict | None) -> str:
     """The checkpoint a run recorded for its evaluation (``eval.checkpoint``: ``best`` or
     ``latest``; ``best`` when the record has none, as runs before the field did): the one its own
-    evaluation reported, so the tracker uses the model whose numbers the run printed (a run
-    trained with the dense loss records ``latest``: its validation, by the LM from the tile
-    centre, does not rank those checkpoints)."""
+    evaluation reported, so the tracker uses the model whose numbers the run printed (the cpu
+    demo records ``latest``, and so do the beyond variants evaluated by the dense search: their
+    validation, by the LM from the tile centre, does not rank those checkpoints)."""
     which = ((rec or {}).get("eval") or {}).get("checkpoint", "best")
     if which not in ("best", "latest"):
         raise SystemExit(f"the run's config.json names eval.checkpoint={which!r}; "

@@ -1122,8 +1122,8 @@ def test_scale_covariance_per_dof_keeps_the_correlations():
 @pytest.mark.parametrize("recorded", [None, "best", "latest", "newest"])
 def test_the_tracker_takes_the_checkpoint_each_run_evaluated(tmp_path, monkeypatch, recorded):
     """``--run-dir``, ``--track-run-dir`` and ``--mid-run-dir`` load the checkpoint the run's
-    evaluation recorded (``eval.checkpoint``; the cpu demo and the dense-loss runs record
-    ``latest``), ``best`` for a record without one; anything else is refused, naming it."""
+    evaluation recorded (``eval.checkpoint``; the cpu demo and the dense-search beyond variants
+    record ``latest``), ``best`` for a record without one; anything else is refused, naming it."""
     from experiments import sequence as exp
     from hiacc_jax.config import ModelConfig
     from hiacc_jax.inference import Localizer
