@@ -279,6 +279,35 @@ def ablation_configs() -> dict:
     return out
 
 
+def tracking_config(width: str, overrides=()) -> ExperimentConfig:
+    """A closed-loop tracking model's config (:data:`experiments.variants.TRACKING_MODELS`):
+    its ``cpu`` search-region variant with the model's overrides, named ``cpu-track-<width>``,
+    plus ``overrides``."""
+    if width not in variants.TRACKING_MODELS:
+        raise ValueError(
+            f"unknown tracking model {width!r}; choose one of {sorted(variants.TRACKING_MODELS)}"
+        )
+    family, variant, extra = variants.TRACKING_MODELS[width]
+    exp = ablation_config("cpu", family, variant, extra)
+    lm = exp.model.lm
+    exp = dataclasses.replace(
+        exp,
+        name=variants.tracking_config_name(width),
+        description=f"{exp.description}; closed-loop tracking model for lon ±"
+        f"{lm.shift_range_lon_m:g} m, lat ±{lm.shift_range_lat_m:g} m, heading "
+        f"±{lm.rotation_range_deg:g}° ({' '.join(extra)})",
+    )
+    return apply_overrides(exp, list(overrides))
+
+
+def tracking_configs() -> dict:
+    """``{name: builder}`` of every closed-loop tracking model (all are in :data:`CONFIGS`)."""
+    return {
+        variants.tracking_config_name(w): (lambda w=w: tracking_config(w))
+        for w in variants.TRACKING_MODELS
+    }
+
+
 # ----------------------------------------------------------------------------------------------
 # Overrides
 
@@ -467,8 +496,8 @@ def ensure_synthetic_dataset(
     return root, True
 
 
-#: Every named config: the base ones and every ablation variant.
-CONFIGS = {**BASE_CONFIGS, **ablation_configs()}
+#: Every named config: the base ones, every ablation variant and the tracking models.
+CONFIGS = {**BASE_CONFIGS, **ablation_configs(), **tracking_configs()}
 
 
 __all__ = [
@@ -487,4 +516,6 @@ __all__ = [
     "experiment_from_record",
     "get_config",
     "synthetic_key",
+    "tracking_config",
+    "tracking_configs",
 ]

@@ -61,9 +61,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--config",
         default=None,
         metavar="NAME",
-        help=f"named config: {bases}, or an ablation variant <scale>-<family>-<variant> "
-        f"({len(configs.CONFIGS) - len(configs.BASE_CONFIGS)} of them, "
-        "experiments/variants.py); default: cpu; eval of a --run-dir uses the run's own",
+        help=f"named config: {bases}, an ablation variant <scale>-<family>-<variant> "
+        f"({len(configs.ablation_configs())} of them, experiments/variants.py) or a closed-loop "
+        f"tracking model ({', '.join(configs.tracking_configs())}); default: cpu; eval of a "
+        "--run-dir uses the run's own",
     )
     ap.add_argument(
         "--data-root",

@@ -66,6 +66,50 @@ NEAR_START: tuple[str, ...] = ("train.lm_start_radius_m=5.0", "train.lm_start_ra
 #: them more of the view lies inside the map than at the truth.
 OVERLAP: tuple[str, ...] = ("model.lm.overlap_norm=true",)
 
+#: The closed-loop tracker's training world (``python -m experiments.sequence --closed-loop``):
+#: the larger world in the default style (no street poles, no jittered trees), the style of the
+#: long test drives (``python -m hiacc_jax.data.synthetic --long-test-drives``).
+TRACKING_WORLD: tuple[str, ...] = ("synthetic.frames=1400", "synthetic.town_side_m=600")
+#: The tracker's cascade of models below the ±20 m first model (README, "Closed-loop tracking"):
+#: region width -> (the ``cpu`` search-region variant it starts from, overrides on top). ``20m``
+#: (±10 m, ±10°) is that variant on the tracking world; ``10m`` (±5 m, ±10°) adds the dense loss,
+#: the cost over the overlap, the LM started within ±2.5 m / ±5° of the truth and the dense
+#: search's evaluation (how ``--mid-dense`` runs it); ``5m`` (±2.5 m, ±5°) the dense loss and
+#: the overlap's cost (the tracking model runs the LM from the prediction). Config names
+#: ``cpu-track-<width>``; a seed is ``train.seed=S``.
+TRACKING_MODELS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "20m": ("search", "20m", TRACKING_WORLD),
+    "10m": (
+        "search",
+        "10m",
+        (
+            *TRACKING_WORLD,
+            *DENSE_LOSS,
+            *OVERLAP,
+            "train.lm_start_radius_m=2.5",
+            "train.lm_start_radius_deg=5.0",
+            *DENSE_EVAL,
+        ),
+    ),
+    "5m": (
+        "search",
+        "10m",
+        (
+            *TRACKING_WORLD,
+            "model.lm.shift_range_lon_m=2.5",
+            "model.lm.shift_range_lat_m=2.5",
+            "model.lm.rotation_range_deg=5",
+            *DENSE_LOSS,
+            *OVERLAP,
+        ),
+    ),
+}
+
+
+def tracking_config_name(width: str) -> str:
+    return f"cpu-track-{width}"
+
+
 #: family -> variant -> overrides on top of the scale's base config.
 FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {
     "schedule": {
@@ -176,10 +220,13 @@ __all__ = [
     "NEAR_START",
     "OVERLAP",
     "FAMILIES",
+    "TRACKING_MODELS",
+    "TRACKING_WORLD",
     "SCALES",
     "SCALE_OVERRIDES",
     "check",
     "config_name",
     "description",
+    "tracking_config_name",
     "variant_overrides",
 ]

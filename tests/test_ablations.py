@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import ablations, configs
+from experiments import cli as common
 from experiments import kitti as cli
 from experiments.variants import FAMILIES, SCALES, config_name
 from hiacc_jax.config import ModelConfig, UNetConfig
@@ -108,6 +109,54 @@ def test_cli_accepts_ablation_names():
     exp = configs.ablation_config("cpu", "optimizer", "net", ["train.max_steps=3"])
     assert exp.train.max_steps == 3 and exp.model.optimizer == "net"
     assert dataclasses.replace(exp, name="x").model == exp.model
+
+
+def test_the_tracking_models_are_named_configs_whose_ranges_nest():
+    """``cpu-track-20m`` / ``-10m`` / ``-5m``: the closed-loop cascade's models as named
+    configs, each its cpu search-region variant with exactly the overrides the README's runs were
+    trained with, on the default-style larger world; their ranges nest as the tracker asks
+    (``tracking.check_cascade``, with the cpu demo as the first model)."""
+    import types
+
+    from experiments.variants import TRACKING_MODELS, TRACKING_WORLD
+    from hiacc_jax.sequence import tracking
+
+    got = {w: configs.get_config(f"cpu-track-{w}") for w in ("20m", "10m", "5m")}
+    assert set(TRACKING_MODELS) == set(got)
+    ranges = {w: (e.model.lm.shift_range_lon_m, e.model.lm.shift_range_lat_m,
+                  e.model.lm.rotation_range_deg) for w, e in got.items()}  # fmt: skip
+    assert ranges == {"20m": (10.0, 10.0, 10.0), "10m": (5.0, 5.0, 10.0), "5m": (2.5, 2.5, 5.0)}
+    for w, exp in got.items():
+        family, variant, extra = TRACKING_MODELS[w]
+        assert exp.name == f"cpu-track-{w}" and f"lon ±{ranges[w][0]:g} m" in exp.description
+        # the search variant plus exactly the tracking model's overrides, nothing else
+        plain = configs.ablation_config("cpu", family, variant, extra)
+        assert dataclasses.replace(exp, name=plain.name, description=plain.description) == plain
+        assert set(TRACKING_WORLD) <= set(extra)
+        assert exp.synthetic.frames == 1400 and exp.synthetic.town_side_m == 600.0
+        assert not exp.synthetic.street_poles and exp.synthetic.tree_jitter == 0.0
+        assert exp.train.max_steps == 500 and common.describe_overrides(exp) == "; no overrides"
+        dense = w != "20m"
+        assert (exp.train.dense_loss_weight == 10.0) is dense
+        assert exp.model.lm.overlap_norm is dense
+    # the ±5 m model is run by the dense search (--mid-dense): evaluated so, at its last step
+    assert got["10m"].infer.search == "dense" and got["10m"].eval.checkpoint == "latest"
+    assert got["10m"].train.lm_start_radius_m == 2.5 and got["5m"].train.lm_start_radius_m == 0
+    assert got["5m"].eval.checkpoint == "best" and got["5m"].infer.search != "dense"
+    seeded = configs.tracking_config("5m", ["train.seed=1"])
+    assert seeded.train.seed == 1 and seeded.name == "cpu-track-5m"
+    with pytest.raises(ValueError, match=r"unknown tracking model '40m'.*'10m', '20m', '5m'"):
+        configs.tracking_config("40m")
+
+    def loc(e):
+        return types.SimpleNamespace(config=e.model)
+
+    first = loc(configs.get_config("cpu"))
+    tracking.check_cascade(first, [loc(got["10m"]), loc(got["20m"])], loc(got["5m"]))
+    with pytest.raises(ValueError, match="mid_locs"):
+        tracking.check_cascade(first, [loc(got["20m"]), loc(got["10m"])], loc(got["5m"]))
+    args = cli.parse_args(["train", "--config", "cpu-track-10m", "train.seed=1"])
+    assert args.config == "cpu-track-10m"
 
 
 def test_finished_runs_are_found_by_their_resolved_config(tmp_path):
