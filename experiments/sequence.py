@@ -29,7 +29,8 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   ``--per-dof-correlation`` one τ per DoF, ``--closed-loop-kappa`` κ per DoF from those
   closed-loop fixes, ``--fix-response`` their response to the truth's offset undone first, and
   ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there, with
-  ``--coverage-scale filter`` the whole filter's noise, process noise included);
+  ``--coverage-scale filter`` the whole filter's noise, process noise included, with
+  ``position-heading`` its position and heading noise each by its own factor);
   ``--mid-run-dir RUN [RUN ...]`` adds mid-range models between the two (e.g. ±5 m between
   ±20 m and ±2.5 m), each taking the frames whose region fits it but not the tracking model. In the
   closed loop a calibrated κ is multiplied by the calibration errors' correlation time τ
@@ -192,12 +193,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--coverage-scale",
-        choices=("kappa", "filter"),
+        choices=("kappa", "filter", "position-heading"),
         default="kappa",
         help="what a coverage pass scales: the tracking model's κ (default), or the whole "
         "filter's noise (every model's κ, the process noise and the bias/odometry-error "
         "states' σ; hiacc_jax.sequence.tracking.scale_filter_noise), which scales the "
-        "covariances it reports even where the process noise sets them",
+        "covariances it reports even where the process noise sets them; position-heading: the "
+        "whole filter's noise too, the position's and the heading's each by its own factor "
+        "(their 95 %% ellipse and interval)",
     )
     ap.add_argument(
         "--no-full-model-tracking",
@@ -729,13 +732,17 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                 args, cal_split, models, kcfg, tcfg, options, kappa, sizes,
                 fused=fused_cal)]  # fmt: skip
             cov_cal = [tr.coverage_95(r.x, r.P, t, args.warmup) for r, t in tracked]
-            q = tr.coverage_scale(tracked, args.warmup)
-            if not (math.isfinite(q) and q > 0):
+            split = args.coverage_scale == "position-heading"
+            q = tr.coverage_scale(tracked, args.warmup, "position" if split else "pose")
+            q_hd = tr.coverage_scale(tracked, args.warmup, "heading") if split else q
+            if not all(math.isfinite(v) and v > 0 for v in (q, q_hd)):
                 raise SystemExit(f"--coverage-passes: no usable filter errors on {cal_list}")
-            if args.coverage_scale == "filter":
-                kcfg, tcfg = tr.scale_filter_noise(kcfg, tcfg, q)
+            if args.coverage_scale in ("filter", "position-heading"):
+                kcfg, tcfg = tr.scale_filter_noise(kcfg, tcfg, q, q_hd)
                 track_kappa = tcfg.track_kappa
-                what_scaled = (f"the filter's noise scaled by {q:.3g} (σ by {math.sqrt(q):.3g}): "
+                by = (f"position {q:.3g}, heading {q_hd:.3g}" if split
+                      else f"{q:.3g} (σ by {math.sqrt(q):.3g})")  # fmt: skip
+                what_scaled = (f"the filter's noise scaled by {by}: "
                                f"odometry σ {kcfg.sigma_velocity_mps:.3g} m/s, "
                                f"{math.degrees(kcfg.sigma_yaw_rate_radps):.3g} deg/s, "
                                f"tracking model κ")  # fmt: skip
@@ -744,6 +751,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                 tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
                 what_scaled = f"κ scaled by {q:.3g}: tracking model κ"
             coverage_scales.append({"coverage_before": cov_cal, "scale": q,
+                                    "scale_heading": q_hd,
                                     "scaled": args.coverage_scale})  # fmt: skip
             print(f"coverage pass {i + 1} on {cal_list}: 95 % coverage "
                   f"{', '.join(f'{c:.2f}' for c in cov_cal)} -> {what_scaled} = "

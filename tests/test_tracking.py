@@ -984,6 +984,76 @@ def test_scaling_the_filter_noise_scales_its_covariances_and_keeps_its_track():
             tr.scale_filter_noise(kcfg, cfg, bad)
 
 
+def test_position_and_heading_noise_scale_apart():
+    """``scale_filter_noise(..., q, q_heading)``: the position's noise by q, the heading's by
+    q_heading, field by field; for a vehicle standing still (position and heading decoupled)
+    the poses are unchanged and the covariance's blocks scale by q, q_heading and √(q·q_h)."""
+    rng = np.random.default_rng(10)
+    n = 60
+    t = np.arange(n) * 0.1
+    truth = np.tile([3.0, -2.0, 0.4], (n, 1))
+    odo = kf.Odometry(t, np.zeros(n), np.zeros(n), rng.normal(size=n) * 0.01)
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(1.0),
+                           gate_chi2=None)  # fmt: skip
+    cfg = tr.TrackerConfig(kappa=3.0, track_kappa=(2.0, 3.0, 4.0), mid_kappa=(5.0, (1.0, 2.0, 3.0)),
+                           track_bias_sigma=(1.0, 1.0, 0.5), track_bias_frames=(50.0, 50.0, 50.0),
+                           odometry_error_sigma=(0.02, 0.2),
+                           odometry_error_frames=(3000.0, 3000.0))  # fmt: skip
+    q, qh = 0.3, 2.0
+    kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh)
+    r, rh = math.sqrt(q), math.sqrt(qh)
+    assert cq.kappa == pytest.approx(0.9)  # the first model's one κ: the position's factor
+    assert cq.track_kappa == pytest.approx((0.6, 0.9, 8.0))
+    assert cq.mid_kappa[0] == pytest.approx((1.5, 1.5, 10.0))  # a scalar κ becomes three
+    assert cq.mid_kappa[1] == pytest.approx((0.3, 0.6, 6.0))
+    assert kq.sigma_velocity_mps == pytest.approx(0.4 * r)
+    assert kq.sigma_yaw_rate_radps == pytest.approx(math.radians(1.0) * rh)
+    assert kq.sigma_walk_m == pytest.approx(kcfg.sigma_walk_m * r)
+    assert kq.sigma_walk_rad == pytest.approx(kcfg.sigma_walk_rad * rh)
+    assert cq.track_bias_sigma == pytest.approx((r, r, 0.5 * rh))
+    assert cq.odometry_error_sigma == pytest.approx((0.02 * r, 0.2 * rh))
+    # one factor for both: exactly the one-factor scaling
+    assert tr.scale_filter_noise(kcfg, cfg, q, q) == tr.scale_filter_noise(kcfg, cfg, q)
+    with pytest.raises(ValueError, match="heading scale must be finite and > 0"):
+        tr.scale_filter_noise(kcfg, cfg, q, math.nan)
+    # standing still: the blocks scale apart, the poses stay
+    s = np.array([r, r, rh])
+    fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
+    R, P0 = np.diag([0.25, 0.25, 1e-4]), np.diag([4.0, 4.0, 1e-3])
+    ref = tr._TrackFilter(truth[0], P0, cfg)
+    sc = tr._TrackFilter(truth[0], P0 * np.outer(s, s), cq)
+    for k in range(1, n):
+        vf, vl, w, dt = tr._odometry_step(odo, k)
+        ref.predict(vf, vl, w, dt, kcfg)
+        sc.predict(vf, vl, w, dt, kq)
+        J = kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0))
+        ref.update(fixes[k], R, kcfg, J)
+        sc.update(fixes[k], R * np.outer(s, s), kq, J)
+        np.testing.assert_allclose(sc.x, ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(sc.P, ref.P * np.outer(s, s), rtol=1e-9, atol=1e-15)
+    assert sc.P[2, 2] / ref.P[2, 2] == pytest.approx(qh)
+    assert sc.P[0, 0] / ref.P[0, 0] == pytest.approx(q)
+
+
+def test_coverage_scale_measures_the_position_and_the_heading_apart():
+    # the filter's position σ twice the errors', its heading σ right: the position's factor is
+    # 1/4, the heading's 1, the 3-DoF one in between
+    rng = np.random.default_rng(11)
+    n = 4000
+    P = np.broadcast_to(np.diag([1.0, 4.0, 0.01]), (n, 3, 3))
+    truth = np.zeros((n, 3))
+    x = rng.normal(size=(n, 3)) * np.array([0.5, 1.0, 0.1])
+    res = types.SimpleNamespace(x=x, P=P)
+    pos = tr.coverage_scale([(res, truth)], part="position")
+    hd = tr.coverage_scale([(res, truth)], part="heading")
+    pose = tr.coverage_scale([(res, truth)])
+    assert pos == pytest.approx(0.25, rel=0.08) and hd == pytest.approx(1.0, rel=0.08)
+    assert pos < pose < hd
+    assert tr.coverage_scale([(res, truth)], part="pose") == pose
+    with pytest.raises(ValueError, match="part must be one of"):
+        tr.coverage_scale([(res, truth)], part="lateral")
+
+
 def test_zero_fix_bias_is_the_plain_filter():
     # σ_b = 0: the six-state filter gives the three-state one's poses and covariances
     rng = np.random.default_rng(8)
@@ -1324,7 +1394,7 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
 
 
 @pytest.mark.slow  # ~1-2 min each: a 1-step model, a 90-frame world, the calibrated closed loop
-@pytest.mark.parametrize("coverage_scale", ["kappa", "filter"])
+@pytest.mark.parametrize("coverage_scale", ["kappa", "filter", "position-heading"])
 def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     """``--calibrate-closed-loop --closed-loop-kappa --coverage-passes 1`` with a second model:
     the calibration passes run on the calibration list's drives, their κ, τ and coverage scale
@@ -1373,9 +1443,15 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     assert math.isfinite(cs["scale"]) and cs["scale"] > 0 and cs["scaled"] == coverage_scale
     given, used = rec["kalman_baselines"], rec["kalman"]
     assert given["sigma_velocity_mps"] == 0.1  # the command line's default
-    root_q = math.sqrt(cs["scale"]) if coverage_scale == "filter" else 1.0
-    for name in ("sigma_velocity_mps", "sigma_yaw_rate_radps", "sigma_walk_m", "sigma_walk_rad"):
+    whole = coverage_scale != "kappa"  # position-heading: each part by its own factor
+    root_q = math.sqrt(cs["scale"]) if whole else 1.0
+    root_qh = math.sqrt(cs["scale_heading"]) if whole else 1.0
+    if coverage_scale != "position-heading":
+        assert cs["scale_heading"] == cs["scale"]
+    for name in ("sigma_velocity_mps", "sigma_walk_m"):
         assert used[name] == pytest.approx(given[name] * root_q, rel=1e-12)
+    for name in ("sigma_yaw_rate_radps", "sigma_walk_rad"):
+        assert used[name] == pytest.approx(given[name] * root_qh, rel=1e-12)
     # the tracking model's κ: three values (lon, lat, heading), each its DoF's closed-loop κ
     # times its correlation time, times the coverage scale
     tk = rec["tracker"]["track_kappa"]

@@ -1313,17 +1313,29 @@ def coverage_95(x, P, truth, warmup: int = 0, position_only: bool = False) -> fl
     return float(np.mean(d2 <= CHI2_95[2 if position_only else 3]))
 
 
-def coverage_scale(tracked, warmup: int = 0) -> float:
+#: What :func:`coverage_scale` measures: the 3-DoF error, the position (E, N) or the heading.
+COVERAGE_PARTS = {"pose": (True, True, True), "position": (True, True, False),
+                  "heading": (False, False, True)}  # fmt: skip
+
+
+def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
     """The factor by which the filter's covariances would have to be scaled for their 95 %
     ellipsoid to hold 95 % of the errors, over tracked drives ``(TrackResult, truth)`` (frames
     after ``warmup`` of each): quantile₀.₉₅(NEES) / χ²₃(95 %). Above 1: too narrow. NaN without
-    frames."""
-    from hiacc_jax.inference.uncertainty import CHI2_95
+    frames. ``part`` (:data:`COVERAGE_PARTS`): ``"pose"`` the 3-DoF ellipsoid, ``"position"``
+    the position's 95 % ellipse (its 2-D marginal, χ²₂), ``"heading"`` its 95 % interval (χ²₁):
+    the factors of the two parts :func:`scale_filter_noise` can scale apart."""
+    from hiacc_jax.inference.uncertainty import CHI2_95, mahalanobis_sq
 
-    d2 = [filter_nees(res.x, res.P, truth)[warmup:] for res, truth in tracked]
+    if part not in COVERAGE_PARTS:
+        raise ValueError(f"coverage_scale: part must be one of {sorted(COVERAGE_PARTS)}, "
+                         f"got {part!r}")  # fmt: skip
+    active = COVERAGE_PARTS[part]
+    d2 = [mahalanobis_sq(_filter_errors(res.x, truth), res.P, active)[warmup:]
+          for res, truth in tracked]  # fmt: skip
     d2 = np.concatenate(d2) if d2 else np.zeros(0)
     d2 = d2[np.isfinite(d2)]
-    return float(np.quantile(d2, 0.95) / CHI2_95[3]) if d2.size else math.nan
+    return float(np.quantile(d2, 0.95) / CHI2_95[sum(active)]) if d2.size else math.nan
 
 
 def scale_kappa(kappa, q: float):
@@ -1335,7 +1347,8 @@ def scale_kappa(kappa, q: float):
     return tuple(float(v) for v in k) if k.ndim else float(k)
 
 
-def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
+def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float,
+                       q_heading: float | None = None):  # fmt: skip
     """``(kcfg, cfg)`` with every noise the filter is told about scaled by ``q`` as a
     covariance: the measurements' κ (``kappa``, ``track_kappa``, ``mid_kappa``) by ``q``, the
     process noise (odometry velocity and yaw rate, the random walks) and the σ of the fix-bias
@@ -1348,30 +1361,50 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float):
     family :func:`coverage_scale` measures the factor of. In :func:`track` the search regions
     (``n_sigma``·σ) and the gate see the scaled covariances, so the fixes, and with them the
     errors, can change too. Scaling only a κ does not scale the covariances where the process
-    noise sets them (steady tracking with odometry)."""
-    q = float(q)
-    if not (math.isfinite(q) and q > 0):
-        raise ValueError(f"scale_filter_noise: the scale must be finite and > 0, got {q!r}")
-    r = math.sqrt(q)
+    noise sets them (steady tracking with odometry).
 
-    def sigmas(values):
-        return None if values is None else tuple(float(v) * r for v in values)
+    ``q_heading`` (None: ``q``) scales the heading's noise apart from the position's: ``q`` then
+    scales the position's (odometry speed σ, position walk, the lon / lat κ of the tracking and
+    mid-range models, the fix-bias states' lon / lat σ, the odometry's speed-scale error σ) and
+    ``q_heading`` the heading's (yaw-rate σ, heading walk, the heading κ, the fix-bias heading
+    σ, the yaw-rate bias σ); a scalar κ becomes three per DoF. Not an exact family any more: the
+    heading's error moves the position as the vehicle drives, so the position's covariance
+    takes some of the heading's scale. The first model's κ (``kappa``, one number; its fixes
+    are the first fix and the lost-track searches) is scaled by ``q``."""
+    q = float(q)
+    qh = q if q_heading is None else float(q_heading)
+    for name, v in (("scale", q), ("heading scale", qh)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"scale_filter_noise: the {name} must be finite and > 0, got {v!r}")
+    r, rh = math.sqrt(q), math.sqrt(qh)
+    split = qh != q
+    per_dof = (q, q, qh)
+
+    def sigmas(values, factors):
+        if values is None:
+            return None
+        return tuple(float(v) * f for v, f in zip(values, factors, strict=True))
+
+    def kappa_of(kappa):
+        if kappa is None or not split:
+            return scale_kappa(kappa, q)
+        k = np.broadcast_to(np.asarray(kappa, np.float64), (3,)) * per_dof
+        return tuple(float(v) for v in k)
 
     kcfg = dataclasses.replace(
         kcfg,
         sigma_velocity_mps=kcfg.sigma_velocity_mps * r,
-        sigma_yaw_rate_radps=kcfg.sigma_yaw_rate_radps * r,
+        sigma_yaw_rate_radps=kcfg.sigma_yaw_rate_radps * rh,
         sigma_walk_m=kcfg.sigma_walk_m * r,
-        sigma_walk_rad=kcfg.sigma_walk_rad * r,
+        sigma_walk_rad=kcfg.sigma_walk_rad * rh,
     )
     cfg = dataclasses.replace(
         cfg,
         kappa=float(cfg.kappa) * q,
-        track_kappa=scale_kappa(cfg.track_kappa, q),
-        mid_kappa=None if cfg.mid_kappa is None else tuple(scale_kappa(k, q)
-                                                           for k in cfg.mid_kappa),  # fmt: skip
-        track_bias_sigma=sigmas(cfg.track_bias_sigma),
-        odometry_error_sigma=sigmas(cfg.odometry_error_sigma),
+        track_kappa=kappa_of(cfg.track_kappa),
+        mid_kappa=None if cfg.mid_kappa is None else tuple(kappa_of(k) for k in cfg.mid_kappa),
+        track_bias_sigma=sigmas(cfg.track_bias_sigma, (r, r, rh)),
+        odometry_error_sigma=sigmas(cfg.odometry_error_sigma, (r, rh)),
     )
     return kcfg, cfg
 
