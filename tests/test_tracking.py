@@ -1429,8 +1429,11 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     rec = json.loads((out / "tracking_results.json").read_text())
     # the mid-range model (here the same run: the tracking model, of the same ranges, fits
     # first) has its own κ·τ, calibrated at its region, and its frames on record
+    # (one κ; three, lon / lat / heading, once a position-heading pass scaled it)
     (mk,) = rec["tracker"]["mid_kappa"]
-    assert math.isfinite(mk) and mk > 0 and "mid-range model 0" in rec["correlation_time"]
+    mk = np.atleast_1d(mk)
+    assert len(mk) == (3 if coverage_scale == "position-heading" else 1)
+    assert np.all(np.isfinite(mk) & (mk > 0)) and "mid-range model 0" in rec["correlation_time"]
     assert rec["per_drive"][0]["mid_model"] == [-1] * 30
     # --mid-dense: its κ calibrated with the dense search, on record and in the report
     assert rec["tracker"]["mid_dense"] == [True] and rec["tracker"]["max_ambiguity"] == 0.7
