@@ -358,8 +358,8 @@ def load_track_model(run_dir, sizes: dict, what: str, option: str = "--track-run
                      role: str = "tracking frames"):  # fmt: skip
     """``(Localizer, description)`` of ``--track-run-dir`` (or ``option``, e.g. a
     ``--mid-run-dir`` run, described as ``role``): the checkpoint the run recorded for its
-    evaluation (:func:`_recorded_checkpoint`); a SystemExit naming both
-    when its tile or ground size differs from the first model's (``sizes``)."""
+    evaluation (:func:`_recorded_checkpoint`); a SystemExit naming both when its tile or ground
+    size differs from the first model's (``sizes``)."""
     from hiacc_jax import checkpoints
     from hiacc_jax.inference import Localizer
 
