@@ -920,6 +920,48 @@ def test_fix_bias_states_separate_a_persistent_fix_error_from_the_pose():
         plain.update(fixes[1], R, kcfg, np.eye(3))
 
 
+def _noisy_filter_configs():
+    """A Kalman config and a tracker config with every noise the filter can be told about."""
+    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(1.0),
+                           gate_chi2=None)  # fmt: skip
+    cfg = tr.TrackerConfig(kappa=3.0, track_kappa=(2.0, 3.0, 4.0), mid_kappa=(5.0, (1.0, 2.0, 3.0)),
+                           track_bias_sigma=(1.0, 1.0, 0.5), track_bias_frames=(50.0, 50.0, 50.0),
+                           odometry_error_sigma=(0.02, 0.2),
+                           odometry_error_frames=(3000.0, 3000.0))  # fmt: skip
+    return kcfg, cfg
+
+
+def _assert_sigmas_scaled(kcfg, kq, cq, r, rh):
+    """The σ of :func:`_noisy_filter_configs`' process noise and states, as scaled: the
+    position's by ``r``, the heading's by ``rh``."""
+    assert kq.sigma_velocity_mps == pytest.approx(0.4 * r)
+    assert kq.sigma_yaw_rate_radps == pytest.approx(math.radians(1.0) * rh)
+    assert kq.sigma_walk_m == pytest.approx(kcfg.sigma_walk_m * r)
+    assert kq.sigma_walk_rad == pytest.approx(kcfg.sigma_walk_rad * rh)
+    assert cq.track_bias_sigma == pytest.approx((r, r, 0.5 * rh))
+    assert cq.odometry_error_sigma == pytest.approx((0.02 * r, 0.2 * rh))
+
+
+def _filter_pair(truth, odo, fixes, R, P0, given, scaled, s):
+    """The tracker's filter run twice over one drive: with the ``given`` ``(kcfg, cfg)``, and with
+    the ``scaled`` pair and the start's and fixes' covariances scaled by ``s sᵀ`` (``s``: σ
+    factors per DoF). ``(ref, scaled filter, (poses, scaled poses, covariances, scaled))``."""
+    (kcfg, cfg), (kq, cq) = given, scaled
+    ref = tr._TrackFilter(truth[0], P0, cfg)
+    sc = tr._TrackFilter(truth[0], P0 * np.outer(s, s), cq)
+    out = ([], [], [], [])
+    for k in range(1, len(truth)):
+        vf, vl, w, dt = tr._odometry_step(odo, k)
+        ref.predict(vf, vl, w, dt, kcfg)
+        sc.predict(vf, vl, w, dt, kq)
+        J = kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0))
+        ref.update(fixes[k], R, kcfg, J)
+        sc.update(fixes[k], R * np.outer(s, s), kq, J)
+        for lst, v in zip(out, (ref.x, sc.x, ref.P, sc.P), strict=True):
+            lst.append(v)
+    return ref, sc, out
+
+
 def test_scaling_the_filter_noise_scales_its_covariances_and_keeps_its_track():
     # every noise scaled by q (and the start's covariance and the fixes' with it, as the caller
     # would): the same poses and q times the covariances, with the bias and odometry-error
@@ -930,12 +972,7 @@ def test_scaling_the_filter_noise_scales_its_covariances_and_keeps_its_track():
     truth, odo = _drive_north(n)
     odo = kf.Odometry(odo.t_s, odo.v_forward_mps * 1.02 + rng.normal(size=n) * 0.2,
                       rng.normal(size=n) * 0.1, rng.normal(size=n) * 0.02 + 0.003)  # fmt: skip
-    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(1.0),
-                           gate_chi2=None)  # fmt: skip
-    cfg = tr.TrackerConfig(kappa=3.0, track_kappa=(2.0, 3.0, 4.0), mid_kappa=(5.0, (1.0, 2.0, 3.0)),
-                           track_bias_sigma=(1.0, 1.0, 0.5), track_bias_frames=(50.0, 50.0, 50.0),
-                           odometry_error_sigma=(0.02, 0.2),
-                           odometry_error_frames=(3000.0, 3000.0))  # fmt: skip
+    kcfg, cfg = _noisy_filter_configs()
     fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
     R = np.diag([0.25, 0.25, 1e-4])
     P0 = np.diag([4.0, 4.0, 1e-3])
@@ -946,25 +983,11 @@ def test_scaling_the_filter_noise_scales_its_covariances_and_keeps_its_track():
     assert cq.mid_kappa[0] == pytest.approx(1.5)
     assert cq.mid_kappa[1] == pytest.approx((0.3, 0.6, 0.9))
     r = math.sqrt(q)
-    assert kq.sigma_velocity_mps == pytest.approx(0.4 * r)
-    assert kq.sigma_yaw_rate_radps == pytest.approx(math.radians(1.0) * r)
-    assert kq.sigma_walk_m == pytest.approx(kcfg.sigma_walk_m * r)
-    assert kq.sigma_walk_rad == pytest.approx(kcfg.sigma_walk_rad * r)
-    assert cq.track_bias_sigma == pytest.approx((r, r, 0.5 * r))
-    assert cq.odometry_error_sigma == pytest.approx((0.02 * r, 0.2 * r))
+    _assert_sigmas_scaled(kcfg, kq, cq, r, r)
     assert cq.track_bias_frames == cfg.track_bias_frames and kq.gate_chi2 is None
     assert cq.odometry_error_frames == cfg.odometry_error_frames
-    ref = tr._TrackFilter(truth[0], P0, cfg)
-    sc = tr._TrackFilter(truth[0], P0 * q, cq)
-    xs_ref, xs_sc, P_ref, P_sc = [], [], [], []
-    for k in range(1, n):
-        vf, vl, w, dt = tr._odometry_step(odo, k)
-        ref.predict(vf, vl, w, dt, kcfg)
-        sc.predict(vf, vl, w, dt, kq)
-        J = kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0))
-        ref.update(fixes[k], R, kcfg, J)
-        sc.update(fixes[k], R * q, kq, J)
-        xs_ref.append(ref.x), xs_sc.append(sc.x), P_ref.append(ref.P), P_sc.append(sc.P)
+    ref, sc, (xs_ref, xs_sc, P_ref, P_sc) = _filter_pair(truth, odo, fixes, R, P0, (kcfg, cfg),
+                                                         (kq, cq), np.full(3, r))  # fmt: skip
     np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.array(P_sc), q * np.array(P_ref), rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(sc.odometry_correction, ref.odometry_correction, atol=1e-12)
@@ -993,12 +1016,7 @@ def test_position_and_heading_noise_scale_apart():
     t = np.arange(n) * 0.1
     truth = np.tile([3.0, -2.0, 0.4], (n, 1))
     odo = kf.Odometry(t, np.zeros(n), np.zeros(n), rng.normal(size=n) * 0.01)
-    kcfg = kf.KalmanConfig(sigma_velocity_mps=0.4, sigma_yaw_rate_radps=math.radians(1.0),
-                           gate_chi2=None)  # fmt: skip
-    cfg = tr.TrackerConfig(kappa=3.0, track_kappa=(2.0, 3.0, 4.0), mid_kappa=(5.0, (1.0, 2.0, 3.0)),
-                           track_bias_sigma=(1.0, 1.0, 0.5), track_bias_frames=(50.0, 50.0, 50.0),
-                           odometry_error_sigma=(0.02, 0.2),
-                           odometry_error_frames=(3000.0, 3000.0))  # fmt: skip
+    kcfg, cfg = _noisy_filter_configs()
     q, qh = 0.3, 2.0
     kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh)
     r, rh = math.sqrt(q), math.sqrt(qh)
@@ -1006,12 +1024,7 @@ def test_position_and_heading_noise_scale_apart():
     assert cq.track_kappa == pytest.approx((0.6, 0.9, 8.0))
     assert cq.mid_kappa[0] == pytest.approx((1.5, 1.5, 10.0))  # a scalar κ becomes three
     assert cq.mid_kappa[1] == pytest.approx((0.3, 0.6, 6.0))
-    assert kq.sigma_velocity_mps == pytest.approx(0.4 * r)
-    assert kq.sigma_yaw_rate_radps == pytest.approx(math.radians(1.0) * rh)
-    assert kq.sigma_walk_m == pytest.approx(kcfg.sigma_walk_m * r)
-    assert kq.sigma_walk_rad == pytest.approx(kcfg.sigma_walk_rad * rh)
-    assert cq.track_bias_sigma == pytest.approx((r, r, 0.5 * rh))
-    assert cq.odometry_error_sigma == pytest.approx((0.02 * r, 0.2 * rh))
+    _assert_sigmas_scaled(kcfg, kq, cq, r, rh)
     # one factor for both: exactly the one-factor scaling
     assert tr.scale_filter_noise(kcfg, cfg, q, q) == tr.scale_filter_noise(kcfg, cfg, q)
     with pytest.raises(ValueError, match="heading scale must be finite and > 0"):
@@ -1020,17 +1033,11 @@ def test_position_and_heading_noise_scale_apart():
     s = np.array([r, r, rh])
     fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
     R, P0 = np.diag([0.25, 0.25, 1e-4]), np.diag([4.0, 4.0, 1e-3])
-    ref = tr._TrackFilter(truth[0], P0, cfg)
-    sc = tr._TrackFilter(truth[0], P0 * np.outer(s, s), cq)
-    for k in range(1, n):
-        vf, vl, w, dt = tr._odometry_step(odo, k)
-        ref.predict(vf, vl, w, dt, kcfg)
-        sc.predict(vf, vl, w, dt, kq)
-        J = kf.estimate_jacobian(truth[k], Pose(0.0, 0.0, 0.0))
-        ref.update(fixes[k], R, kcfg, J)
-        sc.update(fixes[k], R * np.outer(s, s), kq, J)
-        np.testing.assert_allclose(sc.x, ref.x, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(sc.P, ref.P * np.outer(s, s), rtol=1e-9, atol=1e-15)
+    ref, sc, (xs_ref, xs_sc, P_ref, P_sc) = _filter_pair(truth, odo, fixes, R, P0, (kcfg, cfg),
+                                                         (kq, cq), s)  # fmt: skip
+    np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(P_sc), np.array(P_ref) * np.outer(s, s), rtol=1e-9,
+                               atol=1e-15)  # fmt: skip
     assert sc.P[2, 2] / ref.P[2, 2] == pytest.approx(qh)
     assert sc.P[0, 0] / ref.P[0, 0] == pytest.approx(q)
 
