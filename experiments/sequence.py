@@ -391,10 +391,11 @@ def _recorded_checkpoint(rec: dict | None) -> str:
     evaluation reported, so the tracker uses the model whose numbers the run printed (the cpu
     demo records ``latest``, and so do the beyond variants evaluated by the dense search: their
     validation, by the LM from the tile centre, does not rank those checkpoints)."""
-    which = ((rec or {}).get("eval") or {}).get("checkpoint", "best")
-    if which not in ("best", "latest"):
+    default = configs.EvalConfig().checkpoint
+    which = ((rec or {}).get("eval") or {}).get("checkpoint", default)
+    if which not in configs.EVAL_CHECKPOINTS:
         raise SystemExit(f"the run's config.json names eval.checkpoint={which!r}; "
-                         "expected 'best' or 'latest'")
+                         f"expected one of {configs.EVAL_CHECKPOINTS}")
     return which
 
 
