@@ -1338,12 +1338,13 @@ def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
     return float(np.quantile(d2, 0.95) / CHI2_95[sum(active)]) if d2.size else math.nan
 
 
-def scale_kappa(kappa, q: float):
-    """A :class:`TrackerConfig` κ times ``q``: a float for a scalar, a tuple for three per DoF
-    (lon, lat, heading; any sequence or array), None left None."""
+def scale_kappa(kappa, q):
+    """A :class:`TrackerConfig` κ times ``q`` (a float, or three per DoF: lon, lat, heading):
+    a float for a scalar κ and a scalar ``q``, else a tuple of three (any sequence or array);
+    None left None."""
     if kappa is None:
         return None
-    k = np.asarray(kappa, np.float64) * q
+    k = np.asarray(kappa, np.float64) * np.asarray(q, np.float64)
     return tuple(float(v) for v in k) if k.ndim else float(k)
 
 
@@ -1377,19 +1378,12 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float,
         if not (math.isfinite(v) and v > 0):
             raise ValueError(f"scale_filter_noise: the {name} must be finite and > 0, got {v!r}")
     r, rh = math.sqrt(q), math.sqrt(qh)
-    split = qh != q
-    per_dof = (q, q, qh)
+    q_kappa = q if qh == q else (q, q, qh)  # per DoF only when the two differ
 
     def sigmas(values, factors):
         if values is None:
             return None
         return tuple(float(v) * f for v, f in zip(values, factors, strict=True))
-
-    def kappa_of(kappa):
-        if kappa is None or not split:
-            return scale_kappa(kappa, q)
-        k = np.broadcast_to(np.asarray(kappa, np.float64), (3,)) * per_dof
-        return tuple(float(v) for v in k)
 
     kcfg = dataclasses.replace(
         kcfg,
@@ -1401,8 +1395,9 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float,
     cfg = dataclasses.replace(
         cfg,
         kappa=float(cfg.kappa) * q,
-        track_kappa=kappa_of(cfg.track_kappa),
-        mid_kappa=None if cfg.mid_kappa is None else tuple(kappa_of(k) for k in cfg.mid_kappa),
+        track_kappa=scale_kappa(cfg.track_kappa, q_kappa),
+        mid_kappa=None if cfg.mid_kappa is None else tuple(scale_kappa(k, q_kappa)
+                                                           for k in cfg.mid_kappa),  # fmt: skip
         track_bias_sigma=sigmas(cfg.track_bias_sigma, (r, r, rh)),
         odometry_error_sigma=sigmas(cfg.odometry_error_sigma, (r, rh)),
     )
