@@ -329,9 +329,7 @@ def run_checkpoint(run_dir: Path, which: str):
     from hiacc_jax import checkpoints
 
     got = checkpoints.load_run_checkpoint(run_dir, which)
-    if which == "best" and got.source == "latest":
-        return got.params, f"no best/: its latest checkpoint, step {got.step}"
-    return got.params, f"{got.source} checkpoint, step {got.step}"
+    return got.params, got.describe(which)
 
 
 def print_run_dir(run_dir: Path, resume: bool) -> None:

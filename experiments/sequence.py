@@ -329,12 +329,12 @@ def load_model(args):
         sizes = _run_sizes(rec)
         if sizes["preset"] is None:
             raise SystemExit(f"--run-dir {run_dir}: its config.json has no data.preset")
-        what = f"run {run_dir} ({which} checkpoint)"
+        what = f"run {run_dir} ({loc.checkpoint})"
     if args.levels and not args.raw_rgb:
         raise SystemExit("--levels is for --raw-rgb (a network's levels are part of its config)")
     if args.n_iters is not None and not args.raw_rgb:
         cfg = dataclasses.replace(loc.config, lm=loc.config.lm.replace(n_iters=args.n_iters))
-        loc = Localizer(loc.params, cfg, loc.feature_mode)
+        loc = dataclasses.replace(loc, config=cfg)
     if args.sat_side:
         sizes["sat_side_px"] = args.sat_side
     if args.grd_hw:
@@ -382,7 +382,7 @@ def load_track_model(run_dir, sizes: dict, what: str, option: str = "--track-run
     lm = loc.config.lm
     region = (f"lon ±{lm.shift_range_lon_m:g} m, lat ±{lm.shift_range_lat_m:g} m, "
               f"heading ±{lm.rotation_range_deg:g}°")
-    return loc, f"{what}; {role}: run {run_dir} ({which} checkpoint, trained {region})"
+    return loc, f"{what}; {role}: run {run_dir} ({loc.checkpoint}, trained {region})"
 
 
 def _recorded_checkpoint(rec: dict | None) -> str:

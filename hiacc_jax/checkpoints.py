@@ -94,6 +94,11 @@ class BrokenCheckpointWarning(UserWarning):
     """A checkpoint could not be read and was skipped (the message names it)."""
 
 
+class CheckpointFallbackWarning(UserWarning):
+    """The ``best`` checkpoint was asked for and the run has none intact: its latest one was
+    read instead (the message names the run and the step)."""
+
+
 def _newest_intact(mngr, read: Callable[[int], Any], what: str, quarantine: bool = False):
     """``(step, read(step))`` of the newest checkpoint of ``mngr`` that ``read`` can load, or
     None when it holds none; unreadable ones are skipped with a :class:`BrokenCheckpointWarning`
@@ -165,6 +170,14 @@ class RunCheckpoint:
     record: dict
     source: str
     step: int
+
+    def describe(self, which: str) -> str:
+        """What was read, for a title or a report, given the checkpoint asked for (``which``):
+        ``"best checkpoint, step 500"``, or ``"no best/: its latest checkpoint, step 480"`` when
+        ``"best"`` was asked for and the run had no intact best checkpoint."""
+        if which == "best" and self.source == "latest":
+            return f"no best/: its latest checkpoint, step {self.step}"
+        return f"{self.source} checkpoint, step {self.step}"
 
 
 def load_run_checkpoint(run_dir: str | os.PathLike, which: str = "best") -> RunCheckpoint:
@@ -385,6 +398,7 @@ __all__ = [
     "LOG_FILE",
     "RUNTIME_KEYS",
     "BrokenCheckpointWarning",
+    "CheckpointFallbackWarning",
     "RunCheckpoint",
     "append_log",
     "load_run_checkpoint",

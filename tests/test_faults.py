@@ -226,6 +226,38 @@ def test_resume_falls_back_past_a_broken_newest_checkpoint(data_cfg, full, tmp_p
     _assert_like_full(run, full[0])
 
 
+def test_a_run_without_best_gives_its_latest_checkpoint_with_a_warning(full, tmp_path):
+    """``best/`` removed: ``Localizer.from_checkpoint(run)`` reads the latest checkpoint, warns
+    naming the run and the step, and says so in ``checkpoint`` (as the CLI's title does); with
+    ``best/`` there, the best one, no warning."""
+    import warnings
+
+    from experiments.cli import run_checkpoint
+    from hiacc_jax.inference import Localizer
+
+    def quietly(*args):  # a CheckpointFallbackWarning here fails the test
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", checkpoints.CheckpointFallbackWarning)
+            return Localizer.from_checkpoint(*args)
+
+    loc = quietly(full[0])
+    best = checkpoints.load_run_checkpoint(full[0], "best")
+    assert best.source == "best" and loc.checkpoint == f"best checkpoint, step {best.step}"
+    _assert_same(loc.params, best.params)
+    run = tmp_path / "no-best"
+    shutil.copytree(full[0], run)
+    shutil.rmtree(run / "best")
+    latest, _ = checkpoints.load_run_params(full[0], "latest")
+    fallback = checkpoints.CheckpointFallbackWarning
+    with pytest.warns(fallback, match=rf"{run}: no intact best.*step 6"):
+        loc = Localizer.from_checkpoint(run)
+    assert loc.checkpoint == "no best/: its latest checkpoint, step 6"
+    _assert_same(loc.params, latest)
+    assert run_checkpoint(run, "best")[1] == loc.checkpoint
+    loc = quietly(run, "latest")  # what was asked for
+    assert loc.checkpoint == "latest checkpoint, step 6"
+
+
 def test_no_intact_checkpoint_is_a_clear_error_and_keeps_the_counter(data_cfg, full, tmp_path):
     """Every checkpoint broken: load_run_params and the resume raise a ValueError naming the run
     (no raw traceback), and config.json's resume counter is not bumped by the failed resume."""

@@ -1213,7 +1213,7 @@ def test_the_tracker_takes_the_checkpoint_each_run_evaluated(tmp_path, monkeypat
 
     def fake(run_dir, which="best"):
         asked.append((Path(run_dir), which))
-        return types.SimpleNamespace(config=ModelConfig())
+        return types.SimpleNamespace(config=ModelConfig(), checkpoint=f"{which} checkpoint, step 7")
 
     monkeypatch.setattr(Localizer, "from_checkpoint", staticmethod(fake))
     sizes = {"sat_side_px": 128, "grd_hw": (32, 128)}
@@ -1226,9 +1226,9 @@ def test_the_tracker_takes_the_checkpoint_each_run_evaluated(tmp_path, monkeypat
         return
     want = recorded or "best"
     _, what = exp.load_track_model(tmp_path, sizes, "m", "--mid-run-dir", "mid-range model 0")
-    assert asked == [(tmp_path, want)] and f"({want} checkpoint, trained lon ±" in what
+    assert asked == [(tmp_path, want)] and f"({want} checkpoint, step 7, trained lon ±" in what
     _, got_sizes, run_dir, what = exp.load_model(exp.parse_args(["--run-dir", str(tmp_path)]))
-    assert asked[1] == (tmp_path, want) and what == f"run {tmp_path} ({want} checkpoint)"
+    assert asked[1] == (tmp_path, want) and what == f"run {tmp_path} ({want} checkpoint, step 7)"
     assert got_sizes["grd_hw"] == (32, 128)
 
 

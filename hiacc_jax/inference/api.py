@@ -9,6 +9,7 @@ by :meth:`Localizer.from_checkpoint`).
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,11 +71,15 @@ class Localizer:
       config: the :class:`~hiacc_jax.config.ModelConfig` (networks, LM, default satellite extent).
       feature_mode: ``"unet"`` (the networks) or ``"rgb"`` (raw RGB average-pooled to the levels:
         no network, for geometry checks on domain-gap-free data).
+      checkpoint: which checkpoint of a training run the parameters are, as
+        :meth:`from_checkpoint` read it (``"best checkpoint, step 500"``; ``"no best/: its
+        latest checkpoint, step 480"``); None for parameters from anywhere else.
     """
 
     params: Any
     config: ModelConfig
     feature_mode: str = "unet"
+    checkpoint: str | None = None
 
     def __post_init__(self):
         if self.feature_mode not in FEATURE_MODES:
@@ -118,12 +123,22 @@ class Localizer:
     @classmethod
     def from_checkpoint(cls, run_dir: str | os.PathLike, which: str = "best") -> Localizer:
         """A training run directory (its config.json and the ``best`` or ``latest`` orbax
-        checkpoint; :func:`hiacc_jax.checkpoints.load_run_params`)."""
-        from hiacc_jax.checkpoints import load_run_params  # lazily: orbax only when needed
+        checkpoint; :func:`hiacc_jax.checkpoints.load_run_checkpoint`). A run with no intact
+        best checkpoint gives its latest one for ``"best"``, with a
+        :class:`~hiacc_jax.checkpoints.CheckpointFallbackWarning` naming the run and the step;
+        :attr:`checkpoint` says which was read."""
+        from hiacc_jax import checkpoints  # lazily: orbax only when needed
 
-        params, record = load_run_params(run_dir, which)
-        config = from_dict(ModelConfig, record["model"])
-        return cls(params, config)
+        got = checkpoints.load_run_checkpoint(run_dir, which)
+        if which == "best" and got.source == "latest":
+            warnings.warn(
+                f"{run_dir}: no intact best checkpoint (best/); using its latest checkpoint, "
+                f"step {got.step}",
+                checkpoints.CheckpointFallbackWarning,
+                stacklevel=2,
+            )
+        config = from_dict(ModelConfig, got.record["model"])
+        return cls(got.params, config, checkpoint=got.describe(which))
 
     def localize(
         self,

@@ -392,14 +392,12 @@ def _fits(P_world, heading_rad: float, trained: PoseScale, cfg: TrackerConfig,
 def localizer_with_ranges(loc, ranges: PoseScale):
     """The localizer ``loc`` with its search region (``LMConfig`` ranges) set to ``ranges``: the
     same parameters (the inference API takes the region from the config only)."""
-    from hiacc_jax.inference import Localizer
-
     lm = loc.config.lm.replace(
         shift_range_lon_m=ranges.lon_m,
         shift_range_lat_m=ranges.lat_m,
         rotation_range_deg=ranges.heading_deg,
     )
-    return Localizer(loc.params, dataclasses.replace(loc.config, lm=lm), loc.feature_mode)
+    return dataclasses.replace(loc, config=dataclasses.replace(loc.config, lm=lm))
 
 
 def scale_covariance(cov, kappa) -> np.ndarray:
