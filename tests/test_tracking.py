@@ -1059,6 +1059,13 @@ def test_coverage_scale_measures_the_position_and_the_heading_apart():
     assert tr.coverage_scale([(res, truth)], part="pose") == pose
     with pytest.raises(ValueError, match="part must be one of"):
         tr.coverage_scale([(res, truth)], part="lateral")
+    # the NEES of each part: a diagonal P, so the sums of the squared errors over σ²
+    nees = {part: tr.filter_nees(x, P, truth, part) for part in tr.COVERAGE_PARTS}
+    assert np.allclose(nees["heading"], (x[:, 2] / 0.1) ** 2)
+    assert np.allclose(nees["position"], x[:, 0] ** 2 + x[:, 1] ** 2 / 4.0)
+    assert np.allclose(nees["pose"], nees["position"] + nees["heading"])
+    with pytest.raises(ValueError, match="part must be one of"):
+        tr.filter_nees(x, P, truth, "lateral")
 
 
 def test_zero_fix_bias_is_the_plain_filter():

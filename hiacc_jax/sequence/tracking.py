@@ -1284,14 +1284,23 @@ def error_over_sigma(errors, sigmas: dict, warmup: int = 0, quantiles=(0.5, 0.95
     return out
 
 
-def filter_nees(x, P, truth, position_only: bool = False) -> np.ndarray:
+#: The parts of the error a NEES (:func:`filter_nees`) or a coverage (:func:`coverage_scale`) is
+#: of: the 3-DoF error, the position (E, N) or the heading (active DoFs of E, N, ψ).
+COVERAGE_PARTS = {"pose": (True, True, True), "position": (True, True, False),
+                  "heading": (False, False, True)}  # fmt: skip
+
+
+def filter_nees(x, P, truth, part: str = "pose") -> np.ndarray:
     """(F,) squared Mahalanobis distances of the filter's 3-DoF errors ``x − truth`` (heading
     wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared
-    (:func:`hiacc_jax.inference.uncertainty.mahalanobis_sq`). ``position_only``: of the
-    position error (E, N) under ``P``'s position block (its 2-D marginal)."""
+    (:func:`hiacc_jax.inference.uncertainty.mahalanobis_sq`). ``part``
+    (:data:`COVERAGE_PARTS`): of the 3-DoF error (``"pose"``), of the position error (E, N)
+    under ``P``'s position block (its 2-D marginal), or of the heading alone."""
     from hiacc_jax.inference.uncertainty import mahalanobis_sq
 
-    return mahalanobis_sq(_filter_errors(x, truth), P, (True, True, not position_only))
+    if part not in COVERAGE_PARTS:
+        raise ValueError(f"part must be one of {sorted(COVERAGE_PARTS)}, got {part!r}")
+    return mahalanobis_sq(_filter_errors(x, truth), P, COVERAGE_PARTS[part])
 
 
 def _filter_errors(x, truth) -> np.ndarray:
@@ -1307,13 +1316,8 @@ def coverage_95(x, P, truth, warmup: int = 0, position_only: bool = False) -> fl
     position ellipse (the 2-D marginal, χ²₂ 95 % = 5.991)."""
     from hiacc_jax.inference.uncertainty import CHI2_95
 
-    d2 = filter_nees(x, P, truth, position_only)[warmup:]
+    d2 = filter_nees(x, P, truth, "position" if position_only else "pose")[warmup:]
     return float(np.mean(d2 <= CHI2_95[2 if position_only else 3]))
-
-
-#: What :func:`coverage_scale` measures: the 3-DoF error, the position (E, N) or the heading.
-COVERAGE_PARTS = {"pose": (True, True, True), "position": (True, True, False),
-                  "heading": (False, False, True)}  # fmt: skip
 
 
 def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
@@ -1323,17 +1327,16 @@ def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
     frames. ``part`` (:data:`COVERAGE_PARTS`): ``"pose"`` the 3-DoF ellipsoid, ``"position"``
     the position's 95 % ellipse (its 2-D marginal, χ²₂), ``"heading"`` its 95 % interval (χ²₁):
     the factors of the two parts :func:`scale_filter_noise` can scale apart."""
-    from hiacc_jax.inference.uncertainty import CHI2_95, mahalanobis_sq
+    from hiacc_jax.inference.uncertainty import CHI2_95
 
     if part not in COVERAGE_PARTS:
         raise ValueError(f"coverage_scale: part must be one of {sorted(COVERAGE_PARTS)}, "
                          f"got {part!r}")  # fmt: skip
-    active = COVERAGE_PARTS[part]
-    d2 = [mahalanobis_sq(_filter_errors(res.x, truth), res.P, active)[warmup:]
-          for res, truth in tracked]  # fmt: skip
+    d2 = [filter_nees(res.x, res.P, truth, part)[warmup:] for res, truth in tracked]
     d2 = np.concatenate(d2) if d2 else np.zeros(0)
     d2 = d2[np.isfinite(d2)]
-    return float(np.quantile(d2, 0.95) / CHI2_95[sum(active)]) if d2.size else math.nan
+    dof = sum(COVERAGE_PARTS[part])
+    return float(np.quantile(d2, 0.95) / CHI2_95[dof]) if d2.size else math.nan
 
 
 def scale_kappa(kappa, q):
