@@ -30,7 +30,8 @@ satellite map next to the single-frame estimates (``<out>/sequence_<drive>.png``
   closed-loop fixes, ``--fix-response`` their response to the truth's offset undone first, and
   ``--coverage-passes N`` N more passes scaling κ towards a 95 % filter coverage there, with
   ``--coverage-scale filter`` the whole filter's noise, process noise included, with
-  ``position-heading`` its position and heading noise each by its own factor);
+  ``position-heading`` its position and heading noise each by its own factor, with
+  ``lon-lat-heading`` the position's split along and across the heading too);
   ``--mid-run-dir RUN [RUN ...]`` adds mid-range models between the two (e.g. ±5 m between
   ±20 m and ±2.5 m), each taking the frames whose region fits it but not the tracking model. In the
   closed loop a calibrated κ is multiplied by the calibration errors' correlation time τ
@@ -193,14 +194,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--coverage-scale",
-        choices=("kappa", "filter", "position-heading"),
+        choices=tuple(COVERAGE_SCALE_PARTS),
         default="kappa",
         help="what a coverage pass scales: the tracking model's κ (default), or the whole "
         "filter's noise (every model's κ, the process noise and the bias/odometry-error "
         "states' σ; hiacc_jax.sequence.tracking.scale_filter_noise), which scales the "
         "covariances it reports even where the process noise sets them; position-heading: the "
         "whole filter's noise too, the position's and the heading's each by its own factor "
-        "(their 95 %% ellipse and interval)",
+        "(their 95 %% ellipse and interval); lon-lat-heading: the same with the position's "
+        "noise split along and across the heading, each by the factor of its 95 %% interval "
+        "in the vehicle's frame",
     )
     ap.add_argument(
         "--no-full-model-tracking",
@@ -600,6 +603,14 @@ def run(argv: list[str] | None = None) -> dict:
     }
 
 
+#: ``--coverage-scale``: the parts of the calibration drives' errors whose factors a coverage
+#: pass measures (:func:`hiacc_jax.sequence.tracking.coverage_scale`), as (the whole pose's, the
+#: position's or the longitudinal; the lateral; the heading), None where the first one serves.
+COVERAGE_SCALE_PARTS = {"kappa": ("pose", None, None), "filter": ("pose", None, None),
+                        "position-heading": ("position", None, "heading"),
+                        "lon-lat-heading": ("lon", "lat", "heading")}  # fmt: skip
+
+
 def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, by_drive, kcfg,
                     options, kappa, out, t0, calibrate=None, cal_list=None,
                     cal_estimates=None, cal_root=None) -> dict:  # fmt: skip
@@ -733,16 +744,18 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                 args, cal_split, models, kcfg, tcfg, options, kappa, sizes,
                 fused=fused_cal)]  # fmt: skip
             cov_cal = [tr.coverage_95(r.x, r.P, t, args.warmup) for r, t in tracked]
-            split = args.coverage_scale == "position-heading"
-            q = tr.coverage_scale(tracked, args.warmup, "position" if split else "pose")
-            q_hd = tr.coverage_scale(tracked, args.warmup, "heading") if split else q
-            if not all(math.isfinite(v) and v > 0 for v in (q, q_hd)):
+            q, q_lat, q_hd = (None if p is None else tr.coverage_scale(tracked, args.warmup, p)
+                              for p in COVERAGE_SCALE_PARTS[args.coverage_scale])  # fmt: skip
+            q_lat = q if q_lat is None else q_lat
+            q_hd = q if q_hd is None else q_hd
+            if not all(math.isfinite(v) and v > 0 for v in (q, q_lat, q_hd)):
                 raise SystemExit(f"--coverage-passes: no usable filter errors on {cal_list}")
-            if args.coverage_scale in ("filter", "position-heading"):
-                kcfg, tcfg = tr.scale_filter_noise(kcfg, tcfg, q, q_hd)
+            if args.coverage_scale != "kappa":
+                kcfg, tcfg = tr.scale_filter_noise(kcfg, tcfg, q, q_hd, q_lat)
                 track_kappa = tcfg.track_kappa
-                by = (f"position {q:.3g}, heading {q_hd:.3g}" if split
-                      else f"{q:.3g} (σ by {math.sqrt(q):.3g})")  # fmt: skip
+                by = {"position-heading": f"position {q:.3g}, heading {q_hd:.3g}",
+                      "lon-lat-heading": f"lon {q:.3g}, lat {q_lat:.3g}, heading {q_hd:.3g}",
+                      }.get(args.coverage_scale, f"{q:.3g} (σ by {math.sqrt(q):.3g})")  # fmt: skip
                 what_scaled = (f"the filter's noise scaled by {by}: "
                                f"odometry σ {kcfg.sigma_velocity_mps:.3g} m/s, "
                                f"{math.degrees(kcfg.sigma_yaw_rate_radps):.3g} deg/s, "
@@ -752,7 +765,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
                 tcfg = dataclasses.replace(tcfg, track_kappa=track_kappa)
                 what_scaled = f"κ scaled by {q:.3g}: tracking model κ"
             coverage_scales.append({"coverage_before": cov_cal, "scale": q,
-                                    "scale_heading": q_hd,
+                                    "scale_lat": q_lat, "scale_heading": q_hd,
                                     "scaled": args.coverage_scale})  # fmt: skip
             print(f"coverage pass {i + 1} on {cal_list}: 95 % coverage "
                   f"{', '.join(f'{c:.2f}' for c in cov_cal)} -> {what_scaled} = "

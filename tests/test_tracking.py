@@ -1042,6 +1042,76 @@ def test_position_and_heading_noise_scale_apart():
     assert sc.P[0, 0] / ref.P[0, 0] == pytest.approx(q)
 
 
+def test_longitudinal_and_lateral_noise_scale_apart():
+    """``scale_filter_noise(..., q, q_heading, q_lat)``: the longitudinal noise by q, the lateral
+    by q_lat, the heading's by q_heading, field by field (what is the same along and across —
+    the velocity σ, the position walk, the first model's κ — by √(q·q_lat)); q_lat = q is the
+    position-heading scaling exactly; for a vehicle standing still facing east (lon = E,
+    lat = N) with no velocity noise or position walk, the poses are unchanged and the
+    covariance scales by s sᵀ, s = (√q, √q_lat, √q_heading)."""
+    rng = np.random.default_rng(12)
+    n = 60
+    t = np.arange(n) * 0.1
+    truth = np.tile([3.0, -2.0, 0.0], (n, 1))
+    odo = kf.Odometry(t, np.zeros(n), np.zeros(n), rng.normal(size=n) * 0.01)
+    kcfg, cfg = _noisy_filter_configs()
+    q, ql, qh = 0.3, 0.8, 2.0
+    kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh, ql)
+    r, rl, rh, q_pos = math.sqrt(q), math.sqrt(ql), math.sqrt(qh), math.sqrt(q * ql)
+    assert cq.kappa == pytest.approx(3.0 * q_pos)
+    assert cq.track_kappa == pytest.approx((0.6, 2.4, 8.0))
+    assert cq.mid_kappa[0] == pytest.approx((1.5, 4.0, 10.0))
+    assert cq.mid_kappa[1] == pytest.approx((0.3, 1.6, 6.0))
+    assert kq.sigma_velocity_mps == pytest.approx(0.4 * math.sqrt(q_pos))  # forward and sideways
+    assert kq.sigma_walk_m == pytest.approx(kcfg.sigma_walk_m * math.sqrt(q_pos))
+    assert kq.sigma_yaw_rate_radps == pytest.approx(math.radians(1.0) * rh)
+    assert cq.track_bias_sigma == pytest.approx((r, rl, 0.5 * rh))
+    assert cq.odometry_error_sigma == pytest.approx((0.02 * r, 0.2 * rh))
+    assert tr.scale_filter_noise(kcfg, cfg, q, qh, q) == tr.scale_filter_noise(kcfg, cfg, q, qh)
+    with pytest.raises(ValueError, match="lateral scale must be finite and > 0"):
+        tr.scale_filter_noise(kcfg, cfg, q, qh, 0.0)
+    kcfg = dataclasses.replace(kcfg, sigma_velocity_mps=0.0, sigma_walk_m=0.0)
+    kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh, ql)
+    s = np.array([r, rl, rh])
+    fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
+    R, P0 = np.diag([0.25, 0.36, 1e-4]), np.diag([4.0, 3.0, 1e-3])
+    ref, sc, (xs_ref, xs_sc, P_ref, P_sc) = _filter_pair(truth, odo, fixes, R, P0, (kcfg, cfg),
+                                                         (kq, cq), s)  # fmt: skip
+    np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(P_sc), np.array(P_ref) * np.outer(s, s), rtol=1e-9,
+                               atol=1e-15)  # fmt: skip
+
+
+def test_coverage_scale_measures_along_and_across_the_heading():
+    # errors drawn in the vehicle's frame (lon σ 0.5 m, lat 1 m, heading 0.1 rad) at random
+    # headings; the filter's covariance says lon 1 m, lat 1 m, heading 0.1 rad: the lon factor
+    # is 1/4, the lat and heading ones 1; in the world's (E, N) the position's factor mixes
+    # the two, and the NEES of "lon" / "lat" is the error along / across the truth's heading
+    # over its σ, squared
+    rng = np.random.default_rng(13)
+    n = 4000
+    psi = rng.uniform(-math.pi, math.pi, n)
+    c, s = np.cos(psi), np.sin(psi)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (forward, left) in (E, N)
+    ev = rng.normal(size=(n, 3)) * np.array([0.5, 1.0, 0.1])
+    truth = np.stack([np.zeros(n), np.zeros(n), psi], -1)
+    x = truth + np.concatenate([np.einsum("nij,nj->ni", rot, ev[:, :2]), ev[:, 2:]], -1)
+    P = np.zeros((n, 3, 3))
+    P[:, :2, :2] = rot @ rot.transpose(0, 2, 1)  # lon and lat σ 1 m
+    P[:, 0, 2] = P[:, 2, 0] = 0.0
+    P[:, 2, 2] = 0.01
+    res = types.SimpleNamespace(x=x, P=P)
+    lon, lat, hd = (tr.coverage_scale([(res, truth)], part=p) for p in ("lon", "lat", "heading"))
+    assert lon == pytest.approx(0.25, rel=0.08)
+    assert lat == pytest.approx(1.0, rel=0.08) and hd == pytest.approx(1.0, rel=0.08)
+    assert lon < tr.coverage_scale([(res, truth)], part="position") < lat
+    np.testing.assert_allclose(tr.filter_nees(x, P, truth, "lon"), ev[:, 0] ** 2, rtol=1e-9)
+    np.testing.assert_allclose(tr.filter_nees(x, P, truth, "lat"), ev[:, 1] ** 2, rtol=1e-9)
+    bad = P.copy()
+    bad[0] = np.nan
+    assert np.isnan(tr.filter_nees(x, bad, truth, "lon")[0])
+
+
 def test_coverage_scale_measures_the_position_and_the_heading_apart():
     # the filter's position σ twice the errors', its heading σ right: the position's factor is
     # 1/4, the heading's 1, the 3-DoF one in between
@@ -1060,7 +1130,7 @@ def test_coverage_scale_measures_the_position_and_the_heading_apart():
     with pytest.raises(ValueError, match="part must be one of"):
         tr.coverage_scale([(res, truth)], part="lateral")
     # the NEES of each part: a diagonal P, so the sums of the squared errors over σ²
-    nees = {part: tr.filter_nees(x, P, truth, part) for part in tr.COVERAGE_PARTS}
+    nees = {part: tr.filter_nees(x, P, truth, part) for part in ("pose", "position", "heading")}
     assert np.allclose(nees["heading"], (x[:, 2] / 0.1) ** 2)
     assert np.allclose(nees["position"], x[:, 0] ** 2 + x[:, 1] ** 2 / 4.0)
     assert np.allclose(nees["pose"], nees["position"] + nees["heading"])
@@ -1408,7 +1478,8 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
 
 
 @pytest.mark.slow  # ~1-2 min each: a 1-step model, a 90-frame world, the calibrated closed loop
-@pytest.mark.parametrize("coverage_scale", ["kappa", "filter", "position-heading"])
+@pytest.mark.parametrize("coverage_scale",
+                         ["kappa", "filter", "position-heading", "lon-lat-heading"])
 def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     """``--calibrate-closed-loop --closed-loop-kappa --coverage-passes 1`` with a second model:
     the calibration passes run on the calibration list's drives, their κ, τ and coverage scale
@@ -1443,10 +1514,12 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     rec = json.loads((out / "tracking_results.json").read_text())
     # the mid-range model (here the same run: the tracking model, of the same ranges, fits
     # first) has its own κ·τ, calibrated at its region, and its frames on record
-    # (one κ; three, lon / lat / heading, once a position-heading pass scaled it)
+    # (one κ; three, lon / lat / heading, once a position-heading or lon-lat-heading pass
+    # scaled it)
+    split = coverage_scale in ("position-heading", "lon-lat-heading")
     (mk,) = rec["tracker"]["mid_kappa"]
     mk = np.atleast_1d(mk)
-    assert len(mk) == (3 if coverage_scale == "position-heading" else 1)
+    assert len(mk) == (3 if split else 1)
     assert np.all(np.isfinite(mk) & (mk > 0)) and "mid-range model 0" in rec["correlation_time"]
     assert rec["per_drive"][0]["mid_model"] == [-1] * 30
     # --mid-dense: its κ calibrated with the dense search, on record and in the report
@@ -1461,9 +1534,12 @@ def test_calibrated_closed_loop_command_end_to_end(tmp_path, coverage_scale):
     given, used = rec["kalman_baselines"], rec["kalman"]
     assert given["sigma_velocity_mps"] == 0.1  # the command line's default
     whole = coverage_scale != "kappa"  # position-heading: each part by its own factor
-    root_q = math.sqrt(cs["scale"]) if whole else 1.0
+    if coverage_scale != "lon-lat-heading":
+        assert cs["scale_lat"] == cs["scale"]
+    # what is the same along and across the heading: by the lon and lat factors' geometric mean
+    root_q = (cs["scale"] * cs["scale_lat"]) ** 0.25 if whole else 1.0
     root_qh = math.sqrt(cs["scale_heading"]) if whole else 1.0
-    if coverage_scale != "position-heading":
+    if not split:
         assert cs["scale_heading"] == cs["scale"]
     for name in ("sigma_velocity_mps", "sigma_walk_m"):
         assert used[name] == pytest.approx(given[name] * root_q, rel=1e-12)

@@ -1285,9 +1285,13 @@ def error_over_sigma(errors, sigmas: dict, warmup: int = 0, quantiles=(0.5, 0.95
 
 
 #: The parts of the error a NEES (:func:`filter_nees`) or a coverage (:func:`coverage_scale`) is
-#: of: the 3-DoF error, the position (E, N) or the heading (active DoFs of E, N, ψ).
-COVERAGE_PARTS = {"pose": (True, True, True), "position": (True, True, False),
-                  "heading": (False, False, True)}  # fmt: skip
+#: of, with their numbers of DoFs: the 3-DoF error, the position (E, N), the heading, and the
+#: position's components along (``"lon"``) and across (``"lat"``) the true heading.
+COVERAGE_PARTS = {"pose": 3, "position": 2, "heading": 1, "lon": 1, "lat": 1}
+
+# the world-frame parts as masks of (E, N, ψ); "lon" / "lat" are the vehicle frame's axes
+_WORLD_PART_MASKS = {"pose": (True, True, True), "position": (True, True, False),
+                     "heading": (False, False, True)}  # fmt: skip
 
 
 def filter_nees(x, P, truth, part: str = "pose") -> np.ndarray:
@@ -1295,12 +1299,23 @@ def filter_nees(x, P, truth, part: str = "pose") -> np.ndarray:
     wrapped) under its covariances ``P`` (F, 3, 3): the normalised estimation error squared
     (:func:`hiacc_jax.inference.uncertainty.mahalanobis_sq`). ``part``
     (:data:`COVERAGE_PARTS`): of the 3-DoF error (``"pose"``), of the position error (E, N)
-    under ``P``'s position block (its 2-D marginal), or of the heading alone."""
+    under ``P``'s position block (its 2-D marginal), of the heading alone, or of the position
+    error's component along (``"lon"``) or across (``"lat"``) the true heading under its
+    variance in that frame (:func:`covariance_in_tile_frame`). NaN where it is not defined."""
     from hiacc_jax.inference.uncertainty import mahalanobis_sq
 
     if part not in COVERAGE_PARTS:
         raise ValueError(f"part must be one of {sorted(COVERAGE_PARTS)}, got {part!r}")
-    return mahalanobis_sq(_filter_errors(x, truth), P, COVERAGE_PARTS[part])
+    if part in _WORLD_PART_MASKS:
+        return mahalanobis_sq(_filter_errors(x, truth), P, _WORLD_PART_MASKS[part])
+    i = ("lon", "lat").index(part)
+    truth = np.asarray(truth, np.float64)
+    e = kf.errors_in_camera_frame(x, truth).as_array()[:, i]
+    var = np.array([covariance_in_tile_frame(Pk, t[2])[i, i] if np.all(np.isfinite(Pk))
+                    else math.nan for Pk, t in zip(np.asarray(P, np.float64), truth,
+                                                   strict=True)])  # fmt: skip
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(var > 0, e * e / var, math.nan)
 
 
 def _filter_errors(x, truth) -> np.ndarray:
@@ -1325,8 +1340,9 @@ def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
     ellipsoid to hold 95 % of the errors, over tracked drives ``(TrackResult, truth)`` (frames
     after ``warmup`` of each): quantile₀.₉₅(NEES) / χ²₃(95 %). Above 1: too narrow. NaN without
     frames. ``part`` (:data:`COVERAGE_PARTS`): ``"pose"`` the 3-DoF ellipsoid, ``"position"``
-    the position's 95 % ellipse (its 2-D marginal, χ²₂), ``"heading"`` its 95 % interval (χ²₁):
-    the factors of the two parts :func:`scale_filter_noise` can scale apart."""
+    the position's 95 % ellipse (its 2-D marginal, χ²₂), ``"heading"`` its 95 % interval (χ²₁),
+    ``"lon"`` / ``"lat"`` the 95 % intervals of the position error along / across the true
+    heading (χ²₁): the factors of the parts :func:`scale_filter_noise` can scale apart."""
     from hiacc_jax.inference.uncertainty import CHI2_95
 
     if part not in COVERAGE_PARTS:
@@ -1335,8 +1351,7 @@ def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
     d2 = [filter_nees(res.x, res.P, truth, part)[warmup:] for res, truth in tracked]
     d2 = np.concatenate(d2) if d2 else np.zeros(0)
     d2 = d2[np.isfinite(d2)]
-    dof = sum(COVERAGE_PARTS[part])
-    return float(np.quantile(d2, 0.95) / CHI2_95[dof]) if d2.size else math.nan
+    return float(np.quantile(d2, 0.95) / CHI2_95[COVERAGE_PARTS[part]]) if d2.size else math.nan
 
 
 def scale_kappa(kappa, q):
@@ -1350,7 +1365,7 @@ def scale_kappa(kappa, q):
 
 
 def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float,
-                       q_heading: float | None = None):  # fmt: skip
+                       q_heading: float | None = None, q_lat: float | None = None):  # fmt: skip
     """``(kcfg, cfg)`` with every noise the filter is told about scaled by ``q`` as a
     covariance: the measurements' κ (``kappa``, ``track_kappa``, ``mid_kappa``) by ``q``, the
     process noise (odometry velocity and yaw rate, the random walks) and the σ of the fix-bias
@@ -1372,14 +1387,24 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float,
     σ, the yaw-rate bias σ); a scalar κ becomes three per DoF. Not an exact family any more: the
     heading's error moves the position as the vehicle drives, so the position's covariance
     takes some of the heading's scale. The first model's κ (``kappa``, one number; its fixes
-    are the first fix and the lost-track searches) is scaled by ``q``."""
+    are the first fix and the lost-track searches) is scaled by ``q``.
+
+    ``q_lat`` (None: ``q``) splits the position in the vehicle's frame: ``q`` then scales the
+    longitudinal noise (the lon κ, the fix-bias lon σ, the odometry's speed-scale error σ) and
+    ``q_lat`` the lateral noise (the lat κ, the fix-bias lat σ); what is the same along and
+    across the heading — the odometry velocity σ (:func:`~hiacc_jax.sequence.kalman.predict`
+    applies it forward and sideways alike), the position walk, the first model's one κ — takes
+    their geometric mean ``√(q·q_lat)``. The lateral error grows with the heading's too, so
+    this family is looser still."""
     q = float(q)
     qh = q if q_heading is None else float(q_heading)
-    for name, v in (("scale", q), ("heading scale", qh)):
+    ql = q if q_lat is None else float(q_lat)
+    for name, v in (("scale", q), ("heading scale", qh), ("lateral scale", ql)):
         if not (math.isfinite(v) and v > 0):
             raise ValueError(f"scale_filter_noise: the {name} must be finite and > 0, got {v!r}")
-    r, rh = math.sqrt(q), math.sqrt(qh)
-    q_kappa = q if qh == q else (q, q, qh)  # per DoF only when the two differ
+    q_pos = math.sqrt(q * ql)  # what is the same along and across the heading
+    r, rl, rh, rp = math.sqrt(q), math.sqrt(ql), math.sqrt(qh), math.sqrt(q_pos)
+    q_kappa = q if qh == q == ql else (q, ql, qh)  # per DoF only when they differ
 
     def sigmas(values, factors):
         if values is None:
@@ -1388,18 +1413,18 @@ def scale_filter_noise(kcfg: kf.KalmanConfig, cfg: TrackerConfig, q: float,
 
     kcfg = dataclasses.replace(
         kcfg,
-        sigma_velocity_mps=kcfg.sigma_velocity_mps * r,
+        sigma_velocity_mps=kcfg.sigma_velocity_mps * rp,
         sigma_yaw_rate_radps=kcfg.sigma_yaw_rate_radps * rh,
-        sigma_walk_m=kcfg.sigma_walk_m * r,
+        sigma_walk_m=kcfg.sigma_walk_m * rp,
         sigma_walk_rad=kcfg.sigma_walk_rad * rh,
     )
     cfg = dataclasses.replace(
         cfg,
-        kappa=float(cfg.kappa) * q,
+        kappa=float(cfg.kappa) * q_pos,
         track_kappa=scale_kappa(cfg.track_kappa, q_kappa),
         mid_kappa=None if cfg.mid_kappa is None else tuple(scale_kappa(k, q_kappa)
                                                            for k in cfg.mid_kappa),  # fmt: skip
-        track_bias_sigma=sigmas(cfg.track_bias_sigma, (r, r, rh)),
+        track_bias_sigma=sigmas(cfg.track_bias_sigma, (r, rl, rh)),
         odometry_error_sigma=sigmas(cfg.odometry_error_sigma, (r, rh)),
     )
     return kcfg, cfg
