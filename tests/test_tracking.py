@@ -1263,6 +1263,94 @@ def test_consistent_coverage_spreads_with_the_errors_correlation_time():
             tr.consistent_coverage_range(*args)
 
 
+def test_coverage_band_scales_are_the_factors_that_put_a_drive_in_the_band():
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    rng = np.random.default_rng(14)
+    nees = np.sum((rng.normal(size=(400, 3)) * 2.0) ** 2, axis=1)  # σ 2× the filter's
+    lo, hi = tr.coverage_band_scales(nees)
+    assert 2.5 < lo < 4.0 < hi < 6.5  # around the factor 4 that makes it consistent
+
+    def cover(q):
+        return float(np.mean(nees / q <= CHI2_95[3]))
+
+    # the interval is exact: inside at its ends (lo included, hi excluded), outside beyond
+    assert 0.90 <= cover(lo) <= 0.98 and 0.90 <= cover(hi * (1 - 1e-9)) <= 0.98
+    assert cover(lo * (1 - 1e-9)) < 0.90 and cover(hi * (1 + 1e-9)) > 0.98
+    assert tr.coverage_band_scales(np.append(nees, np.nan)) == (lo, hi)  # NaN dropped
+    _, top = tr.coverage_band_scales(nees, (0.9, 1.0))
+    assert top == math.inf
+    # too few frames for a narrow band; none; a bad band
+    assert all(math.isnan(v) for v in tr.coverage_band_scales([1.0, 2.0, 3.0], (0.5, 0.6)))
+    assert all(math.isnan(v) for v in tr.coverage_band_scales([]))
+    with pytest.raises(ValueError, match="band must satisfy"):
+        tr.coverage_band_scales(nees, (0.98, 0.90))
+
+
+def test_best_per_dof_scales_finds_the_factors_and_counts_what_none_can_fix():
+    rng = np.random.default_rng(15)
+
+    def drive(sig, n=300):
+        return (rng.normal(size=(n, 3)) * np.asarray(sig)) ** 2
+
+    # two drives whose lon σ is 2× the filter's (factor 4), lat and heading right: both in band
+    grid = np.exp(np.linspace(math.log(0.25), math.log(16.0), 25))
+    q, n_in, cover = tr.best_per_dof_scales([drive([2.0, 1.0, 1.0]), drive([2.0, 1.0, 1.0])],
+                                            factors=grid)  # fmt: skip
+    assert n_in == 2 and np.all((cover >= 0.90) & (cover <= 0.98)) and q[0] > 1.0
+    _, n_unscaled, _ = tr.best_per_dof_scales([drive([2.0, 1.0, 1.0])] * 2, factors=[1.0])
+    assert n_unscaled == 0  # as they are, both too narrow
+    # one drive needs every σ doubled, the other every σ halved: no rescaling serves both
+    q, n_in, cover = tr.best_per_dof_scales([drive([2.0, 2.0, 2.0]), drive([0.5, 0.5, 0.5])],
+                                            factors=grid)  # fmt: skip
+    assert n_in == 1 and len(cover) == 2
+    with pytest.raises(ValueError, match=r"drive 1: expected \(F, 3\)"):
+        tr.best_per_dof_scales([drive([1.0, 1.0, 1.0]), np.ones((5, 2))])
+    with pytest.raises(ValueError, match="drive 0 has no usable frame"):
+        tr.best_per_dof_scales([np.full((4, 3), np.nan)])
+    with pytest.raises(ValueError, match="factors must be"):
+        tr.best_per_dof_scales([drive([1.0, 1.0, 1.0])], factors=[1.0, -1.0])
+
+
+def test_coverage_bound_command_reads_closed_loop_records(tmp_path, capsys):
+    from experiments import coverage_bound as cb
+
+    rng = np.random.default_rng(16)
+
+    def record(path, sigmas, warmup=10, n=310):
+        drives = []
+        for k, sig in enumerate(sigmas):
+            e = rng.normal(size=(n, 3)) * np.asarray(sig)
+            err = {f: e[:, i].tolist() for i, f in enumerate(cb.FIELDS)}
+            err["lon_m"][3] = None  # a skipped frame (inside the warm-up)
+            drives.append({"day": "2000_01_01", "drive": f"d{k}", "coverage_95": 0.5,
+                           "errors": {"closed_loop": err},
+                           "closed_loop_sigma": {f: [1.0] * n for f in cb.FIELDS}})  # fmt: skip
+        path.write_text(json.dumps({"warmup_frames": warmup, "per_drive": drives}))
+        return path
+
+    a = record(tmp_path / "a.json", [[2.0, 1.0, 1.0]])
+    b = record(tmp_path / "b.json", [[2.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    out = cb.run([str(a), str(b)])
+    assert [len(r["q_band"]) for r in out["drives"]] == [2, 2, 2]
+    assert out["drives"][0]["drive"] == f"{a}: 2000_01_01/d0"
+    assert out["drives"][0]["coverage_95_sigmas"] < 0.8  # σ 2× too narrow in lon
+    q_lo, q_hi = out["drives"][2]["q_band"]
+    assert q_lo < 1.0 < q_hi  # the consistent drive needs no factor
+    assert out["one_factor"]["in_band"] in (1, 2) and out["per_dof"]["in_band"] >= 1
+    text = capsys.readouterr().out
+    assert "one factor for all 3 drives" in text and "per-DoF factors (lon, lat, heading)" in text
+    # what is not such a record is refused, naming the file
+    (tmp_path / "bad.json").write_text(json.dumps({"per_drive": []}))
+    with pytest.raises(SystemExit, match="bad.json: not a closed-loop record"):
+        cb.run([str(tmp_path / "bad.json")])
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(SystemExit, match="broken.json: cannot read"):
+        cb.run([str(tmp_path / "broken.json")])
+    with pytest.raises(SystemExit, match="--band"):
+        cb.run([str(a), "--band", "0.98", "0.9"])
+
+
 def test_scale_covariance_per_dof_keeps_the_correlations():
     C = np.array([[4.0, 1.0, 0.2], [1.0, 1.0, 0.1], [0.2, 0.1, 0.25]])
     assert np.allclose(tr.scale_covariance(C, 3.0), 3.0 * C)

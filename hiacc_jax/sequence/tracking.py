@@ -1503,3 +1503,74 @@ def consistent_coverage_range(tau_frames, n_frames, quantiles=(0.1, 0.9), draws:
             e = phi * e + math.sqrt(1.0 - phi * phi) * rng.standard_normal((draws, 3))
         inside += hits
     return tuple(float(v) for v in np.quantile(inside / ns.sum(), q))
+
+
+def coverage_band_scales(nees, band=(0.90, 0.98), dof: int = 3) -> tuple[float, float]:
+    """The factors ``q`` of one drive's filter covariances (``P → q P``) that put its 95 %
+    coverage inside ``band``: ``nees`` (F,) its NEES values (:func:`filter_nees`; non-finite
+    ones dropped), ``dof`` their degrees of freedom. The coverage at ``q`` is the fraction of
+    ``nees / q ≤ χ²_dof(95 %)``, so the factors form the interval ``[lo, hi)`` between two order
+    statistics over ``χ²``; ``(nan, nan)`` when none does (too few frames for the band) or
+    without frames, ``hi = inf`` when the band's top is 1."""
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    b_lo, b_hi = (float(v) for v in band)
+    if not 0.0 <= b_lo <= b_hi <= 1.0:
+        raise ValueError(f"coverage_band_scales: band must satisfy 0 <= lo <= hi <= 1, got {band}")
+    d = np.asarray(nees, np.float64)
+    d = np.sort(d[np.isfinite(d)])
+    n, c = len(d), CHI2_95[dof]
+    if n == 0:
+        return math.nan, math.nan
+    k_lo, k_hi = math.ceil(b_lo * n - 1e-9), math.floor(b_hi * n + 1e-9)  # frames inside
+    if k_lo > k_hi:
+        return math.nan, math.nan
+    lo = d[k_lo - 1] / c if k_lo > 0 else 0.0
+    hi = d[k_hi] / c if k_hi < n else math.inf
+    return (float(lo), float(hi)) if lo < hi else (math.nan, math.nan)
+
+
+def best_per_dof_scales(z2_by_drive, band=(0.90, 0.98), factors=None):
+    """The per-DoF factors ``(q_lon, q_lat, q_heading)`` of the filter's variances that put the
+    most drives' 3-DoF 95 % coverage inside ``band``, searched over ``factors`` per DoF (default
+    46 log-spaced from 0.02 to 50), with each DoF's σ alone (no correlations):
+    ``z2_by_drive`` a sequence of (F_d, 3) squared errors over σ per DoF (lon, lat, heading),
+    one per drive (non-finite rows dropped; a drive without a finite one is refused). Returns
+    ``(factors (3,), drives in the band, coverage per drive at those factors)``: what no
+    rescaling of those σ — even one chosen on these drives themselves — can beat, a bound for
+    a calibration measured elsewhere. Ties go
+    to the first found (smallest factors)."""
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    g = (np.exp(np.linspace(math.log(0.02), math.log(50.0), 46)) if factors is None
+         else np.asarray(factors, np.float64))  # fmt: skip
+    if g.ndim != 1 or g.size == 0 or not np.all(np.isfinite(g) & (g > 0)):
+        raise ValueError("best_per_dof_scales: factors must be a non-empty 1-D array of finite "
+                         "values > 0")  # fmt: skip
+    zs = []
+    for i, z in enumerate(z2_by_drive):
+        z = np.asarray(z, np.float64)
+        if z.ndim != 2 or z.shape[1] != 3:
+            raise ValueError(f"best_per_dof_scales: drive {i}: expected (F, 3) squared errors "
+                             f"over σ, got shape {z.shape}")  # fmt: skip
+        z = z[np.all(np.isfinite(z), axis=1)]
+        if not len(z):
+            raise ValueError(f"best_per_dof_scales: drive {i} has no usable frame")
+        zs.append(z)
+    if not zs:
+        raise ValueError("best_per_dof_scales: no drive")
+    z = np.concatenate(zs)
+    starts = np.cumsum([0] + [len(v) for v in zs[:-1]])
+    counts = np.array([len(v) for v in zs], np.float64)
+    b_lo, b_hi = band
+    best = (-1, None, None)
+    for a in g:
+        for b in g:
+            s = z[:, 0] / a + z[:, 1] / b
+            inside = (s[:, None] + z[:, 2:3] / g[None, :]) <= CHI2_95[3]  # (F, len(g))
+            cover = np.add.reduceat(inside, starts, axis=0) / counts[:, None]  # (drives, len(g))
+            n_in = np.sum((cover >= b_lo) & (cover <= b_hi), axis=0)
+            j = int(np.argmax(n_in))
+            if n_in[j] > best[0]:
+                best = (int(n_in[j]), np.array([a, b, g[j]]), cover[:, j])
+    return best[1], best[0], best[2]
