@@ -1007,15 +1007,33 @@ def test_scaling_the_filter_noise_scales_its_covariances_and_keeps_its_track():
             tr.scale_filter_noise(kcfg, cfg, bad)
 
 
+def _standing_still(heading_rad: float, seed: int, n: int = 60):
+    """``(rng, truth, odometry)`` of a vehicle standing at one pose for ``n`` frames (10 Hz),
+    its odometry's yaw rate noisy."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.1
+    truth = np.tile([3.0, -2.0, heading_rad], (n, 1))
+    return rng, truth, kf.Odometry(t, np.zeros(n), np.zeros(n), rng.normal(size=n) * 0.01)
+
+
+def _assert_blocks_scale(truth, odo, given, scaled, s, rng, R, P0):
+    """Noisy fixes of a standing vehicle filtered with the ``given`` and the ``scaled`` configs
+    (:func:`_filter_pair`): the same poses, and the covariances scaled by ``s sᵀ``. Returns the
+    two filters."""
+    fixes = truth + rng.normal(size=truth.shape) * np.array([0.5, 0.5, 0.01])
+    ref, sc, (xs_ref, xs_sc, P_ref, P_sc) = _filter_pair(truth, odo, fixes, R, P0, given, scaled,
+                                                         s)  # fmt: skip
+    np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(P_sc), np.array(P_ref) * np.outer(s, s), rtol=1e-9,
+                               atol=1e-15)  # fmt: skip
+    return ref, sc
+
+
 def test_position_and_heading_noise_scale_apart():
     """``scale_filter_noise(..., q, q_heading)``: the position's noise by q, the heading's by
     q_heading, field by field; for a vehicle standing still (position and heading decoupled)
     the poses are unchanged and the covariance's blocks scale by q, q_heading and √(q·q_h)."""
-    rng = np.random.default_rng(10)
-    n = 60
-    t = np.arange(n) * 0.1
-    truth = np.tile([3.0, -2.0, 0.4], (n, 1))
-    odo = kf.Odometry(t, np.zeros(n), np.zeros(n), rng.normal(size=n) * 0.01)
+    rng, truth, odo = _standing_still(0.4, seed=10)
     kcfg, cfg = _noisy_filter_configs()
     q, qh = 0.3, 2.0
     kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh)
@@ -1030,14 +1048,9 @@ def test_position_and_heading_noise_scale_apart():
     with pytest.raises(ValueError, match="heading scale must be finite and > 0"):
         tr.scale_filter_noise(kcfg, cfg, q, math.nan)
     # standing still: the blocks scale apart, the poses stay
-    s = np.array([r, r, rh])
-    fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
     R, P0 = np.diag([0.25, 0.25, 1e-4]), np.diag([4.0, 4.0, 1e-3])
-    ref, sc, (xs_ref, xs_sc, P_ref, P_sc) = _filter_pair(truth, odo, fixes, R, P0, (kcfg, cfg),
-                                                         (kq, cq), s)  # fmt: skip
-    np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.array(P_sc), np.array(P_ref) * np.outer(s, s), rtol=1e-9,
-                               atol=1e-15)  # fmt: skip
+    ref, sc = _assert_blocks_scale(truth, odo, (kcfg, cfg), (kq, cq), np.array([r, r, rh]), rng,
+                                   R, P0)  # fmt: skip
     assert sc.P[2, 2] / ref.P[2, 2] == pytest.approx(qh)
     assert sc.P[0, 0] / ref.P[0, 0] == pytest.approx(q)
 
@@ -1049,11 +1062,7 @@ def test_longitudinal_and_lateral_noise_scale_apart():
     position-heading scaling exactly; for a vehicle standing still facing east (lon = E,
     lat = N) with no velocity noise or position walk, the poses are unchanged and the
     covariance scales by s sᵀ, s = (√q, √q_lat, √q_heading)."""
-    rng = np.random.default_rng(12)
-    n = 60
-    t = np.arange(n) * 0.1
-    truth = np.tile([3.0, -2.0, 0.0], (n, 1))
-    odo = kf.Odometry(t, np.zeros(n), np.zeros(n), rng.normal(size=n) * 0.01)
+    rng, truth, odo = _standing_still(0.0, seed=12)
     kcfg, cfg = _noisy_filter_configs()
     q, ql, qh = 0.3, 0.8, 2.0
     kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh, ql)
@@ -1072,14 +1081,8 @@ def test_longitudinal_and_lateral_noise_scale_apart():
         tr.scale_filter_noise(kcfg, cfg, q, qh, 0.0)
     kcfg = dataclasses.replace(kcfg, sigma_velocity_mps=0.0, sigma_walk_m=0.0)
     kq, cq = tr.scale_filter_noise(kcfg, cfg, q, qh, ql)
-    s = np.array([r, rl, rh])
-    fixes = truth + rng.normal(size=(n, 3)) * np.array([0.5, 0.5, 0.01])
-    R, P0 = np.diag([0.25, 0.36, 1e-4]), np.diag([4.0, 3.0, 1e-3])
-    ref, sc, (xs_ref, xs_sc, P_ref, P_sc) = _filter_pair(truth, odo, fixes, R, P0, (kcfg, cfg),
-                                                         (kq, cq), s)  # fmt: skip
-    np.testing.assert_allclose(xs_sc, xs_ref, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.array(P_sc), np.array(P_ref) * np.outer(s, s), rtol=1e-9,
-                               atol=1e-15)  # fmt: skip
+    _assert_blocks_scale(truth, odo, (kcfg, cfg), (kq, cq), np.array([r, rl, rh]), rng,
+                         np.diag([0.25, 0.36, 1e-4]), np.diag([4.0, 3.0, 1e-3]))  # fmt: skip
 
 
 def test_coverage_scale_measures_along_and_across_the_heading():
