@@ -54,7 +54,9 @@ def read_drives(path: Path) -> list[dict]:
             s = np.array([[np.nan if v is None else v for v in sig[f]] for f in FIELDS]).T
             with np.errstate(divide="ignore", invalid="ignore"):
                 z2 = (e / s)[warmup:] ** 2
-            out.append({"name": f"{d['day']}/{d['drive']}", "coverage_95": d["coverage_95"],
+            cover = d["coverage_95"]  # null in the strict JSON when it was not defined
+            out.append({"name": f"{d['day']}/{d['drive']}",
+                        "coverage_95": math.nan if cover is None else float(cover),
                         "z2": z2})  # fmt: skip
     except (KeyError, TypeError, ValueError) as e:
         raise SystemExit(f"{path}: not a closed-loop record of experiments.sequence "

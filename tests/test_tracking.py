@@ -1334,7 +1334,11 @@ def test_coverage_bound_command_reads_closed_loop_records(tmp_path, capsys):
 
     a = record(tmp_path / "a.json", [[2.0, 1.0, 1.0]])
     b = record(tmp_path / "b.json", [[2.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    rec = json.loads(b.read_text())
+    rec["per_drive"][1]["coverage_95"] = None  # how the strict JSON writes an undefined one
+    b.write_text(json.dumps(rec))
     out = cb.run([str(a), str(b)])
+    assert math.isnan(out["drives"][2]["coverage_95"])
     assert [len(r["q_band"]) for r in out["drives"]] == [2, 2, 2]
     assert out["drives"][0]["drive"] == f"{a}: 2000_01_01/d0"
     assert out["drives"][0]["coverage_95_sigmas"] < 0.8  # σ 2× too narrow in lon
