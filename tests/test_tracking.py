@@ -1356,6 +1356,11 @@ def test_coverage_bound_command_reads_closed_loop_records(tmp_path, capsys):
         cb.run([str(tmp_path / "broken.json")])
     with pytest.raises(SystemExit, match="--band"):
         cb.run([str(a), "--band", "0.98", "0.9"])
+    empty = json.loads(a.read_text())
+    empty["per_drive"][0]["closed_loop_sigma"]["lat_m"] = [None] * 310
+    (tmp_path / "empty.json").write_text(json.dumps(empty))
+    with pytest.raises(SystemExit, match="empty.json: 2000_01_01/d0: no frame with a finite"):
+        cb.run([str(tmp_path / "empty.json")])
 
 
 def test_scale_covariance_per_dof_keeps_the_correlations():
