@@ -329,7 +329,7 @@ def run_checkpoint(run_dir: Path, which: str):
     from hiacc_jax import checkpoints
 
     got = checkpoints.load_run_checkpoint(run_dir, which)
-    return got.params, got.describe(which)
+    return got.params, got.describe()
 
 
 def print_run_dir(run_dir: Path, resume: bool) -> None:

@@ -164,18 +164,24 @@ def load_run_params(run_dir: str | os.PathLike, which: str = "best") -> tuple[An
 class RunCheckpoint:
     """What :func:`load_run_checkpoint` read: the parameters, the run's config dict, and which
     checkpoint they came from (``source`` ``"best"`` or ``"latest"``, ``step``) — after any
-    fall-back, so a title built from it names the checkpoint really evaluated."""
+    fall-back, so a title built from it names the checkpoint really evaluated — and the one
+    asked for (``asked``)."""
 
     params: Any
     record: dict
     source: str
     step: int
+    asked: str
 
-    def describe(self, which: str) -> str:
-        """What was read, for a title or a report, given the checkpoint asked for (``which``):
-        ``"best checkpoint, step 500"``, or ``"no best/: its latest checkpoint, step 480"`` when
-        ``"best"`` was asked for and the run had no intact best checkpoint."""
-        if which == "best" and self.source == "latest":
+    @property
+    def fell_back(self) -> bool:
+        """Whether ``"best"`` was asked for and the run had no intact best checkpoint."""
+        return self.asked == "best" and self.source == "latest"
+
+    def describe(self) -> str:
+        """What was read, for a title or a report: ``"best checkpoint, step 500"``, or ``"no
+        best/: its latest checkpoint, step 480"`` when it :attr:`fell_back`."""
+        if self.fell_back:
             return f"no best/: its latest checkpoint, step {self.step}"
         return f"{self.source} checkpoint, step {self.step}"
 
@@ -217,7 +223,7 @@ def load_run_checkpoint(run_dir: str | os.PathLike, which: str = "best") -> RunC
         mngr = {"best": best, "latest": latest}[name]
         got = _newest_intact(mngr, read(mngr), f"run {run} ({which!r})")
         if got is not None:
-            return RunCheckpoint(got[1]["state"]["params"], record, name, int(got[0]))
+            return RunCheckpoint(got[1]["state"]["params"], record, name, int(got[0]), which)
     raise FileNotFoundError(f"{run}: no checkpoint under checkpoints/ or best/")
 
 

@@ -130,7 +130,7 @@ class Localizer:
         from hiacc_jax import checkpoints  # lazily: orbax only when needed
 
         got = checkpoints.load_run_checkpoint(run_dir, which)
-        if which == "best" and got.source == "latest":
+        if got.fell_back:
             warnings.warn(
                 f"{run_dir}: no intact best checkpoint (best/); using its latest checkpoint, "
                 f"step {got.step}",
@@ -138,7 +138,7 @@ class Localizer:
                 stacklevel=2,
             )
         config = from_dict(ModelConfig, got.record["model"])
-        return cls(got.params, config, checkpoint=got.describe(which))
+        return cls(got.params, config, checkpoint=got.describe())
 
     def localize(
         self,
