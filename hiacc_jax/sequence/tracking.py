@@ -1301,21 +1301,18 @@ def filter_nees(x, P, truth, part: str = "pose") -> np.ndarray:
     (:data:`COVERAGE_PARTS`): of the 3-DoF error (``"pose"``), of the position error (E, N)
     under ``P``'s position block (its 2-D marginal), of the heading alone, or of the position
     error's component along (``"lon"``) or across (``"lat"``) the true heading under its
-    variance in that frame (:func:`covariance_in_tile_frame`). NaN where it is not defined."""
+    variance in that frame (:func:`filter_sigmas`). NaN where it is not defined."""
     from hiacc_jax.inference.uncertainty import mahalanobis_sq
 
     if part not in COVERAGE_PARTS:
         raise ValueError(f"part must be one of {sorted(COVERAGE_PARTS)}, got {part!r}")
     if part in _WORLD_PART_MASKS:
         return mahalanobis_sq(_filter_errors(x, truth), P, _WORLD_PART_MASKS[part])
-    i = ("lon", "lat").index(part)
-    truth = np.asarray(truth, np.float64)
-    e = kf.errors_in_camera_frame(x, truth).as_array()[:, i]
-    var = np.array([covariance_in_tile_frame(Pk, t[2])[i, i] if np.all(np.isfinite(Pk))
-                    else math.nan for Pk, t in zip(np.asarray(P, np.float64), truth,
-                                                   strict=True)])  # fmt: skip
+    field = f"{part}_m"
+    e = getattr(kf.errors_in_camera_frame(x, truth), field)
+    sd = filter_sigmas(P, truth)[field]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(var > 0, e * e / var, math.nan)
+        return np.where(sd > 0, (e / sd) ** 2, math.nan)
 
 
 def _filter_errors(x, truth) -> np.ndarray:
