@@ -82,8 +82,10 @@ def run(argv=None) -> dict:
     rows = []
     for d in drives:
         nees = np.sum(d["z2"], axis=1)
-        ok = np.isfinite(nees)
-        cover_sigma = float(np.mean(nees[ok] <= CHI2_95[3])) if ok.any() else math.nan
+        ok = np.isfinite(nees)  # the frames with all three errors and σ finite
+        if not ok.any():
+            raise SystemExit(f"{d['name']}: no frame with a finite error and σ after the warm-up")
+        cover_sigma = float(np.mean(nees[ok] <= CHI2_95[3]))
         lo, hi = tr.coverage_band_scales(nees, band)
         rows.append({"drive": d["name"], "coverage_95": d["coverage_95"],
                      "coverage_95_sigmas": cover_sigma, "q_band": [lo, hi]})  # fmt: skip
@@ -96,9 +98,6 @@ def run(argv=None) -> dict:
         n = sum(r["q_band"][0] <= q < r["q_band"][1] for r in rows)
         if n > one_n:
             one_q, one_n = q, n
-    for d in drives:
-        if not np.any(np.all(np.isfinite(d["z2"]), axis=1)):
-            raise SystemExit(f"{d['name']}: no frame with a finite error and σ after the warm-up")
     q3, n3, cover3 = tr.best_per_dof_scales([d["z2"] for d in drives], band)
     print(f"one factor for all {len(rows)} drives: q = {one_q:.3g} puts {one_n} in the band "
           f"(every drive: {'possible' if one_n == len(rows) else 'impossible'})")
