@@ -1328,8 +1328,9 @@ def coverage_95(x, P, truth, warmup: int = 0, position_only: bool = False) -> fl
     position ellipse (the 2-D marginal, χ²₂ 95 % = 5.991)."""
     from hiacc_jax.inference.uncertainty import CHI2_95
 
-    d2 = filter_nees(x, P, truth, "position" if position_only else "pose")[warmup:]
-    return float(np.mean(d2 <= CHI2_95[2 if position_only else 3]))
+    part = "position" if position_only else "pose"
+    d2 = filter_nees(x, P, truth, part)[warmup:]
+    return float(np.mean(d2 <= CHI2_95[COVERAGE_PARTS[part]]))
 
 
 def coverage_scale(tracked, warmup: int = 0, part: str = "pose") -> float:
