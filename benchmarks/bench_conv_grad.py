@@ -8,6 +8,14 @@ gradient's largest relative difference from XLA's. The totals show what the weig
 the training step and what "blocked" saves.
 
     python benchmarks/bench_conv_grad.py [--scale full|cpu|small] [--rows 8] [--runs 5]
+                                         [--dtype float32|bfloat16]
+
+``--dtype bfloat16`` feeds every kernel bfloat16 activations, kernels and output gradients (what
+``model.compute_dtype=bfloat16`` runs; the blocked gradient accumulates in float32, XLA's
+returns bfloat16, so the relative difference is bfloat16's rounding, ~1e-2). The run also times a
+square matrix product in that dtype (float32 accumulation) as the backend's product rate, so
+that two runs, one per dtype, show whether bfloat16 pays on this backend and where: in the
+products, the convolutions, or neither.
 
 ``full``: the default VGG16 U-Nets, satellite 512², ground 256×1024, batch 1; ``cpu``: the
 ``cpu`` experiment's compact U-Nets, 256² / 128×512, batch 4; ``small``: tiny (tests).
@@ -38,12 +46,20 @@ SCALES = {
 }
 
 
-def layer_times(layout, n, h, w, ci, co, rows, runs) -> dict:
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+#: Side of the square matrix product timed as the backend's product rate.
+MATMUL_SIDE = {"full": 2048, "cpu": 2048, "small": 256}
+
+
+def layer_times(layout, n, h, w, ci, co, rows, runs, dtype="float32") -> dict:
     k = jax.random.split(jax.random.key(h * w + ci * co), 3)
     xs = (n, ci, h, w) if layout == "NCHW" else (n, h, w, ci)
     gs = (n, co, h, w) if layout == "NCHW" else (n, h, w, co)
-    x, g = jax.random.normal(k[0], xs), jax.random.normal(k[2], gs)
-    kernel = 0.05 * jax.random.normal(k[1], (3, 3, ci, co))
+    dt = DTYPES[dtype]
+    x, g = jax.random.normal(k[0], xs, dt), jax.random.normal(k[2], gs, dt)
+    kernel = (0.05 * jax.random.normal(k[1], (3, 3, ci, co))).astype(dt)
+
     def conv(a, b):  # XLA's convolution and XLA's own transposes
         return conv3x3(a, b, layout, weight_grad="xla")
 
@@ -52,6 +68,7 @@ def layer_times(layout, n, h, w, ci, co, rows, runs) -> dict:
     dw = jax.jit(lambda a, b, c: jax.vjp(lambda t: conv(a, t), b)[1](c)[0])
     blk = jax.jit(lambda a, c: blocked_weight_grad(a, c, layout, rows=rows))
     ref, got = dw(x, kernel, g), blk(x, g)
+    ref, got = ref.astype(jnp.float32), got.astype(jnp.float32)
     rel = float(jnp.max(jnp.abs(ref - got)) / (jnp.max(jnp.abs(ref)) + 1e-30))
     return {
         "fwd_ms": 1e3 * median_seconds(fwd, x, kernel, runs=runs),
@@ -62,13 +79,27 @@ def layer_times(layout, n, h, w, ci, co, rows, runs) -> dict:
     }
 
 
-def run(scale: str, rows: int, runs: int) -> dict:
+def matmul_gflops(side: int, dtype: str, runs: int) -> float:
+    """GFLOP/s of a (side x side) @ (side x side) product in ``dtype``, float32 accumulation."""
+    k = jax.random.split(jax.random.key(side), 2)
+    a, b = (jax.random.normal(ki, (side, side), DTYPES[dtype]) for ki in k)
+    mm = jax.jit(lambda p, q: jnp.dot(p, q, preferred_element_type=jnp.float32))
+    return 2 * side**3 / median_seconds(mm, a, b, runs=runs) / 1e9
+
+
+def run(scale: str, rows: int, runs: int, dtype: str = "float32") -> dict:
+    if dtype not in DTYPES:
+        raise SystemExit(f"--dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     cfg, n, sizes = SCALES[scale]
     layout = resolve_layout(cfg.layout)
-    rows_out, totals = [], {}
+    side = MATMUL_SIDE[scale]
+    mm_rate = matmul_gflops(side, dtype, runs)
+    print(f"{dtype}, layout {layout}: a {side}x{side} matrix product runs at {mm_rate:.0f} GFLOP/s")
+    rows_out, totals, gflop = [], {}, 0.0
     for branch, hw in zip(("sat", "grd"), sizes, strict=True):
         for name, h, w, ci, co in conv_shapes(cfg, hw):
-            t = layer_times(layout, n, h, w, ci, co, rows, runs)
+            t = layer_times(layout, n, h, w, ci, co, rows, runs, dtype)
+            gflop += 2 * 9 * n * h * w * ci * co / 1e9
             row = {"branch": branch, "layer": name, "shape": [n, h, w, ci, co], **t}
             rows_out.append(row)
             for key in ("fwd_ms", "dx_ms", "dw_xla_ms", "dw_blocked_ms"):
@@ -84,11 +115,21 @@ def run(scale: str, rows: int, runs: int) -> dict:
         + "  ".join(f"{k[:-3]} {v:.0f} ms" for k, v in totals.items())
         + f"  -> weight gradient {totals['dw_xla_ms'] / totals['dw_blocked_ms']:.2f}x faster"
     )
+    rates = {k[:-3]: gflop / (v / 1e3) for k, v in totals.items()}
+    print(
+        f"GFLOP/s ({gflop:.1f} GFLOP per pass): "
+        + "  ".join(f"{k} {v:.0f}" for k, v in rates.items())
+        + f"  (matrix product {mm_rate:.0f})"
+    )
     return {
         "device": f"{jax.devices()[0].device_kind} ({jax.default_backend()})",
         "scale": scale,
         "layout": layout,
+        "dtype": dtype,
         "rows": rows,
+        "matmul": {"side": side, "gflops": round(mm_rate, 1)},
+        "gflop_per_pass": round(gflop, 3),
+        "gflops": {k: round(v, 1) for k, v in rates.items()},
         "loadavg": list(os.getloadavg()),
         "totals_ms": {k: round(v, 1) for k, v in totals.items()},
         "layers": rows_out,
@@ -100,9 +141,10 @@ def main(argv=None) -> None:
     p.add_argument("--scale", choices=sorted(SCALES), default="full")
     p.add_argument("--rows", type=int, default=8, help="output rows per block")
     p.add_argument("--runs", type=int, default=5, help="timed runs per kernel (median)")
+    p.add_argument("--dtype", choices=sorted(DTYPES), default="float32")
     p.add_argument("--json", type=Path, help="write the results here too")
     args = p.parse_args(argv)
-    summary = run(args.scale, args.rows, args.runs)
+    summary = run(args.scale, args.rows, args.runs, args.dtype)
     if args.json:
         args.json.write_text(json.dumps(summary, indent=2) + "\n")
 

@@ -48,12 +48,19 @@ def test_hlo_op_names_inherit_through_fusions_and_consumers():
     assert names["iota.3"] == "jit(step)/features/conv0/mul"  # from its consumer
 
 
-@pytest.mark.parametrize("script", ["profile_train.py", "bench_conv_grad.py"])
-def test_scripts_run_at_the_small_scale(tmp_path, script):
+@pytest.mark.parametrize(
+    "script, dtype",
+    [
+        ("profile_train.py", None),
+        ("bench_conv_grad.py", "float32"),
+        ("bench_conv_grad.py", "bfloat16"),
+    ],
+)
+def test_scripts_run_at_the_small_scale(tmp_path, script, dtype):
     out = tmp_path / "out.json"
     args = ["--scale", "small", "--json", str(out)]
     args += ["--steps", "1", "--untraced-steps", "1"] if script == "profile_train.py" else []
-    args += ["--runs", "1"] if script == "bench_conv_grad.py" else []
+    args += ["--runs", "1", "--dtype", dtype] if script == "bench_conv_grad.py" else []
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / script), *args],
         capture_output=True,
@@ -70,7 +77,13 @@ def test_scripts_run_at_the_small_scale(tmp_path, script):
         assert parts.get("unattributed", 0) < 0.2 * res["op_ms_per_step"]
     else:
         assert len(res["layers"]) == 2 * 14  # 7 encoder, 4 decoder convolutions, 3 heads
-        assert max(layer["dw_rel_diff"] for layer in res["layers"]) < 1e-4
+        assert res["dtype"] == dtype
+        # float32: the same sum in another order; bfloat16: XLA's gradient is rounded to bfloat16
+        tol = 1e-4 if dtype == "float32" else 3e-2
+        assert max(layer["dw_rel_diff"] for layer in res["layers"]) < tol
+        assert res["matmul"]["gflops"] > 0
+        assert set(res["gflops"]) == {"fwd", "dx", "dw_xla", "dw_blocked"}
+        assert all(v > 0 for v in res["gflops"].values())
 
 
 _CPUINFO = """processor\t: {i}
