@@ -175,3 +175,27 @@ def test_ab_train_step_times_both_checkouts_in_turn(tmp_path):
         assert row[side]["median_s"] > 0
     assert row["baseline"]["loss"] == row["this"]["loss"]
     assert res["speedup_median"] == row["speedup"] > 0
+
+
+def test_config_variants_step_in_turn_in_one_process(tmp_path):
+    """`ab_config_step.py`: each variant's own config (an override that keeps the numbers gives
+    the same first loss, one that changes them does not), a timing per round and variant, and a
+    refusal naming a bad override."""
+    import ab_config_step
+
+    res = ab_config_step.run(
+        "small", ["", "train.remat=true", "model.lm.n_iters=2"], rounds=2, steps=1
+    )
+    base, remat, more_lm = res["variants"]
+    assert base["first_loss"] == remat["first_loss"]  # remat: same numbers, less memory
+    assert more_lm["first_loss"] != base["first_loss"]  # a second LM round: other iterates
+    for row in res["variants"]:
+        assert len(row["times_s"]) == 2 and all(len(r) == 1 for r in row["times_s"])
+        assert row["min_s"] > 0 and len(row["x_faster_than_first_per_round"]) == 2
+    assert base["x_faster_than_first_per_round"] == [1.0, 1.0]
+    _, remat_train = ab_config_step.variant_configs("small", "train.remat=true")
+    assert remat_train.remat
+    with pytest.raises(SystemExit, match="model.unet.nope"):
+        ab_config_step.run("small", ["model.unet.nope=1"], rounds=1, steps=1)
+    with pytest.raises(SystemExit, match="batch size"):
+        ab_config_step.run("small", ["", "train.batch_size=3"], rounds=1, steps=1)
