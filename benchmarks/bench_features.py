@@ -9,6 +9,14 @@ XLA matrix product measured in the same run, `--matmul-sides`), the
 throughput at the `--batches` sizes, the compiled memory footprint and the process's peak RSS.
 Optionally (`--torch-baseline`) the same network in PyTorch on the same machine.
 
+`--gradients` also times, per row, the backward passes training runs, from one scalar of both
+branches' features (the sum of their sines): its gradient with respect to the images only (the
+forward, then every layer's input gradient and the activations' derivatives, no weight
+gradients) and with respect to the parameters (the training case: the weight gradients on top).
+The differences give the split that `profile_train.py` cannot: on XLA:CPU a convolution's work
+runs in the intra-op thread pool without a named trace event, so the profile under-counts
+convolutions. Printed as forward / input-gradient path / weight gradients, in seconds.
+
 Runs unchanged on a GPU (the device is reported). Examples::
 
     python benchmarks/bench_features.py                       # both variants x both layouts
@@ -116,7 +124,13 @@ def _cost(compiled) -> dict:
 
 
 def bench_config(
-    cfg: UNetConfig, sat_hw, grd_hw, runs: int, batches: list[int], peaks: dict[str, float]
+    cfg: UNetConfig,
+    sat_hw,
+    grd_hw,
+    runs: int,
+    batches: list[int],
+    peaks: dict[str, float],
+    gradients: bool = False,
 ) -> dict:
     """One (variant, layout) row; ``peaks``: name -> GFLOP/s, the first the primary peak."""
     model = FeatureExtractor(cfg)
@@ -159,6 +173,8 @@ def bench_config(
     res["achieved_gflops"] = flops / med / 1e9
     res["fraction_of"] = {name: res["achieved_gflops"] / value for name, value in peaks.items()}
     res["fraction_of_peak"] = next(iter(res["fraction_of"].values()))
+    if gradients:
+        res["gradients"] = gradient_split(both, variables, sat, grd, runs, med)
     res["sat_branch"] = _summary(_time(jax.jit(sat_only), variables, sat, runs=runs))
     res["grd_branch"] = _summary(_time(jax.jit(grd_only), variables, grd, runs=runs))
     res["throughput"] = {}
@@ -267,6 +283,29 @@ def peaks_to_compare(given: float | None, matmul_sides: str, info: dict):
     return peaks, "; ".join(words)
 
 
+def gradient_split(both, variables, sat, grd, runs: int, forward_s: float) -> dict:
+    """Median times of the features' scalar's gradient w.r.t. the images and w.r.t. the
+    parameters, and the split they give: forward, input-gradient path, weight gradients."""
+
+    def scalar(v, s, g):
+        sat_p, grd_p = both(v, s, g)
+        return sum(jnp.sum(jnp.sin(f)) for f in (*sat_p.feats, *grd_p.feats))
+
+    d_images = jax.jit(jax.grad(scalar, argnums=(1, 2)))
+    d_params = jax.jit(jax.grad(scalar))
+    t_img = _summary(_time(d_images, variables, sat, grd, runs=runs))
+    t_par = _summary(_time(d_params, variables, sat, grd, runs=runs))
+    return {
+        "grad_images": t_img,
+        "grad_params": t_par,
+        "split_s": {
+            "forward": forward_s,
+            "input_gradient_path": t_img["median_s"] - forward_s,
+            "weight_gradients": t_par["median_s"] - t_img["median_s"],
+        },
+    }
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sat", type=_hw, default=(512, 512), help="satellite HxW (default 512)")
@@ -288,6 +327,11 @@ def main(argv=None) -> dict:
         help="square float32 XLA matrix products timed as the attainable peak ('' for none)",
     )
     ap.add_argument("--torch-baseline", action="store_true")
+    ap.add_argument(
+        "--gradients",
+        action="store_true",
+        help="also time the gradients w.r.t. the images and w.r.t. the parameters",
+    )
     ap.add_argument("--json", type=Path, help="write all results here")
     args = ap.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",") if b.strip()]
@@ -311,7 +355,9 @@ def main(argv=None) -> dict:
         for layout in args.layouts.split(","):
             kw = {"variant": variant.strip(), "layout": layout.strip()}
             cfg = UNetConfig.compact(args.compact, **kw) if args.compact else UNetConfig(**kw)
-            row = bench_config(cfg, args.sat, args.grd, args.runs, batches, peaks)
+            row = bench_config(
+                cfg, args.sat, args.grd, args.runs, batches, peaks, gradients=args.gradients
+            )
             results["rows"].append(row)
             b = row["both_branches"]
             thr = ", ".join(
@@ -330,6 +376,17 @@ def main(argv=None) -> dict:
                 f"XLA temp {temp:.0f} MiB; compile {row['compile_s']:.1f} s",
                 flush=True,
             )
+            if args.gradients:
+                g = row["gradients"]
+                split = g["split_s"]
+                print(
+                    f"{variant:9s} {layout}: gradient w.r.t. the images "
+                    f"{g['grad_images']['median_s']:.3f} s, w.r.t. the parameters "
+                    f"{g['grad_params']['median_s']:.3f} s -> forward {split['forward']:.3f} s, "
+                    f"input-gradient path {split['input_gradient_path']:.3f} s, "
+                    f"weight gradients {split['weight_gradients']:.3f} s",
+                    flush=True,
+                )
     if args.torch_baseline:
         results["torch_baseline"] = torch_baseline(args.sat, args.grd, args.runs)
         t = results["torch_baseline"]

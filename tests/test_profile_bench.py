@@ -146,6 +146,27 @@ def test_bench_features_reports_fractions_of_the_peaks_it_prints(tmp_path, capsy
         bench_features.main([*args, "--peak-gflops", "0"])
 
 
+def test_bench_features_splits_the_backward_passes(capsys):
+    """`--gradients`: the images' and the parameters' gradients timed, and the split into the
+    forward, the input-gradient path and the weight gradients adds back up to them."""
+    import bench_features
+
+    args = ["--sat", "32", "--grd", "16x64", "--compact", "8", "--runs", "2", "--batches", ""]
+    args += ["--variants", "default", "--layouts", "NHWC", "--matmul-sides", "", "--gradients"]
+    (row,) = bench_features.main(args)["rows"]
+    g = row["gradients"]
+    split = g["split_s"]
+    assert split["forward"] == row["both_branches"]["median_s"]
+    assert split["forward"] + split["input_gradient_path"] == pytest.approx(
+        g["grad_images"]["median_s"]
+    )
+    assert sum(split.values()) == pytest.approx(g["grad_params"]["median_s"])
+    assert g["grad_images"]["median_s"] > 0 and g["grad_params"]["median_s"] > 0
+    assert "weight gradients" in capsys.readouterr().out
+    (plain,) = bench_features.main(args[:-1])["rows"]
+    assert "gradients" not in plain
+
+
 def test_ab_train_step_refuses_a_baseline_without_the_package(tmp_path):
     import ab_train_step
 
