@@ -13,9 +13,10 @@ the training step and what "blocked" saves.
 ``--dtype bfloat16`` feeds every kernel bfloat16 activations, kernels and output gradients (what
 ``model.compute_dtype=bfloat16`` runs; the blocked gradient accumulates in float32, XLA's
 returns bfloat16, so the relative difference is bfloat16's rounding, ~1e-2). The run also times a
-square matrix product in that dtype (float32 accumulation) as the backend's product rate, so
-that two runs, one per dtype, show whether bfloat16 pays on this backend and where: in the
-products, the convolutions, or neither.
+square matrix product in that dtype (float32 accumulation, the best of ``--runs``;
+``common.measured_matmul_gflops``) as the backend's product rate, so that two runs, one per
+dtype, show whether bfloat16 pays on this backend and where: in the products, the convolutions,
+or neither.
 
 ``full``: the default VGG16 U-Nets, satellite 512², ground 256×1024, batch 1; ``cpu``: the
 ``cpu`` experiment's compact U-Nets, 256² / 128×512, batch 4; ``small``: tiny (tests).
@@ -33,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from common import median_seconds  # noqa: E402
+from common import measured_matmul_gflops, median_seconds  # noqa: E402
 
 from hiacc_jax.config import UNetConfig  # noqa: E402
 from hiacc_jax.models.conv import blocked_weight_grad, conv3x3  # noqa: E402
@@ -79,21 +80,13 @@ def layer_times(layout, n, h, w, ci, co, rows, runs, dtype="float32") -> dict:
     }
 
 
-def matmul_gflops(side: int, dtype: str, runs: int) -> float:
-    """GFLOP/s of a (side x side) @ (side x side) product in ``dtype``, float32 accumulation."""
-    k = jax.random.split(jax.random.key(side), 2)
-    a, b = (jax.random.normal(ki, (side, side), DTYPES[dtype]) for ki in k)
-    mm = jax.jit(lambda p, q: jnp.dot(p, q, preferred_element_type=jnp.float32))
-    return 2 * side**3 / median_seconds(mm, a, b, runs=runs) / 1e9
-
-
 def run(scale: str, rows: int, runs: int, dtype: str = "float32") -> dict:
     if dtype not in DTYPES:
         raise SystemExit(f"--dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
     cfg, n, sizes = SCALES[scale]
     layout = resolve_layout(cfg.layout)
     side = MATMUL_SIDE[scale]
-    mm_rate = matmul_gflops(side, dtype, runs)
+    mm_rate = measured_matmul_gflops((side,), runs, dtype)["gflops"]
     print(f"{dtype}, layout {layout}: a {side}x{side} matrix product runs at {mm_rate:.0f} GFLOP/s")
     rows_out, totals, gflop = [], {}, 0.0
     for branch, hw in zip(("sat", "grd"), sizes, strict=True):

@@ -196,15 +196,17 @@ def cpu_nominal_peak(cpuinfo: str | None = None, cpus: int | None = None) -> dic
     }
 
 
-def measured_matmul_gflops(sides=(2048, 4096), runs: int = 3) -> dict:
-    """The best float32 rate of a square XLA matrix product on the default device (GFLOP/s),
-    the attainable peak a dense convolution can be compared with; per side and the best."""
+def measured_matmul_gflops(sides=(2048, 4096), runs: int = 3, dtype: str = "float32") -> dict:
+    """The best rate of a square XLA matrix product in ``dtype`` (float32 accumulation) on the
+    default device (GFLOP/s), the attainable peak a dense convolution can be compared with; per
+    side and the best."""
     import jax
     import jax.numpy as jnp
 
     per_side = {}
     for n in sides:
-        a = jax.random.normal(jax.random.key(n), (n, n), jnp.float32)
-        best = min(wall_seconds(jax.jit(lambda m: m @ m), a, runs=runs))
+        a = jax.random.normal(jax.random.key(n), (n, n), jnp.dtype(dtype))
+        mm = jax.jit(lambda m: jnp.dot(m, m, preferred_element_type=jnp.float32))
+        best = min(wall_seconds(mm, a, runs=runs))
         per_side[str(n)] = round(2 * n**3 / best / 1e9, 1)
     return {"gflops": max(per_side.values()), "per_side": per_side}
