@@ -72,6 +72,7 @@ def run(scale: str, variants: list[str], rounds: int, steps: int) -> dict:
             raise SystemExit(f"variant {v!r}: the first step's loss is {losses[v]}")
         print(f"{v or '(base)'}: first step's loss {losses[v]:.6f}", flush=True)
     times = {v: [[] for _ in range(rounds)] for v in variants}
+    ratios = {v: [] for v in variants}  # per round: the first variant's median over this one's
     for r in range(rounds):
         for v in variants:
             for _ in range(steps):
@@ -79,23 +80,19 @@ def run(scale: str, variants: list[str], rounds: int, steps: int) -> dict:
                 states[v], metrics = compiled[v](states[v], data)
                 jax.block_until_ready(metrics)
                 times[v][r].append(time.perf_counter() - t0)
-        first = statistics.median(times[variants[0]][r])
+        medians = {v: statistics.median(times[v][r]) for v in variants}
+        for v in variants:
+            ratios[v].append(medians[variants[0]] / medians[v])
         print(
             f"round {r + 1}: "
             + ", ".join(
-                f"{v or '(base)'} {statistics.median(times[v][r]):.3f} s "
-                f"({first / statistics.median(times[v][r]):.2f}x)"
-                for v in variants
+                f"{v or '(base)'} {medians[v]:.3f} s ({ratios[v][-1]:.2f}x)" for v in variants
             ),
             flush=True,
         )
     rows = []
     for v in variants:
         flat = [t for rnd in times[v] for t in rnd]
-        ratios = [
-            statistics.median(times[variants[0]][r]) / statistics.median(times[v][r])
-            for r in range(rounds)
-        ]
         rows.append(
             {
                 "variant": v,
@@ -103,13 +100,13 @@ def run(scale: str, variants: list[str], rounds: int, steps: int) -> dict:
                 "min_s": min(flat),
                 "median_s": statistics.median(flat),
                 "times_s": times[v],
-                "x_faster_than_first_per_round": ratios,
+                "x_faster_than_first_per_round": ratios[v],
             }
         )
         print(
             f"{v or '(base)'}: fastest {min(flat):.3f} s, median {statistics.median(flat):.3f} s, "
-            f"{statistics.median(ratios):.2f}x the first variant's speed (median of {rounds} "
-            f"rounds; {min(ratios):.2f}-{max(ratios):.2f})"
+            f"{statistics.median(ratios[v]):.2f}x the first variant's speed (median of {rounds} "
+            f"rounds; {min(ratios[v]):.2f}-{max(ratios[v]):.2f})"
         )
     return {
         "device": f"{jax.devices()[0].device_kind} ({jax.default_backend()})",
