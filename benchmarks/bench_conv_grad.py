@@ -38,7 +38,7 @@ from common import measured_matmul_gflops, median_seconds  # noqa: E402
 
 from hiacc_jax.config import UNetConfig  # noqa: E402
 from hiacc_jax.models.conv import blocked_weight_grad, conv3x3  # noqa: E402
-from hiacc_jax.models.unet import conv_shapes, resolve_layout  # noqa: E402
+from hiacc_jax.models.unet import conv_shapes, count_conv_flops, resolve_layout  # noqa: E402
 
 SCALES = {
     "full": (UNetConfig(), 1, ((512, 512), (256, 1024))),
@@ -88,11 +88,11 @@ def run(scale: str, rows: int, runs: int, dtype: str = "float32") -> dict:
     side = MATMUL_SIDE[scale]
     mm_rate = measured_matmul_gflops((side,), runs, dtype)["gflops"]
     print(f"{dtype}, layout {layout}: a {side}x{side} matrix product runs at {mm_rate:.0f} GFLOP/s")
-    rows_out, totals, gflop = [], {}, 0.0
+    gflop = n * sum(count_conv_flops(cfg, hw) for hw in sizes) / 1e9
+    rows_out, totals = [], {}
     for branch, hw in zip(("sat", "grd"), sizes, strict=True):
         for name, h, w, ci, co in conv_shapes(cfg, hw):
             t = layer_times(layout, n, h, w, ci, co, rows, runs, dtype)
-            gflop += 2 * 9 * n * h * w * ci * co / 1e9
             row = {"branch": branch, "layer": name, "shape": [n, h, w, ci, co], **t}
             rows_out.append(row)
             for key in ("fwd_ms", "dx_ms", "dw_xla_ms", "dw_blocked_ms"):
