@@ -55,15 +55,18 @@ def run(scale: str, variants: list[str], rounds: int, steps: int) -> dict:
     if rounds < 1 or steps < 1:
         raise SystemExit(f"--rounds and --steps must be >= 1, got {rounds}, {steps}")
     _, _, batch, sat_side, grd_hw = scale_setup(scale)
+    configs = {}  # every variant is checked before any is compiled (compiling takes minutes)
+    for v in variants:
+        try:
+            configs[v] = variant_configs(scale, v)
+        except ValueError as e:
+            raise SystemExit(f"variant {v!r}: {e}") from e
+        if configs[v][1].batch_size != batch:
+            raise SystemExit(f"variant {v!r} changes the batch size; compare at one batch size")
     data = train_batch(batch, sat_side, grd_hw)
     compiled, states, losses = {}, {}, {}
     for v in variants:
-        try:
-            mcfg, tcfg = variant_configs(scale, v)
-        except ValueError as e:
-            raise SystemExit(f"variant {v!r}: {e}") from e
-        if tcfg.batch_size != batch:
-            raise SystemExit(f"variant {v!r} changes the batch size; compare at one batch size")
+        mcfg, tcfg = configs[v]
         state = init_train_state(mcfg, tcfg)
         compiled[v] = make_train_step(mcfg, tcfg).lower(state, data).compile()
         states[v], metrics = compiled[v](state, data)

@@ -198,10 +198,10 @@ def test_ab_train_step_times_both_checkouts_in_turn(tmp_path):
     assert res["speedup_median"] == row["speedup"] > 0
 
 
-def test_config_variants_step_in_turn_in_one_process(tmp_path):
+def test_config_variants_step_in_turn_in_one_process(monkeypatch):
     """`ab_config_step.py`: each variant's own config (an override that keeps the numbers gives
     the same first loss, one that changes them does not), a timing per round and variant, and a
-    refusal naming a bad override."""
+    refusal naming a bad override, before any variant is compiled."""
     import ab_config_step
 
     res = ab_config_step.run(
@@ -216,7 +216,12 @@ def test_config_variants_step_in_turn_in_one_process(tmp_path):
     assert base["x_faster_than_first_per_round"] == [1.0, 1.0]
     _, remat_train = ab_config_step.variant_configs("small", "train.remat=true")
     assert remat_train.remat
+
+    def no_compiling(*args, **kwargs):
+        raise AssertionError("a variant was compiled before every variant was checked")
+
+    monkeypatch.setattr(ab_config_step, "make_train_step", no_compiling)
     with pytest.raises(SystemExit, match="model.unet.nope"):
-        ab_config_step.run("small", ["model.unet.nope=1"], rounds=1, steps=1)
+        ab_config_step.run("small", ["", "model.unet.nope=1"], rounds=1, steps=1)
     with pytest.raises(SystemExit, match="batch size"):
         ab_config_step.run("small", ["", "train.batch_size=3"], rounds=1, steps=1)
