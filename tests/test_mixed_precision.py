@@ -18,8 +18,8 @@ F32 = ModelConfig.compact(16, lm=LMConfig(n_iters=1))
 BF16 = F32.replace(compute_dtype="bfloat16")
 #: bfloat16 keeps 8 significant bits (relative 2^-8 = 0.4 %). Random weights on random images
 #: make a poorly conditioned LM, whose later steps amplify the difference; measured on this
-#: batch (max |bf16 - f32| in normalised pose units): 0.0056 after the first step, 0.0094 after
-#: the second, 0.057 after the third; loss 36.77 vs 35.60 (3.3 %).
+#: batch, compiled (max |bf16 - f32| in normalised pose units): 0.0056 after the first step,
+#: 0.010 after the second, 0.058 after the third; loss 36.76 vs 35.60 (3.3 %).
 FEAT_ATOL = 0.02  # on L2-normalised feature maps (entries ~ 1/sqrt(N))
 FIRST_POSE_ATOL = 0.01  # the first LM step from the zero pose
 POSE_ATOL = 0.1  # every step
@@ -52,11 +52,10 @@ def test_bf16_features_poses_and_loss_agree_with_float32():
     b = _batch()
     out = {}
     for name, cfg in (("f32", F32), ("bf16", BF16)):
-        model = CrossViewLocalizer(cfg)
-        res = model.apply({"params": params}, b["sat"], b["grd"], b["K"])
-        feats = FeatureExtractor(cfg.unet, dtype=cfg.compute_dtype).apply(
-            {"params": params["features"]}, b["sat"], b["grd"]
-        )
+        # compiled, as training and inference run it (and ~2.5x faster than op by op here)
+        res = jax.jit(CrossViewLocalizer(cfg).apply)({"params": params}, b["sat"], b["grd"], b["K"])
+        extract = jax.jit(FeatureExtractor(cfg.unet, dtype=cfg.compute_dtype).apply)
+        feats = extract({"params": params["features"]}, b["sat"], b["grd"])
         loss = tr.pose_loss(res.poses, b["pose"], cfg.lm, form="reference")
         out[name] = (res, feats, loss)
     (r32, f32, l32), (r16, f16, l16) = out["f32"], out["bf16"]
