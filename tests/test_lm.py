@@ -65,7 +65,7 @@ def test_vmap_over_a_batch_equals_a_loop():
     cfg = LMConfig(n_iters=2)
     samples = [random_features(rng) for _ in range(3)]
     inits = rng.uniform(-0.3, 0.3, (3, 3)).astype(np.float32)
-    batched = lm.optimize_pose_batched(
+    batched = jax.jit(lm.optimize_pose_batched, static_argnames=("grd_image_hw", "cfg"))(
         [jnp.stack([s[0][i] for s in samples]) for i in range(3)],
         [jnp.stack([s[1][i] for s in samples]) for i in range(3)],
         jnp.stack([K_SMALL] * 3),
