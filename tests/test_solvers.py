@@ -117,8 +117,12 @@ def test_sgd_step_is_minus_lr_times_cost_gradient(scene):
     inp, plain = _level_inputs(scene, 1, cfg)
     xi = jnp.asarray([0.05, -0.03, 0.1])
     carry = opt._Carry(xi, jnp.zeros(3), jnp.zeros(3), jnp.asarray(0))
-    new, info = opt.first_order_step(carry, inp, plain, "sgd", opt.FirstOrderConfig(), None)
+    step = jax.jit(
+        lambda c, i: opt.first_order_step(c, i, plain, "sgd", opt.FirstOrderConfig(), None)
+    )
+    new, info = step(carry, inp)  # compiled, not op by op (4.5 s -> 1.6 s here)
 
+    @jax.jit
     def cost(x):
         return lm.normal_equations(x, inp, plain)[2]
 
@@ -130,7 +134,7 @@ def test_sgd_step_is_minus_lr_times_cost_gradient(scene):
     np.testing.assert_allclose(np.asarray(new.pose - xi), -0.01 * fd, rtol=0.03, atol=1e-7)
     np.testing.assert_allclose(info.delta, new.pose - xi, atol=1e-8)
     # the residual the Net sees is the same one: Σ r² = the LM cost without re-normalisation
-    r = opt.projected_residual(xi, inp, plain)
+    r = jax.jit(lambda x: opt.projected_residual(x, inp, plain))(xi)
     np.testing.assert_allclose(float(jnp.sum(r * r)), float(cost(xi)), rtol=1e-4)
 
 
