@@ -25,7 +25,8 @@ def _lm_costs(dc, inp, cfg, cells):
     scale = PoseScale.of(cfg)
     poses = Pose(*(x[tuple(cells.T)] for x in dc.grid))
     xi = jnp.asarray(poses.to_normalized(scale))
-    return jax.vmap(lambda x: lm.normal_equations(x, inp, cfg)[2])(xi)
+    costs = jax.jit(lambda x, i: jax.vmap(lambda p: lm.normal_equations(p, i, cfg)[2])(x))
+    return costs(xi, inp)  # compiled, not op by op
 
 
 @pytest.fixture(scope="module")
