@@ -96,18 +96,17 @@ def run(scale: str, variants: list[str], rounds: int, steps: int) -> dict:
     rows = []
     for v in variants:
         flat = [t for rnd in times[v] for t in rnd]
-        rows.append(
-            {
-                "variant": v,
-                "first_loss": losses[v],
-                "min_s": min(flat),
-                "median_s": statistics.median(flat),
-                "times_s": times[v],
-                "x_faster_than_first_per_round": ratios[v],
-            }
-        )
+        row = {
+            "variant": v,
+            "first_loss": losses[v],
+            "min_s": min(flat),
+            "median_s": statistics.median(flat),
+            "times_s": times[v],
+            "x_faster_than_first_per_round": ratios[v],
+        }
+        rows.append(row)
         print(
-            f"{v or '(base)'}: fastest {min(flat):.3f} s, median {statistics.median(flat):.3f} s, "
+            f"{v or '(base)'}: fastest {row['min_s']:.3f} s, median {row['median_s']:.3f} s, "
             f"{statistics.median(ratios[v]):.2f}x the first variant's speed (median of {rounds} "
             f"rounds; {min(ratios[v]):.2f}-{max(ratios[v]):.2f})"
         )
