@@ -424,6 +424,50 @@ def test_existing_dataset_is_not_mixed(dataset, tmp_path):
     assert len((out / "train_files.txt").read_text().splitlines()) == 1
 
 
+def test_cli_split_fractions_as_ratios(tmp_path, capsys):
+    """--split-fractions takes ratios (the README's long worlds: 1/13 6/13 6/13) and writes those
+    parts of --frames to the three lists; parts that do not sum to 1, a negative part or a word
+    are refused naming the value, and nothing is written."""
+    out = tmp_path / "w"
+    args = "--seed 11 --frames-per-drive 3 --town-side 80 --ground-scale 0.25 --frames 7".split()
+    split = ["--split-fractions", "1/7", "3/7", "3/7"]
+    assert syn.main([str(out), *args, *split, "--quiet"]) == 0
+    counts = [
+        len((out / f"{split}_files.txt").read_text().splitlines())
+        for split in ("train", "test1", "test2")
+    ]
+    assert counts == [1, 3, 3]
+    same = tmp_path / "py"  # the Python call the README's worlds were written with
+    syn.write_dataset(
+        same,
+        frames=7,
+        seed=11,
+        frames_per_drive=3,
+        town=TownConfig(side_m=80.0),
+        ground_scale=0.25,
+        split_fractions=(1 / 7, 3 / 7, 3 / 7),
+    )
+
+    def digests(root):
+        return {
+            str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest()
+            for f in sorted(root.rglob("*"))
+            if f.is_file() and f.suffix != ".json"
+        }
+
+    assert digests(out) == digests(same)
+    for bad, says in (
+        (["0.5", "0.3", "0.3"], "must sum to 1"),
+        (["-0.5", "0.75", "0.75"], "'-0.5' is negative"),
+        (["half", "1/4", "1/4"], "'half' is not a number"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            syn.main([str(tmp_path / "bad"), "--split-fractions", *bad, "--quiet"])
+        assert e.value.code == 2
+        assert says in capsys.readouterr().err
+        assert not (tmp_path / "bad").exists()
+
+
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="margin_m"):
         syn.SyntheticWorld(0, TownConfig(side_m=80.0, margin_m=20.0))

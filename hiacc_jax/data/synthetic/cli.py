@@ -3,11 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import fractions
 import json
 
 from hiacc_jax.data.synthetic.dataset import write_dataset
 from hiacc_jax.data.synthetic.town import TownConfig
 from hiacc_jax.data.synthetic.world import OdometryNoise
+
+
+def _fraction(text: str) -> fractions.Fraction:
+    """A split part as a number or a ratio (``0.15``, ``6/13``), at least 0."""
+    try:
+        value = fractions.Fraction(text)
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a number or a ratio such as 6/13"
+        ) from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is negative")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,6 +34,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=300, help="total frames over train/test1/test2")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames-per-drive", type=int, default=20)
+    ap.add_argument(
+        "--split-fractions",
+        type=_fraction,
+        nargs=3,
+        default=None,
+        metavar=("TRAIN", "TEST1", "TEST2"),
+        help="parts of --frames for train / test1 / test2, e.g. 1/13 6/13 6/13 "
+        "(default 0.7 0.15 0.15)",
+    )
     ap.add_argument(
         "--town-side", type=float, default=TownConfig.side_m, help="built square side (m)"
     )
@@ -48,6 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overwrite", action="store_true", help="replace a dataset already in OUT")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    split = {}
+    if args.split_fractions is not None:
+        if abs(sum(args.split_fractions) - 1) > 1e-6:
+            ap.error(f"--split-fractions {' '.join(map(str, args.split_fractions))} must sum to 1")
+        split["split_fractions"] = tuple(float(f) for f in args.split_fractions)
     summary = write_dataset(
         args.out,
         frames=args.frames,
@@ -63,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         overwrite=args.overwrite,
         long_test_drives=args.long_test_drives,
         odometry_noise=OdometryNoise() if args.odometry_noise else None,
+        **split,
     )
     print(json.dumps({k: summary[k] for k in ("frames", "ground_hw", "seconds")}))
     return 0
