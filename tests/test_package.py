@@ -62,8 +62,10 @@ def test_data_modules_do_not_import_jax():
 
 
 def _readme_names() -> list[str]:
-    """Every dotted ``hiacc_jax...`` / ``experiments...`` name the README shows in backticks."""
-    text = (REPO / "README.md").read_text()
+    """Every dotted ``hiacc_jax...`` / ``experiments...`` name the README and the pages under
+    ``docs/`` show in backticks."""
+    pages = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    text = "\n".join(page.read_text() for page in pages)
     names = re.findall(r"`((?:hiacc_jax|experiments)(?:\.[A-Za-z_][A-Za-z0-9_]*)+)", text)
     return sorted(set(names))
 
@@ -79,4 +81,4 @@ def test_every_name_the_readme_shows_exists(name):
         for attr in parts[split:]:
             obj = getattr(obj, attr)
         return
-    raise AssertionError(f"README names {name}, which does not exist")
+    raise AssertionError(f"README or docs/ name {name}, which does not exist")

@@ -178,7 +178,7 @@ class TrackerConfig:
         tile centre then moves only part of the way (measured on the third world's first drive:
         a ±10 m model's fixes 5–10 m short along the road for 15 frames, each accepted, the
         track 6–7 m behind). With it (all mid-range models), on the ten closed-loop
-        long-drive runs of the README (with ``odometry_error_sigma`` (0.02, 0.2) and
+        long-drive runs of docs/tracking.md (with ``odometry_error_sigma`` (0.02, 0.2) and
         ``border_fraction`` 0.9): p95 below 3 m on 9 of 10 (8 without), the longest stretch
         without a fix 12 frames (23), pooled coverage 0.956 (0.976); the ±10 m model alone
         (``(False, True)``) was no better. A tuple of bools chooses per mid-range model (same
@@ -193,17 +193,17 @@ class TrackerConfig:
         the region were 0–112 per 290 frames with median errors 2–3.5 m on nine of them,
         against 0.3–0.6 m for the others. Skipping them (0.9) took the runs' p95 below 3 m
         on 8 of 10 (7 without), coverage in 90–98 % on 2 (3 without), and left one drive 56
-        frames without a fix at the smallest region (README, closed loop). None (default): no
-        such rule.
+        frames without a fix at the smallest region (docs/tracking.md). None (default): no such
+        rule.
       region_sigma_cap: a tracking-frame fix's standard deviation per DoF is at most this
         multiple of the σ of a guess uniform over its search region (half-size / √3: ±5 m →
         2.89 m), the correlations kept (:func:`region_bounded_covariance`). A κ calibrated for
         correlated fixes (scaled by their correlation time) can give a small-region fix a σ
         larger than its whole region (measured: ~11 m for a ±5 m model's longitudinal fixes),
         so that right fixes after a wrong acquisition pull the filter back only over tens of
-        frames. Measured with 1.0 on the third world's two drives and two seeds (README, closed
-        loop): one acquisition's p95 3.60 → 0.79 m, another's wrong mid-range fixes locked the
-        track 9 m off for the whole drive, and the ellipses became too narrow on all four. None
+        frames. Measured with 1.0 on the third world's two drives and two seeds (docs/tracking.md):
+        one acquisition's p95 3.60 → 0.79 m, another's wrong mid-range fixes locked the track
+        9 m off for the whole drive, and the ellipses became too narrow on all four. None
         (default): no cap.
       odometry_error_sigma, odometry_error_frames: states for the odometry's own errors (two
         more states, estimated from the fixes with the pose): a speed-scale correction ``c``
@@ -216,7 +216,7 @@ class TrackerConfig:
         pull balances that drift: measured on the third world's first drive (seed 1), the
         closed loop lagged 1.2–2 m longitudinally over frames 100–300 while the tracking
         model's fixes there were within ~0.5 m of the truth. With (0.02, 0.2) on the ten
-        long-drive runs of the README's command (README, closed loop): that drive's median
+        long-drive runs of the day's recommended command (docs/tracking.md): that drive's median
         1.89 → 0.81 m, medians below 1 m on all ten (nine before), the coverage pooled over
         them 0.850 → 0.915; where the odometry needs little correction the states absorb some
         of the fixes' correlated error (development drive medians +0.06–0.14 m). None (both,
