@@ -30,20 +30,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from common import wall_seconds  # noqa: E402
 
 from hiacc_jax import constants  # noqa: E402
 from hiacc_jax.config import ModelConfig  # noqa: E402
 from hiacc_jax.models.localizer import CrossViewLocalizer, init_model  # noqa: E402
-
-
-def _time(fn, args, runs):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return times
 
 
 def main(argv=None):
@@ -90,8 +81,8 @@ def main(argv=None):
         t0 = time.perf_counter()
         jax.block_until_ready(query(variables, sat, grd, K))
         first = time.perf_counter() - t0
-        tq = _time(query, (variables, sat, grd, K), args.runs)
-        tf = _time(features, (variables, sat, grd), args.runs)
+        tq = wall_seconds(query, variables, sat, grd, K, runs=args.runs)
+        tf = wall_seconds(features, variables, sat, grd, runs=args.runs)
         row = {
             "batch": batch,
             "preset": args.preset,
