@@ -433,8 +433,8 @@ def test_cli_split_fractions_as_ratios(tmp_path, capsys):
     split = ["--split-fractions", "1/7", "3/7", "3/7"]
     assert syn.main([str(out), *args, *split, "--quiet"]) == 0
     counts = [
-        len((out / f"{split}_files.txt").read_text().splitlines())
-        for split in ("train", "test1", "test2")
+        len((out / f"{name}_files.txt").read_text().splitlines())
+        for name in ("train", "test1", "test2")
     ]
     assert counts == [1, 3, 3]
     same = tmp_path / "py"  # the Python call the README's worlds were written with
