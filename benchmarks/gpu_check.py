@@ -14,14 +14,31 @@ Within ~8 minutes on one GPU (no downloads, nothing outside the machine):
 model, sat 64², ground 32×128, batches 1,2 / 2, workers 1,2), unchanged otherwise. The last line
 of stdout is the JSON summary (``--json`` writes it to a file too).
 
-    bash benchmarks/gpu_check.sh [--small] [--json gpu_check.json]
+    bash benchmarks/gpu_check.sh [--small] [--json gpu_check.json] [--stages query,train,loader]
+
+A device lease is short and may end mid-run, so the check keeps what it has measured:
+
+* the summary starts with the interpreter's and the libraries' versions (``versions``: the GPU
+  machine brings its own JAX, Flax, optax and orbax, not this project's pins);
+* a stage that fails (a benchmark's non-zero exit, its timeout, an exception in the loader) is
+  recorded under ``errors`` with its message, the other stages still run, and the check exits
+  with status 1 after printing the summary;
+* ``--json`` is rewritten after every stage (``"complete": false`` until the last), so a run cut
+  off by the lease's time limit leaves the stages it finished;
+* ``--stages`` reruns only some stages (the loader's demand then comes from no training stage and
+  its ``keeps_up`` entries are left out);
+* at full size the summary ends with ``targets``: issue 17's GPU targets (at most 20 ms per query
+  at batch 1, at least 200 queries/s batched, at least 10 training steps/s at batch 3), each with
+  the measured value and whether it is met.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -58,12 +75,51 @@ SMALL = {
 }
 
 
+#: The stages, in the order they run (the loader's demand comes from the training stage).
+STAGES = ("query", "train", "loader")
+#: The distributions whose versions the summary records (the GPU machine's own, not our pins).
+VERSIONED = (
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "orbax-checkpoint",
+    "numpy",
+    "opencv-python-headless",
+)
+#: Issue 17's GPU targets: (summary key, what, comparison, bound).
+TARGETS = (
+    ("query_batch1_ms", "ms per query at batch 1", "<=", 20.0),
+    ("queries_per_s_batched", "queries/s at the best batch above 1", ">=", 200.0),
+    ("train_batch3_steps_per_s", "training steps/s at batch 3 (best dtype)", ">=", 10.0),
+)
+
+
+class StageFailed(RuntimeError):
+    """A benchmark subprocess exited non-zero or ran past its timeout."""
+
+
+def versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def _run_json(cmd: list[str], what: str, timeout: float) -> dict:
     t0 = time.perf_counter()
     env = {k: v for k, v in os.environ.items() if not k.startswith("HIACC_REF_")}
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
+    try:
+        proc = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env
+        )
+    except subprocess.TimeoutExpired as e:
+        raise StageFailed(f"{what} ran past its {timeout:.0f} s: {' '.join(cmd)}") from e
     if proc.returncode != 0:
-        raise SystemExit(
+        raise StageFailed(
             f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n"
             f"{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
         )
@@ -104,8 +160,9 @@ def train(sizes: dict, small: bool, out_dir: Path) -> dict:
     return out
 
 
-def loader(sizes: dict, demand_samples_per_s: float, out_dir: Path) -> dict:
-    """Items/s of the training inputs through BatchLoader with each worker count."""
+def loader(sizes: dict, demand_samples_per_s: float | None, out_dir: Path) -> dict:
+    """Items/s of the training inputs through BatchLoader with each worker count, and whether
+    each keeps up with ``demand_samples_per_s`` (None: no training stage measured it)."""
     from hiacc_jax.config import DataConfig, ModelConfig, TrainConfig
     from hiacc_jax.data import synthetic as syn
     from hiacc_jax.data.loader import BatchLoader
@@ -140,15 +197,57 @@ def loader(sizes: dict, demand_samples_per_s: float, out_dir: Path) -> dict:
             epoch += 1
         rate = got / (time.perf_counter() - t0)
         out[f"workers{workers}_items_per_s"] = round(rate, 2)
-        out[f"workers{workers}_keeps_up"] = bool(rate >= demand_samples_per_s)
-    out["demand_samples_per_s"] = round(demand_samples_per_s, 3)
+        if demand_samples_per_s is not None:
+            out[f"workers{workers}_keeps_up"] = bool(rate >= demand_samples_per_s)
+    out["demand_samples_per_s"] = (
+        None if demand_samples_per_s is None else round(demand_samples_per_s, 3)
+    )
     return out
+
+
+def loader_demand(summary: dict, sizes: dict) -> float | None:
+    """Samples/s of the fastest training step at the first training batch size, if measured."""
+    first = f"batch{sizes['train_batches'][0]}_"
+    rates = [v["samples_per_s"] for k, v in summary.get("train", {}).items() if k.startswith(first)]
+    return max(rates) if rates else None
+
+
+def targets(summary: dict) -> dict:
+    """Issue 17's GPU targets against what the summary measured (None where a stage is missing)."""
+    query = summary.get("query", {})
+    train = summary.get("train", {})
+    batched = [v["queries_per_s"] for k, v in query.items() if int(k) > 1]
+    batch3 = [v["steps_per_s"] for k, v in train.items() if k.startswith("batch3_")]
+    values = {
+        "query_batch1_ms": 1e3 * query["1"]["per_query_s"] if "1" in query else None,
+        "queries_per_s_batched": max(batched) if batched else None,
+        "train_batch3_steps_per_s": max(batch3) if batch3 else None,
+    }
+    out = {}
+    for key, what, op, bound in TARGETS:
+        v = values[key]
+        met = None if v is None else (v <= bound if op == "<=" else v >= bound)
+        out[key] = {"what": what, "value": v, "target": f"{op} {bound:g}", "met": met}
+    return out
+
+
+def _stages(text: str) -> tuple[str, ...]:
+    names = tuple(t for t in text.split(",") if t)
+    bad = [t for t in names if t not in STAGES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"--stages takes a comma-separated subset of {','.join(STAGES)}, got {text!r}"
+        )
+    return tuple(t for t in STAGES if t in names)  # (always in the order they depend on)
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--small", action="store_true", help="reduced sizes (CPU test)")
-    p.add_argument("--json", type=Path)
+    p.add_argument("--json", type=Path, help="the summary, rewritten after every stage")
+    p.add_argument(
+        "--stages", type=_stages, default=STAGES, help="comma-separated: query,train,loader"
+    )
     args = p.parse_args(argv)
     small = args.small or os.environ.get("HIACC_GPU_CHECK_SMALL", "") not in ("", "0")
     sizes = SMALL if small else FULL
@@ -158,25 +257,45 @@ def main(argv=None) -> dict:
     summary = {
         "device": f"{jax.devices()[0].device_kind} ({jax.default_backend()})",
         "jax": jax.__version__,
+        "versions": versions(),
         "small": small,
+        "stages": list(args.stages),
+        "complete": False,
+        "errors": {},
+        "stage_s": {},
         "loadavg_before": list(os.getloadavg()),
     }
+
+    def save() -> None:
+        if args.json:
+            args.json.write_text(json.dumps(summary, indent=2) + "\n")
+
+    save()
     with tempfile.TemporaryDirectory(prefix="gpu_check-") as tmp:
         tmp = Path(tmp)
-        summary["query"] = query(sizes, tmp)
-        summary["train"] = train(sizes, small, tmp)
-        b3 = [
-            v["samples_per_s"]
-            for k, v in summary["train"].items()
-            if k.startswith(f"batch{sizes['train_batches'][0]}_")
-        ]
-        summary["loader"] = loader(sizes, max(b3), tmp)
+        for stage in args.stages:
+            t0 = time.perf_counter()
+            try:
+                if stage == "query":
+                    summary["query"] = query(sizes, tmp)
+                elif stage == "train":
+                    summary["train"] = train(sizes, small, tmp)
+                else:
+                    summary["loader"] = loader(sizes, loader_demand(summary, sizes), tmp)
+            except Exception as e:  # recorded, reported and reflected in the exit status
+                summary["errors"][stage] = f"{type(e).__name__}: {e}"[-6000:]
+                print(f"[gpu_check] {stage} FAILED: {summary['errors'][stage]}", file=sys.stderr)
+            summary["stage_s"][stage] = round(time.perf_counter() - t0, 1)
+            save()
+    if not small:
+        summary["targets"] = targets(summary)
     summary["total_s"] = round(time.perf_counter() - t_start, 1)
     summary["loadavg_after"] = list(os.getloadavg())
-    text = json.dumps(summary)
-    if args.json:
-        args.json.write_text(json.dumps(summary, indent=2) + "\n")
-    print(text, flush=True)
+    summary["complete"] = True
+    save()
+    print(json.dumps(summary), flush=True)
+    if summary["errors"]:
+        raise SystemExit(f"[gpu_check] failed stages: {', '.join(summary['errors'])}")
     return summary
 
 
