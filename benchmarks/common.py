@@ -196,10 +196,12 @@ def cpu_nominal_peak(cpuinfo: str | None = None, cpus: int | None = None) -> dic
     }
 
 
-def measured_matmul_gflops(sides=(2048, 4096), runs: int = 3, dtype: str = "float32") -> dict:
+def measured_matmul_gflops(
+    sides=(2048, 4096), runs: int = 3, dtype: str = "float32", compiler_options=None
+) -> dict:
     """The best rate of a square XLA matrix product in ``dtype`` (float32 accumulation) on the
     default device (GFLOP/s), the attainable peak a dense convolution can be compared with; per
-    side and the best."""
+    side and the best. ``compiler_options``: XLA options to compile it with (None: XLA's)."""
     import jax
     import jax.numpy as jnp
 
@@ -207,6 +209,7 @@ def measured_matmul_gflops(sides=(2048, 4096), runs: int = 3, dtype: str = "floa
     for n in sides:
         a = jax.random.normal(jax.random.key(n), (n, n), jnp.dtype(dtype))
         mm = jax.jit(lambda m: jnp.dot(m, m, preferred_element_type=jnp.float32))
+        mm = mm.lower(a).compile(compiler_options)
         best = min(wall_seconds(mm, a, runs=runs))
         per_side[str(n)] = round(2 * n**3 / best / 1e9, 1)
     return {"gflops": max(per_side.values()), "per_side": per_side}

@@ -60,7 +60,10 @@ def test_scripts_run_at_the_small_scale(tmp_path, script, dtype):
     out = tmp_path / "out.json"
     args = ["--scale", "small", "--json", str(out)]
     args += ["--steps", "1", "--untraced-steps", "1"] if script == "profile_train.py" else []
+    # float32 under the training step's XLA options (the default), bfloat16 under XLA's own
+    options = "xla" if dtype == "bfloat16" else None
     args += ["--runs", "1", "--dtype", dtype] if script == "bench_conv_grad.py" else []
+    args += ["--options", options] if script == "bench_conv_grad.py" and options else []
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / script), *args],
         capture_output=True,
@@ -78,6 +81,10 @@ def test_scripts_run_at_the_small_scale(tmp_path, script, dtype):
     else:
         assert len(res["layers"]) == 2 * 14  # 7 encoder, 4 decoder convolutions, 3 heads
         assert res["dtype"] == dtype
+        from hiacc_jax.train import train_compiler_options
+
+        assert res["options"] == (options or "train")
+        assert res["compiler_options"] == (None if options else train_compiler_options())
         # float32: the same sum in another order; bfloat16: XLA's gradient is rounded to bfloat16
         tol = 1e-4 if dtype == "float32" else 3e-2
         assert max(layer["dw_rel_diff"] for layer in res["layers"]) < tol

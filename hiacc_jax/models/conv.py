@@ -10,7 +10,10 @@ two ways differ:
   gradient as a kernel of the image's size. On a GPU that is cuDNN's backward-filter kernel;
   XLA:CPU runs it 3-10x slower than the forward pass at full resolution (measured per layer,
   NHWC, 2-core AMD EPYC: ground conv2, 256x1024, 64->64 channels, forward 74 ms, weight
-  gradient 717 ms; ``benchmarks/bench_conv_grad.py``).
+  gradient 717 ms; ``benchmarks/bench_conv_grad.py``). That is with XLA's default options:
+  the training step compiles with YNNPACK for dots and convolutions
+  (``hiacc_jax.train.CPU_TRAIN_COMPILER_OPTIONS``), which runs XLA's weight gradient far
+  faster (that layer ~170 ms on 2026-12-25; all 28 layers 2.19 s against the blocked 1.95 s).
 * ``weight_grad="blocked"``: the same sum,
   ``dW[dy, dx, i, o] = sum_{n, y, x} xpad[n, y + dy, x + dx, i] * g[n, y, x, o]``,
   as a scan over blocks of ``rows`` output rows of one sample: each block's nine shifted views
