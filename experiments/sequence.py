@@ -807,8 +807,11 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
         # correlated (the errors' own correlation time, an AR(1) summary)
         tau_err = tr.error_correlation_frames(res.x, res.P, truth, args.warmup)
         n_cov = len(truth) - args.warmup
+        usable = np.isfinite(tau_err) and n_cov > 0
         cover_range = (tr.consistent_coverage_range(tau_err, n_cov)
-                       if np.isfinite(tau_err) and n_cov > 0 else (math.nan, math.nan))  # fmt: skip
+                       if usable else (math.nan, math.nan))  # fmt: skip
+        # and how often such a filter would put this drive in issue 14's band (90–98 %)
+        in_band = tr.consistent_in_band_probability(tau_err, n_cov)[0] if usable else math.nan
         sig = tr.filter_sigmas(res.P, truth)
         t_rel = t_s - t_s[0]
         fig_paths.append(str(figures.plot_track_errors(
@@ -856,6 +859,7 @@ def run_closed_loop(args, argv, loc, sizes, what, root, synthetic, ds, inputs, b
             "coverage_95": cover[-1], "coverage_95_position": cover_pos[-1],
             "error_correlation_frames": tau_err,
             "coverage_95_consistent_10_90": list(cover_range),
+            "coverage_95_consistent_in_band_90_98": in_band,
             "error_over_sigma_q50_q95": tr.error_over_sigma(e_cl, sig, args.warmup),
             "lost_runs_frames": lost_runs,
             "first_fix_frame": _first_fix(res), "mid_model": res.mid_model.tolist(),
@@ -1122,23 +1126,27 @@ def _coverage_context(per_drive: list, warmup: int) -> str:
     range (:func:`hiacc_jax.sequence.tracking.consistent_coverage_range`)."""
     from hiacc_jax.sequence import tracking as tr
 
-    parts, taus, ns, hits = [], [], [], 0.0
+    parts, taus, ns, hits, p_all = [], [], [], 0.0, 1.0
     for d in per_drive:
         tau, (lo, hi) = d["error_correlation_frames"], d["coverage_95_consistent_10_90"]
         if not np.isfinite(lo):  # run_closed_loop found no usable errors for its range
             parts.append(f"{d['coverage_95']:.2f} (no usable errors)")
             continue
         n = len(d["frames"]) - warmup
-        parts.append(f"{d['coverage_95']:.2f} (consistent {lo:.2f}–{hi:.2f}, τ {tau:.0f})")
+        p_in = d["coverage_95_consistent_in_band_90_98"]
+        parts.append(f"{d['coverage_95']:.2f} (consistent {lo:.2f}–{hi:.2f}, in 0.90–0.98 with "
+                     f"probability {p_in:.2f}; τ {tau:.0f})")  # fmt: skip
         taus.append(tau)
         ns.append(n)
         hits += d["coverage_95"] * n
+        p_all *= p_in
     line = ("coverage per drive against a consistent filter's 10–90 % range with the drive's "
             "error correlation time τ (frames): " + ", ".join(parts))  # fmt: skip
     if taus:
         lo, hi = tr.consistent_coverage_range(taus, ns)
         line += (f"; pooled over {len(taus)} drive(s): {hits / sum(ns):.3f} (consistent "
-                 f"{lo:.3f}–{hi:.3f})")  # fmt: skip
+                 f"{lo:.3f}–{hi:.3f}); a consistent filter would put all {len(taus)} drive(s) "
+                 f"in 0.90–0.98 with probability {p_all:.3f}")  # fmt: skip
     return line
 
 

@@ -1266,6 +1266,26 @@ def test_consistent_coverage_spreads_with_the_errors_correlation_time():
             tr.consistent_coverage_range(*args)
 
 
+def test_consistent_in_band_probability_falls_with_the_errors_correlation_time():
+    p = tr.consistent_in_band_probability([0.0, 5.0, 24.0, 61.0, 178.0], [290] * 5)
+    assert p[0] > 0.98  # white errors: one drive's coverage is within 0.93-0.97 nearly always
+    assert all(a > b for a, b in zip(p, p[1:], strict=False)), p  # more memory, wider spread
+    assert 0.25 < p[3] < 0.42 and p[4] < 0.25, p
+    one = tr.consistent_in_band_probability(61.0, 290)
+    assert one == tr.consistent_in_band_probability(61.0, 290)  # seeded
+    assert one[0] == pytest.approx(p[3], abs=0.03)  # other draws, the same law (σ ≈ 0.0075)
+    # it is the fraction of the range function's draws inside the band: the same simulation
+    lo, hi = tr.consistent_coverage_range(61.0, 290, quantiles=(0.0, 1.0))
+    assert lo < 0.90 and hi > 0.98  # some consistent drives fall outside on both sides
+    # the band's edges are inclusive and a full band holds every draw
+    assert tr.consistent_in_band_probability(61.0, 290, band=(0.0, 1.0)) == (1.0,)
+    assert tr.consistent_in_band_probability(0.0, 100, band=(0.5, 0.5)) == (0.0,)
+    for args, kw in (((-1.0, 290), {}), ((5.0, 0), {}), (([5.0, 6.0], [290]), {}),
+                     ((5.0, 290), {"band": (0.98, 0.9)})):  # fmt: skip
+        with pytest.raises(ValueError, match="consistent_in_band_probability"):
+            tr.consistent_in_band_probability(*args, **kw)
+
+
 def test_coverage_band_scales_are_the_factors_that_put_a_drive_in_the_band():
     from hiacc_jax.inference.uncertainty import CHI2_95
 
@@ -1525,6 +1545,13 @@ def test_closed_loop_command_end_to_end(tiny_world_ortho, tmp_path):
     lo, hi = pd0["coverage_95_consistent_10_90"]
     assert pd0["error_correlation_frames"] >= 0 and 0 <= lo <= hi <= 1
     assert "pooled over 1 drive(s)" in (out / "tracking_report.txt").read_text()
+    # and how often a consistent filter would put the drive in the band at that correlation time
+    p_in = pd0["coverage_95_consistent_in_band_90_98"]
+    assert p_in == pytest.approx(
+        tr.consistent_in_band_probability(pd0["error_correlation_frames"], 6 - 2)[0]
+    )
+    assert f"in 0.90–0.98 with probability {p_in:.2f}" in (out / "tracking_report.txt").read_text()
+    assert "would put all 1 drive(s) in 0.90–0.98" in (out / "tracking_report.txt").read_text()
     assert rec["command"][3:] == argv
     assert len(rec["per_drive"][0]["closed_loop"]) == 6
     # the no-fix baseline starts at the first frame's coarse prior (the open-loop track's)

@@ -1467,6 +1467,35 @@ def error_correlation_frames(x, P, truth, warmup: int = 0) -> float:
     return float(-1.0 / math.log(min(rho, 1.0 - 1e-9)))
 
 
+def _consistent_inputs(name: str, tau_frames, n_frames):
+    taus = np.atleast_1d(np.asarray(tau_frames, np.float64))
+    ns = np.atleast_1d(np.asarray(n_frames, np.int64))
+    if taus.shape != ns.shape or taus.ndim != 1:
+        raise ValueError(f"{name}: {taus.shape[0]} correlation times for "
+                         f"{ns.shape[0]} drives")  # fmt: skip
+    if not (np.all(np.isfinite(taus)) and np.all(taus >= 0) and np.all(ns >= 1)):
+        raise ValueError(f"{name}: correlation times must be finite and "
+                         f">= 0 and frames >= 1, got {taus.tolist()}, {ns.tolist()}")  # fmt: skip
+    return taus, ns
+
+
+def _consistent_hits(taus, ns, draws: int, seed: int) -> np.ndarray:
+    """(drives, draws): frames inside the 95 % ellipsoid per drive and draw, for errors drawn as
+    3-DoF unit Gaussian AR(1) processes (``φ = exp(−1/τ)``, τ = 0 white), one seeded generator
+    used drive after drive."""
+    from hiacc_jax.inference.uncertainty import CHI2_95
+
+    rng = np.random.default_rng(seed)
+    out = np.zeros((len(taus), draws))
+    for k, (tau, n) in enumerate(zip(taus, ns, strict=True)):
+        phi = math.exp(-1.0 / tau) if tau > 0 else 0.0
+        e = rng.standard_normal((draws, 3))
+        for _ in range(int(n)):
+            out[k] += np.sum(e * e, axis=1) <= CHI2_95[3]
+            e = phi * e + math.sqrt(1.0 - phi * phi) * rng.standard_normal((draws, 3))
+    return out
+
+
 def consistent_coverage_range(tau_frames, n_frames, quantiles=(0.1, 0.9), draws: int = 4000,
                               seed: int = 0) -> tuple[float, ...]:  # fmt: skip
     """Quantiles of the 95 % ellipsoid coverage that a *consistent* filter would show over
@@ -1477,30 +1506,32 @@ def consistent_coverage_range(tau_frames, n_frames, quantiles=(0.1, 0.9), draws:
     so it spreads far from 0.95 even when the covariance is right: with τ = 45 frames over 290
     frames the 10–90 % range is 0.87–1.00, about 40 % of drives fall in 0.90–0.98 and about a
     fifth show 1.00 (white errors: 0.93–0.97)."""
-    from hiacc_jax.inference.uncertainty import CHI2_95
-
-    taus = np.atleast_1d(np.asarray(tau_frames, np.float64))
-    ns = np.atleast_1d(np.asarray(n_frames, np.int64))
-    if taus.shape != ns.shape or taus.ndim != 1:
-        raise ValueError(f"consistent_coverage_range: {taus.shape[0]} correlation times for "
-                         f"{ns.shape[0]} drives")  # fmt: skip
-    if not (np.all(np.isfinite(taus)) and np.all(taus >= 0) and np.all(ns >= 1)):
-        raise ValueError(f"consistent_coverage_range: correlation times must be finite and "
-                         f">= 0 and frames >= 1, got {taus.tolist()}, {ns.tolist()}")  # fmt: skip
+    taus, ns = _consistent_inputs("consistent_coverage_range", tau_frames, n_frames)
     q = np.asarray(quantiles, np.float64)
     if not (q.ndim == 1 and np.all((q >= 0) & (q <= 1))):
         raise ValueError(f"consistent_coverage_range: quantiles must be in [0, 1], got {quantiles}")
-    rng = np.random.default_rng(seed)
-    inside = np.zeros(draws)
-    for tau, n in zip(taus, ns, strict=True):
-        phi = math.exp(-1.0 / tau) if tau > 0 else 0.0
-        e = rng.standard_normal((draws, 3))
-        hits = np.zeros(draws)
-        for _ in range(int(n)):
-            hits += np.sum(e * e, axis=1) <= CHI2_95[3]
-            e = phi * e + math.sqrt(1.0 - phi * phi) * rng.standard_normal((draws, 3))
-        inside += hits
+    inside = _consistent_hits(taus, ns, draws, seed).sum(axis=0)
     return tuple(float(v) for v in np.quantile(inside / ns.sum(), q))
+
+
+def consistent_in_band_probability(tau_frames, n_frames, band=(0.90, 0.98), draws: int = 4000,
+                                   seed: int = 0) -> tuple[float, ...]:  # fmt: skip
+    """Per drive, the probability that a *consistent* filter's 95 % ellipsoid coverage of that
+    drive lies in ``band`` (inclusive), for drives of ``n_frames`` frames whose errors have
+    correlation time ``tau_frames`` (scalars or one per drive), drawn as in
+    :func:`consistent_coverage_range`. Drives are independent, so the probability that *every*
+    drive lies in the band is the product. It says how often a per-drive coverage target can be
+    met even with the covariance exactly right: for 290-frame drives and the band 0.90–0.98,
+    about 0.91 with τ = 5 frames, 0.56 with τ = 24, 0.33 with τ = 61, 0.15 with τ = 178."""
+    taus, ns = _consistent_inputs("consistent_in_band_probability", tau_frames, n_frames)
+    lo, hi = (float(v) for v in band)
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise ValueError(f"consistent_in_band_probability: band must satisfy 0 <= lo <= hi <= 1, "
+                         f"got {band}")  # fmt: skip
+    cover = _consistent_hits(taus, ns, draws, seed) / ns[:, None]
+    # frames are counted, so compare with a hair of slack against 0.9 * 290 in floating point
+    inside = (cover >= lo - 1e-12) & (cover <= hi + 1e-12)
+    return tuple(float(v) for v in inside.mean(axis=1))
 
 
 def coverage_band_scales(nees, band=(0.90, 0.98), dof: int = 3) -> tuple[float, float]:
